@@ -1,0 +1,40 @@
+# sonotrack: two quick-start targets (run, test) plus bench, lint, install.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+TESTSTAMP := $(VENV)/.installed-test
+BENCHSTAMP := $(VENV)/.installed-bench
+
+.PHONY: run test bench lint venv clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e .
+	touch $@
+
+$(TESTSTAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+$(BENCHSTAMP): $(TESTSTAMP)
+	$(PY) -m pip install --quiet -e '.[test,bench]'
+	touch $@
+
+venv: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/sonotrackd run
+
+test: $(TESTSTAMP)
+	$(PY) -m pytest -q
+
+lint: $(TESTSTAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(BENCHSTAMP)
+	OPENCV_NUM_THREADS=1 $(PY) -m bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info

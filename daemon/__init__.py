@@ -1,0 +1,3 @@
+"""sonotrack: real-time ultrasound target tracking daemon."""
+
+__version__ = "0.1.0"

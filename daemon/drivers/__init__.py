@@ -1,0 +1,1 @@
+"""Every edge with the outside world: frame sources and outputs, one module each."""

@@ -1,0 +1,1 @@
+"""The mathematics: Fourier-descriptor active contour tracking over numpy arrays (no I/O)."""
