@@ -180,6 +180,16 @@ class LoopConfig(_Section):
     stale_periods: int = Field(3, ge=1, description="frame periods without a frame -> stale")
     auto_acquire: bool = True
 
+    @model_validator(mode="after")
+    def _budget_inside_period(self) -> LoopConfig:
+        period_ms = 1000.0 / self.fps
+        if not self.budget_ms < period_ms:
+            raise ValueError(
+                f"loop.budget_ms = {self.budget_ms:g}: must be below the frame period "
+                f"1000 / loop.fps = {period_ms:g} ms"
+            )
+        return self
+
 
 class FeatureLogConfig(_Section):
     enabled: bool = True
@@ -187,6 +197,7 @@ class FeatureLogConfig(_Section):
     max_bytes: int = Field(20_000_000, ge=4096)
     backups: int = Field(10, ge=0)
     flush: Literal["every_frame", "every_second"] = "every_second"
+    contours: bool = Field(False, description="also log contour points (about 10 kB a frame)")
 
 
 class LoggingConfig(_Section):
