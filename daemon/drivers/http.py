@@ -1,0 +1,569 @@
+"""The technician's status page, JSON API, MJPEG stream and Prometheus metrics (one output).
+
+A standard-library ``ThreadingHTTPServer`` in its own thread. The real-time loop only swaps
+references (``publish``/``publish_frame``: newest frame and features win) and bumps metrics;
+every JPEG is drawn and encoded in a viewer's thread, only while someone watches, at most
+``HttpConfig.stream_fps`` times a second, once per frame however many viewers there are.
+
+Endpoints:
+    GET  /                 the page (daemon/drivers/status_page.py)
+    GET  /stream.mjpg      multipart JPEG stream with the overlay
+    GET  /frame.jpg        one JPEG of the newest frame with the overlay
+    GET  /api/status       flags, rates, latency, source, targets (summary)
+    GET  /api/features     the newest FeatureVector.to_json_dict()
+    GET  /metrics          Prometheus text format
+    POST /api/acquire      {"x_px": float, "y_px": float[, "target_id": int]}
+    POST /api/release      {[target_id: int]}
+    POST /api/pause, /api/resume, /api/record {"action": "start"|"stop"}
+
+Writes are JSON only (``Content-Type: application/json``; a cross-site form cannot send it
+without a CORS preflight, which is never granted), refused with 403 when
+``http.allow_writes`` is false, and turned into ``daemon.commands`` objects on the loop's
+command queue. On a loopback address only loopback host names are answered (DNS rebinding).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+from daemon import commands as cmd
+from daemon.config import HttpConfig
+from daemon.drivers import overlay
+from daemon.drivers.status_page import PAGE_HTML
+from daemon.errors import OutputError
+from daemon.features import FeatureVector, StatusFlags
+from daemon.frames import Frame
+from daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from daemon.metrics import Metrics, RecordingStats
+
+log = logging.getLogger("sonotrack.http")
+
+MAX_BODY_BYTES = 4096
+MAX_VIEWERS = 4
+MAX_TARGET_ID = 7  # TrackingConfig.max_targets is at most 8; the loop checks its own limit
+SOCKET_TIMEOUT_S = 10.0  # a stalled client frees its thread after this
+_LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
+_BOUNDARY = "sonotrackframe"
+
+
+class RequestError(Exception):
+    """A request the API refuses: HTTP status and one line saying what is wrong."""
+
+    def __init__(self, status: HTTPStatus, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def _finite(obj: Any) -> Any:
+    """The same structure with NaN and infinities replaced by None (valid JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def is_loopback(host: str) -> bool:
+    if host in _LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class _Snapshot:
+    """One frame with its features: swapped in whole by the loop, read whole by viewers."""
+
+    __slots__ = ("frame", "fv", "jpeg")
+
+    def __init__(self, frame: Frame, fv: FeatureVector) -> None:
+        self.frame = frame
+        self.fv = fv
+        self.jpeg: bytes | None = None  # filled once, by the first viewer that needs it
+
+
+class _RateMeter:
+    """Frames per second from capture times: an exponentially weighted mean interval."""
+
+    def __init__(self, weight: float = 0.1) -> None:
+        self._w = weight
+        self._last_t: float | None = None
+        self._dt: float | None = None
+        self.last_seq: int | None = None
+
+    def tick(self, seq: int, t_s: float) -> None:
+        if seq == self.last_seq:
+            return
+        self.last_seq = seq
+        if self._last_t is not None and t_s > self._last_t:
+            dt = t_s - self._last_t
+            self._dt = dt if self._dt is None else self._dt + self._w * (dt - self._dt)
+        self._last_t = t_s
+
+    @property
+    def fps(self) -> float | None:
+        return 1.0 / self._dt if self._dt else None
+
+
+class StatusServer:
+    """Output: the status page and API. ``port`` is the bound port (0 in the config: any)."""
+
+    name = "http"
+
+    def __init__(self, cfg: HttpConfig, metrics: Metrics | None = None) -> None:
+        self.cfg = cfg
+        self.metrics = metrics if metrics is not None else Metrics()
+        self.port: int | None = None
+        self._commands: cmd.CommandQueue | None = None
+        self._httpd: _Server | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._fv: FeatureVector | None = None
+        self._snap: _Snapshot | None = None
+        self._rate = _RateMeter()
+        self._encode_lock = threading.Lock()
+        self._viewers = 0
+        self._viewers_lock = threading.Lock()
+        self._recording: Callable[[], RecordingStats | None] | None = None
+
+    # ------------------------------------------------------------------ Output interface
+    def start(self, commands: cmd.CommandQueue) -> None:
+        """Bind and serve in a background thread; OutputError if the address is unusable."""
+        self._commands = commands
+        host, port = self.cfg.host, self.cfg.port
+        try:
+            family = socket.AF_INET6 if ":" in host else socket.AF_INET
+            server_cls = _Server6 if family == socket.AF_INET6 else _Server
+            self._httpd = server_cls((host.strip("[]"), port), _Handler)
+        except OSError as err:
+            raise OutputError(
+                f"http: cannot listen on {host}:{port}: {err.strerror or err}"
+            ) from None
+        self._httpd.status = self
+        self.port = int(self._httpd.server_address[1])
+        self._stopping.clear()
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": 0.2},
+            name="sonotrack-http",
+            daemon=True,
+        )
+        self._thread.start()
+        where = f"http://{_url_host(host)}:{self.port}/"
+        if is_loopback(host):
+            log.info("status page at %s", where)
+        else:
+            log.warning("status page at %s (not loopback: reachable from the network)", where)
+
+    def publish(self, fv: FeatureVector) -> None:
+        """Newest features win: a reference swap and a few counters; never blocks."""
+        self._fv = fv
+        self._rate.tick(fv.seq, fv.t_capture_s)
+        self.metrics.observe(fv)
+
+    def publish_frame(self, frame: Frame, fv: FeatureVector) -> None:
+        """Newest frame and features win; the JPEG is made later, only if someone watches."""
+        self._snap = _Snapshot(frame, fv)
+        self.publish(fv)
+
+    def stop(self) -> None:
+        """Stop serving and close every stream; idempotent."""
+        self._stopping.set()
+        httpd, self._httpd = self._httpd, None
+        if httpd is not None:
+            httpd.shutdown()
+            httpd.server_close()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    # ------------------------------------------------------------------ wiring
+    def watch_recording(self, provider: Callable[[], RecordingStats | None]) -> None:
+        """Show a recorder's state on the page and in the metrics."""
+        self._recording = provider
+        self.metrics.watch_recording(provider)
+
+    @property
+    def url(self) -> str:
+        return f"http://{_url_host(self.cfg.host)}:{self.port}/"
+
+    @property
+    def viewers(self) -> int:
+        return self._viewers
+
+    # ------------------------------------------------------------------ views (HTTP threads)
+    def jpeg(self, snap: _Snapshot) -> bytes:
+        """The overlay JPEG of a snapshot, drawn once and shared by every viewer."""
+        if snap.jpeg is None:
+            with self._encode_lock:
+                if snap.jpeg is None:
+                    img = overlay.draw_overlay(snap.frame.image, snap.fv, self._rate.fps)
+                    snap.jpeg = overlay.encode_jpeg(img)
+        return snap.jpeg
+
+    def status_dict(self) -> dict[str, Any]:
+        fv, snap = self._fv, self._snap
+        rec = self._recording() if self._recording is not None else None
+        out: dict[str, Any] = {
+            "have_data": fv is not None,
+            "allow_writes": self.cfg.allow_writes,
+            "stream_fps": self.cfg.stream_fps,
+            "viewers": self._viewers,
+            "frame_size": None,
+            "recording": None,
+        }
+        if snap is not None:
+            h, w = snap.frame.image.shape[:2]
+            out["frame_size"] = [int(w), int(h)]
+        if rec is not None:
+            out["recording"] = {
+                "active": rec.active,
+                "directory": rec.directory,
+                "frames_written": rec.frames_written,
+                "frames_dropped": rec.frames_dropped,
+                "queued": rec.queued,
+                "last_error": rec.last_error,
+            }
+        if fv is None:
+            return out
+        flags = fv.flags
+        out.update(
+            {
+                "seq": fv.seq,
+                "heartbeat": fv.heartbeat,
+                "age_s": max(time.monotonic() - fv.t_publish_s, 0.0),
+                "wall_time_s": fv.wall_time_s,
+                "flags": int(flags),
+                "flag_names": [f.name for f in StatusFlags if f in flags],
+                "running": bool(flags & StatusFlags.RUNNING),
+                "paused": bool(flags & StatusFlags.PAUSED),
+                "valid": fv.valid,
+                "error_code": fv.error_code,
+                "fps": self._rate.fps,
+                "proc_ms": fv.proc_ms,
+                "latency_ms": fv.latency_ms,
+                "dropped_frames": fv.dropped_frames,
+                "deadline_misses": fv.deadline_misses,
+                "profile": fv.profile,
+                "source": {
+                    "ok": bool(flags & StatusFlags.SOURCE_OK),
+                    "stale": bool(flags & StatusFlags.DATA_STALE),
+                },
+                "targets": [
+                    {
+                        "target_id": t.target_id,
+                        "status": str(t.status),
+                        "valid": t.valid,
+                        "reason": t.reason,
+                        "area_mm2": t.area_mm2,
+                        "cx_mm": t.cx_mm,
+                        "cy_mm": t.cy_mm,
+                        "theta_deg": t.theta_mm_deg,
+                        "semi_major_mm": t.semi_major_mm,
+                        "semi_minor_mm": t.semi_minor_mm,
+                        "eccentricity": t.eccentricity,
+                        "cx_px": t.cx_px,
+                        "cy_px": t.cy_px,
+                        "iterations": t.iterations,
+                    }
+                    for t in fv.targets
+                ],
+            }
+        )
+        return out
+
+    def features_dict(self) -> dict[str, Any] | None:
+        fv = self._fv
+        return fv.to_json_dict() if fv is not None else None
+
+    # ------------------------------------------------------------------ commands
+    def command_for(self, path: str, body: dict[str, Any]) -> cmd.Command:
+        """Validate one write request and build its command (RequestError if refused)."""
+        if path == "/api/acquire":
+            _only(body, {"x_px", "y_px", "target_id"}, path)
+            x = _number(body, "x_px", path)
+            y = _number(body, "y_px", path)
+            snap = self._snap
+            if snap is None:
+                raise RequestError(HTTPStatus.CONFLICT, f"{path}: no frame yet to acquire in")
+            h, w = snap.frame.image.shape[:2]
+            if not -0.5 <= x <= w - 0.5:
+                raise RequestError(
+                    HTTPStatus.BAD_REQUEST,
+                    f"{path}: x_px = {x:g}: outside the frame (-0.5 .. {w - 0.5:g})",
+                )
+            if not -0.5 <= y <= h - 0.5:
+                raise RequestError(
+                    HTTPStatus.BAD_REQUEST,
+                    f"{path}: y_px = {y:g}: outside the frame (-0.5 .. {h - 0.5:g})",
+                )
+            return cmd.AcquireSeed(x, y, _target_id(body, path))
+        if path == "/api/release":
+            _only(body, {"target_id"}, path)
+            return cmd.Release(_target_id(body, path))
+        if path == "/api/pause":
+            _only(body, set(), path)
+            return cmd.Pause()
+        if path == "/api/resume":
+            _only(body, set(), path)
+            return cmd.Resume()
+        if path == "/api/record":
+            _only(body, {"action"}, path)
+            action = body.get("action")
+            if action == "start":
+                return cmd.StartRecording()  # the configured directory: no paths from the web
+            if action == "stop":
+                return cmd.StopRecording()
+            raise RequestError(
+                HTTPStatus.BAD_REQUEST, f"{path}: action = {action!r}: must be 'start' or 'stop'"
+            )
+        raise RequestError(HTTPStatus.NOT_FOUND, f"{path}: no such endpoint")
+
+    def submit(self, command: cmd.Command) -> None:
+        if self._commands is None or not self._commands.submit(command):
+            raise RequestError(HTTPStatus.SERVICE_UNAVAILABLE, "command queue full: try again")
+        log.info("status page: %s", command)
+
+    # ------------------------------------------------------------------ stream accounting
+    def _enter_viewer(self) -> bool:
+        with self._viewers_lock:
+            if self._viewers >= MAX_VIEWERS:
+                return False
+            self._viewers += 1
+            self.metrics.viewers.set(self._viewers)
+            return True
+
+    def _leave_viewer(self) -> None:
+        with self._viewers_lock:
+            self._viewers -= 1
+            self.metrics.viewers.set(self._viewers)
+
+
+# ---------------------------------------------------------------------- validation helpers
+def _only(body: dict[str, Any], allowed: set[str], path: str) -> None:
+    extra = sorted(set(body) - allowed)
+    if extra:
+        raise RequestError(
+            HTTPStatus.BAD_REQUEST,
+            f"{path}: unknown key {extra[0]!r} (allowed: {sorted(allowed) or 'none'})",
+        )
+
+
+def _number(body: dict[str, Any], key: str, path: str) -> float:
+    if key not in body:
+        raise RequestError(HTTPStatus.BAD_REQUEST, f"{path}: {key} is missing")
+    v = body[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise RequestError(HTTPStatus.BAD_REQUEST, f"{path}: {key} = {v!r}: not a finite number")
+    return float(v)
+
+
+def _target_id(body: dict[str, Any], path: str) -> int | None:
+    v = body.get("target_id")
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= MAX_TARGET_ID:
+        raise RequestError(
+            HTTPStatus.BAD_REQUEST,
+            f"{path}: target_id = {v!r}: must be an integer 0..{MAX_TARGET_ID} or absent",
+        )
+    return v
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+# ---------------------------------------------------------------------- HTTP plumbing
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+    status: StatusServer
+
+
+class _Server6(_Server):
+    address_family = socket.AF_INET6
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _Server
+    protocol_version = "HTTP/1.1"
+    timeout = SOCKET_TIMEOUT_S
+    server_version = "sonotrackd"
+    sys_version = ""
+
+    # quiet: requests go to the debug log, not stderr
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("%s %s", self.address_string(), format % args)
+
+    @property
+    def status(self) -> StatusServer:
+        return self.server.status
+
+    # ---------------------------------------------------------------- responses
+    def _send(self, code: int, body: bytes, ctype: str, extra: dict[str, str] | None = None):
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _json(self, code: int, obj: Any) -> None:
+        body = json.dumps(_finite(obj), separators=(",", ":")).encode()
+        self._send(code, body, "application/json")
+
+    def _error(self, code: int, message: str) -> None:
+        self._json(code, {"error": message})
+
+    def _host_ok(self) -> bool:
+        """On loopback, answer only loopback host names (no DNS rebinding from a web page)."""
+        if not is_loopback(self.status.cfg.host):
+            return True
+        host = (self.headers.get("Host") or "").strip()
+        if host.startswith("["):
+            name = host[: host.find("]") + 1] if "]" in host else host
+        else:
+            name = host.rsplit(":", 1)[0] if ":" in host else host
+        return is_loopback(name)
+
+    # ---------------------------------------------------------------- methods
+    def do_GET(self) -> None:  # noqa: N802
+        if not self._host_ok():
+            self._error(HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server")
+            return
+        path = self.path.split("?", 1)[0]
+        st = self.status
+        if path in ("/", "/index.html"):
+            self._send(
+                HTTPStatus.OK,
+                PAGE_HTML.encode(),
+                "text/html; charset=utf-8",
+                {
+                    "Content-Security-Policy": "default-src 'self'; "
+                    "script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline' 'self'"
+                },
+            )
+        elif path == "/api/status":
+            self._json(HTTPStatus.OK, st.status_dict())
+        elif path == "/api/features":
+            feats = st.features_dict()
+            if feats is None:
+                self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no features published yet")
+            else:
+                self._json(HTTPStatus.OK, feats)
+        elif path == "/metrics":
+            self._send(HTTPStatus.OK, st.metrics.render(), METRICS_CONTENT_TYPE)
+        elif path == "/frame.jpg":
+            snap = st._snap
+            if snap is None:
+                self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame published yet")
+            else:
+                self._send(HTTPStatus.OK, st.jpeg(snap), "image/jpeg")
+        elif path == "/stream.mjpg":
+            self._stream()
+        else:
+            self._error(HTTPStatus.NOT_FOUND, f"{path}: no such page")
+
+    def do_POST(self) -> None:  # noqa: N802
+        path = self.path.split("?", 1)[0]
+        st = self.status
+        try:
+            if not self._host_ok():
+                raise RequestError(
+                    HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server"
+                )
+            body = self._read_json(path)
+            if not st.cfg.allow_writes:
+                raise RequestError(
+                    HTTPStatus.FORBIDDEN, f"{path}: writes are disabled (http.allow_writes = false)"
+                )
+            command = st.command_for(path, body)
+            st.submit(command)
+        except RequestError as err:
+            self._error(err.status, str(err))
+            return
+        self._json(HTTPStatus.ACCEPTED, {"ok": True, "command": type(command).__name__})
+
+    def _read_json(self, path: str) -> dict[str, Any]:
+        ctype = (self.headers.get("Content-Type") or "").split(";", 1)[0].strip().lower()
+        try:
+            length = int(self.headers.get("Content-Length") or "0")
+        except ValueError:
+            raise RequestError(HTTPStatus.BAD_REQUEST, "Content-Length: not a number") from None
+        if length > MAX_BODY_BYTES or length < 0:
+            self.close_connection = True
+            raise RequestError(
+                HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
+                f"{path}: body of {length} bytes: at most {MAX_BODY_BYTES}",
+            )
+        raw = self.rfile.read(length) if length else b""
+        if ctype != "application/json":
+            raise RequestError(
+                HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
+                f"{path}: Content-Type must be application/json (got {ctype or 'none'})",
+            )
+        if not raw.strip():
+            return {}
+        try:
+            body = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise RequestError(HTTPStatus.BAD_REQUEST, f"{path}: bad JSON: {err}") from None
+        if not isinstance(body, dict):
+            raise RequestError(
+                HTTPStatus.BAD_REQUEST,
+                f"{path}: body must be a JSON object, got {type(body).__name__}",
+            )
+        return body
+
+    def _stream(self) -> None:
+        """multipart/x-mixed-replace JPEGs at most stream_fps, each frame at most once."""
+        st = self.status
+        if not st._enter_viewer():
+            self._error(HTTPStatus.SERVICE_UNAVAILABLE, f"at most {MAX_VIEWERS} viewers")
+            return
+        try:
+            self.close_connection = True
+            self.send_response(HTTPStatus.OK)
+            self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={_BOUNDARY}")
+            self.send_header("Cache-Control", "no-store")
+            self.send_header("Connection", "close")
+            self.end_headers()
+            period_s = 1.0 / st.cfg.stream_fps
+            sent: _Snapshot | None = None
+            next_s = time.monotonic()
+            while not st._stopping.is_set():
+                snap = st._snap
+                if snap is not None and snap is not sent:
+                    jpeg = st.jpeg(snap)
+                    self.wfile.write(
+                        f"--{_BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
+                        f"Content-Length: {len(jpeg)}\r\n\r\n".encode()
+                        + jpeg
+                        + b"\r\n"
+                    )
+                    self.wfile.flush()
+                    st.metrics.stream_frames.inc()
+                    sent = snap
+                next_s = max(next_s + period_s, time.monotonic())
+                st._stopping.wait(max(next_s - time.monotonic(), 0.0))
+        except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            pass  # the viewer went away
+        finally:
+            st._leave_viewer()

@@ -1,0 +1,183 @@
+"""The tracking screen's overlay (thesis Figure 4-9): contour, centre, principal axes, values.
+
+Pure drawing on a copy of the frame; called by the status server's viewer threads only (never
+by the real-time loop). Angles follow ``daemon.features``: ``theta_deg`` is the major axis,
+counter-clockwise on screen, so its unit vector in pixel coordinates (y down) is
+(cos, -sin); the minor axis is (sin, cos).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
+
+#: BGR colours per target state
+COLOURS: dict[str, tuple[int, int, int]] = {
+    TargetStatus.TRACKING.value: (80, 220, 80),
+    TargetStatus.ACQUIRING.value: (0, 200, 255),
+    TargetStatus.LOST.value: (70, 70, 255),
+    TargetStatus.IDLE.value: (160, 160, 160),
+}
+MINOR_AXIS = (255, 200, 60)
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_SHIFT = 4  # sub-pixel drawing: coordinates in 1/16 px
+_ONE = 1 << _SHIFT
+
+
+def _pt(x: float, y: float) -> tuple[int, int]:
+    return (int(round(x * _ONE)), int(round(y * _ONE)))
+
+
+def _text(img: np.ndarray, s: str, x: int, y: int, colour: tuple[int, int, int], scale=0.45):
+    """Text with a dark outline, legible over speckle and over black."""
+    cv2.putText(img, s, (x, y), _FONT, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, s, (x, y), _FONT, scale, colour, 1, cv2.LINE_AA)
+
+
+def to_bgr(image: np.ndarray) -> np.ndarray:
+    """A BGR copy of a gray (H, W) or colour frame."""
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim == 3 and image.shape[2] == 3:
+        return image.copy()
+    raise ValueError(f"frame of shape {image.shape}: expected (H, W) or (H, W, 3)")
+
+
+Box = tuple[int, int, int, int]  # x0, y0, x1, y1
+
+
+def _box(t: TargetFeatures) -> Box | None:
+    """Bounding box of what is drawn for a target (contour, or centre and axes)."""
+    if t.contour_px:
+        c = np.asarray(t.contour_px, dtype=float)
+        x0, y0 = c.min(axis=0)
+        x1, y1 = c.max(axis=0)
+    elif t.valid:
+        r = max(t.semi_major_px, 6.0)
+        x0, y0, x1, y1 = t.cx_px - r, t.cy_px - r, t.cx_px + r, t.cy_px + r
+    else:
+        return None
+    return (int(x0) - 2, int(y0) - 2, int(x1) + 2, int(y1) + 2)
+
+
+def _overlaps(a: Box, b: Box) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def draw_target(img: np.ndarray, t: TargetFeatures) -> None:
+    """Contour, centre marker and principal axes of one target (labels: ``draw_label``)."""
+    colour = COLOURS.get(str(t.status), COLOURS[TargetStatus.IDLE.value])
+    if t.contour_px:
+        pts = np.array([_pt(x, y) for x, y in t.contour_px], dtype=np.int32)
+        cv2.polylines(img, [pts], True, colour, 2, cv2.LINE_AA, _SHIFT)
+    if not t.valid:
+        return
+    cx, cy = t.cx_px, t.cy_px
+    th = math.radians(t.theta_deg)
+    ux, uy = math.cos(th), -math.sin(th)  # major axis, CCW on screen
+    vx, vy = math.sin(th), math.cos(th)  # minor axis
+    a, b = t.semi_major_px, t.semi_minor_px
+    cv2.line(
+        img,
+        _pt(cx - a * ux, cy - a * uy),
+        _pt(cx + a * ux, cy + a * uy),
+        colour,
+        1,
+        cv2.LINE_AA,
+        _SHIFT,
+    )
+    cv2.line(
+        img,
+        _pt(cx - b * vx, cy - b * vy),
+        _pt(cx + b * vx, cy + b * vy),
+        MINOR_AXIS,
+        1,
+        cv2.LINE_AA,
+        _SHIFT,
+    )
+    # the axis frame's positive direction: an arrow head on the major axis
+    cv2.arrowedLine(
+        img, _pt(cx, cy), _pt(cx + a * ux, cy + a * uy), colour, 2, cv2.LINE_AA, _SHIFT, 0.15
+    )
+    cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS, 12, 2)
+
+
+def draw_label(img: np.ndarray, t: TargetFeatures, taken: list[Box]) -> None:
+    """The target's values beside it, where they cover no target and no other label."""
+    box = _box(t)
+    if box is None:
+        return
+    colour = COLOURS.get(str(t.status), COLOURS[TargetStatus.IDLE.value])
+    if t.valid:
+        lines = [
+            f"#{t.target_id} {t.area_mm2:.1f} mm2",
+            f"({t.cx_mm:.1f}, {t.cy_mm:.1f}) mm {t.theta_mm_deg:+.1f} deg",
+        ]
+    else:
+        lines = [f"#{t.target_id} {t.status}"]
+    w = max(cv2.getTextSize(s, _FONT, 0.45, 1)[0][0] for s in lines) + 4
+    h = 16 * len(lines)
+    x0, y0, x1, y1 = box
+    xm = (x0 + x1) // 2
+    candidates = [
+        (x1 + 4, y0 - 4),  # right, top-aligned
+        (x0 - 4 - w, y0 - 4),  # left
+        (xm - w // 2, y1 + 4),  # below
+        (xm - w // 2, y0 - 4 - h),  # above
+        (x1 + 4, y1 - h),  # right, bottom-aligned
+        (x0 - 4 - w, y1 - h),  # left, bottom-aligned
+    ]
+    height, width = img.shape[:2]
+    choice = None
+    for lx, ly in candidates:
+        cand = (lx, ly, lx + w, ly + h)
+        inside = lx >= 0 and ly >= 0 and lx + w <= width and ly + h <= height - 24
+        if inside and not any(_overlaps(cand, o) for o in taken):
+            choice = cand
+            break
+    if choice is None:  # crowded: the first place that fits in the image
+        lx = min(max(candidates[0][0], 0), width - w)
+        ly = min(max(candidates[0][1], 0), height - 24 - h)
+        choice = (lx, ly, lx + w, ly + h)
+    taken.append(choice)
+    for i, s in enumerate(lines):
+        _text(img, s, choice[0] + 2, choice[1] + 12 + 16 * i, colour)
+
+
+def draw_overlay(image: np.ndarray, fv: FeatureVector | None, fps: float | None) -> np.ndarray:
+    """The frame in BGR with every target drawn and a one-line status at the bottom left."""
+    img = to_bgr(image)
+    if fv is not None:
+        for t in fv.targets:
+            draw_target(img, t)
+        taken = [b for b in (_box(t) for t in fv.targets) if b is not None]
+        for t in fv.targets:
+            draw_label(img, t, taken)
+    if fv is None:
+        line, colour = "NO DATA", COLOURS[TargetStatus.LOST.value]
+    elif fv.flags & StatusFlags.PAUSED:
+        line, colour = "PAUSED", COLOURS[TargetStatus.ACQUIRING.value]
+    elif fv.valid:
+        line, colour = "VALID", COLOURS[TargetStatus.TRACKING.value]
+    else:
+        line, colour = "NOT VALID", COLOURS[TargetStatus.LOST.value]
+    if fv is not None:
+        rate = f"{fps:.1f} fps" if fps else "-- fps"
+        line += f"  {rate}  lat {fv.latency_ms:.0f} ms  seq {fv.seq}"
+    (tw, th_px), _ = cv2.getTextSize(line, _FONT, 0.5, 1)
+    y0 = img.shape[0] - th_px - 14  # bottom left, on a dark box: legible over any overlay
+    cv2.rectangle(img, (0, y0), (tw + 16, img.shape[0]), (0, 0, 0), -1)
+    _text(img, line, 8, img.shape[0] - 8, colour, 0.5)
+    return img
+
+
+def encode_jpeg(bgr: np.ndarray, quality: int = 80) -> bytes:
+    """JPEG bytes of a BGR image."""
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()

@@ -1,0 +1,296 @@
+"""The status page (one self-contained HTML document, no external assets, served at /).
+
+The live image is the server's MJPEG stream (the overlay is drawn server-side, so what the
+technician sees is exactly what the tracker used); the numbers come from polling
+/api/status. A click on the image maps display coordinates to frame pixels (pixel centres at
+integers) and POSTs /api/acquire. The stream is dropped while the tab is hidden, so an idle
+browser costs the daemon nothing.
+"""
+
+PAGE_HTML = """<!doctype html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>sonotrack - tracking</title>
+<style>
+  :root { --bg:#101418; --panel:#1a2028; --line:#2c3642; --text:#dfe6ee; --dim:#8896a5;
+          --ok:#4fdc50; --warn:#ffc800; --bad:#ff4646; --accent:#3ca0ff; }
+  * { box-sizing: border-box; }
+  body { margin:0; background:var(--bg); color:var(--text);
+         font:14px/1.35 system-ui, -apple-system, "Segoe UI", sans-serif; }
+  header { display:flex; align-items:center; gap:16px; padding:8px 14px;
+           background:var(--panel); border-bottom:1px solid var(--line); }
+  header h1 { font-size:17px; margin:0; font-weight:600; letter-spacing:.5px; }
+  #badge { padding:3px 12px; border-radius:4px; font-weight:700; letter-spacing:1px;
+           background:#333; color:#000; min-width:110px; text-align:center; }
+  #badge.ok { background:var(--ok); } #badge.warn { background:var(--warn); }
+  #badge.bad { background:var(--bad); color:#fff; }
+  .hdr-val { color:var(--dim); }
+  .hdr-val b { color:var(--text); font-variant-numeric:tabular-nums; }
+  main { display:flex; gap:14px; padding:14px; align-items:flex-start; flex-wrap:wrap; }
+  #view { position:relative; flex:1 1 640px; max-width:960px; background:#000;
+          border:1px solid var(--line); line-height:0; }
+  #frame { width:100%; height:auto; display:block; cursor:crosshair; min-height:200px; }
+  #click-mark { position:absolute; width:18px; height:18px; margin:-9px 0 0 -9px;
+                border:2px solid var(--accent); border-radius:50%; pointer-events:none;
+                display:none; }
+  #hint { position:absolute; left:8px; bottom:8px; line-height:1.2; font-size:12px;
+          color:var(--dim); background:rgba(0,0,0,.55); padding:3px 6px; border-radius:3px; }
+  aside { flex:0 1 380px; display:flex; flex-direction:column; gap:12px; }
+  section { background:var(--panel); border:1px solid var(--line); border-radius:6px;
+            padding:10px 12px; }
+  section h2 { font-size:12px; text-transform:uppercase; letter-spacing:1px; color:var(--dim);
+               margin:0 0 8px; font-weight:600; }
+  table { border-collapse:collapse; width:100%; font-variant-numeric:tabular-nums; }
+  td, th { padding:2px 4px; text-align:right; white-space:nowrap; }
+  td:first-child, th:first-child { text-align:left; color:var(--dim); font-weight:normal; }
+  th { color:var(--text); border-bottom:1px solid var(--line); }
+  .st-tracking { color:var(--ok); } .st-acquiring { color:var(--warn); }
+  .st-lost { color:var(--bad); } .st-idle { color:var(--dim); }
+  .buttons { display:flex; flex-wrap:wrap; gap:8px; }
+  button, select { background:#26303b; color:var(--text); border:1px solid var(--line);
+                   border-radius:4px; padding:6px 12px; font:inherit; cursor:pointer; }
+  button:hover:not(:disabled) { border-color:var(--accent); }
+  button:disabled, select:disabled { opacity:.4; cursor:not-allowed; }
+  #msg { min-height:1.4em; color:var(--dim); margin-top:8px; font-size:13px; }
+  #msg.err { color:var(--bad); }
+  footer { padding:0 14px 14px; color:var(--dim); font-size:12px; }
+  footer a { color:var(--accent); }
+</style>
+</head>
+<body>
+<header>
+  <h1>sonotrack</h1>
+  <span id="badge" class="bad">NO DATA</span>
+  <span class="hdr-val">rate <b id="fps">-</b> fps</span>
+  <span class="hdr-val">latency <b id="latency">-</b> ms</span>
+  <span class="hdr-val">tracker <b id="proc">-</b> ms</span>
+  <span class="hdr-val">source <b id="source">-</b></span>
+</header>
+<main>
+  <div id="view">
+    <img id="frame" alt="live ultrasound frame with the tracked contour">
+    <div id="click-mark"></div>
+    <div id="hint">click on a target to acquire it</div>
+  </div>
+  <aside>
+    <section>
+      <h2>Targets</h2>
+      <table id="targets">
+        <thead><tr id="targets-head"><th>feature</th></tr></thead>
+        <tbody id="targets-body"></tbody>
+      </table>
+      <div id="no-targets" style="color:var(--dim)">no target: click on one in the image</div>
+    </section>
+    <section>
+      <h2>Controls</h2>
+      <div class="buttons">
+        <button id="btn-pause">Pause</button>
+        <button id="btn-resume">Resume</button>
+        <button id="btn-release">Release all</button>
+        <label style="align-self:center;color:var(--dim)">click acquires
+          <select id="slot"><option value="">a new target</option></select></label>
+      </div>
+      <div class="buttons" style="margin-top:8px">
+        <button id="btn-rec-start">Start recording</button>
+        <button id="btn-rec-stop">Stop recording</button>
+      </div>
+      <div id="msg"></div>
+    </section>
+    <section>
+      <h2>Loop</h2>
+      <table>
+        <tr><td>frame seq</td><td id="seq">-</td></tr>
+        <tr><td>heartbeat</td><td id="heartbeat">-</td></tr>
+        <tr><td>dropped frames</td><td id="dropped">-</td></tr>
+        <tr><td>deadline misses</td><td id="misses">-</td></tr>
+        <tr><td>calibration</td><td id="profile">-</td></tr>
+        <tr><td>error code</td><td id="error">-</td></tr>
+        <tr><td>flags</td><td id="flags" style="white-space:normal;font-size:12px">-</td></tr>
+        <tr><td>recording</td><td id="recording">off</td></tr>
+        <tr><td>viewers</td><td id="viewers">-</td></tr>
+      </table>
+    </section>
+  </aside>
+</main>
+<footer>
+  <a href="/api/status">/api/status</a> &middot; <a href="/api/features">/api/features</a>
+  &middot; <a href="/metrics">/metrics</a>
+</footer>
+<script>
+"use strict";
+const $ = (id) => document.getElementById(id);
+const ROWS = [
+  ["status", "status", null, ""], ["area", "area_mm2", 1, "mm\\u00b2"],
+  ["x (lateral)", "cx_mm", 2, "mm"], ["y (depth)", "cy_mm", 2, "mm"],
+  ["angle", "theta_deg", 1, "\\u00b0"], ["semi-major", "semi_major_mm", 2, "mm"],
+  ["semi-minor", "semi_minor_mm", 2, "mm"], ["centre px", "centre_px", null, ""],
+  ["iterations", "iterations", 0, ""],
+];
+let last = null;
+let streamWanted = false;
+
+function fmt(v, digits) {
+  if (v === null || v === undefined || Number.isNaN(v)) return "-";
+  return Number(v).toFixed(digits);
+}
+function say(text, isError) {
+  const m = $("msg"); m.textContent = text; m.className = isError ? "err" : "";
+}
+function badge(s) {
+  if (!s.have_data) return ["NO DATA", "bad"];
+  if (s.age_s > 1.0) return ["STALE", "bad"];
+  if (!s.source.ok) return ["SOURCE LOST", "bad"];
+  if (s.paused) return ["PAUSED", "warn"];
+  if (s.valid) return ["VALID", "ok"];
+  return ["NOT VALID", "bad"];
+}
+function cellText(t, key, digits) {
+  if (key === "status") return t.status + (t.valid || !t.reason ? "" : " (" + t.reason + ")");
+  if (key === "centre_px") return t.valid ? fmt(t.cx_px, 1) + ", " + fmt(t.cy_px, 1) : "-";
+  if (!t.valid && key !== "iterations") return "-";
+  return fmt(t[key], digits);
+}
+function renderTargets(targets) {
+  const head = $("targets-head"), body = $("targets-body");
+  const ids = targets.map((t) => t.target_id).join(",");
+  if (head.dataset.ids !== ids) {
+    head.dataset.ids = ids;
+    head.innerHTML = "<th>feature</th>";
+    for (const t of targets) {
+      const th = document.createElement("th"); th.textContent = "#" + t.target_id;
+      head.appendChild(th);
+    }
+    body.innerHTML = "";
+    for (const [label, key, digits, unit] of ROWS) {
+      const tr = document.createElement("tr");
+      const td0 = document.createElement("td");
+      td0.textContent = label + (unit ? " [" + unit + "]" : ""); tr.appendChild(td0);
+      for (const t of targets) {
+        const td = document.createElement("td");
+        td.dataset.target = t.target_id; td.dataset.field = key; tr.appendChild(td);
+      }
+      body.appendChild(tr);
+    }
+  }
+  for (const t of targets) {
+    for (const [, key, digits] of ROWS) {
+      const td = body.querySelector('td[data-target="' + t.target_id + '"][data-field="' +
+                                    key + '"]');
+      if (!td) continue;
+      td.textContent = cellText(t, key, digits);
+      if (key === "status") td.className = "st-" + t.status;
+    }
+  }
+  $("no-targets").style.display = targets.length ? "none" : "block";
+}
+function renderSlots(n) {
+  const sel = $("slot");
+  if (sel.options.length === n + 1) return;
+  const keep = sel.value;
+  sel.innerHTML = '<option value="">a new target</option>';
+  for (let i = 0; i < n; i++) {
+    const o = document.createElement("option"); o.value = String(i);
+    o.textContent = "target #" + i; sel.appendChild(o);
+  }
+  sel.value = keep;
+}
+function render(s) {
+  last = s;
+  const [text, cls] = badge(s);
+  const b = $("badge"); b.textContent = text; b.className = cls;
+  $("fps").textContent = fmt(s.fps, 1);
+  $("latency").textContent = fmt(s.latency_ms, 1);
+  $("proc").textContent = fmt(s.proc_ms, 1);
+  $("source").textContent = !s.have_data ? "-" : (s.source.ok ? (s.source.stale ? "stale" : "ok")
+                                                                : "lost");
+  $("seq").textContent = s.have_data ? s.seq : "-";
+  $("heartbeat").textContent = s.have_data ? s.heartbeat : "-";
+  $("dropped").textContent = s.have_data ? s.dropped_frames : "-";
+  $("misses").textContent = s.have_data ? s.deadline_misses : "-";
+  $("profile").textContent = s.profile || "-";
+  $("error").textContent = s.have_data ? s.error_code : "-";
+  $("flags").textContent = s.have_data ? s.flag_names.join(" ") : "-";
+  $("viewers").textContent = s.viewers;
+  const r = s.recording;
+  $("recording").textContent = !r ? "not available" : (r.active ? "on, " : "off, ") +
+      r.frames_written + " written, " + r.frames_dropped + " dropped" +
+      (r.last_error ? " (" + r.last_error + ")" : "");
+  renderTargets(s.targets || []);
+  renderSlots(Math.max(4, (s.targets || []).length));
+  const ro = !s.allow_writes;
+  for (const id of ["btn-pause", "btn-resume", "btn-release", "btn-rec-start", "btn-rec-stop",
+                    "slot"]) { $(id).disabled = ro; }
+  $("btn-pause").disabled = ro || !!s.paused;
+  $("btn-resume").disabled = ro || !s.paused;
+  $("hint").textContent = ro ? "read-only: writes are disabled" : "click on a target to acquire it";
+}
+async function poll() {
+  try {
+    const r = await fetch("/api/status", { cache: "no-store" });
+    if (!r.ok) throw new Error("HTTP " + r.status);
+    render(await r.json());
+  } catch (e) {
+    const b = $("badge"); b.textContent = "NO CONNECTION"; b.className = "bad";
+  }
+  setTimeout(poll, 250);
+}
+async function post(path, body) {
+  try {
+    const r = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+                                  body: JSON.stringify(body || {}) });
+    const j = await r.json().catch(() => ({}));
+    if (r.ok) say(path.replace("/api/", "") + ": sent", false);
+    else say(j.error || ("HTTP " + r.status), true);
+  } catch (e) { say(path + ": " + e, true); }
+}
+function frameSize(img) {
+  if (last && last.frame_size) return last.frame_size;
+  return [img.naturalWidth, img.naturalHeight];
+}
+$("frame").addEventListener("click", (ev) => {
+  if (last && !last.allow_writes) { say("read-only: writes are disabled", true); return; }
+  const img = ev.currentTarget, rect = img.getBoundingClientRect();
+  const [w, h] = frameSize(img);
+  if (!w || !h || !rect.width || !rect.height) { say("no frame yet", true); return; }
+  // display -> frame: a display position u covers frame coordinate u * w / width, whose
+  // pixel centres sit at integers (hence -0.5)
+  const clamp = (v, hi) => Math.min(Math.max(v, 0), hi);
+  const x = clamp((ev.clientX - rect.left) * w / rect.width - 0.5, w - 1);
+  const y = clamp((ev.clientY - rect.top) * h / rect.height - 0.5, h - 1);
+  const mark = $("click-mark");
+  mark.style.left = (ev.clientX - rect.left) + "px";
+  mark.style.top = (ev.clientY - rect.top) + "px";
+  mark.style.display = "block"; setTimeout(() => { mark.style.display = "none"; }, 1200);
+  const body = { x_px: Math.round(x * 10) / 10, y_px: Math.round(y * 10) / 10 };
+  const slot = $("slot").value;
+  if (slot !== "") body.target_id = Number(slot);
+  post("/api/acquire", body);
+});
+$("btn-pause").onclick = () => post("/api/pause");
+$("btn-resume").onclick = () => post("/api/resume");
+$("btn-release").onclick = () => post("/api/release");
+$("btn-rec-start").onclick = () => post("/api/record", { action: "start" });
+$("btn-rec-stop").onclick = () => post("/api/record", { action: "stop" });
+
+function startStream() {
+  streamWanted = true;
+  $("frame").src = "/stream.mjpg?t=" + Date.now();
+}
+function stopStream() {
+  streamWanted = false;
+  $("frame").removeAttribute("src");
+}
+$("frame").addEventListener("error", () => {
+  if (!streamWanted) return;
+  setTimeout(() => { if (streamWanted && !document.hidden) startStream(); }, 2000);
+});
+document.addEventListener("visibilitychange", () => {
+  if (document.hidden) stopStream(); else startStream();
+});
+window.addEventListener("load", () => { if (!document.hidden) startStream(); poll(); });
+</script>
+</body>
+</html>
+"""

@@ -1,0 +1,166 @@
+"""Shared helpers of the status-page, HTTP and recorder tests: real frames and FeatureVectors.
+
+Frames are the shared pymust sample (a simulated B-mode frame with two dark targets); the
+FeatureVectors are built from that sample's ground truth, so the overlay and the numbers on
+the page describe what is really in the image.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
+from daemon.frames import Frame
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def shared_dir() -> Path:
+    """/work/shared here, ../shared relative to the repo root in CI."""
+    for cand in (REPO.parent / "shared", Path("/work/shared")):
+        if (cand / "data" / "pymust_sample").is_dir():
+            return cand
+    raise FileNotFoundError("shared data (../shared/data/pymust_sample) not found")
+
+
+SAMPLE = "sample02_two_targets"
+
+
+def sample_dir() -> Path:
+    return shared_dir() / "data" / "pymust_sample" / SAMPLE
+
+
+def sample_image() -> np.ndarray:
+    img = cv2.imread(str(sample_dir() / "frame_0000.png"), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape == (480, 640)
+    return img
+
+
+def sample_truth() -> dict:
+    return json.loads((sample_dir() / "truth.json").read_text())
+
+
+def truth_targets(frame_index: int = 0, status: TargetStatus = TargetStatus.TRACKING):
+    """TargetFeatures of the sample's targets from the ground truth (0.1 mm/px)."""
+    truth = sample_truth()
+    bbox = truth["bmode_bbox"]
+    out = []
+    for tg in truth["frames"][frame_index]["targets"]:
+        poly = tuple((float(x), float(y)) for x, y in tg["polygon"][::4])
+        a, b = float(tg["a"]), float(tg["b"])
+        out.append(
+            TargetFeatures(
+                target_id=int(tg["id"]),
+                status=status,
+                valid=status == TargetStatus.TRACKING,
+                area_px=tg["area_px2"],
+                cx_px=tg["cx"],
+                cy_px=tg["cy"],
+                theta_deg=tg["angle_deg"],
+                semi_major_px=a,
+                semi_minor_px=b,
+                eccentricity=float(np.sqrt(max(1 - (b * b) / (a * a), 0.0))),
+                area_mm2=tg["area_mm2"],
+                cx_mm=(tg["cx"] - bbox["x0"]) * 0.1,
+                cy_mm=(tg["cy"] - bbox["y0"]) * 0.1,
+                theta_mm_deg=tg["angle_deg"],
+                semi_major_mm=a * 0.1,
+                semi_minor_mm=b * 0.1,
+                iterations=12,
+                stop="converged",
+                contour_px=poly,
+            )
+        )
+    return tuple(out)
+
+
+def make_fv(
+    seq: int,
+    targets: tuple[TargetFeatures, ...] = (),
+    flags: StatusFlags | None = None,
+    proc_ms: float = 8.0,
+    latency_ms: float = 11.0,
+    t_capture_s: float | None = None,
+    dropped: int = 0,
+    misses: int = 0,
+) -> FeatureVector:
+    now = time.monotonic()
+    if flags is None:
+        flags = StatusFlags.RUNNING | StatusFlags.SOURCE_OK
+        if any(t.valid for t in targets):
+            flags |= StatusFlags.TARGET_ACQUIRED | StatusFlags.FEATURES_VALID
+    return FeatureVector(
+        seq=seq,
+        heartbeat=seq,
+        t_capture_s=now if t_capture_s is None else t_capture_s,
+        t_publish_s=now,
+        wall_time_s=time.time(),
+        flags=flags,
+        proc_ms=proc_ms,
+        latency_ms=latency_ms,
+        dropped_frames=dropped,
+        deadline_misses=misses,
+        profile="default",
+        targets=targets,
+    )
+
+
+def make_frame(seq: int, image: np.ndarray | None = None) -> Frame:
+    return Frame(image=sample_image() if image is None else image, seq=seq,
+                 t_capture_s=time.monotonic())  # fmt: skip
+
+
+# ---------------------------------------------------------------------- headless Chromium
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def browser_available() -> str | None:
+    """None when headless Chromium and chromedriver are usable, else why not."""
+    for exe in (CHROMIUM, CHROMEDRIVER):
+        if not Path(exe).exists():
+            return f"{exe} not installed (Debian packages chromium, chromium-driver)"
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "selenium not installed (test extra)"
+    return None
+
+
+def start_browser(width: int = 1280, height: int = 800):
+    """A fresh headless Chromium (own profile dir, no network chatter) under Selenium."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    profile = tempfile.mkdtemp(prefix="sonotrack-chromium-")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in (
+        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--disable-dev-shm-usage", f"--user-data-dir={profile}",
+        f"--window-size={width},{height}",
+    ):  # fmt: skip
+        opts.add_argument(arg)
+    service = Service(executable_path=CHROMEDRIVER, log_output=subprocess.DEVNULL)
+    driver = webdriver.Chrome(options=opts, service=service)
+    driver.set_page_load_timeout(20)
+    driver._sonotrack_profile = profile  # removed by stop_browser
+    return driver
+
+
+def stop_browser(driver) -> None:
+    profile = getattr(driver, "_sonotrack_profile", None)
+    try:
+        driver.quit()
+    finally:
+        if profile:
+            shutil.rmtree(profile, ignore_errors=True)
