@@ -33,14 +33,16 @@ class SnakeConfig(_Section):
     harmonics: int = Field(6, ge=1, le=32, description="harmonics h of the contour")
     points: int = Field(256, ge=16, le=4096, description="contour points Np (h < Np/2)")
     max_iterations: int = Field(200, ge=1, le=10000)
-    tolerance_px: float = Field(0.05, gt=0, description="mean point displacement per iteration")
+    tolerance_px: float = Field(
+        0.2, gt=0, description="mean point displacement over the convergence window"
+    )
     convergence_window: int = Field(10, ge=1, le=100, description="iterations compared")
     alpha: PositiveFloat = 0.0027
     beta: PositiveFloat = 0.4020
-    sensitivity: PositiveFloat = 0.08
+    sensitivity: PositiveFloat = 0.03
     rho: float = Field(0.0, ge=0, description="balloon ratio |k3| / (k1 + k2)")
     balloon: Literal["expand", "contract"] = "expand"
-    p: float = Field(0.80, lt=1, description="lowest discrete pole, in (0, 1)")
+    p: float = Field(0.90, lt=1, description="lowest discrete pole, in (0, 1)")
     dt: float | None = Field(None, description="time step override; default from p")
     force_norm: PositiveFloat = 56.0886
     base_harmonics: int = Field(6, ge=1, le=32)
@@ -60,18 +62,21 @@ class PreprocessConfig(_Section):
     """Speckle filter then Gaussian smoothing, on the window around each contour."""
 
     speckle_filter: Literal["median", "mean", "none"] = "median"
-    speckle_radius_px: int = Field(3, ge=0, le=32)
-    gaussian_sigma_px: float = Field(2.5, ge=0, le=32)
+    speckle_radius_px: int = Field(2, ge=0, le=32)
+    gaussian_sigma_px: float = Field(1.5, ge=0, le=32)
 
 
 class PotentialConfig(_Section):
     """Weights of E = Wroi (1 - ROI) + Wline I + Wedge Eedge + Wterm Eterm (+ region term)."""
 
     w_roi: float = Field(1.0, ge=0)
-    w_line: float = Field(0.3, ge=0)
-    w_edge: float = Field(1.2, ge=0)
+    w_line: float = Field(0.0, ge=0)
+    w_edge: float = Field(0.3, ge=0)
     w_term: float = Field(0.0, ge=0)
     w_region: float = Field(1.0, ge=0, description="inside/outside mean-intensity balance")
+    region_level: float = Field(
+        0.65, gt=0, lt=1, description="boundary level between inside (0) and outside (1)"
+    )
 
 
 class CalibrationProfile(_Section):
@@ -129,7 +134,7 @@ class TrackingConfig(_Section):
     max_unconverged_frames: int = Field(8, ge=1)
     min_area_px: float = Field(40.0, gt=0)
     reacquire: bool = True
-    otsu_levels: int = Field(4, ge=2, le=8, description="classes of the multi-level Otsu")
+    otsu_levels: int = Field(3, ge=2, le=8, description="classes of the multi-level Otsu")
     morph_radius_px: int = Field(3, ge=0, le=32)
     max_targets: int = Field(4, ge=1, le=8)
 
@@ -207,7 +212,7 @@ class LoggingConfig(_Section):
 class ModbusTcpConfig(_Section):
     enabled: bool = True
     host: str = "127.0.0.1"
-    port: int = Field(5020, ge=1, le=65535)
+    port: int = Field(5020, ge=0, le=65535, description="0: any free port")
 
 
 class ModbusRtuConfig(_Section):
@@ -223,8 +228,24 @@ class ModbusConfig(_Section):
     word_order: Literal["ABCD", "CDAB"] = "ABCD"
     read_only: bool = False
     allow: list[str] = Field(default_factory=list, description="client addresses; empty: any")
+    stale_after_s: float = Field(
+        0.5, gt=0, description="no feature vector for this long: published as stale"
+    )
     tcp: ModbusTcpConfig = ModbusTcpConfig()
     rtu: ModbusRtuConfig = ModbusRtuConfig()
+
+    @model_validator(mode="after")
+    def _allow_parses(self) -> ModbusConfig:
+        import ipaddress
+
+        for i, entry in enumerate(self.allow):
+            try:
+                ipaddress.ip_network(entry.strip(), strict=False)
+            except ValueError:
+                raise ValueError(
+                    f"modbus.allow[{i}] = {entry!r}: not an IP address or network"
+                ) from None
+        return self
 
 
 class SerialStreamConfig(_Section):
@@ -232,6 +253,9 @@ class SerialStreamConfig(_Section):
     port: str = "/dev/ttyUSB1"
     baudrate: int = Field(115200, gt=0)
     format: Literal["binary", "ascii"] = "binary"
+    queue_size: int = Field(8, ge=1, le=1024, description="telegrams waiting; more are dropped")
+    write_timeout_s: float = Field(0.5, gt=0)
+    reopen_interval_s: float = Field(1.0, gt=0, description="retry period while the port is gone")
 
 
 class HttpConfig(_Section):

@@ -75,7 +75,8 @@ def test_unstable_designs_are_rejected_with_their_bound() -> None:
     with pytest.raises(ConfigError, match=r"snake\.p .*stability"):
         settings_from_dict({"snake": {"p": -1.5}})
     d = Settings().design()
-    lam_max = 1 / d.dt * (1 - 0.8)
+    h = d.harmonics
+    lam_max = (d.k1 * h**2 + d.k2 * h**4 + abs(d.k3) * h) / d.gamma
     with pytest.raises(ConfigError, match=r"snake\.dt .*non-oscillation"):
         settings_from_dict({"snake": {"dt": 1.5 / lam_max}})
     with pytest.raises(ConfigError, match=r"snake\.dt .*stability bound"):

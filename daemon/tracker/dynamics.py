@@ -12,7 +12,8 @@ so a0 = mean(x)):
 
 Design (3.33-3.35, 3.42, 3.48, 3.53), done at the base (h0, N0) the ratios were tuned for:
 
-    gamma = F / (S pi),  k1 = alpha beta gamma / ((beta+1) h0^2),  k2 = alpha gamma / ((beta+1) h0^4),
+    gamma = F / (S pi),  k1 = alpha beta gamma / ((beta+1) h0^2),
+    k2 = alpha gamma / ((beta+1) h0^4),
     |k3| = rho (k1 + k2),
 
 then re-dimensioned to h harmonics with R = h0 / h (3.56-3.59):

@@ -1,0 +1,126 @@
+"""Exact region moments and shape features from Fourier descriptors (thesis section 2.5).
+
+Green's theorem turns each area moment into a contour integral,
+m_pq = integral of x^(p+1) y^q / (p+1) dy, whose integrand is a trigonometric polynomial of
+degree at most 4h for p + q <= 2. The trapezoid rule with M > 4h evenly spaced samples is exact
+for such polynomials, so these moments are exact up to rounding (the thesis's recursive scheme
+of Soldea et al. gives the same numbers).
+
+Conventions: image axes x right, y down, origin at the centre of the top-left pixel. Angles
+from the +x axis, positive counter-clockwise *as seen on screen*, in (-90, 90]. Central moments
+are normalised by the area (px^2). Errata fixed: 3.66's denominator is mu20 - mu02, and the
+orientation uses atan2 over the full range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from daemon.tracker.descriptors import harmonics_of, split
+
+
+@dataclass(frozen=True, slots=True)
+class ShapeFeatures:
+    """Area, centroid, normalised central moments and the moment-equivalent ellipse."""
+
+    area: float
+    cx: float
+    cy: float
+    mu20: float
+    mu02: float
+    mu11: float
+    theta_deg: float
+    semi_major: float
+    semi_minor: float
+    eccentricity: float
+
+
+def raw_moments(q: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """(m00, m10, m01, m20, m11, m02) of the region enclosed by the contour, exactly.
+
+    The signs are those of a positively oriented contour; a negative one gives all moments
+    negated, which ``features`` undoes.
+    """
+    h = harmonics_of(q)
+    m = 8 * h + 8
+    u = 2 * np.pi * np.arange(m) / m
+    ell = np.arange(1, h + 1)
+    cos, sin = np.cos(np.outer(u, ell)), np.sin(np.outer(u, ell))
+    qx, qy = split(q)
+    x = qx[0] + cos @ qx[1 : h + 1] + sin @ qx[h + 1 :]
+    y = qy[0] + cos @ qy[1 : h + 1] + sin @ qy[h + 1 :]
+    dy = (-sin * ell) @ qy[1 : h + 1] + (cos * ell) @ qy[h + 1 :]
+    w = (2 * np.pi / m) * dy
+    m00 = float(np.sum(x * w))
+    m10 = float(np.sum(x * x * w) / 2)
+    m01 = float(np.sum(x * y * w))
+    m20 = float(np.sum(x**3 * w) / 3)
+    m11 = float(np.sum(x * x * y * w) / 2)
+    m02 = float(np.sum(x * y * y * w))
+    return m00, m10, m01, m20, m11, m02
+
+
+def features_from_moments(
+    m00: float, m10: float, m01: float, m20: float, m11: float, m02: float
+) -> ShapeFeatures:
+    """Centroid, orientation and equivalent-ellipse axes (3.64-3.67) from raw moments."""
+    if m00 < 0:
+        m00, m10, m01, m20, m11, m02 = (-m00, -m10, -m01, -m20, -m11, -m02)
+    if m00 <= 0:
+        raise ValueError("degenerate contour: zero area")
+    cx, cy = m10 / m00, m01 / m00
+    mu20 = m20 / m00 - cx * cx
+    mu02 = m02 / m00 - cy * cy
+    mu11 = m11 / m00 - cx * cy
+    root = math.sqrt(max((mu20 - mu02) ** 2 + 4 * mu11 * mu11, 0.0))
+    lam1 = (mu20 + mu02 + root) / 2
+    lam2 = max((mu20 + mu02 - root) / 2, 0.0)
+    a = 2 * math.sqrt(lam1)
+    b = 2 * math.sqrt(lam2)
+    # image-axis angle of the major axis (y down), then flipped to CCW-on-screen
+    phi_img = 0.5 * math.degrees(math.atan2(2 * mu11, mu20 - mu02))
+    theta = wrap_axis_deg(-phi_img)
+    if root <= 1e-12 * max(mu20 + mu02, 1e-300):
+        theta = 0.0  # a circle: no axis
+    ecc = math.sqrt(max(1.0 - (b * b) / (a * a), 0.0)) if a > 0 else 0.0
+    return ShapeFeatures(m00, cx, cy, mu20, mu02, mu11, theta, a, b, ecc)
+
+
+def wrap_axis_deg(theta: float) -> float:
+    """An axis direction in degrees mapped into (-90, 90]."""
+    t = math.fmod(theta, 180.0)
+    if t <= -90.0:
+        t += 180.0
+    elif t > 90.0:
+        t -= 180.0
+    return t
+
+
+def features(q: np.ndarray) -> ShapeFeatures:
+    """Exact shape features of the contour q, in pixels."""
+    return features_from_moments(*raw_moments(q))
+
+
+def features_mm(
+    q: np.ndarray, sx_mm_per_px: float, sy_mm_per_px: float, origin_px: tuple[float, float]
+) -> ShapeFeatures:
+    """The same features in millimetres, with anisotropic pixels handled exactly.
+
+    Coordinates are mapped x_mm = sx (x - x0), y_mm = sy (y - y0) before the moments are taken
+    (a linear map of the region), so area, second moments, orientation and axes are physical.
+    ``origin_px`` is where (0, 0) mm lies in the image, e.g. the image area's top-left corner.
+    """
+    x0, y0 = origin_px
+    m00, m10, m01, m20, m11, m02 = raw_moments(q)
+    # moments of the mapped region: x' = sx (x - x0), y' = sy (y - y0)
+    j = sx_mm_per_px * sy_mm_per_px
+    M00 = j * m00
+    M10 = j * sx_mm_per_px * (m10 - x0 * m00)
+    M01 = j * sy_mm_per_px * (m01 - y0 * m00)
+    M20 = j * sx_mm_per_px**2 * (m20 - 2 * x0 * m10 + x0 * x0 * m00)
+    M02 = j * sy_mm_per_px**2 * (m02 - 2 * y0 * m01 + y0 * y0 * m00)
+    M11 = j * sx_mm_per_px * sy_mm_per_px * (m11 - x0 * m01 - y0 * m10 + x0 * y0 * m00)
+    return features_from_moments(M00, M10, M01, M20, M11, M02)

@@ -1,0 +1,147 @@
+"""Image potentials and the force field, computed on a window around the contour.
+
+E = Wroi (1 - ROI) + Wline E_line + Wedge E_edge + Wterm E_term  (thesis 3.28-3.31),
+f = -grad E, plus a region force Wregion r(x) n along the contour normal, where
+r = clip((tau - I) / delta, -1, 1) compares the filtered intensity with the midpoint of the
+inside and outside levels (a region term the thesis lists as a limit of its edge-only
+potentials; it makes the capture range and the equilibrium robust in speckle).
+
+Errata fixed: the edge potential is -|grad I|^2 (the listing uses -|grad I|); the termination
+term divides by |grad|^3 regularised as (eps + |grad|^2)^(3/2), not 1 + |grad|^3; forces are
+sampled with bilinear interpolation, not at rounded pixels.
+
+Targets are handled as dark: a bright target's window is inverted first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class PotentialParams:
+    speckle_filter: str = "median"  # median | mean | none
+    speckle_radius_px: int = 3
+    gaussian_sigma_px: float = 2.5
+    w_roi: float = 1.0
+    w_line: float = 0.3
+    w_edge: float = 1.2
+    w_term: float = 0.0
+    w_region: float = 1.0
+    region_level: float = 0.5  # boundary between the inside (0) and outside (1) levels
+    bright: bool = False
+
+
+@dataclass(slots=True)
+class ForceField:
+    """Force components and region value on a window; ``origin_px`` is its top-left in the frame.
+
+    ``stack`` is float32 (H, W, 3): fx, fy (the normalised image force) and r (region value).
+    """
+
+    stack: np.ndarray
+    origin_px: tuple[int, int]
+    tau: float
+    delta: float
+    w_region: float
+    smoothed: np.ndarray  # the filtered intensity (dark target convention), float32
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear samples (N, 3) of fx, fy, r at frame coordinates x, y."""
+        mx = (x - self.origin_px[0]).astype(np.float32).reshape(1, -1)
+        my = (y - self.origin_px[1]).astype(np.float32).reshape(1, -1)
+        out = cv2.remap(
+            self.stack, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        return out.reshape(-1, 3)
+
+
+def disk(radius: int) -> np.ndarray:
+    """A disk structuring element / kernel of the given radius (uint8)."""
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def smooth(image_u8: np.ndarray, p: PotentialParams) -> np.ndarray:
+    """Speckle filter then Gaussian smoothing; float32, dark-target convention."""
+    img = image_u8
+    if p.bright:
+        img = cv2.bitwise_not(img)
+    r = p.speckle_radius_px
+    if r > 0 and p.speckle_filter == "median":
+        img = cv2.medianBlur(img, 2 * r + 1)
+    elif r > 0 and p.speckle_filter == "mean":
+        k = disk(r).astype(np.float32)
+        img = cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REPLICATE)
+    out = img.astype(np.float32)
+    if p.gaussian_sigma_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), p.gaussian_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _grad(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    return gx, gy
+
+
+def region_levels(smoothed: np.ndarray, inside: np.ndarray, ring_px: int) -> tuple[float, float]:
+    """(inside level, outside level): medians inside the mask and in a ring around it."""
+    k = disk(max(1, ring_px // 3))
+    core = cv2.erode(inside, k)
+    near = cv2.dilate(inside, k)
+    far = cv2.dilate(inside, disk(ring_px))
+    ring = (far > 0) & (near == 0)
+    vin = smoothed[core > 0] if np.any(core) else smoothed[inside > 0]
+    vout = smoothed[ring]
+    if vin.size == 0 or vout.size == 0:
+        return float(np.min(smoothed)), float(np.max(smoothed))
+    return float(np.median(vin)), float(np.median(vout))
+
+
+def force_field(
+    window_u8: np.ndarray,
+    roi_window: np.ndarray,
+    inside_window: np.ndarray,
+    origin_px: tuple[int, int],
+    p: PotentialParams,
+    ring_px: int = 12,
+) -> ForceField:
+    """The force field of the combined potential on one window.
+
+    ``roi_window`` is the scanner's image area (uint8 0/1), ``inside_window`` the region of
+    the previous contour (uint8 0/1), both aligned with ``window_u8``.
+    """
+    g = smooth(window_u8, p)
+    m_in, m_out = region_levels(g, inside_window, ring_px)
+    delta = max((m_out - m_in) / 2.0, 1.0)
+    tau = m_in + p.region_level * (m_out - m_in)
+
+    energy = np.zeros_like(g)
+    if p.w_line > 0:
+        energy += (p.w_line / delta) * g
+    if p.w_edge > 0 or p.w_term > 0:
+        gx, gy = _grad(g)
+        mag2 = gx * gx + gy * gy
+        if p.w_edge > 0:
+            # normalised so a step of 2 delta blurred by sigma has an edge well of depth ~1
+            s = max(p.gaussian_sigma_px, 1.0)
+            scale = (2 * delta / (np.sqrt(2 * np.pi) * s)) ** 2
+            energy -= (p.w_edge * s / scale) * mag2
+        if p.w_term > 0:
+            gxx, gxy = _grad(gx)
+            _, gyy = _grad(gy)
+            eps = (0.05 * delta) ** 2
+            curv = (gyy * gx * gx - 2 * gxy * gx * gy + gxx * gy * gy) / (eps + mag2) ** 1.5
+            energy += p.w_term * np.clip(curv, -1.0, 1.0)
+    if p.w_roi > 0:
+        well = cv2.GaussianBlur(
+            (1.0 - roi_window.astype(np.float32)), (0, 0), 3.0, borderType=cv2.BORDER_REPLICATE
+        )
+        energy += (p.w_roi * 6.0) * well
+    fx, fy = _grad(energy)
+    r = np.clip((tau - g) / delta, -1.0, 1.0)
+    stack = np.dstack([-fx, -fy, r]).astype(np.float32)
+    return ForceField(stack, origin_px, tau, delta, p.w_region, g)

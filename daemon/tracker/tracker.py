@@ -1,0 +1,370 @@
+"""Frame-to-frame tracking of one or several targets.
+
+Each target carries its descriptors from frame to frame (warm start). Per frame, only a
+window around the contour is filtered and turned into a force field; the contour evolves on
+it, is re-sampled by arc length, and its features are taken exactly from the descriptors.
+Loss is detected (area jump, leaving the image area, self-intersection, repeated failure to
+converge) and reported as status "lost" with invalid features; optionally the target is
+re-acquired around its last centre.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from daemon.tracker.acquire import AcquireParams, Acquisition, acquire, image_area
+from daemon.tracker.descriptors import (
+    ellipse_descriptors,
+    from_points,
+    make_positive,
+    resample_descriptors,
+    resample_polygon,
+    self_intersects,
+    to_points,
+)
+from daemon.tracker.dynamics import SnakeDesign
+from daemon.tracker.evolve import STOP_BUDGET, STOP_CONVERGED, evolve
+from daemon.tracker.moments import ShapeFeatures, features
+from daemon.tracker.potentials import PotentialParams, force_field
+
+STATUS_TRACKING = "tracking"
+STATUS_LOST = "lost"
+STATUS_ACQUIRING = "acquiring"
+
+
+@dataclass(frozen=True, slots=True)
+class TrackParams:
+    """Everything the tracker needs, already validated (the core builds it from config)."""
+
+    design: SnakeDesign
+    potential: PotentialParams
+    acquire: AcquireParams
+    max_iterations: int = 200
+    first_frame_iterations: int = 400
+    acquire_rounds: int = 3
+    tolerance_px: float = 0.3
+    window: int = 10
+    window_margin_px: int = 24
+    loss_area_factor: float = 1.6
+    max_unconverged_frames: int = 8
+    min_area_px: float = 40.0
+    max_outside_fraction: float = 0.2
+    reacquire: bool = True
+    roi_polygon: tuple[tuple[float, float], ...] | None = None
+    roi_margin_px: int = 4
+
+
+@dataclass(frozen=True, slots=True)
+class TargetResult:
+    """One target in one frame, in pixels."""
+
+    target_id: int
+    status: str
+    valid: bool
+    shape: ShapeFeatures | None
+    q: np.ndarray | None
+    contour: np.ndarray | None
+    iterations: int = 0
+    stop: str = ""
+    reason: str = ""
+
+
+@dataclass(slots=True)
+class _Target:
+    target_id: int
+    q: np.ndarray
+    area: float
+    status: str = STATUS_TRACKING
+    unconverged: int = 0
+    fresh: bool = True  # first frame after acquisition: more iterations allowed
+    last_centre: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(slots=True)
+class Timings:
+    preprocess_ms: float = 0.0
+    evolve_ms: float = 0.0
+    features_ms: float = 0.0
+
+
+class FrameShapeError(ValueError):
+    """A frame that is not a 2-D uint8 array."""
+
+
+def check_frame(frame: np.ndarray) -> None:
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 2:
+        desc = (
+            f"{frame.dtype} array of shape {frame.shape}"
+            if isinstance(frame, np.ndarray)
+            else type(frame).__name__
+        )
+        raise FrameShapeError(f"frame must be a 2-D uint8 gray image, got {desc}")
+    if frame.shape[0] < 16 or frame.shape[1] < 16:
+        raise FrameShapeError(f"frame {frame.shape[1]}x{frame.shape[0]} is too small")
+
+
+class MultiTracker:
+    """Several targets, one state each; ``step`` returns one TargetResult per target."""
+
+    def __init__(self, params: TrackParams) -> None:
+        self.params = params
+        self._targets: dict[int, _Target] = {}
+        self._roi: np.ndarray | None = None
+        self._roi_shape: tuple[int, int] | None = None
+        self.timings = Timings()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def target_ids(self) -> list[int]:
+        return sorted(self._targets)
+
+    def release(self, target_id: int | None = None) -> None:
+        if target_id is None:
+            self._targets.clear()
+        else:
+            self._targets.pop(target_id, None)
+
+    def roi(self, frame: np.ndarray) -> np.ndarray:
+        """The image area for frames of this shape (found once, or from the polygon)."""
+        if self._roi is None or self._roi_shape != frame.shape:
+            p = self.params
+            if p.roi_polygon is not None:
+                m = np.zeros(frame.shape, np.uint8)
+                cv2.fillPoly(m, [np.round(np.asarray(p.roi_polygon)).astype(np.int32)], 1)
+                self._roi = m
+            else:
+                self._roi = image_area(frame, p.roi_margin_px)
+            self._roi_shape = frame.shape
+        return self._roi
+
+    def reset_roi(self) -> None:
+        self._roi = None
+
+    def _free_id(self) -> int:
+        i = 0
+        while i in self._targets:
+            i += 1
+        return i
+
+    def _exclusion(self, frame_shape: tuple[int, int], skip: int | None) -> np.ndarray | None:
+        others = [t for tid, t in self._targets.items() if tid != skip]
+        if not others:
+            return None
+        m = np.zeros(frame_shape, np.uint8)
+        for t in others:
+            pts = to_points(t.q, 128)
+            cv2.fillPoly(m, [np.round(pts).astype(np.int32)], 1)
+        return cv2.dilate(m, np.ones((7, 7), np.uint8))
+
+    # ------------------------------------------------------------------ acquisition
+    def acquire_seed(
+        self, frame: np.ndarray, seed_xy: tuple[float, float] | None, target_id: int | None = None
+    ) -> tuple[int | None, Acquisition]:
+        """Find a target at a seed (None: nearest the image centre) and start tracking it."""
+        check_frame(frame)
+        tid = self._free_id() if target_id is None else target_id
+        acq = acquire(
+            frame,
+            self.roi(frame),
+            seed_xy,
+            self.params.potential,
+            self.params.acquire,
+            exclude=self._exclusion(frame.shape, tid),
+        )
+        if not acq.ok:
+            return None, acq
+        self._start(tid, acq.q)
+        return tid, acq
+
+    def acquire_ellipse(
+        self,
+        cx: float,
+        cy: float,
+        a: float,
+        b: float,
+        theta_deg: float,
+        target_id: int | None = None,
+    ) -> int:
+        q = ellipse_descriptors(cx, cy, a, b, theta_deg, self.params.design.harmonics)
+        tid = self._free_id() if target_id is None else target_id
+        self._start(tid, q)
+        return tid
+
+    def acquire_polygon(self, polygon: np.ndarray, target_id: int | None = None) -> int:
+        p = self.params
+        even = resample_polygon(np.asarray(polygon, float), p.design.points)
+        q = make_positive(from_points(even, p.design.harmonics))
+        tid = self._free_id() if target_id is None else target_id
+        self._start(tid, q)
+        return tid
+
+    def _start(self, tid: int, q: np.ndarray) -> None:
+        f = features(q)
+        self._targets[tid] = _Target(tid, q, f.area, last_centre=(f.cx, f.cy))
+
+    # ------------------------------------------------------------------ tracking
+    def step(self, frame: np.ndarray, deadline_s: float | None = None) -> list[TargetResult]:
+        """Track every target through one frame. Raises FrameShapeError for a bad frame."""
+        check_frame(frame)
+        self.timings = Timings()
+        roi = self.roi(frame)
+        out = []
+        n = max(len(self._targets), 1)
+        for i, tid in enumerate(sorted(self._targets)):
+            # share what is left of the budget among the targets still to do
+            dl = None
+            if deadline_s is not None:
+                now = time.perf_counter()
+                dl = now + (deadline_s - now) / (n - i)
+            out.append(self._step_one(self._targets[tid], frame, roi, dl))
+        return out
+
+    def _window(
+        self, q: np.ndarray, shape: tuple[int, int], grow: int = 1
+    ) -> tuple[int, int, int, int]:
+        p = self.params
+        pts = to_points(q, 64)
+        pad = (
+            grow * p.window_margin_px
+            + p.potential.speckle_radius_px
+            + int(3 * p.potential.gaussian_sigma_px)
+        )
+        x0 = max(int(np.floor(pts[:, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(pts[:, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(pts[:, 0].max())) + pad + 1, shape[1])
+        y1 = min(int(np.ceil(pts[:, 1].max())) + pad + 1, shape[0])
+        return x0, y0, x1, y1
+
+    def _step_one(
+        self, t: _Target, frame: np.ndarray, roi: np.ndarray, deadline_s: float | None
+    ) -> TargetResult:
+        p = self.params
+        if t.status == STATUS_LOST:
+            if p.reacquire:
+                return self._reacquire(t, frame, roi)
+            return self._lost(t, "lost")
+        t0 = time.perf_counter()
+        q = t.q
+        # a fresh contour (just acquired) gets a wider window and a few rounds, each with
+        # the inside/outside levels re-measured on the contour of the round before
+        rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
+        iters = p.first_frame_iterations if t.fresh else p.max_iterations
+        t_pre = 0.0
+        for _ in range(rounds):
+            ta = time.perf_counter()
+            x0, y0, x1, y1 = self._window(q, frame.shape, grow)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return self._mark_lost(t, "contour left the frame")
+            win = frame[y0:y1, x0:x1]
+            inside = np.zeros(win.shape, np.uint8)
+            pts = to_points(q, 128) - (x0, y0)
+            cv2.fillPoly(inside, [np.round(pts).astype(np.int32)], 1)
+            field = force_field(win, roi[y0:y1, x0:x1], inside, (x0, y0), p.potential)
+            t_pre += time.perf_counter() - ta
+            res = evolve(
+                q,
+                field,
+                p.design,
+                max_iterations=iters,
+                tolerance_px=p.tolerance_px,
+                window=p.window,
+                deadline_s=deadline_s,
+            )
+            q = res.q
+            if res.stop == STOP_BUDGET or not np.all(np.isfinite(q)):
+                break
+        t1 = t0 + t_pre
+        t2 = time.perf_counter()
+        reason = ""
+        if not np.all(np.isfinite(q)):
+            return self._mark_lost(t, "contour diverged")
+        q = resample_descriptors(q, p.design.points)
+        try:
+            f = features(q)
+        except ValueError:
+            return self._mark_lost(t, "contour collapsed")
+        contour = to_points(q, p.design.points)
+        t3 = time.perf_counter()
+        self.timings.preprocess_ms += (t1 - t0) * 1e3
+        self.timings.evolve_ms += (t2 - t1) * 1e3
+        self.timings.features_ms += (t3 - t2) * 1e3
+        # ---- loss detection
+        ratio = f.area / max(t.area, 1e-9)
+        if f.area < p.min_area_px:
+            reason = f"area {f.area:.0f} px below {p.min_area_px:g}"
+        elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
+            reason = f"area changed x{ratio:.2f} in one frame"
+        else:
+            ix = np.clip(np.round(contour[:, 0]).astype(int), 0, frame.shape[1] - 1)
+            iy = np.clip(np.round(contour[:, 1]).astype(int), 0, frame.shape[0] - 1)
+            inside_frame = (
+                (contour[:, 0] >= 0)
+                & (contour[:, 0] <= frame.shape[1] - 1)
+                & (contour[:, 1] >= 0)
+                & (contour[:, 1] <= frame.shape[0] - 1)
+            )
+            outside = 1.0 - np.mean((roi[iy, ix] > 0) & inside_frame)
+            if outside > p.max_outside_fraction:
+                reason = f"contour left the image area ({outside:.0%} outside)"
+            elif self_intersects(contour[::4]):
+                reason = "contour intersects itself"
+        if reason:
+            return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)
+        if res.stop == STOP_CONVERGED:
+            t.unconverged = 0
+        else:
+            t.unconverged += 1
+            if t.unconverged >= p.max_unconverged_frames:
+                return self._mark_lost(
+                    t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
+                )
+        t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
+        t.last_centre = (f.cx, f.cy)
+        # a contour stopped by the budget is used for the next frame but not published as valid
+        valid = res.stop != STOP_BUDGET
+        return TargetResult(
+            t.target_id,
+            STATUS_TRACKING,
+            valid,
+            f,
+            q,
+            contour,
+            res.iterations,
+            res.stop,
+            "" if valid else "stopped by the time budget",
+        )
+
+    def _mark_lost(
+        self, t: _Target, reason: str, iterations: int = 0, stop: str = ""
+    ) -> TargetResult:
+        t.status = STATUS_LOST
+        return TargetResult(
+            t.target_id, STATUS_LOST, False, None, None, None, iterations, stop, reason
+        )
+
+    def _lost(self, t: _Target, reason: str) -> TargetResult:
+        return TargetResult(t.target_id, STATUS_LOST, False, None, None, None, 0, "", reason)
+
+    def _reacquire(self, t: _Target, frame: np.ndarray, roi: np.ndarray) -> TargetResult:
+        acq = acquire(
+            frame,
+            roi,
+            t.last_centre,
+            self.params.potential,
+            replace(self.params.acquire, search_radius_px=self.params.acquire.search_radius_px),
+            exclude=self._exclusion(frame.shape, t.target_id),
+        )
+        if not acq.ok:
+            return self._lost(t, f"re-acquisition failed: {acq.reason}")
+        f = features(acq.q)
+        t.q, t.area, t.fresh, t.status, t.unconverged = acq.q, f.area, True, STATUS_ACQUIRING, 0
+        return TargetResult(
+            t.target_id, STATUS_ACQUIRING, False, None, acq.q, None, 0, "", "re-acquired"
+        )
+
+
+

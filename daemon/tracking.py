@@ -1,0 +1,201 @@
+"""The seam between the pure tracker and the daemon: config in, TargetFeatures (px and mm) out.
+
+Both ``sonotrackd replay`` and the real-time service use this class, so they give the same
+numbers for the same frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from daemon.config import Settings
+from daemon.errors import ConfigError
+from daemon.features import TargetFeatures, TargetStatus
+from daemon.frames import Frame
+from daemon.tracker.acquire import AcquireParams
+from daemon.tracker.moments import features_mm
+from daemon.tracker.potentials import PotentialParams
+from daemon.tracker.tracker import FrameShapeError, MultiTracker, TargetResult, TrackParams
+
+log = logging.getLogger(__name__)
+
+
+def track_params(settings: Settings) -> TrackParams:
+    """The tracker's parameters from a validated configuration."""
+    s, pre, pot, trk = settings.snake, settings.preprocess, settings.potential, settings.tracking
+    potential = PotentialParams(
+        speckle_filter=pre.speckle_filter,
+        speckle_radius_px=pre.speckle_radius_px,
+        gaussian_sigma_px=pre.gaussian_sigma_px,
+        w_roi=pot.w_roi,
+        w_line=pot.w_line,
+        w_edge=pot.w_edge,
+        w_term=pot.w_term,
+        w_region=pot.w_region,
+        region_level=pot.region_level,
+        bright=settings.target.polarity == "bright",
+    )
+    acq = AcquireParams(
+        harmonics=s.harmonics,
+        points=s.points,
+        otsu_levels=trk.otsu_levels,
+        morph_radius_px=trk.morph_radius_px,
+        min_area_px=trk.min_area_px,
+    )
+    roi = settings.roi
+    return TrackParams(
+        design=settings.design(),
+        potential=potential,
+        acquire=acq,
+        max_iterations=s.max_iterations,
+        first_frame_iterations=max(2 * s.max_iterations, 200),
+        tolerance_px=s.tolerance_px,
+        window=s.convergence_window,
+        window_margin_px=trk.window_margin_px,
+        loss_area_factor=trk.loss_area_factor,
+        max_unconverged_frames=trk.max_unconverged_frames,
+        min_area_px=trk.min_area_px,
+        reacquire=trk.reacquire,
+        roi_polygon=tuple(roi.polygon) if roi.mode == "polygon" and roi.polygon else None,
+        roi_margin_px=roi.margin_px,
+    )
+
+
+class TrackingPipeline:
+    """Tracks the configured targets through frames and reports calibrated features."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.tracker = MultiTracker(track_params(settings))
+        self.profile = settings.calibration.active
+        self.timings_ms: dict[str, float] = {"preprocess": 0.0, "evolve": 0.0, "features": 0.0}
+        self._image_origin: tuple[float, float] = (0.0, 0.0)
+        self._roi_shape: tuple[int, ...] | None = None
+
+    # ---------------------------------------------------------------- configuration
+    @property
+    def targets(self) -> list[int]:
+        return self.tracker.target_ids
+
+    def select_profile(self, name: str) -> None:
+        if name not in self.settings.calibration.profiles:
+            raise ConfigError(
+                f"calibration profile {name!r} does not exist "
+                f"(have {sorted(self.settings.calibration.profiles)})"
+            )
+        self.profile = name
+
+    def reconfigure(self, settings: Settings) -> None:
+        """New parameters, same targets (their contours carry over)."""
+        old = self.tracker
+        self.settings = settings
+        self.tracker = MultiTracker(track_params(settings))
+        self.tracker._targets = old._targets  # noqa: SLF001 - same package, state hand-over
+        if self.profile not in settings.calibration.profiles:
+            self.profile = settings.calibration.active
+
+    # ---------------------------------------------------------------- commands
+    def acquire_seed(
+        self, image: np.ndarray, x_px: float, y_px: float, target_id: int | None = None
+    ) -> TargetFeatures:
+        tid, acq = self.tracker.acquire_seed(image, (x_px, y_px), target_id)
+        if tid is None:
+            return TargetFeatures(
+                target_id=-1 if target_id is None else target_id,
+                status=TargetStatus.IDLE,
+                valid=False,
+                reason=f"not acquired: {acq.reason}",
+            )
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
+
+    def acquire_ellipse(
+        self,
+        image: np.ndarray | None,
+        cx_px: float,
+        cy_px: float,
+        a_px: float,
+        b_px: float,
+        theta_deg: float,
+        target_id: int | None = None,
+    ) -> TargetFeatures:
+        tid = self.tracker.acquire_ellipse(cx_px, cy_px, a_px, b_px, theta_deg, target_id)
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
+
+    def auto_acquire(self, image: np.ndarray) -> TargetFeatures | None:
+        """The darkest plausible region nearest the image centre; None when none is found."""
+        tid, acq = self.tracker.acquire_seed(image, None)
+        if tid is None:
+            log.debug("auto-acquisition: %s", acq.reason)
+            return None
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
+
+    def release(self, target_id: int | None = None) -> None:
+        self.tracker.release(target_id)
+
+    # ---------------------------------------------------------------- frames
+    def process(
+        self, frame: Frame, budget_s: float | None = None, with_contour: bool = True
+    ) -> tuple[TargetFeatures, ...]:
+        """Track every target in the frame. A bad frame gives invalid targets, never raises."""
+        deadline = None if budget_s is None else time.perf_counter() + budget_s
+        try:
+            results = self.tracker.step(frame.image, deadline)
+        except FrameShapeError as err:
+            return tuple(
+                TargetFeatures(tid, TargetStatus.LOST, False, reason=f"bad frame: {err}")
+                for tid in self.tracker.target_ids
+            ) or (TargetFeatures(-1, TargetStatus.IDLE, False, reason=f"bad frame: {err}"),)
+        tm = self.tracker.timings
+        self.timings_ms = {
+            "preprocess": tm.preprocess_ms,
+            "evolve": tm.evolve_ms,
+            "features": tm.features_ms,
+        }
+        t0 = time.perf_counter()
+        if self._roi_shape != frame.image.shape:
+            ys, xs = np.nonzero(self.tracker.roi(frame.image))
+            self._image_origin = (float(xs.min()), float(ys.min())) if xs.size else (0.0, 0.0)
+            self._roi_shape = frame.image.shape
+        out = tuple(self._to_features(r, with_contour) for r in results)
+        self.timings_ms["features"] += (time.perf_counter() - t0) * 1e3
+        return out
+
+    def _to_features(self, r: TargetResult, with_contour: bool) -> TargetFeatures:
+        status = TargetStatus(r.status)
+        if r.shape is None or r.q is None:
+            return TargetFeatures(
+                r.target_id, status, False, iterations=r.iterations, stop=r.stop, reason=r.reason
+            )
+        prof = self.settings.calibration.profiles[self.profile]
+        mm = features_mm(r.q, prof.sx_mm_per_px, prof.sy_mm_per_px, self._image_origin)
+        f = r.shape
+        contour = (
+            tuple((float(x), float(y)) for x, y in r.contour)
+            if with_contour and r.contour is not None
+            else None
+        )
+        return TargetFeatures(
+            target_id=r.target_id,
+            status=status,
+            valid=r.valid,
+            area_px=f.area,
+            cx_px=f.cx,
+            cy_px=f.cy,
+            theta_deg=f.theta_deg,
+            semi_major_px=f.semi_major,
+            semi_minor_px=f.semi_minor,
+            eccentricity=f.eccentricity,
+            area_mm2=mm.area,
+            cx_mm=mm.cx,
+            cy_mm=mm.cy,
+            theta_mm_deg=mm.theta_deg,
+            semi_major_mm=mm.semi_major,
+            semi_minor_mm=mm.semi_minor,
+            iterations=r.iterations,
+            stop=r.stop,
+            reason=r.reason,
+            contour_px=contour,
+        )
