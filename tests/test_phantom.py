@@ -379,6 +379,20 @@ def test_realtime_source_paces_frames_at_fps() -> None:
     assert 11 <= seqs[-1] <= 17  # the frame clock follows wall time
     span = frames[-1].t_capture_s - frames[0].t_capture_s
     assert span / (seqs[-1] - seqs[0]) == pytest.approx(0.04, rel=0.3)
+    for f in frames:  # never delivered before it is due
+        assert f.t_capture_s - frames[0].t_capture_s >= f.seq * 0.04 - 0.002, f.seq
+
+
+def test_realtime_source_gives_a_late_reader_the_newest_frame() -> None:
+    src = PhantomSource("lateral", realtime=True, fps=25.0)
+    src.open()
+    first = src.read(0.5)
+    time.sleep(0.25)  # the scanner keeps producing frames meanwhile
+    late = src.read(0.5)
+    src.close()
+    assert first.seq == 0
+    assert late.seq >= 5  # frames 1..5 were never read: a gap, like a real grabber
+    assert late.meta["index"] == late.seq and late.truth == render("lateral", late.seq)[1]
 
 
 def test_realtime_source_returns_none_when_no_frame_is_due() -> None:

@@ -54,7 +54,7 @@ PIXEL_SPACING_MM = 0.1
 DEFAULT_FPS = 25.0
 
 # --------------------------------------------------------------------------- imaging model
-PSF_SIGMA_X_PX = 2.6  # lateral Gaussian PSF of the complex field (speckle grain ~0.6 mm wide)
+PSF_SIGMA_X_PX = 2.2  # lateral Gaussian PSF of the complex field (speckle grain ~0.6 mm wide)
 PSF_SIGMA_Y_PX = 0.9  # axial (grain ~0.2 mm tall)
 _PSF_HALF_X_PX = int(math.ceil(3 * PSF_SIGMA_X_PX))
 _PSF_HALF_Y_PX = int(math.ceil(3 * PSF_SIGMA_Y_PX))
@@ -68,6 +68,8 @@ FOCUS_DEPTH_MM = 20.0
 FOCUS_GAIN_DB = 2.5
 FOCUS_WIDTH_MM = 9.0
 NOISE_SIGMA_GRAY = 1.5
+GRABBER_BLUR_SIGMA_X_PX = 0.7  # analogue video bandwidth and scaler, after log compression
+GRABBER_BLUR_SIGMA_Y_PX = 0.3
 _NOISE_MARGIN_PX = 64
 _WINDOW_MARGIN_PX = 3  # beyond the ellipse's bbox, before the PSF pad
 
@@ -349,6 +351,10 @@ class _Phantom:
         fy0 = BMODE_Y0_PX + self.oy - shift_y
         img = self.log_field[fy0 : fy0 + BMODE_HEIGHT_PX, fx0 : fx0 + BMODE_WIDTH_PX].copy()
         self._draw_targets(img, truths, fx0, fy0)
+        img = cv2.GaussianBlur(
+            img, (5, 3), sigmaX=GRABBER_BLUR_SIGMA_X_PX, sigmaY=GRABBER_BLUR_SIGMA_Y_PX,
+            borderType=cv2.BORDER_REFLECT,
+        )
         rng = np.random.default_rng([self.seed, 7, index])
         nx, ny = (int(v) for v in rng.integers(0, _NOISE_MARGIN_PX, 2))
         img += self.noise[ny : ny + BMODE_HEIGHT_PX, nx : nx + BMODE_WIDTH_PX]
