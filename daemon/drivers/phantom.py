@@ -5,11 +5,12 @@ uint8 gray canvas, black outside a linear-probe B-mode rectangle, white scanner 
 depth scale, logo box) on the black border, never touching the image area. Inside the area:
 
 * fully developed speckle: complex Gaussian scatterers (one per pixel) filtered by a separable
-  Gaussian PSF (laterally wider than axially), envelope, 50 dB log compression to 8 bit;
+  Gaussian PSF (laterally wider than axially), envelope, 45 dB log compression to 8 bit;
 * depth attenuation with partial gain compensation (a residual slope and a focal bump, per row);
 * hypoechoic "water balloon" targets: scatterer amplitude x0.15 inside an exact (anti-aliased)
   ellipse, so the interior stays slightly speckled and the PSF blurs the boundary;
-* a little grabber noise per frame, so no two frames are identical.
+* the grabber's look: a slight blur (0.7 px in x, 0.3 px in y) and a little noise per frame,
+  so no two frames are identical.
 
 Each named sequence in ``SEQUENCES`` scripts one motion of the thesis's test routine (25 fps,
 smooth raised-cosine or sinusoidal profiles that return to the start, so looping is seamless).
@@ -22,7 +23,7 @@ centres; ``a_px >= b_px``; ``angle_deg`` in (-90, 90] is the direction of the a-
 counter-clockwise as seen on screen (unit vector (cos, -sin) in pixel coordinates; pass
 ``-angle_deg`` to ``cv2.ellipse``); circles have angle 0; ``area_px = pi a b``.
 
-Per frame only a crop, the target masks in a local window, and noise are computed (a few ms);
+Per frame only a crop, the target masks in a local window, and noise are computed (about 1 ms);
 everything else is cached per (sequence, seed).
 """
 
@@ -149,7 +150,7 @@ def _raised_cosine(phase: float) -> float:
 
 @dataclass(frozen=True, slots=True)
 class SequenceSpec:
-    """One scripted motion: ``truths(phase)`` for phase in [0, 1); tissue moves if ``frozen``.
+    """One scripted motion: ``truths(phase)`` gives every target's truth, phase in [0, 1).
 
     With ``tissue_follows`` the speckle moves rigidly (whole pixels) with target 0's centre,
     as when the probe translates over the phantom.
