@@ -1,0 +1,216 @@
+"""Recorder: lossless frames + timestamps + features, replayable; slow and full disks drop
+frames from the recording only (counted, logged), never block the publisher."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from http_support import make_fv, sample_image, truth_targets
+
+from daemon.drivers.video import VideoSource
+from daemon.errors import OutputError
+from daemon.frames import Frame
+from daemon.recorder import INDEX_NAME, META_NAME, Recorder
+
+
+def _frames(n: int, seq0: int = 0, t0_s: float = 100.0) -> list[Frame]:
+    """Distinct real frames: the sample shifted by a few pixels each (and exact timestamps)."""
+    base = sample_image()
+    return [
+        Frame(image=np.roll(base, 3 * i, axis=1).copy(), seq=seq0 + i, t_capture_s=t0_s + 0.04 * i)
+        for i in range(n)
+    ]
+
+
+def _lines(directory: Path) -> list[dict]:
+    return [json.loads(s) for s in (directory / INDEX_NAME).read_text().splitlines()]
+
+
+def test_records_losslessly_and_the_folder_replays_through_the_video_source(tmp_path):
+    rec = Recorder(tmp_path / "rec", max_queue_frames=50)
+    rec.start(None)
+    frames = _frames(6)
+    targets = truth_targets(0)
+    fvs = []
+    for fr in frames:
+        fv = make_fv(fr.seq, targets, t_capture_s=fr.t_capture_s)
+        fvs.append(fv)
+        rec.publish_frame(fr, fv)
+        rec.publish(fv)  # the loop hands the same vector to publish too: written once
+    heartbeat = make_fv(frames[-1].seq, targets)
+    rec.publish(heartbeat)  # a tick without a frame: a line without a file
+    rec.stop()
+    assert rec.join(10.0)
+
+    d = rec.directory
+    assert d == tmp_path / "rec"
+    pngs = sorted(p.name for p in d.glob("*.png"))
+    assert pngs == [f"frame_{i:08d}.png" for i in range(6)]
+    assert not list(d.glob("*.part"))
+
+    # replay the folder with the real video source: bit-identical frames, in order
+    src = VideoSource(d, realtime=False)
+    src.open()
+    try:
+        for fr in frames:
+            got = src.read(1.0)
+            assert got is not None
+            assert got.image.dtype == np.uint8 and np.array_equal(got.image, fr.image)
+        with pytest.raises(EOFError):
+            src.read(1.0)
+    finally:
+        src.close()
+
+    lines = _lines(d)
+    assert [ln["file"] for ln in lines] == pngs + [None]
+    assert [ln["seq"] for ln in lines[:6]] == [fr.seq for fr in frames]
+    assert [ln["t_capture_s"] for ln in lines[:6]] == [fr.t_capture_s for fr in frames]
+    for ln, fv in zip(lines, [*fvs, heartbeat], strict=True):
+        assert ln["features"] == json.loads(json.dumps(fv.to_json_dict()))
+        assert ln["recording_dropped"] == 0
+    meta = json.loads((d / META_NAME).read_text())
+    assert meta["frames_written"] == 6 and meta["frames_dropped"] == 0
+    assert rec.stats().active is False
+
+
+def test_a_second_recording_never_overwrites_the_first(tmp_path):
+    first = Recorder(tmp_path, max_queue_frames=10)
+    first.start(None)
+    first.publish_frame(_frames(1)[0], make_fv(0))
+    first.stop()
+    assert first.join(10.0)
+    second = Recorder(tmp_path, max_queue_frames=10)
+    second.start(None)
+    second.publish_frame(_frames(1, seq0=7)[0], make_fv(7))
+    second.stop()
+    assert second.join(10.0)
+    assert second.directory.parent == tmp_path and second.directory.name.startswith("session-")
+    assert _lines(tmp_path)[0]["seq"] == 0
+    assert _lines(second.directory)[0]["seq"] == 7
+
+
+def test_slow_disk_drops_frames_from_the_recording_without_blocking(tmp_path, caplog):
+    """A burst far faster than PNG writing: the bounded queue overflows and drops; every
+    publish returns, and what was written is complete and consistent."""
+    caplog.set_level(logging.WARNING, logger="sonotrack.recorder")
+    rec = Recorder(tmp_path / "rec", max_queue_frames=3)
+    rec.start(None)
+    frames = _frames(200)
+    for fr in frames:
+        rec.publish_frame(fr, make_fv(fr.seq, t_capture_s=fr.t_capture_s))
+    dropped_in_burst = rec.dropped_queue_full
+    rec.stop()
+    assert rec.join(30.0)
+    assert dropped_in_burst > 0
+    assert rec.frames_written + rec.frames_dropped == 200
+    assert rec.dropped_write_error == 0
+    pngs = sorted(rec.directory.glob("frame_*.png"))
+    lines = _lines(rec.directory)
+    assert len(pngs) == len(lines) == rec.frames_written
+    by_seq = {fr.seq: fr for fr in frames}
+    for ln in lines:  # each written frame is the frame its line names, bit for bit
+        img = cv2.imread(str(rec.directory / ln["file"]), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(img, by_seq[ln["seq"]].image)
+    drops = [ln["recording_dropped"] for ln in lines]
+    assert drops == sorted(drops) and drops[-1] > 0
+    assert any("recording queue full" in r.getMessage() for r in caplog.records)
+    assert any("tracking is not affected" in r.getMessage() for r in caplog.records)
+
+
+@contextlib.contextmanager
+def _tiny_filesystem(path: Path, size: str = "1m"):
+    """A real 1 MiB tmpfs (needs mount privileges); skips the test otherwise."""
+    path.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                         capture_output=True, text=True)  # fmt: skip
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({res.stderr.strip()})")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def _wait(cond, timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="sonotrack.recorder")
+    with _tiny_filesystem(tmp_path / "disk") as disk:
+        filler = disk / "filler.bin"
+        filler.write_bytes(os.urandom(700 * 1024))  # leaves room for one or two frames
+        rec = Recorder(disk / "rec", max_queue_frames=50)
+        rec.start(None)
+        frames = _frames(12)
+        for fr in frames:  # paced so the queue never fills: drops come from the disk
+            rec.publish_frame(fr, make_fv(fr.seq, t_capture_s=fr.t_capture_s))
+            _wait(lambda: rec.stats().queued == 0)
+        assert _wait(lambda: rec.stats().queued == 0)
+        written_full = rec.frames_written
+        assert rec.dropped_write_error > 0
+        assert rec.dropped_queue_full == 0
+        assert "No space left on device" in rec.stats().last_error
+        assert written_full + rec.frames_dropped == 12
+        assert not list((disk / "rec").glob("*.part"))  # no half-written frame left behind
+
+        filler.unlink()  # space comes back: writing resumes after the retry pause
+        time.sleep(1.1)
+        more = _frames(3, seq0=100)
+        for fr in more:
+            rec.publish_frame(fr, make_fv(fr.seq, t_capture_s=fr.t_capture_s))
+            _wait(lambda: rec.stats().queued == 0)
+        rec.stop()
+        assert rec.join(10.0)
+        assert rec.frames_written == written_full + 3
+
+        lines = _lines(rec.directory)  # parseable: no half line from the full disk
+        files = [ln["file"] for ln in lines if ln["file"]]
+        assert len(files) == rec.frames_written
+        assert sorted(p.name for p in rec.directory.glob("frame_*.png")) == sorted(files)
+        assert [ln["seq"] for ln in lines][-3:] == [100, 101, 102]
+    msgs = [r.getMessage() for r in caplog.records]
+    assert sum("cannot write" in m and "No space left on device" in m for m in msgs) == 1
+    assert any("writing again" in m for m in msgs)
+
+
+def test_unwritable_directory_is_one_clear_error(tmp_path):
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("x")
+    rec = Recorder(blocker / "rec", max_queue_frames=5)
+    with pytest.raises(OutputError) as err:
+        rec.start(None)
+    msg = str(err.value)
+    assert "\n" not in msg and str(blocker / "rec") in msg and "recorder" in msg
+
+
+def test_enospc_on_the_index_drops_the_frames_it_would_orphan(tmp_path):
+    """Without mount rights too: the index opened on /dev/full gets the kernel's ENOSPC on
+    every write; no frame is kept without its line, and every one is counted."""
+    d = tmp_path / "rec"
+    d.mkdir()
+    (d / INDEX_NAME).symlink_to("/dev/full")
+    rec = Recorder(d, max_queue_frames=50)
+    rec.start(None)
+    for fr in _frames(4):
+        rec.publish_frame(fr, make_fv(fr.seq))
+        _wait(lambda: rec.stats().queued == 0)
+    rec.stop()
+    assert rec.join(10.0)
+    assert rec.frames_written == 0 and rec.frames_dropped == 4
+    assert "No space left on device" in rec.last_error
+    assert not list(d.glob("frame_*")) and not list(d.glob("*.part"))
