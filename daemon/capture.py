@@ -156,7 +156,7 @@ class CaptureThread:
                     self._close()
                     continue
                 except Exception as err:  # a driver bug must not end capture silently
-                    log.exception("%s: unexpected error while reading", self._name)
+                    log.debug("%s: unexpected error while reading", self._name, exc_info=True)
                     self._lost(f"{type(err).__name__}: {err}")
                     opened = False
                     self._close()

@@ -21,6 +21,7 @@ that could not be written are counted in ``lost_lines`` and the loop goes on.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -92,10 +93,8 @@ class FeatureLog:
             self._thread.join(timeout_s)
             self._thread = None
         if self._file is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self._file.close()
-            except OSError:
-                pass
             self._file = None
 
     # ------------------------------------------------------------------ producers (loop)

@@ -27,7 +27,9 @@ def socket_address(value: str) -> str | bytes:
     return value
 
 
-def watchdog_interval_s(env: Mapping[str, str] | None = None, pid: int | None = None) -> float | None:
+def watchdog_interval_s(
+    env: Mapping[str, str] | None = None, pid: int | None = None
+) -> float | None:
     """Seconds between ``WATCHDOG=1`` pings (half of ``WATCHDOG_USEC``), or None if not asked.
 
     ``WATCHDOG_PID``, when present, must name this process (else the request is for another).

@@ -1,0 +1,342 @@
+"""Frame source for a USB frame grabber through OpenCV's V4L2 backend; V4L2 device queries.
+
+Opening asks for the configured pixel format, size and rate with one buffer (so a frame is
+never older than one period), then accepts and logs what the device negotiated: many grabbers
+offer only 720x576 / 720x480 and some only UYVY. The raw buffer is kept
+(``CAP_PROP_CONVERT_RGB = 0``) and the luma plane taken as the gray frame, no colour round trip.
+
+Reads never hang the loop: ``VideoCapture.waitAny`` waits at most the read timeout, and a device
+that delivers nothing for ``STALL_PERIODS`` timeouts in a row counts as failed. Failures raise
+``SourceError`` with the device and the reason; the capture thread then reopens with back-off.
+Each open re-resolves the device (a ``usb_id`` is looked up in sysfs again, a by-id link is
+followed again), and after ``usb_reset_after`` failed opens in a row the USB device is reset.
+
+``query_device`` reads the driver name, card, bus and the offered formats and frame sizes with
+the V4L2 ioctls directly (OpenCV cannot enumerate them), for ``sonotrackd devices``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import fcntl
+import logging
+import os
+import stat
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")  # seconds; if read at first use
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from daemon.config import V4l2SourceConfig  # noqa: E402
+from daemon.errors import SourceError  # noqa: E402
+from daemon.frames import Frame  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+#: read timeouts in a row without a frame before the device counts as stalled
+STALL_PERIODS = 4
+
+
+def fourcc_code(text: str) -> int:
+    return cv2.VideoWriter_fourcc(*text)
+
+
+def fourcc_text(code: int) -> str:
+    code = int(code)
+    s = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4))
+    return s if s.isprintable() and code else f"0x{code:08x}"
+
+
+def luma_from_raw(raw: np.ndarray, fourcc: str, width: int, height: int) -> np.ndarray:
+    """The gray (luma) frame from an unconverted V4L2 buffer, without a colour round trip.
+
+    Packed 4:2:2 (YUYV/YUY2, UYVY, YVYU, VYUY): every other byte; planar 4:2:0 (NV12, NV21,
+    YU12/I420, YV12) and GREY: the first ``width * height`` bytes; MJPG: decoded to gray.
+    A buffer OpenCV already converted to BGR is reduced to gray. FrameError-free: a buffer of
+    an unexpected size raises SourceError naming format, size and buffer length.
+    """
+    n = width * height
+    if raw.ndim == 3 and raw.shape[2] == 3:
+        return cv2.cvtColor(raw, cv2.COLOR_BGR2GRAY)
+    flat = raw.reshape(-1)
+    fmt = fourcc.upper()
+    if fmt in ("YUYV", "YUY2", "YVYU", "UYVY", "VYUY", "HDYC") and flat.size == 2 * n:
+        packed = flat.reshape(height, width, 2)
+        return np.ascontiguousarray(packed[:, :, 0 if fmt in ("YUYV", "YUY2", "YVYU") else 1])
+    if fmt in ("NV12", "NV21", "YU12", "I420", "YV12") and flat.size == n * 3 // 2:
+        return flat[:n].reshape(height, width).copy()
+    if fmt in ("GREY", "Y800", "Y8  ") and flat.size == n:
+        return flat.reshape(height, width).copy()
+    if fmt in ("MJPG", "JPEG"):
+        img = cv2.imdecode(flat, cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SourceError(f"MJPG frame of {flat.size} bytes could not be decoded")
+        return img
+    if raw.ndim == 2 and raw.shape == (height, width) and raw.dtype == np.uint8:
+        return raw
+    raise SourceError(
+        f"unsupported buffer: format {fourcc} {width}x{height}, {flat.size} bytes, "
+        f"shape {raw.shape}"
+    )
+
+
+def device_problem(path: str) -> str:
+    """Why a device path is not usable, as far as the file system can tell."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return "no such device node"
+    except OSError as err:
+        return err.strerror or str(err)
+    if not stat.S_ISCHR(st.st_mode):
+        return "not a character device (not a V4L2 node)"
+    if not os.access(path, os.R_OK | os.W_OK):
+        return "permission denied (the user needs the 'video' group)"
+    return "OpenCV's V4L2 backend could not open it (busy, or not a capture device)"
+
+
+@dataclass
+class Negotiated:
+    fourcc: str
+    width: int
+    height: int
+    fps: float
+
+
+class V4l2Source:
+    """FrameSource for a V4L2 capture device (see the module docstring)."""
+
+    def __init__(self, cfg: V4l2SourceConfig, sysfs_root: str | Path = "/sys") -> None:
+        self.cfg = cfg
+        self.sysfs_root = sysfs_root
+        self.name = f"v4l2:{cfg.usb_id or cfg.device}"
+        self.path = cfg.device
+        self.negotiated: Negotiated | None = None
+        self.failed_opens = 0
+        self._cap: cv2.VideoCapture | None = None
+        self._seq = 0
+        self._idle_reads = 0
+
+    # ------------------------------------------------------------------ FrameSource
+    def open(self) -> None:
+        self.close()
+        try:
+            self.path = self._resolve()
+            self._cap = self._open_capture(self.path)
+        except SourceError:
+            self.failed_opens += 1
+            self._maybe_reset()
+            raise
+        self.failed_opens = 0
+        self._idle_reads = 0
+
+    def read(self, timeout_s: float) -> Frame | None:
+        cap = self._cap
+        if cap is None or self.negotiated is None:
+            raise SourceError(f"{self.path}: V4L2 source is not open")
+        timeout_s = min(timeout_s, self.cfg.read_timeout_s)
+        try:
+            ready, _ = cv2.VideoCapture.waitAny([cap], max(int(timeout_s * 1e9), 1))
+        except cv2.error as err:
+            raise SourceError(f"{self.path}: capture failed: {_cv_message(err)}") from None
+        if not ready:
+            self._idle_reads += 1
+            if self._idle_reads >= STALL_PERIODS:
+                raise SourceError(
+                    f"{self.path}: no frame for {self._idle_reads * timeout_s:.1f} s (stalled)"
+                )
+            return None
+        t_capture_s = time.monotonic()
+        ok, raw = cap.retrieve()
+        if not ok or raw is None:
+            raise SourceError(f"{self.path}: device stopped delivering frames (unplugged?)")
+        n = self.negotiated
+        gray = luma_from_raw(raw, n.fourcc, n.width, n.height)
+        self._idle_reads = 0
+        seq = self._seq
+        self._seq += 1
+        return Frame(image=gray, seq=seq, t_capture_s=t_capture_s, meta={"device": self.path})
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+    # ------------------------------------------------------------------ helpers
+    def _resolve(self) -> str:
+        if self.cfg.usb_id:
+            from daemon.drivers.usb import find_video_node
+
+            return find_video_node(self.cfg.usb_id, self.sysfs_root)
+        return self.cfg.device
+
+    def _open_capture(self, path: str) -> cv2.VideoCapture:
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # we say it better
+        try:
+            cap = cv2.VideoCapture(path, cv2.CAP_V4L2)
+            if not cap.isOpened():
+                cap.release()
+                raise SourceError(f"{path}: cannot open V4L2 device: {device_problem(path)}")
+            c = self.cfg
+            cap.set(cv2.CAP_PROP_FOURCC, fourcc_code(c.fourcc))
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height)
+            cap.set(cv2.CAP_PROP_FPS, c.fps)
+            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+            cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        n = Negotiated(
+            fourcc=fourcc_text(int(cap.get(cv2.CAP_PROP_FOURCC))),
+            width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+            height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+            fps=float(cap.get(cv2.CAP_PROP_FPS)),
+        )
+        self.negotiated = n
+        asked = f"{c.fourcc} {c.width}x{c.height} at {c.fps:g} fps"
+        got = f"{n.fourcc} {n.width}x{n.height} at {n.fps:g} fps"
+        if got == asked:
+            log.info("%s: open, %s", path, got)
+        else:
+            log.warning("%s: asked for %s, device negotiated %s", path, asked, got)
+        return cap
+
+    def _maybe_reset(self) -> None:
+        c = self.cfg
+        if not c.usb_id or c.usb_reset_after <= 0 or self.failed_opens % c.usb_reset_after:
+            return
+        from daemon.drivers.usb import reset_device
+
+        try:
+            reset_device(c.usb_id)
+        except SourceError as err:
+            log.warning("after %d failed opens: %s", self.failed_opens, err)
+
+
+def _cv_message(err: cv2.error) -> str:
+    text = str(err).strip().splitlines()
+    return text[-1] if text else "OpenCV error"
+
+
+# --------------------------------------------------------------------------- device queries
+class _Capability(ctypes.Structure):
+    _fields_ = [
+        ("driver", ctypes.c_char * 16),
+        ("card", ctypes.c_char * 32),
+        ("bus_info", ctypes.c_char * 32),
+        ("version", ctypes.c_uint32),
+        ("capabilities", ctypes.c_uint32),
+        ("device_caps", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32 * 3),
+    ]
+
+
+class _FmtDesc(ctypes.Structure):
+    _fields_ = [
+        ("index", ctypes.c_uint32),
+        ("type", ctypes.c_uint32),
+        ("flags", ctypes.c_uint32),
+        ("description", ctypes.c_char * 32),
+        ("pixelformat", ctypes.c_uint32),
+        ("mbus_code", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32 * 3),
+    ]
+
+
+class _FrmSizeEnum(ctypes.Structure):
+    _fields_ = [
+        ("index", ctypes.c_uint32),
+        ("pixel_format", ctypes.c_uint32),
+        ("type", ctypes.c_uint32),
+        ("u", ctypes.c_uint32 * 6),  # discrete: width, height; stepwise: min/max/step w, h
+        ("reserved", ctypes.c_uint32 * 2),
+    ]
+
+
+def _ioc(direction: int, nr: int, size: int) -> int:
+    return (direction << 30) | (size << 16) | (ord("V") << 8) | nr
+
+
+VIDIOC_QUERYCAP = _ioc(2, 0, ctypes.sizeof(_Capability))
+VIDIOC_ENUM_FMT = _ioc(3, 2, ctypes.sizeof(_FmtDesc))
+VIDIOC_ENUM_FRAMESIZES = _ioc(3, 74, ctypes.sizeof(_FrmSizeEnum))
+_BUF_TYPE_VIDEO_CAPTURE = 1
+_CAP_VIDEO_CAPTURE = 0x1
+_CAP_DEVICE_CAPS = 0x80000000
+_FRMSIZE_DISCRETE = 1
+
+
+@dataclass
+class FormatInfo:
+    fourcc: str
+    description: str
+    sizes: list[str] = field(default_factory=list)  # "720x576" or "16-1920x16-1080"
+
+
+@dataclass
+class DeviceInfo:
+    path: str
+    driver: str
+    card: str
+    bus_info: str
+    capture: bool
+    formats: list[FormatInfo] = field(default_factory=list)
+
+
+def query_device(path: str) -> DeviceInfo:
+    """Driver, card, bus and offered capture formats/sizes; SourceError naming path and reason."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as err:
+        raise SourceError(f"{path}: cannot open: {err.strerror or err}") from None
+    try:
+        cap = _Capability()
+        try:
+            fcntl.ioctl(fd, VIDIOC_QUERYCAP, cap)
+        except OSError as err:
+            if err.errno in (errno.ENOTTY, errno.EINVAL):
+                raise SourceError(f"{path}: not a V4L2 device (VIDIOC_QUERYCAP refused)") from None
+            raise SourceError(f"{path}: VIDIOC_QUERYCAP failed: {err.strerror or err}") from None
+        caps = cap.device_caps if cap.capabilities & _CAP_DEVICE_CAPS else cap.capabilities
+        info = DeviceInfo(
+            path=path,
+            driver=cap.driver.decode(errors="replace"),
+            card=cap.card.decode(errors="replace"),
+            bus_info=cap.bus_info.decode(errors="replace"),
+            capture=bool(caps & _CAP_VIDEO_CAPTURE),
+        )
+        if info.capture:
+            info.formats = _formats(fd)
+        return info
+    finally:
+        os.close(fd)
+
+
+def _formats(fd: int) -> list[FormatInfo]:
+    out = []
+    for i in range(64):
+        d = _FmtDesc(index=i, type=_BUF_TYPE_VIDEO_CAPTURE)
+        try:
+            fcntl.ioctl(fd, VIDIOC_ENUM_FMT, d)
+        except OSError:
+            break
+        fmt = FormatInfo(fourcc_text(d.pixelformat), d.description.decode(errors="replace"))
+        for j in range(256):
+            s = _FrmSizeEnum(index=j, pixel_format=d.pixelformat)
+            try:
+                fcntl.ioctl(fd, VIDIOC_ENUM_FRAMESIZES, s)
+            except OSError:
+                break
+            if s.type == _FRMSIZE_DISCRETE:
+                fmt.sizes.append(f"{s.u[0]}x{s.u[1]}")
+            else:
+                fmt.sizes.append(f"{s.u[0]}-{s.u[1]}x{s.u[3]}-{s.u[4]}")
+                break
+        out.append(fmt)
+    return out
