@@ -36,6 +36,7 @@ class AcquireParams:
     max_area_fraction: float = 0.25  # of the image area
     min_solidity: float = 0.6
     search_radius_px: float = 80.0  # how far from the seed a region may be
+    min_contrast: float = 0.8  # (ring - inside level) / interquartile range of the raw area
 
 
 def image_area(frame: np.ndarray, margin_px: int = 4, threshold: int = 6) -> np.ndarray:
@@ -134,6 +135,8 @@ def acquire(
         dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, disk(params.morph_radius_px))
     n, labels, stats, cents = cv2.connectedComponentsWithStats(dark, connectivity=8)
     roi_area = float(xs.size)
+    q25, q75 = np.percentile(frame[roi > 0], [25, 75])  # the raw speckle's spread
+    spread = max(float(q75 - q25), 1.0)
     best, best_score, why = None, np.inf, "no dark region found"
     sx, sy = int(round(seed[0])), int(round(seed[1]))
     seed_label = labels[sy, sx] if 0 <= sy < labels.shape[0] and 0 <= sx < labels.shape[1] else 0
@@ -152,6 +155,18 @@ def acquire(
         solidity = cv2.contourArea(c) / hull_area if hull_area > 0 else 0.0
         if solidity < params.min_solidity:
             why = f"dark regions not compact (solidity < {params.min_solidity:g})"
+            continue
+        x, y, w_, h_ = stats[k, :4]
+        pad = 10
+        sl = np.s_[max(y - pad, 0) : y + h_ + pad, max(x - pad, 0) : x + w_ + pad]
+        local = comp[sl]
+        ring = (cv2.dilate(local, disk(8)) > 0) & (cv2.dilate(local, disk(2)) == 0)
+        ring &= roi[sl] > 0
+        if not ring.any():
+            continue
+        contrast = (float(np.median(g[sl][ring])) - float(np.median(g[sl][local > 0]))) / spread
+        if contrast < params.min_contrast:
+            why = f"no region darker than its surroundings (contrast {contrast:.2f} IQR)"
             continue
         if k == seed_label:
             dist = 0.0

@@ -92,7 +92,7 @@ def features_from_moments(
 def wrap_axis_deg(theta: float) -> float:
     """An axis direction in degrees mapped into (-90, 90]."""
     t = math.fmod(theta, 180.0)
-    if t <= -90.0:
+    if t <= -90.0 + 1e-9:  # (-90, 90]: -90 and rounding just above it is +90
         t += 180.0
     elif t > 90.0:
         t -= 180.0

@@ -53,6 +53,7 @@ class TrackParams:
     max_unconverged_frames: int = 8
     min_area_px: float = 40.0
     max_outside_fraction: float = 0.2
+    min_contrast_fraction: float = 0.35  # of the contrast at acquisition
     reacquire: bool = True
     roi_polygon: tuple[tuple[float, float], ...] | None = None
     roi_margin_px: int = 4
@@ -82,6 +83,7 @@ class _Target:
     unconverged: int = 0
     fresh: bool = True  # first frame after acquisition: more iterations allowed
     last_centre: tuple[float, float] = (0.0, 0.0)
+    contrast_ref: float = 0.0  # inside/outside level difference when acquired
 
 
 @dataclass(slots=True)
@@ -279,6 +281,16 @@ class MultiTracker:
                 break
         t1 = t0 + t_pre
         t2 = time.perf_counter()
+        contrast = 2.0 * field.delta
+        if t.fresh:
+            t.contrast_ref = contrast
+        elif contrast < p.min_contrast_fraction * t.contrast_ref:
+            return self._mark_lost(
+                t,
+                f"target contrast faded to {contrast / t.contrast_ref:.0%} of its acquisition",
+                res.iterations,
+                res.stop,
+            )
         reason = ""
         if not np.all(np.isfinite(q)):
             return self._mark_lost(t, "contour diverged")
@@ -365,6 +377,3 @@ class MultiTracker:
         return TargetResult(
             t.target_id, STATUS_ACQUIRING, False, None, acq.q, None, 0, "", "re-acquired"
         )
-
-
-

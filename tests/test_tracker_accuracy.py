@@ -1,0 +1,196 @@
+"""Tracking accuracy against simulator ground truth, acquisition, loss and bad frames."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from daemon.config import Settings
+from daemon.drivers.phantom import SEQUENCES, render, sequence_length
+from daemon.features import TargetStatus
+from daemon.frames import Frame
+from daemon.tracking import TrackingPipeline
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+
+
+def angle_diff(a: float, b: float) -> float:
+    return (a - b + 90.0) % 180.0 - 90.0
+
+
+@pytest.mark.parametrize("sequence", list(SEQUENCES))
+def test_phantom_sequence_accuracy(sequence: str) -> None:
+    """Seeded on the first frame, every frame tracked within the issue's error bounds."""
+    pipe = TrackingPipeline(Settings())
+    dc, da, dth = [], [], []
+    for i in range(sequence_length(sequence)):
+        img, truths = render(sequence, i, seed=1)
+        tg = next(t for t in truths if t.kind == "target")
+        if i == 0:
+            res = pipe.acquire_seed(img, tg.cx_px, tg.cy_px)
+            assert res.target_id == 0, res.reason
+        (f,) = pipe.process(Frame(img, i, 0.0), None)
+        assert f.status == TargetStatus.TRACKING and f.valid, f"frame {i}: {f.reason}"
+        dc.append(np.hypot(f.cx_px - tg.cx_px, f.cy_px - tg.cy_px))
+        da.append(abs(f.area_px - tg.area_px) / tg.area_px)
+        if tg.a_px / tg.b_px >= 1.5:
+            dth.append(abs(angle_diff(f.theta_deg, tg.angle_deg)))
+    assert np.median(dc) <= 1.0 and max(dc) <= 3.0, (np.median(dc), max(dc))
+    assert np.median(da) <= 0.05 and max(da) <= 0.10, (np.median(da), max(da))
+    if dth:
+        assert np.median(dth) <= 3.0, np.median(dth)
+
+
+def test_distractor_does_not_capture_the_contour() -> None:
+    pipe = TrackingPipeline(Settings())
+    for i in range(sequence_length("distractor")):
+        img, truths = render("distractor", i, seed=1)
+        tg = next(t for t in truths if t.kind == "target")
+        other = next(t for t in truths if t.kind == "distractor")
+        if i == 0:
+            pipe.acquire_seed(img, tg.cx_px, tg.cy_px)
+        (f,) = pipe.process(Frame(img, i, 0.0), None)
+        assert np.hypot(f.cx_px - tg.cx_px, f.cy_px - tg.cy_px) < 3.0
+        # no contour point inside the distractor
+        pts = np.asarray(f.contour_px)
+        t = np.deg2rad(other.angle_deg)
+        dx, dy = pts[:, 0] - other.cx_px, pts[:, 1] - other.cy_px
+        u = dx * np.cos(t) - dy * np.sin(t)
+        v = dx * np.sin(t) + dy * np.cos(t)
+        assert np.all((u / other.a_px) ** 2 + (v / other.b_px) ** 2 > 1.0)
+
+
+def load_sample(name: str) -> tuple[list[np.ndarray], dict]:
+    if not SAMPLES.is_dir():
+        pytest.skip(f"shared sample data not found at {SAMPLES}")
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    frames = []
+    while True:
+        ok, fr = cap.read()
+        if not ok:
+            break
+        frames.append(np.ascontiguousarray(fr[:, :, 0]))
+    cap.release()
+    assert len(frames) == truth["n_frames"]
+    return frames, truth
+
+
+@pytest.mark.parametrize("name", ["sample01_irregular", "sample02_two_targets"])
+def test_pymust_samples_accuracy(name: str) -> None:
+    """Physics-simulated B-mode, non-elliptic and two targets, against the exact polygons."""
+    frames, truth = load_sample(name)
+    pipe = TrackingPipeline(Settings())
+    first = truth["frames"][0].get("targets", [truth["frames"][0]["target"]])
+    for tg in first:
+        assert pipe.acquire_seed(frames[0], tg["cx"], tg["cy"]).target_id >= 0
+    dc, da = [], []
+    for i, img in enumerate(frames):
+        out = pipe.process(Frame(img, i, 0.0), None, with_contour=False)
+        truths = truth["frames"][i].get("targets", [truth["frames"][i]["target"]])
+        assert len(out) == len(truths)
+        for f, tg in zip(out, truths, strict=True):
+            assert f.valid, f"frame {i} target {f.target_id}: {f.reason}"
+            dc.append(np.hypot(f.cx_px - tg["cx"], f.cy_px - tg["cy"]))
+            da.append(abs(f.area_px - tg["area_px2"]) / tg["area_px2"])
+            assert f.area_mm2 == pytest.approx(f.area_px * 0.01)
+    assert np.median(dc) <= 1.5 and max(dc) <= 3.0, (np.median(dc), max(dc))
+    assert np.median(da) <= 0.05 and max(da) <= 0.10, (np.median(da), max(da))
+
+
+def test_automatic_acquisition_finds_the_target_nearest_the_centre() -> None:
+    img, truths = render("lateral", 0, seed=1)
+    pipe = TrackingPipeline(Settings())
+    assert pipe.auto_acquire(img) is not None
+    (f,) = pipe.process(Frame(img, 0, 0.0), None)
+    tg = truths[0]
+    assert np.hypot(f.cx_px - tg.cx_px, f.cy_px - tg.cy_px) < 1.5
+
+
+def test_nothing_plausible_is_not_acquired_and_says_why() -> None:
+    pipe = TrackingPipeline(Settings())
+    blank = np.zeros((480, 640), np.uint8)
+    res = pipe.acquire_seed(blank, 320, 240)
+    assert res.target_id < 0 and not res.valid and "not acquired" in res.reason
+    noise = np.random.default_rng(3).integers(90, 110, (480, 640), dtype=np.uint8)
+    assert pipe.auto_acquire(noise) is None
+    assert pipe.targets == []
+
+
+def test_loss_is_detected_and_the_target_reacquired() -> None:
+    """The target vanishes (speckle only): status lost, invalid; it returns: re-acquired."""
+    pipe = TrackingPipeline(Settings())
+    img, truths = render("lateral", 0, seed=1)
+    pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px)
+    pipe.process(Frame(img, 0, 0.0), None)
+    rng = np.random.default_rng(5)
+    speckle = img.copy()
+    roi = img > 0
+    fill = rng.choice(img[roi & (img > 60)], size=int(roi.sum()))
+    speckle[roi] = fill
+    speckle = cv2.GaussianBlur(speckle, (0, 0), 1.0)
+    statuses = []
+    for i in range(1, 12):
+        (f,) = pipe.process(Frame(speckle, i, 0.0), None)
+        statuses.append(f.status)
+        if f.status == TargetStatus.LOST:
+            assert not f.valid and f.reason and f.values() == (0.0,) * len(f.values())
+    assert TargetStatus.LOST in statuses
+    # the target comes back: re-acquired around the last centre, then tracked again
+    seen = []
+    for i in range(12, 16):
+        (f,) = pipe.process(Frame(img, i, 0.0), None)
+        seen.append(f.status)
+    assert seen[-1] == TargetStatus.TRACKING and TargetStatus.ACQUIRING in seen
+
+
+@pytest.mark.parametrize("shape", [(576, 720), (480, 720), (480, 640)])
+def test_frames_of_any_grabber_size(shape: tuple[int, int]) -> None:
+    img, truths = render("lateral", 0, seed=1)
+    canvas = np.zeros(shape, np.uint8)
+    h, w = min(shape[0], 480), min(shape[1], 640)
+    canvas[:h, :w] = img[:h, :w]
+    pipe = TrackingPipeline(Settings())
+    pipe.acquire_seed(canvas, truths[0].cx_px, truths[0].cy_px)
+    (f,) = pipe.process(Frame(canvas, 0, 0.0), None)
+    assert f.valid and abs(f.cx_px - truths[0].cx_px) < 1.5
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((480, 640), np.float32),
+        np.zeros((480, 640, 3), np.uint8),
+        np.zeros((4, 4), np.uint8),
+    ],
+)
+def test_bad_frame_is_invalid_and_tracking_goes_on(bad: np.ndarray) -> None:
+    pipe = TrackingPipeline(Settings())
+    img, truths = render("lateral", 0, seed=1)
+    pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px)
+    (f,) = pipe.process(Frame(bad, 0, 0.0), None)
+    assert not f.valid and "bad frame" in f.reason
+    (g,) = pipe.process(Frame(img, 1, 0.0), None)
+    assert g.valid
+
+
+def test_budget_stops_the_evolution_and_is_reported() -> None:
+    pipe = TrackingPipeline(Settings())
+    img, truths = render("lateral", 0, seed=1)
+    pipe.acquire_seed(img, truths[0].cx_px + 15, truths[0].cy_px)
+    (f,) = pipe.process(Frame(img, 0, 0.0), budget_s=0.0)
+    assert f.stop == "budget" and not f.valid
+
+
+def test_deterministic() -> None:
+    img, truths = render("tilt", 3, seed=1)
+    out = []
+    for _ in range(2):
+        pipe = TrackingPipeline(Settings())
+        pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px)
+        out.append(pipe.process(Frame(img, 0, 0.0), None))
+    assert out[0] == out[1]

@@ -1,0 +1,139 @@
+"""Descriptors, Jacobian, dynamics design and exact moments."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from daemon.config import SnakeConfig, snake_design
+from daemon.tracker import descriptors as D  # noqa: N812
+from daemon.tracker.moments import features, features_mm
+
+
+def test_round_trip_points_descriptors() -> None:
+    h, n = 6, 256
+    q = D.ellipse_descriptors(120.0, 90.0, 30.0, 12.0, -40.0, h)
+    q[3] += 2.0
+    q[2 * h + 1 + 5] -= 1.5
+    assert np.allclose(D.from_points(D.to_points(q, n), h), q, atol=1e-12)
+    # a0 is the mean of the points: the one convention
+    assert D.to_points(q, n)[:, 0].mean() == pytest.approx(q[0], abs=1e-12)
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    h, n = 5, 64
+    q = D.ellipse_descriptors(50.0, 40.0, 20.0, 10.0, 10.0, h)
+    J = D.jacobian(h, n)
+    eps = 1e-6
+    fd = np.empty_like(J)
+    for k in range(q.size):
+        dq = np.zeros_like(q)
+        dq[k] = eps
+        p1 = D.to_points(q + dq, n)
+        p0 = D.to_points(q - dq, n)
+        fd[:, k] = np.r_[(p1 - p0)[:, 0], (p1 - p0)[:, 1]] / (2 * eps)
+    assert np.allclose(J, fd, atol=1e-7)
+
+
+def test_resampling_spreads_points_evenly_and_keeps_the_shape() -> None:
+    h, n = 6, 128
+    q = D.ellipse_descriptors(100.0, 100.0, 50.0, 10.0, 0.0, h)
+    pts = D.to_points(q, n)
+    seg = np.hypot(*np.diff(np.vstack([pts, pts[:1]]), axis=0).T)
+    assert seg.max() / seg.min() > 3  # an eccentric ellipse is unevenly spaced in u
+    q2 = D.resample_descriptors(q, n)
+    pts2 = D.to_points(q2, n)
+    seg2 = np.hypot(*np.diff(np.vstack([pts2, pts2[:1]]), axis=0).T)
+    # h harmonics cannot be exactly arc-length parametrised; far more even all the same
+    assert seg2.max() / seg2.min() < 0.5 * seg.max() / seg.min()
+    # truncation to h harmonics costs an extreme 5:1 ellipse under 1 % of its area ...
+    assert features(q2).area == pytest.approx(features(q).area, rel=1e-2)
+    # ... and a target-like 2:1 ellipse almost nothing
+    q3 = D.ellipse_descriptors(100.0, 100.0, 40.0, 20.0, 30.0, h)
+    assert features(D.resample_descriptors(q3, n)).area == pytest.approx(
+        features(q3).area, rel=1e-3
+    )
+
+
+def test_orientation_is_normalised_positive() -> None:
+    q = D.ellipse_descriptors(10.0, 10.0, 5.0, 3.0, 0.0, 3)
+    rev = D.from_points(D.to_points(q, 64)[::-1], 3)
+    assert D.signed_area(rev) < 0
+    assert D.signed_area(D.make_positive(rev)) == pytest.approx(D.signed_area(q))
+
+
+@pytest.mark.parametrize("h", [1, 3, 6, 9])
+@pytest.mark.parametrize("theta", [-89.0, -30.0, 0.5, 45.0, 90.0])
+def test_moments_exact_on_ellipses(h: int, theta: float) -> None:
+    a, b, cx, cy = 47.3, 21.9, 311.2, 207.7
+    f = features(D.ellipse_descriptors(cx, cy, a, b, theta, h))
+    rel = 1e-9
+    assert f.area == pytest.approx(math.pi * a * b, rel=rel)
+    assert f.cx == pytest.approx(cx, rel=rel)
+    assert f.cy == pytest.approx(cy, rel=rel)
+    assert f.semi_major == pytest.approx(a, rel=rel)
+    assert f.semi_minor == pytest.approx(b, rel=rel)
+    assert f.theta_deg == pytest.approx(theta, abs=1e-7)
+    assert f.eccentricity == pytest.approx(math.sqrt(1 - (b / a) ** 2), rel=rel)
+
+
+def test_moments_match_polygon_moments() -> None:
+    """A non-elliptic contour: the descriptor moments equal the polygon's (fine sampling)."""
+    h = 6
+    q = D.ellipse_descriptors(300.0, 240.0, 60.0, 40.0, 20.0, h)
+    q[3] += 8.0  # a_3
+    q[2 * h + 1 + h + 2] -= 6.0  # d_2
+    f = features(q)
+    poly = D.to_points(q, 20000).astype(np.float32)
+    m = cv2.moments(poly)
+    assert f.area == pytest.approx(abs(m["m00"]), rel=1e-6)
+    assert f.cx == pytest.approx(m["m10"] / m["m00"], rel=1e-6)
+    assert f.cy == pytest.approx(m["m01"] / m["m00"], rel=1e-6)
+    assert f.mu20 == pytest.approx(m["mu20"] / m["m00"], rel=1e-5)
+    assert f.mu11 == pytest.approx(m["mu11"] / m["m00"], rel=1e-5)
+
+
+def test_anisotropic_pixels_are_physical() -> None:
+    """A 40 x 20 px axis-aligned ellipse with 0.1 x 0.2 mm pixels is a 4 mm circle."""
+    q = D.ellipse_descriptors(100.0, 60.0, 40.0, 20.0, 0.0, 4)
+    mm = features_mm(q, 0.1, 0.2, (20.0, 10.0))
+    assert mm.area == pytest.approx(math.pi * 16, rel=1e-9)
+    assert mm.semi_major == pytest.approx(4.0, rel=1e-9)
+    assert mm.semi_minor == pytest.approx(4.0, rel=1e-9)
+    assert mm.cx == pytest.approx(8.0) and mm.cy == pytest.approx(10.0)
+    # tilted: the physical angle differs from the pixel angle
+    q2 = D.ellipse_descriptors(100.0, 60.0, 40.0, 10.0, 45.0, 4)
+    px = features(q2)
+    mm2 = features_mm(q2, 0.1, 0.2, (0.0, 0.0))
+    assert px.theta_deg == pytest.approx(45.0)
+    assert mm2.theta_deg == pytest.approx(math.degrees(math.atan2(0.2, 0.1)), abs=2.0)
+
+
+def test_self_intersection() -> None:
+    q = D.ellipse_descriptors(0.0, 0.0, 10.0, 5.0, 0.0, 3)
+    assert not D.self_intersects(D.to_points(q, 64))
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    eight = np.column_stack([np.sin(t), np.sin(2 * t)])
+    assert D.self_intersects(eight)
+
+
+def test_design_places_lowest_pole_at_p_and_keeps_balances_across_sizes() -> None:
+    base = SnakeConfig()
+    d0 = snake_design(base)
+    assert d0.poles.min() == pytest.approx(base.p, abs=1e-9)
+    r0 = d0.ratios()
+    assert r0["alpha"] == pytest.approx(base.alpha) and r0["beta"] == pytest.approx(base.beta)
+    for h, n in [(3, 128), (9, 256), (12, 512)]:
+        d = snake_design(base.model_copy(update={"harmonics": h, "points": n}))
+        r = d.ratios()
+        assert r["alpha"] == pytest.approx(r0["alpha"], rel=1e-12)
+        assert r["beta"] == pytest.approx(r0["beta"], rel=1e-12)
+        assert d.poles.min() == pytest.approx(base.p, abs=1e-9)
+        assert d.force_scale == pytest.approx(base.base_points / n)
+    # the balloon: rho is kept, only the first harmonic may exceed a pole of 1
+    db = snake_design(base.model_copy(update={"rho": 1.8}))
+    assert db.ratios()["rho"] == pytest.approx(1.8, rel=1e-9)
+    assert np.sum(db.poles > 1 + 1e-12) == 2  # the (a1, d1) and (b1, c1) inflation modes
