@@ -1,0 +1,611 @@
+"""The Modbus register map as data: one table of fields, from which everything else is derived.
+
+The encoder (``encode_read_block``), the decoder used to validate writes (``decode_field``),
+``sonotrackd registers`` (text and ``--json``) and ``docs/registers.md`` all read ``FIELDS``;
+nothing else lists an address. Addresses are zero-based protocol addresses.
+
+Layout (MAP_VERSION 1):
+
+- input registers 0..199 (FC04), mirrored read-only in holding registers 0..199 (FC03):
+  identity 0..15, status 16..39, target n (0..3) at 40 + 40 n .. 79 + 40 n;
+- holding registers 1000..1012: the command word and its arguments (FC06/FC16);
+- holding registers 1100 + 10 n .. 1108 + 10 n: the desired features s* of target n.
+
+32-bit values (uint32 and float32) take two registers in the configured word order: ABCD (the
+high word first, big-endian, the default) or CDAB (the low word first).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum, StrEnum
+from typing import Any
+
+from daemon.features import (
+    FEATURE_FIELDS,
+    SERVO_FIELDS,
+    ErrorCode,
+    FeatureVector,
+    StatusFlags,
+    TargetFeatures,
+    TargetStatus,
+)
+
+MAP_VERSION = 1
+PRODUCT = "sonotrack"
+MAX_TARGETS = 4  #: target blocks in the map (targets with a higher id are not published)
+
+IDENTITY_BASE = 0
+STATUS_BASE = 16
+TARGET_BASE = 40
+TARGET_STRIDE = 40
+READ_BLOCK_COUNT = TARGET_BASE + MAX_TARGETS * TARGET_STRIDE  # 200 registers
+COMMAND_BASE = 1000
+DESIRED_BASE = 1100
+DESIRED_STRIDE = 10
+
+#: the largest FC03/FC04 read (Modbus application protocol: 125 registers)
+MAX_READ_COUNT = 125
+#: function codes the server answers; every other one gets exception 01 (illegal function)
+SUPPORTED_FUNCTION_CODES: tuple[int, ...] = (3, 4, 6, 16)
+
+FLOAT_CHECK_VALUE = 1234.5  #: a known float32 a PLC reads to verify its word order
+ANY_TARGET = 0xFFFF  #: cmd_target value: the next free slot (acquire) or all targets (release)
+NO_PROFILE = 0xFFFF  #: profile_index when the active profile is not in the identity's list
+
+#: seed / ellipse coordinates accepted in commands (no image is larger than this)
+MAX_IMAGE_PX = 8192.0
+
+
+class Table(StrEnum):
+    INPUT = "input"  # FC04; mirrored in holding registers at the same address (FC03)
+    HOLDING = "holding"  # FC03 read, FC06/FC16 write
+
+
+class RegType(StrEnum):
+    UINT16 = "uint16"
+    UINT32 = "uint32"
+    FLOAT32 = "float32"
+    STRING = "string"  # two ASCII characters per register, first in the high byte; NUL padded
+
+
+class Command(IntEnum):
+    """Codes written into ``cmd_code``; the arguments are read from the command registers."""
+
+    NONE = 0
+    ACQUIRE_SEED = 1
+    ACQUIRE_ELLIPSE = 2
+    RELEASE = 3
+    PAUSE = 4
+    RESUME = 5
+    SELECT_PROFILE = 6
+    START_RECORDING = 7
+    STOP_RECORDING = 8
+
+
+COMMAND_HELP: dict[Command, str] = {
+    Command.NONE: "nothing (accepted, no effect)",
+    Command.ACQUIRE_SEED: "acquire a target at the seed point (cmd_x_px, cmd_y_px) into cmd_target",
+    Command.ACQUIRE_ELLIPSE: "acquire a target from the ellipse (cmd_x_px, cmd_y_px, cmd_a_px, "
+    "cmd_b_px, cmd_theta_deg) into cmd_target",
+    Command.RELEASE: "release target cmd_target (65535: all targets)",
+    Command.PAUSE: "pause tracking (the loop keeps publishing, features not valid)",
+    Command.RESUME: "resume tracking",
+    Command.SELECT_PROFILE: "select calibration (depth) profile number cmd_profile",
+    Command.START_RECORDING: "start recording frames",
+    Command.STOP_RECORDING: "stop recording frames",
+}
+
+#: target_state codes
+TARGET_STATE_CODES: dict[str, int] = {
+    TargetStatus.IDLE: 0,
+    TargetStatus.TRACKING: 1,
+    TargetStatus.LOST: 2,
+    TargetStatus.ACQUIRING: 3,
+}
+
+#: bits of t<n>_flags
+TARGET_FLAG_VALID = 1 << 0
+TARGET_FLAG_DESIRED_SET = 1 << 1
+
+_STATUS_BIT_HELP: dict[StatusFlags, str] = {
+    StatusFlags.RUNNING: "the real-time loop is running and publishing",
+    StatusFlags.SOURCE_OK: "frames are arriving from the source",
+    StatusFlags.TARGET_ACQUIRED: "at least one target is acquired",
+    StatusFlags.FEATURES_VALID: "the feature values of this frame are valid",
+    StatusFlags.TRACKING_LOST: "a target was lost",
+    StatusFlags.DATA_STALE: "no fresh frame behind the values (or the publisher stopped)",
+    StatusFlags.DEADLINE_MISSED: "a frame deadline was missed in the last second",
+    StatusFlags.CALIBRATION_LOADED: "a pixel-spacing calibration is loaded (mm values meaningful)",
+    StatusFlags.ERROR: "an error is active; see error_code",
+    StatusFlags.PAUSED: "tracking is paused by command",
+}
+
+_ERROR_CODE_HELP: dict[int, str] = {
+    ErrorCode.NONE: "no error",
+    ErrorCode.SOURCE_LOST: "the frame source is lost",
+    ErrorCode.CONFIG_RELOAD_FAILED: "a configuration reload failed (old one kept)",
+    ErrorCode.DEADLINE: "frame deadlines are being missed",
+    ErrorCode.OUTPUT_FAILED: "an output failed",
+    ErrorCode.BAD_FRAME: "a frame had the wrong type or shape",
+}
+
+_FEATURE_UNITS: dict[str, str] = {
+    "area_px": "px2",
+    "cx_px": "px",
+    "cy_px": "px",
+    "theta_deg": "deg",
+    "semi_major_px": "px",
+    "semi_minor_px": "px",
+    "eccentricity": "",
+    "area_mm2": "mm2",
+    "cx_mm": "mm",
+    "cy_mm": "mm",
+    "theta_mm_deg": "deg",
+    "semi_major_mm": "mm",
+    "semi_minor_mm": "mm",
+}
+
+_FEATURE_HELP: dict[str, str] = {
+    "area_px": "area in the image",
+    "cx_px": "centre x in the image (x right, origin at the top-left pixel centre)",
+    "cy_px": "centre y in the image (y down)",
+    "theta_deg": "orientation of the major axis in the image, [-90, 90)",
+    "semi_major_px": "semi-major axis in the image",
+    "semi_minor_px": "semi-minor axis in the image",
+    "eccentricity": "eccentricity of the equivalent ellipse, [0, 1)",
+    "area_mm2": "area (active calibration)",
+    "cx_mm": "centre x (active calibration)",
+    "cy_mm": "centre y (active calibration)",
+    "theta_mm_deg": "orientation of the major axis in mm space, [-90, 90)",
+    "semi_major_mm": "semi-major axis (active calibration)",
+    "semi_minor_mm": "semi-minor axis (active calibration)",
+}
+
+#: accepted range of each desired feature s*
+DESIRED_RANGES: dict[str, tuple[float, float]] = {
+    "area_mm2": (0.0, 1.0e6),
+    "cx_mm": (-1.0e4, 1.0e4),
+    "cy_mm": (-1.0e4, 1.0e4),
+    "theta_mm_deg": (-180.0, 180.0),
+}
+
+
+@dataclass(slots=True)
+class Context:
+    """What one write of the read block is made of (per-target values prepared once)."""
+
+    fv: FeatureVector | None
+    identity: dict[str, Any]
+    word_order: str
+    commands_accepted: int = 0
+    last_command: int = 0
+    slots: list[TargetFeatures | None] = field(init=False)
+    ok: list[bool] = field(init=False)
+    vals: list[tuple[float, ...]] = field(init=False)
+    errs: list[tuple[float, ...]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.slots = _slot_targets(self.fv)
+        self.ok = [target_publishable(self.fv, t) for t in self.slots]
+        zeros_v = (0.0,) * len(FEATURE_FIELDS)
+        zeros_e = (0.0,) * len(SERVO_FIELDS)
+        self.vals = []
+        self.errs = []
+        for n, t in enumerate(self.slots):
+            if not self.ok[n] or t is None or self.fv is None:
+                self.vals.append(zeros_v)
+                self.errs.append(zeros_e)
+                continue
+            self.vals.append(t.values())
+            e = t.errors(self.fv.desired.get(n))
+            self.errs.append(tuple(x if _finite32(x) else 0.0 for x in e))
+
+
+Getter = Callable[[Context], Any]
+
+
+@dataclass(frozen=True, slots=True)
+class Field:
+    """One entry of the register map."""
+
+    name: str
+    table: Table
+    address: int
+    type: RegType
+    unit: str
+    description: str
+    group: str
+    chars: int = 0  # STRING only: capacity in characters (2 per register)
+    get: Getter | None = None  # read block: the value, from a Context
+    writable: bool = False
+    minimum: float | None = None  # writable: inclusive range
+    maximum: float | None = None
+    initial: float = 0  # writable: the value at start
+    values: dict[int, str] = field(default_factory=dict)  # enumerations: code -> meaning
+    bits: dict[int, str] = field(default_factory=dict)  # bit fields: bit number -> meaning
+    target: int | None = None  # per-target fields: the slot
+
+    @property
+    def count(self) -> int:
+        if self.type == RegType.STRING:
+            return (self.chars + 1) // 2
+        return 2 if self.type in (RegType.UINT32, RegType.FLOAT32) else 1
+
+    @property
+    def end(self) -> int:
+        """One past the last register."""
+        return self.address + self.count
+
+    @property
+    def mirrored(self) -> bool:
+        return self.table == Table.INPUT
+
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "name": self.name,
+            "table": str(self.table),
+            "address": self.address,
+            "count": self.count,
+            "type": str(self.type),
+            "unit": self.unit,
+            "description": self.description,
+            "access": "read-write" if self.writable else "read",
+            "group": self.group,
+        }
+        if self.mirrored:
+            d["mirrored_in"] = "holding"
+        if self.writable:
+            d["minimum"] = self.minimum
+            d["maximum"] = self.maximum
+            d["initial"] = self.initial
+        if self.values:
+            d["values"] = {str(k): v for k, v in self.values.items()}
+        if self.bits:
+            d["bits"] = {str(k): v for k, v in self.bits.items()}
+        if self.target is not None:
+            d["target"] = self.target
+        return d
+
+
+# --------------------------------------------------------------------------- value getters
+def _u16(x: Any) -> int:
+    return int(x) & 0xFFFF
+
+
+def _u32(x: Any) -> int:
+    return int(x) & 0xFFFFFFFF
+
+
+def _version_part(identity: dict[str, Any], i: int) -> int:
+    parts = str(identity.get("version", "")).split(".")
+    try:
+        return int(parts[i]) & 0xFFFF
+    except (IndexError, ValueError):
+        return 0
+
+
+def _slot_targets(fv: FeatureVector | None) -> list[TargetFeatures | None]:
+    """Targets by slot (slot = target_id); ids outside the map are not published."""
+    out: list[TargetFeatures | None] = [None] * MAX_TARGETS
+    if fv is None:
+        return out
+    for t in fv.targets:
+        if 0 <= t.target_id < MAX_TARGETS:
+            out[t.target_id] = t
+    return out
+
+
+def _finite32(x: float) -> bool:
+    return math.isfinite(x) and abs(x) <= 3.4e38
+
+
+def target_publishable(fv: FeatureVector | None, t: TargetFeatures | None) -> bool:
+    """A target's values go out only when the frame and the target are valid and finite."""
+    if fv is None or t is None or not fv.valid or not t.valid:
+        return False
+    return all(_finite32(v) for v in t.values())
+
+
+def _target_flags(ctx: Context, n: int) -> int:
+    flags = TARGET_FLAG_VALID if ctx.ok[n] else 0
+    if ctx.fv is not None and ctx.fv.desired.get(n):
+        flags |= TARGET_FLAG_DESIRED_SET
+    return flags
+
+
+def _target_state(ctx: Context, n: int) -> int:
+    t = ctx.slots[n]
+    return 0 if t is None else TARGET_STATE_CODES.get(t.status, 0)
+
+
+def _target_iterations(ctx: Context, n: int) -> int:
+    t = ctx.slots[n]
+    return _u16(t.iterations) if ctx.ok[n] and t is not None else 0
+
+
+def _profile_index(ctx: Context) -> int:
+    profiles = list(ctx.identity.get("profiles", ()))
+    if ctx.fv is None or ctx.fv.profile not in profiles:
+        return NO_PROFILE
+    return profiles.index(ctx.fv.profile)
+
+
+def _fv(attr: str, conv: Callable[[Any], Any]) -> Getter:
+    def get(ctx: Context) -> Any:
+        return conv(getattr(ctx.fv, attr)) if ctx.fv is not None else conv(0)
+
+    return get
+
+
+def _ms_u32(x: float) -> int:
+    return _u32(int(x * 1000.0)) if math.isfinite(x) else 0
+
+
+# --------------------------------------------------------------------------- the table
+def _build_fields() -> tuple[Field, ...]:
+    fs: list[Field] = []
+    I, H = Table.INPUT, Table.HOLDING
+    U16, U32, F32, STR = RegType.UINT16, RegType.UINT32, RegType.FLOAT32, RegType.STRING
+
+    def add(name: str, table: Table, address: int, type_: RegType, unit: str, desc: str,
+            group: str, **kw: Any) -> None:
+        fs.append(Field(name, table, address, type_, unit, desc, group, **kw))
+
+    # identity
+    a = IDENTITY_BASE
+    add("product", I, a, STR, "", f"product name, ASCII ({PRODUCT!r})", "identity", chars=12,
+        get=lambda c: str(c.identity.get("product", PRODUCT)))
+    add("version_major", I, a + 6, U16, "", "software version, major", "identity",
+        get=lambda c: _version_part(c.identity, 0))
+    add("version_minor", I, a + 7, U16, "", "software version, minor", "identity",
+        get=lambda c: _version_part(c.identity, 1))
+    add("version_patch", I, a + 8, U16, "", "software version, patch", "identity",
+        get=lambda c: _version_part(c.identity, 2))
+    add("map_version", I, a + 9, U16, "", "version of this register map", "identity",
+        get=lambda c: _u16(c.identity.get("map_version", MAP_VERSION)))
+    add("config_checksum", I, a + 10, U32, "",
+        "checksum of the effective configuration (changes when any setting changes)",
+        "identity", get=lambda c: _u32(c.identity.get("config_checksum", 0)))
+    add("max_targets", I, a + 12, U16, "", "target blocks in this map", "identity",
+        get=lambda c: MAX_TARGETS)
+    add("word_order", I, a + 13, U16, "", "word order of 32-bit values", "identity",
+        values={0: "ABCD (high word first)", 1: "CDAB (low word first)"},
+        get=lambda c: 1 if c.word_order == "CDAB" else 0)
+    add("float_check", I, a + 14, F32, "",
+        f"always {FLOAT_CHECK_VALUE}: read it to check the word order", "identity",
+        get=lambda c: FLOAT_CHECK_VALUE)
+
+    # status
+    a = STATUS_BASE
+    add("status_flags", I, a, U16, "", "status bits", "status",
+        bits={f.bit_length() - 1: f"{f.name}: {_STATUS_BIT_HELP[f]}" for f in StatusFlags},
+        get=lambda c: _u16(c.fv.flags) if c.fv is not None else 0)
+    add("error_code", I, a + 1, U16, "", "error code beside the ERROR bit", "status",
+        values={k: v for k, v in _ERROR_CODE_HELP.items()},
+        get=_fv("error_code", _u16))
+    add("heartbeat", I, a + 2, U16, "",
+        "increments on every published loop tick (frame or not), wraps at 65535", "status",
+        get=_fv("heartbeat", _u16))
+    add("targets_valid", I, a + 3, U16, "", "number of targets with valid values", "status",
+        get=lambda c: sum(c.ok))
+    add("frame_seq", I, a + 4, U32, "", "frame sequence number of the source, wraps", "status",
+        get=_fv("seq", _u32))
+    add("capture_time_ms", I, a + 6, U32, "ms",
+        "capture time of the frame (monotonic clock, wraps)", "status",
+        get=_fv("t_capture_s", _ms_u32))
+    add("wall_time_s", I, a + 8, U32, "s", "wall-clock time of publication (Unix time)",
+        "status", get=_fv("wall_time_s", lambda x: _u32(x) if math.isfinite(x) else 0))
+    add("proc_ms", I, a + 10, F32, "ms", "processing time of the frame", "status",
+        get=_fv("proc_ms", float))
+    add("latency_ms", I, a + 12, F32, "ms", "capture-to-publication latency", "status",
+        get=_fv("latency_ms", float))
+    add("dropped_frames", I, a + 14, U32, "", "frames dropped since start", "status",
+        get=_fv("dropped_frames", _u32))
+    add("deadline_misses", I, a + 16, U32, "", "frame deadlines missed since start", "status",
+        get=_fv("deadline_misses", _u32))
+    add("profile_index", I, a + 18, U16, "",
+        f"active calibration profile, index in the sorted profile names ({NO_PROFILE}: unknown)",
+        "status", get=_profile_index)
+    add("commands_accepted", I, a + 19, U16, "",
+        "commands accepted over Modbus since start, wraps", "status",
+        get=lambda c: _u16(c.commands_accepted))
+    add("last_command", I, a + 20, U16, "", "code of the last accepted command", "status",
+        values={int(k): k.name for k in Command}, get=lambda c: _u16(c.last_command))
+
+    # targets
+    for n in range(MAX_TARGETS):
+        a = TARGET_BASE + n * TARGET_STRIDE
+        g = f"target {n}"
+        add(f"t{n}_frame_seq", I, a, U32, "",
+            "frame_seq of the frame these values belong to (for reads of this block alone)",
+            g, target=n, get=_fv("seq", _u32))
+        add(f"t{n}_flags", I, a + 2, U16, "", "target bits", g, target=n,
+            bits={0: "VALID: the values of this target are valid (else all 0)",
+                  1: "DESIRED_SET: desired features s* are set for this target"},
+            get=lambda c, n=n: _target_flags(c, n))
+        add(f"t{n}_state", I, a + 3, U16, "", "target state", g, target=n,
+            values={v: str(k) for k, v in TARGET_STATE_CODES.items()},
+            get=lambda c, n=n: _target_state(c, n))
+        add(f"t{n}_iterations", I, a + 4, U16, "", "contour iterations in this frame", g,
+            target=n, get=lambda c, n=n: _target_iterations(c, n))
+        for i, fname in enumerate(FEATURE_FIELDS):
+            add(f"t{n}_{fname}", I, a + 6 + 2 * i, F32, _FEATURE_UNITS[fname],
+                _FEATURE_HELP[fname], g, target=n,
+                get=lambda c, n=n, i=i: c.vals[n][i])
+        base_e = a + 6 + 2 * len(FEATURE_FIELDS)
+        for i, fname in enumerate(SERVO_FIELDS):
+            add(f"t{n}_e_{fname}", I, base_e + 2 * i, F32, _FEATURE_UNITS[fname],
+                f"error e = s - s* of {fname} (0 when no s* is set)", g, target=n,
+                get=lambda c, n=n, i=i: c.errs[n][i])
+
+    # command block (writable)
+    a = COMMAND_BASE
+    add("cmd_code", H, a, U16, "",
+        "command; writing it (alone or with its arguments in one write) executes it", "command",
+        writable=True, minimum=0, maximum=max(Command),
+        values={int(k): f"{k.name}: {COMMAND_HELP[k]}" for k in Command})
+    add("cmd_target", H, a + 1, U16, "",
+        f"target slot 0..{MAX_TARGETS - 1}; {ANY_TARGET}: next free slot / all", "command",
+        writable=True, minimum=0, maximum=ANY_TARGET, initial=ANY_TARGET)
+    add("cmd_x_px", H, a + 2, F32, "px", "seed x / ellipse centre x", "command",
+        writable=True, minimum=0.0, maximum=MAX_IMAGE_PX)
+    add("cmd_y_px", H, a + 4, F32, "px", "seed y / ellipse centre y", "command",
+        writable=True, minimum=0.0, maximum=MAX_IMAGE_PX)
+    add("cmd_a_px", H, a + 6, F32, "px", "ellipse semi-axis a", "command",
+        writable=True, minimum=0.0, maximum=MAX_IMAGE_PX)
+    add("cmd_b_px", H, a + 8, F32, "px", "ellipse semi-axis b", "command",
+        writable=True, minimum=0.0, maximum=MAX_IMAGE_PX)
+    add("cmd_theta_deg", H, a + 10, F32, "deg", "ellipse orientation", "command",
+        writable=True, minimum=-180.0, maximum=180.0)
+    add("cmd_profile", H, a + 12, U16, "",
+        "calibration profile, index in the sorted profile names", "command",
+        writable=True, minimum=0, maximum=0xFFFE)
+
+    # desired features s* (writable)
+    for n in range(MAX_TARGETS):
+        a = DESIRED_BASE + n * DESIRED_STRIDE
+        g = f"desired {n}"
+        for i, fname in enumerate(SERVO_FIELDS):
+            lo, hi = DESIRED_RANGES[fname]
+            add(f"t{n}_desired_{fname}", H, a + 2 * i, F32, _FEATURE_UNITS[fname],
+                f"desired {fname} s*", g, target=n, writable=True, minimum=lo, maximum=hi)
+        add(f"t{n}_desired_mask", H, a + 2 * len(SERVO_FIELDS), U16, "",
+            "which s* are set; every accepted write to this block sends the set s* "
+            "of this target to the tracker", g, target=n, writable=True, minimum=0,
+            maximum=(1 << len(SERVO_FIELDS)) - 1,
+            bits={i: f for i, f in enumerate(SERVO_FIELDS)})
+    return tuple(fs)
+
+
+FIELDS: tuple[Field, ...] = _build_fields()
+BY_NAME: dict[str, Field] = {f.name: f for f in FIELDS}
+READ_FIELDS: tuple[Field, ...] = tuple(f for f in FIELDS if f.table == Table.INPUT)
+WRITE_FIELDS: tuple[Field, ...] = tuple(f for f in FIELDS if f.writable)
+
+
+def holding_ranges() -> list[tuple[int, int]]:
+    """Contiguous [start, end) runs of writable holding registers."""
+    runs: list[tuple[int, int]] = []
+    for f in sorted(WRITE_FIELDS, key=lambda f: f.address):
+        if runs and runs[-1][1] == f.address:
+            runs[-1] = (runs[-1][0], f.end)
+        else:
+            runs.append((f.address, f.end))
+    return runs
+
+
+# --------------------------------------------------------------------------- codec
+def _swap_words(b: bytes) -> bytes:
+    return b[2:4] + b[0:2]
+
+
+def encode_value(f: Field, value: Any, word_order: str = "ABCD") -> list[int]:
+    """Registers of one field's value (big-endian bytes; 32-bit values in word_order)."""
+    if f.type == RegType.STRING:
+        raw = str(value).encode("ascii", "replace")[: f.chars].ljust(2 * f.count, b"\0")
+    elif f.type == RegType.UINT16:
+        raw = struct.pack(">H", int(value) & 0xFFFF)
+    elif f.type == RegType.UINT32:
+        raw = struct.pack(">I", int(value) & 0xFFFFFFFF)
+    else:
+        x = float(value)
+        raw = struct.pack(">f", x if _finite32(x) or math.isnan(x) else math.nan)
+    if f.count == 2 and f.type != RegType.STRING and word_order == "CDAB":
+        raw = _swap_words(raw)
+    return list(struct.unpack(f">{len(raw) // 2}H", raw))
+
+
+def decode_value(f: Field, regs: Sequence[int], word_order: str = "ABCD") -> Any:
+    """The value of one field from its registers (the inverse of ``encode_value``)."""
+    raw = struct.pack(f">{f.count}H", *regs[: f.count])
+    if f.count == 2 and f.type != RegType.STRING and word_order == "CDAB":
+        raw = _swap_words(raw)
+    if f.type == RegType.STRING:
+        return raw.rstrip(b"\0").decode("ascii", "replace")
+    if f.type == RegType.UINT16:
+        return struct.unpack(">H", raw)[0]
+    if f.type == RegType.UINT32:
+        return struct.unpack(">I", raw)[0]
+    return struct.unpack(">f", raw)[0]
+
+
+def decode_field(f: Field, regs: Sequence[int], start: int, word_order: str = "ABCD") -> Any:
+    """Decode field ``f`` from registers read starting at address ``start``."""
+    off = f.address - start
+    if off < 0 or off + f.count > len(regs):
+        raise ValueError(f"{f.name} ({f.address}..{f.end - 1}) is outside the registers read")
+    return decode_value(f, regs[off : off + f.count], word_order)
+
+
+def decode_block(
+    regs: Sequence[int], start: int, table: Table = Table.INPUT, word_order: str = "ABCD"
+) -> dict[str, Any]:
+    """Every field of ``table`` lying wholly inside registers read from ``start``."""
+    out = {}
+    end = start + len(regs)
+    for f in FIELDS:
+        if f.table == table and f.address >= start and f.end <= end:
+            out[f.name] = decode_field(f, regs, start, word_order)
+    return out
+
+
+_U16 = struct.Struct(">H")
+_U32 = struct.Struct(">I")
+_F32 = struct.Struct(">f")
+_BLOCK = struct.Struct(f">{READ_BLOCK_COUNT}H")
+
+
+def encode_read_block(ctx: Context) -> list[int]:
+    """The whole read-only block (registers 0..READ_BLOCK_COUNT-1) for one frame."""
+    buf = bytearray(2 * READ_BLOCK_COUNT)
+    cdab = ctx.word_order == "CDAB"
+    for f in READ_FIELDS:
+        assert f.get is not None
+        off = 2 * f.address
+        v = f.get(ctx)
+        if f.type == RegType.UINT16:
+            _U16.pack_into(buf, off, int(v) & 0xFFFF)
+            continue
+        if f.type == RegType.STRING:
+            raw = str(v).encode("ascii", "replace")[: f.chars]
+            buf[off : off + len(raw)] = raw
+            continue
+        if f.type == RegType.UINT32:
+            _U32.pack_into(buf, off, int(v) & 0xFFFFFFFF)
+        else:
+            x = float(v)
+            _F32.pack_into(buf, off, x if _finite32(x) or math.isnan(x) else math.nan)
+        if cdab:
+            buf[off : off + 4] = buf[off + 2 : off + 4] + buf[off : off + 2]
+    return list(_BLOCK.unpack(buf))
+
+
+def value_in_range(f: Field, value: Any) -> bool:
+    """Whether a written value is acceptable for a writable field."""
+    if f.type == RegType.FLOAT32 and not math.isfinite(value):
+        return False
+    if f.minimum is not None and value < f.minimum:
+        return False
+    return not (f.maximum is not None and value > f.maximum)
+
+
+def fields_overlapping(table: Table, start: int, count: int) -> list[Field]:
+    return [f for f in FIELDS if f.table == table and f.address < start + count and f.end > start]
+
+
+def identity_from_settings(settings: Any, version: str | None = None) -> dict[str, Any]:
+    """The identity dict ``ModbusOutput`` publishes, from a ``daemon.config.Settings``."""
+    from daemon import __version__
+    from daemon.config import settings_checksum
+
+    return {
+        "product": PRODUCT,
+        "version": version or __version__,
+        "config_checksum": settings_checksum(settings),
+        "map_version": MAP_VERSION,
+        "profiles": sorted(settings.calibration.profiles),
+    }
