@@ -66,6 +66,17 @@ def to_points(q: np.ndarray, n_points: int) -> np.ndarray:
     return np.column_stack([phi @ qx, phi @ qy])
 
 
+def contour_normals(q: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 2) and outward unit normals (N, 2) of a positively oriented contour."""
+    h = harmonics_of(q)
+    qx, qy = split(q)
+    phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
+    pts = np.column_stack([phi @ qx, phi @ qy])
+    tx, ty = dphi @ qx, dphi @ qy
+    norm = np.hypot(tx, ty) + 1e-12
+    return pts, np.column_stack([ty / norm, -tx / norm])
+
+
 def from_points(points: np.ndarray, h: int) -> np.ndarray:
     """Descriptors of a closed polygon sampled at evenly spaced u (through the FFT).
 

@@ -87,14 +87,27 @@ def _grad(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
-def region_levels(smoothed: np.ndarray, inside: np.ndarray, ring_px: int) -> tuple[float, float]:
-    """(inside level, outside level): medians inside the mask and in a ring around it."""
-    k = disk(max(1, ring_px // 3))
-    core = cv2.erode(inside, k)
-    near = cv2.dilate(inside, k)
-    far = cv2.dilate(inside, disk(ring_px))
+def region_levels(
+    smoothed: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int
+) -> tuple[float, float]:
+    """(inside level, outside level) of the contour: medians of the smoothed image in the
+    region shrunk by ring_px / 3 and in a ring from 2 px to ring_px outside it.
+
+    The regions come from the contour offset along its outward normals (cheap polygon fills
+    instead of large morphological dilations).
+    """
+    def fill(pts: np.ndarray) -> np.ndarray:
+        m = np.zeros(smoothed.shape, np.uint8)
+        cv2.fillPoly(m, [np.round(pts).astype(np.int32)], 1)
+        return m
+
+    core = fill(contour - normals * max(1.0, ring_px / 3))
+    near = fill(contour + normals * 2.0)
+    far = fill(contour + normals * float(ring_px))
     ring = (far > 0) & (near == 0)
-    vin = smoothed[core > 0] if np.any(core) else smoothed[inside > 0]
+    vin = smoothed[core > 0]
+    if vin.size == 0:
+        vin = smoothed[fill(contour) > 0]
     vout = smoothed[ring]
     if vin.size == 0 or vout.size == 0:
         return float(np.min(smoothed)), float(np.max(smoothed))
@@ -104,18 +117,20 @@ def region_levels(smoothed: np.ndarray, inside: np.ndarray, ring_px: int) -> tup
 def force_field(
     window_u8: np.ndarray,
     roi_window: np.ndarray,
-    inside_window: np.ndarray,
+    contour_window: np.ndarray,
+    normals: np.ndarray,
     origin_px: tuple[int, int],
     p: PotentialParams,
     ring_px: int = 12,
 ) -> ForceField:
     """The force field of the combined potential on one window.
 
-    ``roi_window`` is the scanner's image area (uint8 0/1), ``inside_window`` the region of
-    the previous contour (uint8 0/1), both aligned with ``window_u8``.
+    ``roi_window`` is the scanner's image area (uint8 0/1) aligned with ``window_u8``;
+    ``contour_window`` (M, 2) the previous contour in window coordinates and ``normals`` its
+    outward unit normals, which set the inside and outside levels.
     """
     g = smooth(window_u8, p)
-    m_in, m_out = region_levels(g, inside_window, ring_px)
+    m_in, m_out = region_levels(g, contour_window, normals, ring_px)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
 
@@ -136,7 +151,7 @@ def force_field(
             eps = (0.05 * delta) ** 2
             curv = (gyy * gx * gx - 2 * gxy * gx * gy + gxx * gy * gy) / (eps + mag2) ** 1.5
             energy += p.w_term * np.clip(curv, -1.0, 1.0)
-    if p.w_roi > 0:
+    if p.w_roi > 0 and not roi_window.all():
         well = cv2.GaussianBlur(
             (1.0 - roi_window.astype(np.float32)), (0, 0), 3.0, borderType=cv2.BORDER_REPLICATE
         )

@@ -18,6 +18,7 @@ import numpy as np
 
 from daemon.tracker.acquire import AcquireParams, Acquisition, acquire, image_area
 from daemon.tracker.descriptors import (
+    contour_normals,
     ellipse_descriptors,
     from_points,
     make_positive,
@@ -262,10 +263,10 @@ class MultiTracker:
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return self._mark_lost(t, "contour left the frame")
             win = frame[y0:y1, x0:x1]
-            inside = np.zeros(win.shape, np.uint8)
-            pts = to_points(q, 128) - (x0, y0)
-            cv2.fillPoly(inside, [np.round(pts).astype(np.int32)], 1)
-            field = force_field(win, roi[y0:y1, x0:x1], inside, (x0, y0), p.potential)
+            pts, normals = contour_normals(q, 128)
+            field = force_field(
+                win, roi[y0:y1, x0:x1], pts - (x0, y0), normals, (x0, y0), p.potential
+            )
             t_pre += time.perf_counter() - ta
             res = evolve(
                 q,
@@ -322,7 +323,7 @@ class MultiTracker:
             outside = 1.0 - np.mean((roi[iy, ix] > 0) & inside_frame)
             if outside > p.max_outside_fraction:
                 reason = f"contour left the image area ({outside:.0%} outside)"
-            elif self_intersects(contour[::4]):
+            elif self_intersects(contour[::8]):
                 reason = "contour intersects itself"
         if reason:
             return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)

@@ -1,0 +1,43 @@
+"""``python -m bench [NAME ...]``: run the benchmarks side by side and print their tables."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import platform
+import sys
+
+import cv2
+
+BENCHES = {
+    "tracker": "bench.tracker_compare",
+    "soak": "bench.soak",
+    "modbus": "bench.modbus_load",
+    "viewer": "bench.viewer",
+}
+
+
+def main(argv: list[str]) -> int:
+    cv2.setNumThreads(1)
+    names = argv or list(BENCHES)
+    print(
+        f"# sonotrack benchmarks\n\nmachine: {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores; OpenCV {cv2.__version__} on 1 thread; "
+        f"Python {platform.python_version()}\n"
+    )
+    status = 0
+    for name in names:
+        try:
+            mod = importlib.import_module(BENCHES[name])
+        except ImportError as err:
+            print(f"## {name}\n\nnot available: {err}\n")
+            status = 1
+            continue
+        print(mod.run())
+        print()
+        sys.stdout.flush()
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

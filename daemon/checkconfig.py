@@ -1,0 +1,54 @@
+"""``sonotrackd check-config [FILE]``: validate a configuration and show what it derives.
+
+Prints the derived physical parameters (gamma, k1, k2, k3, dt), the force balances they keep
+and the poles of the discrete system, or the errors (exit status 2 through the CLI).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from daemon.config import load_settings, settings_checksum
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", nargs="?", metavar="FILE", help="configuration (default: built-in)")
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = load_settings(args.file)
+    d = settings.design()
+    s = settings.snake
+    r = d.ratios()
+    print(f"configuration: {args.file or '<built-in default>'}  OK")
+    print(f"checksum: {settings_checksum(settings):08x}")
+    print(
+        f"snake: h = {d.harmonics}, Np = {d.points} (base h0 = {s.base_harmonics}, "
+        f"N0 = {s.base_points})"
+    )
+    print("derived parameters:")
+    for name, val in (
+        ("gamma", d.gamma),
+        ("k1", d.k1),
+        ("k2", d.k2),
+        ("k3", d.k3),
+        ("dt", d.dt),
+        ("force_scale", d.force_scale),
+    ):
+        print(f"  {name:<12} {val: .6g}")
+    print(f"force balances: alpha = {r['alpha']:.6g}, beta = {r['beta']:.6g}, rho = {r['rho']:.6g}")
+    h = d.harmonics
+    lam = (d.k1 * h**2 + d.k2 * h**4 + abs(d.k3) * h) / d.gamma
+    print(f"bounds: dt < {1 / lam:.6g} (non-oscillating, 3.52), dt < {2 / lam:.6g} (stable, 3.51)")
+    poles = d.poles
+    uniq = np.unique(np.round(poles, 9))
+    print(f"poles ({poles.size}, {uniq.size} distinct): " + ", ".join(f"{p:.6f}" for p in uniq))
+    prof = settings.calibration.active_profile()
+    print(
+        f"calibration: profile {settings.calibration.active!r}: "
+        f"{prof.sx_mm_per_px:g} x {prof.sy_mm_per_px:g} mm/px"
+    )
+    print(f"source: {settings.source.kind}")
+    return 0
