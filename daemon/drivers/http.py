@@ -28,6 +28,7 @@ import ipaddress
 import json
 import logging
 import math
+import select
 import socket
 import threading
 import time
@@ -157,7 +158,7 @@ class StatusServer:
         self._stopping.clear()
         self._thread = threading.Thread(
             target=self._httpd.serve_forever,
-            kwargs={"poll_interval": 0.2},
+            kwargs={"poll_interval": 0.1},
             name="sonotrack-http",
             daemon=True,
         )
@@ -532,6 +533,24 @@ class _Handler(BaseHTTPRequestHandler):
             )
         return body
 
+    def _client_gone(self, wait_s: float) -> bool:
+        """Wait up to ``wait_s`` (in short steps, so stop() is prompt); True if the viewer
+        closed the connection (noticed even while no new frame is being sent)."""
+        end_s = time.monotonic() + wait_s
+        while not self.status._stopping.is_set():
+            left_s = end_s - time.monotonic()
+            if left_s <= 0:
+                return False
+            readable, _, _ = select.select([self.connection], [], [], min(left_s, 0.25))
+            if readable:
+                try:
+                    data = self.connection.recv(4096)  # a viewer sends nothing more
+                except OSError:
+                    return True
+                if not data:
+                    return True
+        return True
+
     def _stream(self) -> None:
         """multipart/x-mixed-replace JPEGs at most stream_fps, each frame at most once."""
         st = self.status
@@ -562,7 +581,8 @@ class _Handler(BaseHTTPRequestHandler):
                     st.metrics.stream_frames.inc()
                     sent = snap
                 next_s = max(next_s + period_s, time.monotonic())
-                st._stopping.wait(max(next_s - time.monotonic(), 0.0))
+                if self._client_gone(max(next_s - time.monotonic(), 0.0)):
+                    break
         except (BrokenPipeError, ConnectionResetError, TimeoutError):
             pass  # the viewer went away
         finally:
