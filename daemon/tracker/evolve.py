@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from daemon.tracker.descriptors import basis, basis_derivative
@@ -19,6 +21,20 @@ from daemon.tracker.potentials import ForceField
 STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
+
+
+@lru_cache(maxsize=16)
+def _operators(h: int, n_points: int) -> np.ndarray:
+    """(4N, 4h+2): q -> (x, y, dx/du, dy/du) at the N points, stacked (read-only)."""
+    phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
+    n = 2 * h + 1
+    ops = np.zeros((4 * n_points, 2 * n))
+    ops[:n_points, :n] = phi
+    ops[n_points : 2 * n_points, n:] = phi
+    ops[2 * n_points : 3 * n_points, :n] = dphi
+    ops[3 * n_points :, n:] = dphi
+    ops.setflags(write=False)
+    return ops
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,44 +62,41 @@ def evolve(
     ``stop = "budget"`` and returns the current contour (the caller's deadline wins).
     """
     n_pts = design.points
-    h = design.harmonics
-    phi = basis(h, n_pts)
-    dphi = basis_derivative(h, n_pts)
-    phiT = np.ascontiguousarray(phi.T)
-    n = 2 * h + 1
-    A = design.A
+    ops = _operators(design.harmonics, n_pts)  # rows: x, y, tx, ty at the points
     b = np.diag(design.B) * design.force_scale
+    bjt = b[:, None] * ops[: 2 * n_pts].T  # B (N0/N) J^T: forces -> state increment
+    A = design.A
     q = np.array(q0, dtype=float)
-    hist = np.empty((window + 1, 2, n_pts))
+    hist = np.empty((window + 1, 2 * n_pts))
     disp = float("inf")
     w_region = field.w_region
+    ox, oy = field.origin_px
+    stack = field.stack
+    N = n_pts
     stop = STOP_MAX_ITER
     it = 0
     for it in range(1, max_iterations + 1):
-        qx, qy = q[:n], q[n:]
-        x = phi @ qx
-        y = phi @ qy
+        v = ops @ q
         slot = it % (window + 1)
-        hist[slot, 0] = x
-        hist[slot, 1] = y
+        hist[slot] = v[: 2 * N]
         if it > window:
-            old = hist[(it - window) % (window + 1)]
-            disp = float(np.mean(np.hypot(x - old[0], y - old[1])))
+            d = v[: 2 * N] - hist[(it - window) % (window + 1)]
+            disp = float(np.mean(np.hypot(d[:N], d[N:])))
             if disp < tolerance_px:
                 stop = STOP_CONVERGED
                 it -= 1
                 break
-        s = field.sample(x, y)
-        fx = s[:, 0]
-        fy = s[:, 1]
+        mx = (v[:N] - ox).astype(np.float32).reshape(1, N)
+        my = (v[N : 2 * N] - oy).astype(np.float32).reshape(1, N)
+        s = cv2.remap(stack, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
         if w_region > 0:
-            tx = dphi @ qx
-            ty = dphi @ qy
+            tx = v[2 * N : 3 * N]
+            ty = v[3 * N :]
             w = (w_region * s[:, 2]) / (np.hypot(tx, ty) + 1e-9)
-            fx = fx + w * ty
-            fy = fy - w * tx
-        Q = np.concatenate([phiT @ fx, phiT @ fy])
-        q = A @ q + b * Q
+            F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
+        else:
+            F = np.concatenate([s[:, 0], s[:, 1]]).astype(float)
+        q = A @ q + bjt @ F
         if deadline_s is not None and clock() >= deadline_s:
             stop = STOP_BUDGET
             break

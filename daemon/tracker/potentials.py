@@ -105,10 +105,12 @@ def region_levels(
     near = fill(contour + normals * 2.0)
     far = fill(contour + normals * float(ring_px))
     ring = (far > 0) & (near == 0)
-    vin = smoothed[core > 0]
+    # every other row and column: a quarter of the pixels, the same medians in effect
+    sub = np.s_[::2, ::2]
+    vin = smoothed[sub][core[sub] > 0]
     if vin.size == 0:
         vin = smoothed[fill(contour) > 0]
-    vout = smoothed[ring]
+    vout = smoothed[sub][ring[sub]]
     if vin.size == 0 or vout.size == 0:
         return float(np.min(smoothed)), float(np.max(smoothed))
     return float(np.median(vin)), float(np.median(vout))
