@@ -129,7 +129,7 @@ class TargetConfig(_Section):
 class TrackingConfig(_Section):
     """Frame-to-frame tracking and loss detection."""
 
-    window_margin_px: int = Field(24, ge=4, le=256)
+    window_margin_px: int = Field(12, ge=4, le=256, description="window beyond the contour")
     loss_area_factor: float = Field(1.6, gt=1, description="largest area ratio in one frame")
     max_unconverged_frames: int = Field(8, ge=1)
     min_area_px: float = Field(40.0, gt=0)
