@@ -132,7 +132,7 @@ def resample_polygon(points: np.ndarray, n_out: int) -> np.ndarray:
     return np.column_stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])])
 
 
-def resample_descriptors(q: np.ndarray, n_points: int, oversample: int = 4) -> np.ndarray:
+def resample_descriptors(q: np.ndarray, n_points: int, oversample: int = 2) -> np.ndarray:
     """Re-parametrise the contour by arc length (even point spacing), same harmonics.
 
     Evaluates the contour densely, re-samples it evenly by arc length and takes the

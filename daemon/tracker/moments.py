@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -38,6 +39,16 @@ class ShapeFeatures:
     eccentricity: float
 
 
+@lru_cache(maxsize=32)
+def _trig_tables(h: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """cos(l u), sin(l u) and their u-derivatives at M = 8h + 8 > 4h evenly spaced u."""
+    m = 8 * h + 8
+    u = 2 * np.pi * np.arange(m) / m
+    ell = np.arange(1, h + 1)
+    cos, sin = np.cos(np.outer(u, ell)), np.sin(np.outer(u, ell))
+    return cos, sin, -sin * ell, cos * ell, m
+
+
 def raw_moments(q: np.ndarray) -> tuple[float, float, float, float, float, float]:
     """(m00, m10, m01, m20, m11, m02) of the region enclosed by the contour, exactly.
 
@@ -45,14 +56,11 @@ def raw_moments(q: np.ndarray) -> tuple[float, float, float, float, float, float
     negated, which ``features`` undoes.
     """
     h = harmonics_of(q)
-    m = 8 * h + 8
-    u = 2 * np.pi * np.arange(m) / m
-    ell = np.arange(1, h + 1)
-    cos, sin = np.cos(np.outer(u, ell)), np.sin(np.outer(u, ell))
+    cos, sin, dcos, dsin, m = _trig_tables(h)
     qx, qy = split(q)
     x = qx[0] + cos @ qx[1 : h + 1] + sin @ qx[h + 1 :]
     y = qy[0] + cos @ qy[1 : h + 1] + sin @ qy[h + 1 :]
-    dy = (-sin * ell) @ qy[1 : h + 1] + (cos * ell) @ qy[h + 1 :]
+    dy = dcos @ qy[1 : h + 1] + dsin @ qy[h + 1 :]
     w = (2 * np.pi / m) * dy
     m00 = float(np.sum(x * w))
     m10 = float(np.sum(x * x * w) / 2)
