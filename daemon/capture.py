@@ -109,6 +109,8 @@ class CaptureThread:
         self.open_failures = 0  # consecutive failed opens
         self.reopens = 0  # successful opens after the first
         self.frames = 0
+        self.source_gaps = 0  # frames the source itself skipped (gaps in Frame.seq)
+        self._last_seq: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, name=f"capture-{getattr(source, 'name', 'source')}", daemon=True
@@ -163,6 +165,9 @@ class CaptureThread:
                     continue
                 if frame is None:
                     continue
+                if self._last_seq is not None and frame.seq > self._last_seq + 1:
+                    self.source_gaps += frame.seq - self._last_seq - 1
+                self._last_seq = frame.seq
                 self.frames += 1
                 self.slot.put(frame)
                 if self.lossless:
@@ -190,6 +195,7 @@ class CaptureThread:
             self.error = msg
             self.state = SourceState.LOST
             return False
+        self._last_seq = None  # a reopened source counts afresh
         if self.state == SourceState.LOST:
             self.reopens += 1
             log.info("%s: source back after %d failed attempt(s)", self._name, self.open_failures)

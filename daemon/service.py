@@ -9,7 +9,8 @@ counting, and once the data is older than ``loop.stale_periods`` periods every o
 
 Auto-acquisition (``loop.auto_acquire``, when no target is tracked) runs in a worker thread so
 the loop keeps its deadline while the (slow) search runs; the loop does not touch the tracker
-until it is done. Operator acquisitions (commands) run in the loop, between frames.
+until it is done. With a source read as fast as possible (no clock to keep) it runs in the loop
+on the frame at hand. Operator acquisitions (commands) run in the loop, between frames.
 
 Signals: SIGTERM/SIGINT stop the loop (exit 0 within a second); SIGHUP reloads the
 configuration file: a file that fails validation is refused with one log line and the running
@@ -168,8 +169,7 @@ class Service:
         self.reload_failed = False
         self.last_fv: FeatureVector | None = None
         self._last_frame: Frame | None = None  # last good frame (acquire commands use its image)
-        self._last_seq = -1
-        self._source_gaps = 0
+        self._dropped_before = 0  # drops of sources replaced by a reload
         self._stop = threading.Event()
         self._reload = threading.Event()
         self._auto: threading.Thread | None = None
@@ -191,8 +191,9 @@ class Service:
 
     @property
     def dropped_frames(self) -> int:
-        """Frames lost between source and loop: replaced in the slot, plus gaps in ``seq``."""
-        return self.slot.dropped + self._source_gaps
+        """Frames lost between source and loop: replaced in the slot, plus those the source
+        skipped itself (gaps in ``seq`` seen by the capture thread), over every source so far."""
+        return self._dropped_before + self.slot.dropped + self.capture.source_gaps
 
     # ------------------------------------------------------------------ life
     def start(self) -> None:
@@ -276,9 +277,6 @@ class Service:
         return fv
 
     def _process(self, frame: Frame, t_start_s: float) -> FeatureVector:
-        if self._last_seq >= 0 and frame.seq > self._last_seq + 1:
-            self._source_gaps += frame.seq - self._last_seq - 1
-        self._last_seq = frame.seq
         bad = str(frame.meta.get("bad", "")) if frame.meta else ""
         targets: tuple[TargetFeatures, ...] = ()
         if bad:
@@ -421,6 +419,9 @@ class Service:
             return
         self._auto_next_s = now_s + AUTO_ACQUIRE_INTERVAL_S
         image = frame.image
+        if self.capture.lossless:  # no clock to keep: acquire on this very frame
+            self._auto_acquire(image)
+            return
         self._auto = threading.Thread(
             target=self._auto_acquire, args=(image,), name="auto-acquire", daemon=True
         )
@@ -610,10 +611,10 @@ class Service:
 
     def _restart_source(self, source: FrameSource, opts: dict[str, Any]) -> None:
         self.capture.stop(1.0)
+        self._dropped_before = self.dropped_frames
         self.source = source
         self.capture_options = opts
         self.slot = LatestFrameSlot()
-        self._last_seq = -1
         self.capture = CaptureThread(source, self.slot, **opts)
         self.capture.start()
         log.info("source changed to %s", getattr(source, "name", "?"))
