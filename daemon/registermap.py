@@ -64,7 +64,9 @@ def _md_table(fields: list[rm.Field]) -> list[str]:
     for f in fields:
         desc = f.description
         if f.writable:
-            desc += f" (range {_num(f.minimum)} .. {_num(f.maximum)}, initial {_num(f.initial)})"
+            also = "".join(f" or {a}" for a in f.also)
+            desc += (f" (range {_num(f.minimum)} .. {_num(f.maximum)}{also}, "
+                     f"initial {_num(f.initial)})")
         out.append(f"| {f.address} | {f.count} | {f.type} | {f.unit} | `{f.name}` | "
                    f"{_md_escape(desc)} |")
     return out

@@ -225,6 +225,7 @@ class Field:
     minimum: float | None = None  # writable: inclusive range
     maximum: float | None = None
     initial: float = 0  # writable: the value at start
+    also: tuple[int, ...] = ()  # writable: accepted besides [minimum, maximum]
     values: dict[int, str] = field(default_factory=dict)  # enumerations: code -> meaning
     bits: dict[int, str] = field(default_factory=dict)  # bit fields: bit number -> meaning
     target: int | None = None  # per-target fields: the slot
@@ -262,6 +263,8 @@ class Field:
             d["minimum"] = self.minimum
             d["maximum"] = self.maximum
             d["initial"] = self.initial
+            if self.also:
+                d["also"] = list(self.also)
         if self.values:
             d["values"] = {str(k): v for k, v in self.values.items()}
         if self.bits:
@@ -450,7 +453,8 @@ def _build_fields() -> tuple[Field, ...]:
         values={int(k): f"{k.name}: {COMMAND_HELP[k]}" for k in Command})
     add("cmd_target", H, a + 1, U16, "",
         f"target slot 0..{MAX_TARGETS - 1}; {ANY_TARGET}: next free slot / all", "command",
-        writable=True, minimum=0, maximum=ANY_TARGET, initial=ANY_TARGET)
+        writable=True, minimum=0, maximum=MAX_TARGETS - 1, also=(ANY_TARGET,),
+        initial=ANY_TARGET)
     add("cmd_x_px", H, a + 2, F32, "px", "seed x / ellipse centre x", "command",
         writable=True, minimum=0.0, maximum=MAX_IMAGE_PX)
     add("cmd_y_px", H, a + 4, F32, "px", "seed y / ellipse centre y", "command",
@@ -588,6 +592,8 @@ def value_in_range(f: Field, value: Any) -> bool:
     """Whether a written value is acceptable for a writable field."""
     if f.type == RegType.FLOAT32 and not math.isfinite(value):
         return False
+    if value in f.also:
+        return True
     if f.minimum is not None and value < f.minimum:
         return False
     return not (f.maximum is not None and value > f.maximum)

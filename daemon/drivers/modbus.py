@@ -23,6 +23,7 @@ import contextlib
 import dataclasses
 import ipaddress
 import logging
+import struct
 import threading
 import time
 from collections.abc import Sequence
@@ -31,6 +32,10 @@ from typing import Any
 from pymodbus.constants import ExcCodes
 from pymodbus.framer import FramerType
 from pymodbus.pdu import DecodePDU, ExceptionResponse, ModbusPDU
+from pymodbus.pdu.register_message import (
+    ReadHoldingRegistersRequest,
+    ReadInputRegistersRequest,
+)
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
@@ -61,6 +66,18 @@ def _refusing_decode(self: ModbusPDU, data: bytes) -> None:
     self.sub_function_code = -1  # keep the decoder from swapping in the real sub-function
 
 
+def _lenient_read_decode(self: ModbusPDU, data: bytes) -> None:
+    # pymodbus rejects a bad count while decoding, which answers "0x80 01"; let the request
+    # through so the data store answers 03 (illegal data value) as the protocol says
+    self.address, self.count = struct.unpack(">HH", data[:4])
+
+
+_READS: list[type[ModbusPDU]] = [
+    type(f"Lenient{base.__name__}", (base,), {"decode": _lenient_read_decode})
+    for base in (ReadHoldingRegistersRequest, ReadInputRegistersRequest)
+]
+
+
 def _refusal_pdus(known_only: bool) -> list[type[ModbusPDU]]:
     """PDU classes answering exception 01 for every function code we do not serve.
 
@@ -87,7 +104,7 @@ def _refusal_pdus(known_only: bool) -> list[type[ModbusPDU]]:
             "decode_sub_function_code": classmethod(lambda cls, data: -1),
         }
         out.append(type(f"Refused{fc}", (base,), ns))
-    return out
+    return out + _READS
 
 
 class _Answer(ModbusPDU):

@@ -145,22 +145,33 @@ def decode_binary(data: bytes) -> Telegram:
     return Telegram(seq, hb, flags, err, proc, lat, tuple(recs))
 
 
-def split_binary(buf: bytearray) -> list[bytes]:
-    """Take every complete telegram off the front of ``buf`` (resyncing on the sync bytes)."""
-    out = []
+def read_binary(buf: bytearray) -> tuple[list[Telegram], int]:
+    """Take every complete telegram off the front of ``buf``, as a reader should.
+
+    Find the sync, wait for the whole telegram, check it; on a bad one skip one byte and look
+    for the next sync (a truncated telegram must not hide the good one inside it). Returns the
+    telegrams and the number of bad ones skipped; incomplete data stays in ``buf``.
+    """
+    good: list[Telegram] = []
+    bad = 0
     while True:
         i = buf.find(SYNC)
         if i < 0:
             del buf[: max(0, len(buf) - 1)]
-            return out
+            return good, bad
         del buf[:i]
         if len(buf) < 4:
-            return out
+            return good, bad
         (length,) = _LEN.unpack_from(buf, 2)
         total = 4 + length + 2
         if len(buf) < total:
-            return out
-        out.append(bytes(buf[:total]))
+            return good, bad
+        try:
+            good.append(decode_binary(bytes(buf[:total])))
+        except TelegramError:
+            bad += 1
+            del buf[:1]
+            continue
         del buf[:total]
 
 

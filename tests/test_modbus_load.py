@@ -1,0 +1,250 @@
+"""Load and abuse: 8 pymodbus clients polling the whole block at 100 Hz while frames are
+published at 25 fps, every read checked to be exactly one frame; malformed traffic on TCP and
+on the RTU line while well-behaved clients keep being served. (Rates are reported by
+``make bench``, never asserted here.)"""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+import struct
+import subprocess
+import threading
+import time
+
+from test_modbus_peers import (
+    expected_values,
+    need_mbpoll,
+    need_socat,
+    pty_pair,
+    publish_and_wait,
+    running_modbus,
+    truth_fv,
+)
+
+from daemon import registers as rm
+from daemon.features import FEATURE_FIELDS
+
+FIRST = (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE)  # 16, 104
+SECOND = (FIRST[0] + FIRST[1], rm.READ_BLOCK_COUNT - FIRST[0] - FIRST[1])  # 120, 80
+
+
+def check_first(d: dict) -> int:
+    """One read of status + targets 0, 1 is one frame; returns its seq."""
+    seq = d["frame_seq"]
+    assert d["t0_frame_seq"] == seq and d["t1_frame_seq"] == seq, d
+    assert d["heartbeat"] == seq & 0xFFFF  # truth_fv: heartbeat = seq
+    assert d["dropped_frames"] == seq // 10 and d["deadline_misses"] == seq // 20
+    for n in (0, 1):
+        assert tuple(d[f"t{n}_{f}"] for f in FEATURE_FIELDS) == expected_values(seq, n), (seq, n)
+    return seq
+
+
+def check_second(d: dict) -> int:
+    seq = d["t2_frame_seq"]
+    assert d["t3_frame_seq"] == seq
+    for n in (2, 3):
+        assert tuple(d[f"t{n}_{f}"] for f in FEATURE_FIELDS) == expected_values(seq, n), (seq, n)
+    return seq
+
+
+class Poller(threading.Thread):
+    """A client polling the whole block (two reads) at ``rate_hz``; records every failure."""
+
+    def __init__(self, address: tuple[str, int], rate_hz: float, holding: bool) -> None:
+        super().__init__(daemon=True)
+        self.address, self.period_s, self.holding = address, 1.0 / rate_hz, holding
+        self.stop_flag = threading.Event()
+        self.reads = 0
+        self.failures: list[str] = []
+        self.seqs: list[int] = []
+
+    def run(self) -> None:
+        from pymodbus.client import ModbusTcpClient
+
+        c = ModbusTcpClient(self.address[0], port=self.address[1], timeout=3, retries=0)
+        if not c.connect():
+            self.failures.append("connect")
+            return
+        read = c.read_holding_registers if self.holding else c.read_input_registers
+        nxt = time.monotonic()
+        try:
+            while not self.stop_flag.is_set():
+                try:
+                    r1 = read(FIRST[0], count=FIRST[1])
+                    r2 = read(SECOND[0], count=SECOND[1])
+                    if r1.isError() or r2.isError():
+                        self.failures.append(f"exception {r1} {r2}")
+                        continue
+                    s1 = check_first(rm.decode_block(r1.registers, FIRST[0]))
+                    check_second(rm.decode_block(r2.registers, SECOND[0]))
+                    if s1:  # seq 0 is the block before the first frame
+                        if self.seqs and s1 < self.seqs[-1]:
+                            self.failures.append(f"seq went back {self.seqs[-1]} -> {s1}")
+                        self.seqs.append(s1)
+                    self.reads += 1
+                except AssertionError as err:
+                    self.failures.append(f"inconsistent read: {err}")
+                except Exception as err:  # noqa: BLE001 - a failed request is a failure
+                    self.failures.append(f"{type(err).__name__}: {err}")
+                nxt += self.period_s
+                time.sleep(max(0.0, nxt - time.monotonic()))
+        finally:
+            c.close()
+
+
+class Publisher(threading.Thread):
+    def __init__(self, out, fps: float = 25.0) -> None:
+        super().__init__(daemon=True)
+        self.out, self.period_s = out, 1.0 / fps
+        self.stop_flag = threading.Event()
+        self.seq = 1
+
+    def run(self) -> None:
+        nxt = time.monotonic()
+        while not self.stop_flag.is_set():
+            self.out.publish(truth_fv(self.seq))
+            self.seq += 1
+            nxt += self.period_s
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+
+def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        pub = Publisher(out)
+        pub.start()
+        pollers = [Poller(out.tcp_address, 100.0, holding=bool(i % 2)) for i in range(8)]
+        for p in pollers:
+            p.start()
+        time.sleep(3.0)
+        for p in pollers:
+            p.stop_flag.set()
+        for p in pollers:
+            p.join(timeout=10)
+        pub.stop_flag.set()
+        pub.join(timeout=5)
+        for i, p in enumerate(pollers):
+            assert p.failures == [], f"client {i}: {p.failures[:3]}"
+            assert p.reads >= 30, f"client {i} made only {p.reads} reads"
+            assert len(set(p.seqs)) >= 10, f"client {i} saw too few frames: {set(p.seqs)}"
+        assert sum(p.reads for p in pollers) * 2 <= out.stats()["requests"]
+
+
+def _mbap(tid: int, unit: int, pdu: bytes, proto: int = 0) -> bytes:
+    return struct.pack(">HHHB", tid, proto, len(pdu) + 1, unit) + pdu
+
+
+def _answer(s: socket.socket) -> bytes:
+    s.settimeout(2)
+    data = b""
+    while len(data) < 9:
+        chunk = s.recv(256)
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def _fd_count() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
+    rng = random.Random(4)
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        host, port = out.tcp_address
+        publish_and_wait(out, truth_fv(1))
+        pub = Publisher(out)
+        pub.start()
+        good = [Poller((host, port), 50.0, holding=False) for _ in range(2)]
+        for p in good:
+            p.start()
+        time.sleep(0.3)
+        fds_before = _fd_count()
+        reads_before = sum(p.reads for p in good)
+        idle: list[socket.socket] = []
+        for round_ in range(10):
+            # random bytes, then drop
+            with socket.create_connection((host, port)) as s:
+                s.sendall(rng.randbytes(rng.randint(1, 300)))
+            # half a frame, then drop; half a frame, then keep the connection idle
+            with socket.create_connection((host, port)) as s:
+                s.sendall(_mbap(1, 1, struct.pack(">BHH", 4, 0, 10))[:5])
+            s = socket.create_connection((host, port))
+            s.sendall(_mbap(1, 1, struct.pack(">BHH", 3, 0, 10))[:9])
+            idle.append(s)
+            # an MBAP header announcing a huge frame, and a wrong protocol id
+            with socket.create_connection((host, port)) as s:
+                s.sendall(struct.pack(">HHHB", 1, 0, 0xFFFF, 1) + b"\x03\x00")
+            with socket.create_connection((host, port)) as s:
+                s.sendall(_mbap(2, 1, struct.pack(">BHH", 4, 0, 1), proto=7))
+            # connections opened and dropped at once
+            for _ in range(5):
+                socket.create_connection((host, port)).close()
+            # well-formed requests with bad function codes and addresses are answered
+            with socket.create_connection((host, port)) as s:
+                fc = rng.choice([1, 2, 5, 7, 8, 11, 15, 17, 20, 22, 23, 24, 43, 0x41, 0x64])
+                s.sendall(_mbap(10 + round_, 1, struct.pack(">BHH", fc, 0, 1)))
+                a = _answer(s)
+                assert a[7] == fc | 0x80 and a[8] == 1, (fc, a)
+                s.sendall(_mbap(20, 1, struct.pack(">BHH", 4, 60000, 2)))
+                a = _answer(s)
+                assert a[7] == 0x84 and a[8] == 2, a
+                s.sendall(_mbap(21, 1, struct.pack(">BHH", 4, 20, 2)))  # and a good one
+                a = _answer(s)
+                assert a[7] == 4 and a[8] == 4, a
+        time.sleep(0.3)
+        reads_during = sum(p.reads for p in good) - reads_before
+        for s in idle:
+            s.close()
+        time.sleep(0.5)
+        for p in good:
+            p.stop_flag.set()
+        for p in good:
+            p.join(timeout=10)
+        pub.stop_flag.set()
+        pub.join(timeout=5)
+        for i, p in enumerate(good):
+            assert p.failures == [], f"client {i}: {p.failures[:3]}"
+        assert reads_during > 20, "the good clients were not served during the abuse"
+        # every abusive connection was released (no descriptor leak in the server)
+        deadline = time.monotonic() + 3
+        while _fd_count() > fds_before + 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _fd_count() <= fds_before + 2
+
+
+@need_socat
+@need_mbpoll
+def test_garbage_on_the_rtu_line_does_not_stop_the_server(tmp_path) -> None:
+    rng = random.Random(7)
+    with pty_pair(tmp_path) as (server_end, client_end, _p):
+        overrides = {"tcp": {"enabled": True}, "rtu": {"enabled": True, "port": server_end,
+                                                       "parity": "N"}}
+        with running_modbus(overrides) as (out, _q):
+            publish_and_wait(out, truth_fv(9))
+            rtu = ["mbpoll", "-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1",
+                   "-o", "0.5", "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address),
+                   client_end]
+            import serial
+
+            for _ in range(5):
+                with serial.Serial(client_end, 19200, timeout=0) as line:
+                    line.write(rng.randbytes(rng.randint(1, 64)))  # noise
+                    line.write(bytes([1, 4, 0, 20]))  # half a request
+                time.sleep(0.1)
+                # a master retries; within a few tries it is answered again
+                for _attempt in range(4):
+                    r = subprocess.run(rtu, capture_output=True, text=True, timeout=10)
+                    if r.returncode == 0:
+                        break
+                assert r.returncode == 0, r.stdout + r.stderr
+                assert "[20]: \t9" in r.stdout
+            # and the TCP side kept serving throughout
+            from pymodbus.client import ModbusTcpClient
+
+            c = ModbusTcpClient(*out.tcp_address[:1], port=out.tcp_address[1], timeout=2)
+            assert c.connect()
+            assert not c.read_input_registers(0, count=10).isError()
+            c.close()
