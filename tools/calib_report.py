@@ -57,8 +57,8 @@ def report_dict(cal: Calibration, out: Outcome) -> dict[str, Any]:
         n = _axis_name(axis)
         d[f"{n}_mm_per_px"] = res.mm_per_px if res else None
         d[f"{n}_sigma"] = res.sigma if res else None
-        d[f"{n}_mean_px"] = res.mean_px if res else None
-        d[f"{n}_mean_px_sigma"] = res.sigma_px if res else None
+        d[f"{axis}_px_per_spacing"] = res.mean_px if res else None
+        d[f"{axis}_px_per_spacing_sigma"] = res.sigma_px if res else None
     d.update(
         dots_used=cal.dots_used,
         dots_rejected=cal.dots_rejected,
@@ -87,8 +87,8 @@ def _frame_dict(f: FrameAnalysis) -> dict[str, Any]:
         "distances_used": f.distances_used,
         "distances_rejected": f.distances_rejected,
         "rejected_dots": f.rejected_by_reason(),
-        "x_mean_px": f.x.mean_px if f.x else None,
-        "y_mean_px": f.y.mean_px if f.y else None,
+        "x_px_per_spacing": f.x.mean_px if f.x else None,
+        "y_px_per_spacing": f.y.mean_px if f.y else None,
         "image_area_found": f.area_found,
         "centres_px": [
             [round(d.x_px, 3), round(d.y_px, 3)]

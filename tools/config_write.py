@@ -62,9 +62,19 @@ def check_profile_name(name: str) -> str:
     return name
 
 
-def updated_text(original: str, profile: str, values: dict[str, float]) -> tuple[str, bool]:
+def updated_text(
+    original: str,
+    profile: str,
+    values: dict[str, float],
+    implicit_profiles: dict[str, dict[str, float]] | None = None,
+) -> tuple[str, bool]:
     """The file's text with ``values`` set in ``[calibration.profiles.<profile>]``, and whether
-    the profile had to be created. Other keys, comments and layout are kept."""
+    the profile had to be created. Other keys, comments and layout are kept.
+
+    A file without a ``calibration.profiles`` table runs on the built-in profiles; a new table
+    would replace them, so ``implicit_profiles`` (name -> keys) are written out with it and the
+    configuration keeps its meaning.
+    """
     unknown = set(values) - set(PROFILE_KEYS)
     if unknown:
         raise CalibrationError(f"not a calibration profile key: {', '.join(sorted(unknown))}")
@@ -82,6 +92,13 @@ def updated_text(original: str, profile: str, values: dict[str, float]) -> tuple
     if profiles is None:
         profiles = tomlkit.table(is_super_table=True)
         cal.add("profiles", profiles)
+        for name, keys in (implicit_profiles or {}).items():
+            if name != profile:
+                implicit = tomlkit.table()
+                for k, v in keys.items():
+                    implicit.add(k, v)
+                implicit.add(tomlkit.nl())
+                profiles.add(name, implicit)
     if not isinstance(profiles, Table | InlineTable):
         raise CalibrationError("calibration.profiles: is not a table in the configuration")
     created = profile not in profiles
@@ -118,9 +135,21 @@ def write_profile(path: str | Path, profile: str, values: dict[str, float]) -> W
         text = original.decode("utf-8")
     except UnicodeDecodeError:
         raise CalibrationError(f"{path}: configuration is not UTF-8 text") from None
-    new_text, created = updated_text(text, profile, values)
-    mode = stat.S_IMODE(real.stat().st_mode)
+    try:
+        current = load_settings(real)
+    except ConfigError as err:
+        raise CalibrationError(f"not written: the configuration is invalid now: {err}") from None
+    implicit = {
+        name: p.model_dump(exclude_none=True)
+        for name, p in current.calibration.profiles.items()
+    }
+    new_text, created = updated_text(text, profile, values, implicit)
+    st = real.stat()
+    mode = stat.S_IMODE(st.st_mode)
     tmp = _write_temp(real, new_text.encode("utf-8"), mode)
+    with contextlib.suppress(OSError):  # keep the owner when allowed to (root)
+        if (st.st_uid, st.st_gid) != (os.getuid(), os.getgid()):
+            os.chown(tmp, st.st_uid, st.st_gid)
     try:
         try:
             load_settings(tmp)

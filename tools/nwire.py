@@ -50,7 +50,7 @@ DEFAULT_TOLERANCE_MM = 0.1
 #: dot statuses that count as rejected, with what they mean (for reports)
 REJECT_REASONS: dict[str, str] = {
     "large": "too large",
-    "shape": "not dot-shaped",
+    "shape": "not dot-shaped (elongated or not convex)",
     "edge": "cut by the image area's border",
     "off_line": "off the pattern's line",
     "extra": "off the wire lattice (extra reflection)",
@@ -71,7 +71,7 @@ class DetectionParams:
     min_area_px: int = 3
     max_area_px: int = 1500
     max_elongation: float = 5.0
-    min_fill: float = 0.35
+    min_solidity: float = 0.7  # pixels / pixels of the convex hull (letters are not convex)
     area_margin_px: int = 4
     line_direction_tol_deg: float = 20.0
     centroid_floor_px: float = 0.3  # floor of the per-distance scatter, for the uncertainty
@@ -309,14 +309,14 @@ def detect_dots(
         cx = float((xs * wts).sum() / wts.sum()) + x0
         cy = float((ys * wts).sum() / wts.sum()) + y0
         elong = _elongation(xs, ys)
-        fill = area_px / float((np.ptp(xs) + 1) * (np.ptp(ys) + 1))
+        solidity = _solidity(xs, ys)
         status = "candidate"
         touches_box = ys.min() == 0 or xs.min() == 0 or ys.max() == y1 - y0 - 1 or (
             xs.max() == x1 - x0 - 1
         )
         if area_px > p.max_area_px or touches_box:
             status = "large"
-        elif elong > p.max_elongation or fill < p.min_fill:
+        elif elong > p.max_elongation or solidity < p.min_solidity:
             status = "shape"
         else:
             ring = cv2.dilate(region.astype(np.uint8), np.ones((5, 5), np.uint8))
@@ -324,6 +324,17 @@ def detect_dots(
                 status = "edge"
         dots.append(Dot(cx, cy, area_px, peak - med, elong, status))
     return dots, noise
+
+
+def _solidity(xs: np.ndarray, ys: np.ndarray) -> float:
+    """Share of the region's convex hull (in pixels) that the region fills."""
+    if len(xs) < 3:
+        return 1.0
+    pts = np.stack([xs, ys], axis=1).astype(np.int32)
+    hull = cv2.convexHull(pts)
+    canvas = np.zeros((int(ys.max()) + 1, int(xs.max()) + 1), np.uint8)
+    cv2.fillConvexPoly(canvas, hull, 1)
+    return len(xs) / max(int(canvas.sum()), len(xs))
 
 
 def _elongation(xs: np.ndarray, ys: np.ndarray) -> float:
@@ -366,13 +377,16 @@ def fit_pattern_line(
         return None
     i, d, ln = i[ok], d[ok], ln[ok]
     normal = np.stack([-d[:, 1], d[:, 0]], axis=1) / ln[:, None]
-    rel = pts[None, :, :] - pts[i][:, None, :]
-    dist = np.abs(np.einsum("mnk,mk->mn", rel, normal))
-    inl = dist < tol_px
     wn = weights / (weights.max() + 1e-9)
-    score = inl.sum(axis=1) + 1e-3 * (inl * wn[None, :]).sum(axis=1)
-    best = int(np.argmax(score))
-    inliers = inl[best]
+    best, best_score, inliers = 0, -1.0, np.zeros(n, bool)
+    for lo in range(0, len(i), 2048):  # in chunks: many blobs must not cost much memory
+        sl = slice(lo, lo + 2048)
+        rel = pts[None, :, :] - pts[i[sl]][:, None, :]
+        inl = np.abs(np.einsum("mnk,mk->mn", rel, normal[sl])) < tol_px
+        score = inl.sum(axis=1) + 1e-3 * (inl * wn[None, :]).sum(axis=1)
+        m = int(np.argmax(score))
+        if score[m] > best_score:
+            best, best_score, inliers = lo + m, float(score[m]), inl[m]
     c, u = pts[i[best]], d[best] / ln[best]
     for _ in range(3):
         if inliers.sum() < 2:
@@ -434,29 +448,55 @@ def _two_opt(path: list[int], D: np.ndarray) -> list[int]:
     return path
 
 
-def lattice_inliers(
-    t: np.ndarray, pitch: float, tol: float
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Which positions ``t`` along the line sit on a lattice ``t0 + k * pitch``.
+def lattice_fit(
+    t: np.ndarray,
+    weights: np.ndarray,
+    min_pitch_px: float,
+    abs_tol_px: float = 2.5,
+    rel_tol: float = 0.12,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Which positions ``t`` along the line sit on one lattice ``t0 + k * pitch`` (the wires),
+    and which do not (extra reflections on the line).
 
-    Every point is tried as the anchor; the anchor with most inliers (then least residual) wins,
-    then the pitch is refitted by least squares over the inliers. Two points on one lattice site
-    keep the closer one. Returns (inlier mask, site numbers k, refitted pitch).
+    Distances between near neighbours propose pitches and every point is an anchor; a lattice
+    scores its occupied sites minus half its empty sites between the first and last occupied
+    one (so a half pitch, which fits every wire but leaves every other site empty, loses to the
+    true one, and a double pitch, which fits only every other wire, too), ties going to the
+    brighter points. The winner is refitted by least squares. Two points on one site keep the
+    closer. Returns (inlier mask, site numbers k, pitch) or None with fewer than two points.
     """
-    best = None
-    for a in range(len(t)):
-        r = (t - t[a]) / pitch
-        res = np.abs(r - np.round(r)) * pitch
-        inl = res < tol
-        key = (int(inl.sum()), -float(res[inl].sum()))
-        if best is None or key > best[0]:
-            best = (key, a)
+    n = len(t)
+    if n < 2:
+        return None
+    ts = np.sort(t)
+    # pitches proposed by neighbours up to three apart (a wire's neighbour wire is among them
+    # unless two extra reflections sit between)
+    cands = np.unique(np.round(np.concatenate([ts[lag:] - ts[:-lag] for lag in (1, 2, 3)
+                                               if lag < n]), 3))
+    cands = cands[cands >= min_pitch_px]
+    if cands.size == 0:
+        return None
+    wn = weights / (weights.max() + 1e-9)
+    rel = t[None, :] - t[:, None]  # anchor x point
+    best: tuple[tuple[float, float], float, int] | None = None
+    for pitch in cands:
+        tol = max(abs_tol_px, rel_tol * pitch)
+        r = rel / pitch
+        k = np.round(r)
+        inl = np.abs(r - k) * pitch < tol
+        for a in range(n):
+            sites = np.unique(k[a, inl[a]])
+            empty = float(sites.max() - sites.min() + 1 - len(sites))
+            key = (len(sites) - 0.5 * empty, float(wn[inl[a]].sum()))
+            if best is None or key > best[0]:
+                best = (key, float(pitch), a)
     assert best is not None
-    t0, p = float(t[best[1]]), pitch
-    for _ in range(2):
+    _, p, a = best
+    tol = max(abs_tol_px, rel_tol * p)
+    t0 = float(t[a])
+    for _ in range(3):
         k = np.round((t - t0) / p)
-        res = np.abs(t - t0 - k * p)
-        inl = res < tol
+        inl = np.abs(t - t0 - k * p) < tol
         if inl.sum() >= 2 and np.ptp(k[inl]) > 0:
             p, t0 = (float(v) for v in np.polyfit(k[inl], t[inl], 1))
     k = np.round((t - t0) / p)
@@ -485,12 +525,24 @@ def analyse_frame(
     gray = to_gray(image, label)
     check_signal(gray, label)
     area, outline, found = find_image_area(gray, params.area_margin_px, area_polygon)
+    if not found and float(np.median(gray)) < 8:
+        fa = FrameAnalysis(label, pattern, gray.shape, outline, found)
+        fa.problem = (
+            "no B-mode image area: the picture is black apart from a few bright marks "
+            "(no signal, frozen, or water without echoes: give the area with --area "
+            "X0,Y0,X1,Y1 or roi.polygon)"
+        )
+        return fa
     dots, noise = detect_dots(gray, area, params)
     fa = FrameAnalysis(label, pattern, gray.shape, outline, found, dots, noise_specks=noise)
     cand = [k for k, d in enumerate(dots) if d.status == "candidate"]
     what = f"no recognisable {pattern} N-wire pattern"
     if len(cand) < 3:
-        fa.problem = f"{what}: {len(cand)} wire-like bright dot(s) in the image area"
+        rej = fa.rejected_by_reason()
+        why = ", ".join(f"{v} {REJECT_REASONS[k]}" for k, v in sorted(rej.items()))
+        fa.problem = f"{what}: {len(cand)} wire-like bright dot(s) in the image area" + (
+            f" ({sum(rej.values())} other blob(s): {why})" if rej else ""
+        )
         return fa
     pts = np.array([[dots[k].x_px, dots[k].y_px] for k in cand])
     peaks = np.array([dots[k].peak for k in cand])
@@ -509,11 +561,12 @@ def analyse_frame(
     line_pts = pts[inl]
     order = [line_idx[k] for k in order_min_path(line_pts)]
     P = np.array([[dots[k].x_px, dots[k].y_px] for k in order])
-    first = np.hypot(*np.diff(P, axis=0).T)
-    pitch0 = float(np.median(first))
     t = (P - c) @ u
-    tol_lat = max(2.5, 0.12 * pitch0)
-    on_lat, sites, pitch = lattice_inliers(t, pitch0, tol_lat)
+    lat = lattice_fit(t, np.array([dots[k].peak for k in order]), min_pitch_px=2.5 * tol_px)
+    if lat is None:
+        fa.problem = f"{what}: {len(order)} dots on a line but none at a wire spacing apart"
+        return fa
+    on_lat, sites, pitch = lat
     for k, ok in zip(order, on_lat, strict=True):
         if not ok:
             dots[k].status = "extra"

@@ -118,6 +118,15 @@ def render(spec: PhantomSpec) -> NWirePhantom:
     cx = (x0 + x1) / 2.0 + spec.offset_mm[0] / sx
     cy = (y0 + y1) / 2.0 + spec.offset_mm[1] / sy
     all_px = np.stack([cx + offsets[:, 0] / sx, cy + offsets[:, 1] / sy], axis=1)
+    inside = (
+        (all_px[:, 0] >= x0 + 8) & (all_px[:, 0] <= x1 - 8)
+        & (all_px[:, 1] >= y0 + 8) & (all_px[:, 1] <= y1 - 8)
+    )
+    if not inside.all():
+        raise ValueError(
+            f"{int((~inside).sum())} of {len(all_px)} wires fall outside the region "
+            f"{spec.region_px}: fewer wires, a smaller spacing or a larger mm/px"
+        )
     keep = np.ones(len(all_px), bool)
     keep[[i for i in spec.missing if 0 <= i < len(all_px)]] = False
     wires = all_px[keep]
@@ -132,7 +141,7 @@ def render(spec: PhantomSpec) -> NWirePhantom:
 
     extras = _extra_positions(rng, spec, all_px, wires)
     for i, (x, y) in enumerate(extras):
-        gain = spec.wire_gain * (0.55 if i % 2 == 0 else 0.8)
+        gain = spec.wire_gain * (0.7 if i % 2 == 0 else 0.85)
         _add_gaussian(field_, x - x0, y - y0, sig_x * 1.1, sig_y * 1.1, gain)
 
     canvas = np.zeros((h, w), np.uint8)
