@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 TESTSTAMP := $(VENV)/.installed-test
 BENCHSTAMP := $(VENV)/.installed-bench
 
-.PHONY: run test bench lint venv clean
+.PHONY: run test bench lint venv clean install uninstall
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,13 @@ lint: $(TESTSTAMP)
 
 bench: $(BENCHSTAMP)
 	OPENCV_NUM_THREADS=1 $(PY) -m bench
+
+# as root: venv under /opt/sonotrack, config under /etc/sonotrack, unit + udev rule (README)
+install:
+	tools/install.sh
+
+uninstall:
+	tools/uninstall.sh
 
 clean:
 	rm -rf $(VENV) build *.egg-info
