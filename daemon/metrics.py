@@ -30,9 +30,23 @@ CONTENT_TYPE = CONTENT_TYPE_LATEST
 
 #: seconds; the loop's budget is 40 ms at 25 fps, so resolution is finest below that
 TIME_BUCKETS_S: tuple[float, ...] = (
-    0.001, 0.0025, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.025, 0.03, 0.04, 0.05, 0.075, 0.1,
-    0.25, 0.5, 1.0,
-)  # fmt: skip
+    0.001,
+    0.0025,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.025,
+    0.03,
+    0.04,
+    0.05,
+    0.075,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,9 +117,11 @@ class Metrics:
             registry=r,
         )
         self.target_valid = Gauge(
-            "sonotrack_target_valid", "1 when the target's features are valid", ["target"],
+            "sonotrack_target_valid",
+            "1 when the target's features are valid",
+            ["target"],
             registry=r,
-        )  # fmt: skip
+        )
         self.target_status = Enum(
             "sonotrack_target_status",
             "state of each target slot",

@@ -114,8 +114,9 @@ def make_fv(
 
 
 def make_frame(seq: int, image: np.ndarray | None = None) -> Frame:
-    return Frame(image=sample_image() if image is None else image, seq=seq,
-                 t_capture_s=time.monotonic())  # fmt: skip
+    return Frame(
+        image=sample_image() if image is None else image, seq=seq, t_capture_s=time.monotonic()
+    )
 
 
 # ---------------------------------------------------------------------- headless Chromium
@@ -144,11 +145,18 @@ def start_browser(width: int = 1280, height: int = 800):
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     for arg in (
-        "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--disable-dev-shm-usage", f"--user-data-dir={profile}",
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        f"--user-data-dir={profile}",
         f"--window-size={width},{height}",
-    ):  # fmt: skip
+    ):
         opts.add_argument(arg)
     service = Service(executable_path=CHROMEDRIVER, log_output=subprocess.DEVNULL)
     driver = webdriver.Chrome(options=opts, service=service)

@@ -55,8 +55,12 @@ def _get(srv: StatusServer, path: str, headers: dict | None = None) -> tuple[int
 
 def _post(srv, path, body=None, raw: bytes | None = None, ctype="application/json"):
     data = raw if raw is not None else json.dumps(body if body is not None else {}).encode()
-    req = urllib.request.Request(srv.url.rstrip("/") + path, data=data, method="POST",
-                                 headers={"Content-Type": ctype} if ctype else {})  # fmt: skip
+    req = urllib.request.Request(
+        srv.url.rstrip("/") + path,
+        data=data,
+        method="POST",
+        headers={"Content-Type": ctype} if ctype else {},
+    )
     try:
         with urllib.request.urlopen(req, timeout=5) as r:
             return r.status, json.loads(r.read())
@@ -229,8 +233,9 @@ def _metric(srv, name: str, labels: dict | None = None) -> float | None:
     text = _get(srv, "/metrics")[1].decode()
     for fam in text_string_to_metric_families(text):
         for s in fam.samples:
-            if s.name == name and (labels is None or all(s.labels.get(k) == v
-                                                          for k, v in labels.items())):  # fmt: skip
+            if s.name == name and (
+                labels is None or all(s.labels.get(k) == v for k, v in labels.items())
+            ):
                 return s.value
     return None
 
@@ -370,8 +375,12 @@ def test_acquire_before_any_frame_is_a_conflict(server):
 def test_read_only_server_refuses_every_write(server):
     srv, q = server(allow_writes=False)
     _feed(srv, 1)
-    for path, body in (("/api/acquire", {"x_px": 5, "y_px": 5}), ("/api/pause", {}),
-                       ("/api/release", {}), ("/api/record", {"action": "start"})):  # fmt: skip
+    for path, body in (
+        ("/api/acquire", {"x_px": 5, "y_px": 5}),
+        ("/api/pause", {}),
+        ("/api/release", {}),
+        ("/api/record", {"action": "start"}),
+    ):
         code, reply = _post(srv, path, body)
         assert code == 403 and "allow_writes" in reply["error"]
     assert q.drain() == []
@@ -392,9 +401,12 @@ def test_loopback_server_refuses_foreign_host_names(server):
     _feed(srv, 1)
     assert _get(srv, "/api/status", {"Host": "attacker.example:80"})[0] == 403
     assert _get(srv, "/api/status", {"Host": f"localhost:{srv.port}"})[0] == 200
-    req = urllib.request.Request(srv.url + "api/pause", data=b"{}", method="POST",
-                                 headers={"Content-Type": "application/json",
-                                          "Host": "rebound.example"})  # fmt: skip
+    req = urllib.request.Request(
+        srv.url + "api/pause",
+        data=b"{}",
+        method="POST",
+        headers={"Content-Type": "application/json", "Host": "rebound.example"},
+    )
     with pytest.raises(urllib.error.HTTPError) as err:
         urllib.request.urlopen(req, timeout=5)
     assert err.value.code == 403
@@ -404,8 +416,9 @@ def test_loopback_server_refuses_foreign_host_names(server):
 def test_binding_beyond_loopback_is_explicit_and_warned(server, caplog):
     caplog.set_level(logging.INFO, logger="sonotrack.http")
     srv, _ = server(host="0.0.0.0")
-    assert any(r.levelno == logging.WARNING and "not loopback" in r.getMessage()
-               for r in caplog.records)  # fmt: skip
+    assert any(
+        r.levelno == logging.WARNING and "not loopback" in r.getMessage() for r in caplog.records
+    )
     with socket.create_connection(("127.0.0.1", srv.port), timeout=5):
         pass
     # any host name is answered when the operator chose a network address
@@ -416,8 +429,9 @@ def test_metrics_count_frames_drops_misses_and_track_targets(server):
     srv, _ = server()
     targets = truth_targets(0)
     for i in range(10):  # cumulative counters from the loop: 3 drops, 1 miss by the end
-        fv = make_fv(i, targets, dropped=min(i, 3), misses=1 if i >= 7 else 0, proc_ms=12.0,
-                     latency_ms=30.0)  # fmt: skip
+        fv = make_fv(
+            i, targets, dropped=min(i, 3), misses=1 if i >= 7 else 0, proc_ms=12.0, latency_ms=30.0
+        )
         srv.publish_frame(make_frame(i), fv)
         srv.publish(fv)
     srv.publish(make_fv(9, targets))  # a heartbeat, same frame: not a frame
@@ -431,23 +445,34 @@ def test_metrics_count_frames_drops_misses_and_track_targets(server):
     assert _metric(srv, "sonotrack_latency_seconds_bucket", {"le": "0.03"}) == 10
     assert _metric(srv, "sonotrack_source_ok") == 1
     assert _metric(srv, "sonotrack_target_valid", {"target": "1"}) == 1
-    assert _metric(srv, "sonotrack_target_status", {"target": "0", "sonotrack_target_status":
-                                                    "tracking"}) == 1  # fmt: skip
+    assert (
+        _metric(
+            srv, "sonotrack_target_status", {"target": "0", "sonotrack_target_status": "tracking"}
+        )
+        == 1
+    )
     # the source goes away and target 1 is released
     flags = StatusFlags.RUNNING | StatusFlags.DATA_STALE
     srv.publish(make_fv(10, (targets[0],), flags=flags))
     assert _metric(srv, "sonotrack_source_ok") == 0
     assert _metric(srv, "sonotrack_data_stale") == 1
     assert _metric(srv, "sonotrack_target_valid", {"target": "1"}) == 0
-    assert _metric(srv, "sonotrack_target_status", {"target": "1", "sonotrack_target_status":
-                                                    "idle"}) == 1  # fmt: skip
+    assert (
+        _metric(srv, "sonotrack_target_status", {"target": "1", "sonotrack_target_status": "idle"})
+        == 1
+    )
     assert _metric(srv, "sonotrack_status_flag", {"flag": "DATA_STALE"}) == 1
 
 
 def test_recording_state_shows_in_status_and_metrics(server):
     srv, _ = server()
-    stats = RecordingStats(active=True, directory="/var/lib/sonotrack/rec", frames_written=41,
-                           frames_dropped=2, queued=3)  # fmt: skip
+    stats = RecordingStats(
+        active=True,
+        directory="/var/lib/sonotrack/rec",
+        frames_written=41,
+        frames_dropped=2,
+        queued=3,
+    )
     srv.watch_recording(lambda: stats)
     st = json.loads(_get(srv, "/api/status")[1])
     assert st["recording"]["frames_written"] == 41 and st["recording"]["active"] is True

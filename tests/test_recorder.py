@@ -130,8 +130,11 @@ def test_slow_disk_drops_frames_from_the_recording_without_blocking(tmp_path, ca
 def _tiny_filesystem(path: Path, size: str = "1m"):
     """A real 1 MiB tmpfs (needs mount privileges); skips the test otherwise."""
     path.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                         capture_output=True, text=True)  # fmt: skip
+    res = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+        capture_output=True,
+        text=True,
+    )
     if res.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs here ({res.stderr.strip()})")
     try:

@@ -84,16 +84,21 @@ needs_systemd_analyze = pytest.mark.skipif(
 def test_unit_passes_systemd_analyze_verify(tmp_path):
     venv, _ = venv_for_unit(tmp_path)
     unit = _unit_copy(tmp_path, venv)
-    res = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True,
-                         text=True, timeout=60)  # fmt: skip
+    res = subprocess.run(
+        ["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 0, res.stderr
     assert res.stderr.strip() == "", res.stderr  # no "Unknown key", no "Failed to parse"
     # the check itself catches mistakes: a typo and a bad value are reported
     bad = tmp_path / "bad.service"
-    bad.write_text(unit.read_text().replace("UMask=", "UMsk=").replace(
-        "ProtectSystem=strict", "ProtectSystem=strictly"))  # fmt: skip
-    res = subprocess.run(["systemd-analyze", "verify", str(bad)], capture_output=True,
-                         text=True, timeout=60)  # fmt: skip
+    bad.write_text(
+        unit.read_text()
+        .replace("UMask=", "UMsk=")
+        .replace("ProtectSystem=strict", "ProtectSystem=strictly")
+    )
+    res = subprocess.run(
+        ["systemd-analyze", "verify", str(bad)], capture_output=True, text=True, timeout=60
+    )
     assert "UMsk" in res.stderr and "protect system value" in res.stderr
 
 
@@ -103,8 +108,10 @@ def test_unit_exposure_stays_low(tmp_path):
     unit = _unit_copy(tmp_path, venv)
     res = subprocess.run(
         ["systemd-analyze", "security", "--offline=yes", "--threshold=25", str(unit)],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stdout[-2000:]
 
 
@@ -118,8 +125,9 @@ def test_unit_declares_what_the_cart_needs():
     assert set(one["Service.SupplementaryGroups"].split()) == {"video", "dialout"}
     assert one["Service.ProtectSystem"] == "strict"
     assert one["Service.DevicePolicy"] == "closed"
-    assert {"char-video4linux rw", "char-ttyUSB rw", "char-ttyACM rw",
-            "char-usb_device rw"} <= set(s["Service.DeviceAllow"])  # fmt: skip
+    assert {"char-video4linux rw", "char-ttyUSB rw", "char-ttyACM rw", "char-usb_device rw"} <= set(
+        s["Service.DeviceAllow"]
+    )
     for key in ("StateDirectory", "LogsDirectory", "ConfigurationDirectory"):
         assert one[f"Service.{key}"] == "sonotrack"
     assert one["Service.WorkingDirectory"] == "/var/lib/sonotrack"
@@ -146,10 +154,10 @@ def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
     s = unit_settings()
     config = tmp_path / "sonotrack.toml"
     config.write_text(
-        "[source.phantom]\nsequence = \"lateral\"\n"
+        '[source.phantom]\nsequence = "lateral"\n'
         "[http]\nport = 0\n"
         "[modbus.tcp]\nenabled = false\n"
-        f"[feature_log]\ndirectory = \"{tmp_path / 'features'}\"\n"
+        f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'
     )
     argv = shlex.split(s["Service.ExecStart"][-1])
     argv = [a.replace(UNIT_VENV, str(venv)).replace(UNIT_CONFIG, str(config)) for a in argv]
@@ -169,8 +177,12 @@ def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
     # systemd sets WATCHDOG_PID to the main PID: the shell exports its own PID, then execs
     proc = subprocess.Popen(
         ["/bin/sh", "-c", 'export WATCHDOG_PID=$$; exec "$@"', "sh", *argv],
-        cwd=workdir, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        cwd=workdir,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     messages: list[str] = []
     try:
         end = time.monotonic() + 30.0
@@ -179,8 +191,10 @@ def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
             messages += _drain(sock)
             if ready_at is None and any("READY=1" in m.split("\n") for m in messages):
                 ready_at = len(messages)
-            if ready_at is not None and sum(m.split("\n")[0] == "WATCHDOG=1"
-                                            for m in messages[ready_at:]) >= 3:  # fmt: skip
+            if (
+                ready_at is not None
+                and sum(m.split("\n")[0] == "WATCHDOG=1" for m in messages[ready_at:]) >= 3
+            ):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.communicate(timeout=5)[1][-3000:]
@@ -217,8 +231,9 @@ def _udev_test(rules_dir: Path) -> subprocess.CompletedProcess:
         "mount -t tmpfs tmpfs /dev && mount -t tmpfs tmpfs /run && "
         "udevadm test --action=add /sys/class/mem/null"
     )
-    return subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True,
-                          text=True, timeout=60)  # fmt: skip
+    return subprocess.run(
+        ["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=60
+    )
 
 
 def test_udev_rules_parse_cleanly_in_real_udev(tmp_path):
@@ -245,18 +260,23 @@ def test_udev_rules_name_the_grabber_and_the_serial_adapter():
     lines = [ln for ln in RULES.read_text().splitlines() if ln and not ln.startswith("#")]
     grabbers = [ln for ln in lines if 'SYMLINK+="sonotrack/grabber"' in ln]
     serials = [ln for ln in lines if 'SYMLINK+="sonotrack/serial"' in ln]
-    assert grabbers and all('SUBSYSTEM=="video4linux"' in ln and 'GROUP="video"' in ln
-                            for ln in grabbers)  # fmt: skip
-    assert serials and all('SUBSYSTEM=="tty"' in ln and 'GROUP="dialout"' in ln
-                           for ln in serials)  # fmt: skip
+    assert grabbers and all(
+        'SUBSYSTEM=="video4linux"' in ln and 'GROUP="video"' in ln for ln in grabbers
+    )
+    assert serials and all('SUBSYSTEM=="tty"' in ln and 'GROUP="dialout"' in ln for ln in serials)
 
 
 # ---------------------------------------------------------------------- install / uninstall
 def _run(script: Path, dest: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
-    full = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "DESTDIR": str(dest),
-            "PYTHON": sys.executable, **env}  # fmt: skip
-    return subprocess.run(["bash", str(script), *args], env=full, capture_output=True,
-                          text=True, timeout=120)  # fmt: skip
+    full = {
+        "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
+        "DESTDIR": str(dest),
+        "PYTHON": sys.executable,
+        **env,
+    }
+    return subprocess.run(
+        ["bash", str(script), *args], env=full, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_install_stages_unit_rule_and_config_and_uninstall_removes_them(tmp_path):
@@ -277,7 +297,7 @@ def test_install_stages_unit_rule_and_config_and_uninstall_removes_them(tmp_path
     assert "a test checks it" not in conf.read_text()  # the repository's header is not copied
 
     # a second install keeps the technician's configuration
-    conf.write_text(conf.read_text().replace("level = \"INFO\"", "level = \"DEBUG\""))
+    conf.write_text(conf.read_text().replace('level = "INFO"', 'level = "DEBUG"'))
     res = _run(INSTALL, dest, "--no-venv")
     assert res.returncode == 0 and "keeping the existing configuration" in res.stdout
     assert load_settings(conf).logging.level == "DEBUG"
@@ -297,7 +317,11 @@ def test_install_with_other_paths_rewrites_the_unit(tmp_path):
     assert res.returncode == 0, res.stderr
     s = unit_settings(dest / "etc/systemd/system/sonotrackd.service")
     assert shlex.split(s["Service.ExecStart"][0]) == [
-        "/srv/st/venv/bin/sonotrackd", "run", "--config", "/srv/st-etc/sonotrack.toml"]  # fmt: skip
+        "/srv/st/venv/bin/sonotrackd",
+        "run",
+        "--config",
+        "/srv/st-etc/sonotrack.toml",
+    ]
     assert (dest / "srv/st-etc/sonotrack.toml").exists()
 
 
