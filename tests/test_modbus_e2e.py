@@ -1,0 +1,217 @@
+"""End to end: ``sonotrackd run`` on the phantom as a real process, read by real peers.
+
+pymodbus's client reads values that track the phantom's ground truth; mbpoll writes commands
+that change the daemon's state (pause, resume, desired features) and gets exception 03 for an
+out-of-range value; a pyserial reader on a socat pty pair decodes the serial stream; when the
+source ends the valid bit goes down while the heartbeat keeps counting.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import serial
+from pymodbus.client import ModbusTcpClient
+from test_modbus_peers import need_mbpoll, need_socat, start_socat, stop_socat
+
+from daemon import registers as rm
+from daemon.drivers.phantom import sequence_truth
+from daemon.drivers.serial import read_binary
+from daemon.features import StatusFlags
+
+pytestmark = [need_mbpoll, need_socat]
+
+REPO = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 40.0  # imports, phantom set-up and the first acquisition on a loaded machine
+A = rm.BY_NAME
+VALID = StatusFlags.FEATURES_VALID
+
+
+class Daemon:
+    """``python -m daemon run --config FILE`` with Modbus TCP on a free port."""
+
+    def __init__(self, tmp: Path, extra_toml: str = "", loop: bool = True) -> None:
+        cfg = tmp / "sonotrack.toml"
+        cfg.write_text(
+            "[source]\nkind = \"phantom\"\n[source.phantom]\nsequence = \"lateral\"\n"
+            f"loop = {'true' if loop else 'false'}\n"
+            "[modbus]\nstale_after_s = 0.5\n[modbus.tcp]\nport = 0\n"
+            "[http]\nenabled = false\n[feature_log]\nenabled = false\n" + extra_toml
+        )
+        env = dict(os.environ, PYTHONPATH=str(REPO), OPENCV_NUM_THREADS="1")
+        env.pop("JOURNAL_STREAM", None)
+        self.stderr_path = tmp / "stderr.txt"
+        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "daemon", "run", "--config", str(cfg)],
+            cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=self._stderr,
+        )
+        self.port = self._wait_port()
+        self.client = ModbusTcpClient("127.0.0.1", port=self.port, timeout=2, retries=1)
+        assert self.client.connect()
+
+    def log(self) -> str:
+        return self.stderr_path.read_text()
+
+    def _wait_port(self) -> int:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            m = re.search(r"modbus: TCP on 127\.0\.0\.1:(\d+)", self.log())
+            if m:
+                return int(m.group(1))
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"daemon did not start Modbus:\n{self.log()[-3000:]}")
+
+    def read(self, start: int = rm.STATUS_BASE, count: int = 64) -> dict:
+        r = self.client.read_input_registers(start, count=count)
+        assert not r.isError(), r
+        return rm.decode_block(r.registers, start)
+
+    def wait(self, pred, timeout_s: float, what: str) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            d = self.read()
+            if pred(d):
+                return d
+            time.sleep(0.02)
+        raise AssertionError(f"timed out waiting for {what}; last {d}\n{self.log()[-2000:]}")
+
+    def mbpoll(self, *args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            ["mbpoll", "-m", "tcp", "-p", str(self.port), "-a", "1", "-0", "-1", *args],
+            capture_output=True, text=True, timeout=20,
+        )
+
+    def stop(self) -> int:
+        self.client.close()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self._stderr.close()
+        return rc
+
+
+class SerialReader(threading.Thread):
+    def __init__(self, path: str) -> None:
+        super().__init__(daemon=True)
+        self.port = serial.Serial(path, 115200, timeout=0.02)
+        self.telegrams: list = []
+        self.bad = 0
+        self.stop_flag = threading.Event()
+
+    def run(self) -> None:
+        buf = bytearray()
+        while not self.stop_flag.is_set():
+            buf += self.port.read(4096)
+            good, bad = read_binary(buf)
+            self.telegrams += good
+            self.bad += bad
+        self.port.close()
+
+
+def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path) -> None:
+    a, b = tmp_path / "serA", tmp_path / "serB"
+    socat = start_socat(a, b)
+    reader = SerialReader(str(b))
+    reader.start()
+    d = Daemon(tmp_path, f"[serial]\nenabled = true\nport = \"{a}\"\n")
+    try:
+        d.wait(lambda x: x["status_flags"] & VALID and x["t0_flags"] & 1, START_TIMEOUT_S,
+               "valid features")
+        # values track the phantom's ground truth, the heartbeat counts
+        checked, errors_px, offsets_mm = 0, [], []
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            x = d.read()
+            if x["status_flags"] & VALID and x["t0_flags"] & 1:
+                truth = sequence_truth("lateral", x["frame_seq"] % 100)[0]
+                errors_px.append(max(abs(x["t0_cx_px"] - truth.cx_px),
+                                     abs(x["t0_cy_px"] - truth.cy_px)))
+                assert x["t0_area_px"] == pytest.approx(truth.area_px, rel=0.15)
+                # mm at 0.1 mm/px from the image area's origin: a constant offset from px
+                offsets_mm.append(x["t0_cx_mm"] - 0.1 * x["t0_cx_px"])
+                checked += 1
+            time.sleep(0.05)
+        assert checked >= 10
+        assert max(offsets_mm) - min(offsets_mm) < 0.01
+        errors_px.sort()
+        assert errors_px[len(errors_px) // 2] < 3.0, errors_px  # median centre error, px
+        hb0 = d.read()["heartbeat"]
+        time.sleep(0.3)
+        assert (d.read()["heartbeat"] - hb0) % 65536 >= 3
+        # mbpoll: pause -> PAUSED, not valid, zeros; resume -> valid again
+        r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", str(int(rm.Command.PAUSE)))
+        assert r.returncode == 0, r.stdout + r.stderr
+        x = d.wait(lambda x: x["status_flags"] & StatusFlags.PAUSED, 3.0, "PAUSED")
+        x = d.wait(lambda x: not x["status_flags"] & VALID, 3.0, "valid down when paused")
+        assert x["t0_cx_px"] == 0.0 and x["commands_accepted"] == 1
+        r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", str(int(rm.Command.RESUME)))
+        assert r.returncode == 0, r.stdout + r.stderr
+        d.wait(lambda x: x["status_flags"] & VALID and not x["status_flags"] & StatusFlags.PAUSED,
+               5.0, "valid after resume")
+        # desired cx_mm for target 0 -> the error e = s - s* is published
+        s_star = 28.0
+        r = d.mbpoll("-t", "4:float", "-B", "-r", str(A["t0_desired_cx_mm"].address),
+                     "127.0.0.1", str(s_star))
+        assert r.returncode == 0, r.stdout + r.stderr
+        r = d.mbpoll("-t", "4", "-r", str(A["t0_desired_mask"].address), "127.0.0.1", "2")
+        assert r.returncode == 0, r.stdout + r.stderr
+        x = d.wait(lambda x: x["t0_flags"] & rm.TARGET_FLAG_DESIRED_SET and x["t0_flags"] & 1,
+                   3.0, "DESIRED_SET")
+        assert x["t0_e_cx_mm"] == pytest.approx(x["t0_cx_mm"] - s_star, abs=1e-3)
+        # out of range: exception 03, nothing changes
+        before = d.read()["commands_accepted"]
+        r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", "99")
+        assert r.returncode != 0 and "Illegal data value" in r.stdout + r.stderr
+        assert d.read()["commands_accepted"] == before
+        assert d.read()["status_flags"] & VALID
+    finally:
+        rc = d.stop()
+        reader.stop_flag.set()
+        reader.join(timeout=5)
+        stop_socat(socat)
+    assert rc == 0, d.log()[-2000:]
+    # the serial stream: every telegram intact, no heartbeat missing while the port kept up
+    hbs = [t.heartbeat for t in reader.telegrams]
+    assert len(hbs) > 50 and reader.bad == 0
+    assert all((b2 - b1) % 65536 == 1 for b1, b2 in zip(hbs, hbs[1:], strict=False)), hbs[:20]
+    assert any(t.targets and t.targets[0].flags & 1 for t in reader.telegrams)
+
+
+def test_valid_bit_goes_down_when_the_source_stops(tmp_path) -> None:
+    d = Daemon(tmp_path, loop=False)  # the lateral sequence ends after 100 frames (4 s)
+    try:
+        d.wait(lambda x: x["status_flags"] & VALID, START_TIMEOUT_S, "valid features")
+        last_seq, t_last_new = None, time.monotonic()
+        while True:
+            x = d.read()
+            if x["frame_seq"] != last_seq:
+                last_seq, t_last_new = x["frame_seq"], time.monotonic()
+            if not x["status_flags"] & VALID:
+                break
+            assert time.monotonic() - t_last_new < 1.5, "valid bit stayed up without frames"
+            time.sleep(0.01)
+        assert last_seq == 99
+        assert x["t0_flags"] & 1 == 0 and x["t0_cx_px"] == 0.0
+        hb = x["heartbeat"]
+        time.sleep(0.3)
+        x = d.read()
+        assert (x["heartbeat"] - hb) % 65536 >= 3, "the heartbeat stopped with the source"
+        assert x["status_flags"] & StatusFlags.DATA_STALE and not x["status_flags"] & VALID
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()[-2000:]
