@@ -1,0 +1,153 @@
+"""Writing a calibration profile: comments kept, only calibration lines change, validated before
+the rename, atomic, with a backup; a refused write leaves the file byte for byte."""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import os
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from daemon.config import REPO_DEFAULT_PATH, load_settings
+from daemon.errors import CalibrationError
+from tools.config_write import updated_text, write_profile
+
+CAL_LINE = re.compile(r"^(sx_mm_per_px|sy_mm_per_px|sx_sigma|sy_sigma|depth_mm) = [0-9.e-]+$")
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@pytest.fixture
+def config(tmp_path) -> Path:
+    p = tmp_path / "sonotrack.toml"
+    shutil.copyfile(REPO_DEFAULT_PATH, p)
+    return p
+
+
+def changed_lines(old: str, new: str) -> list[str]:
+    return [
+        line for line in difflib.ndiff(old.splitlines(), new.splitlines())
+        if line.startswith(("+ ", "- "))
+    ]
+
+
+def test_update_keeps_comments_and_changes_only_calibration_lines(config) -> None:
+    before = config.read_text()
+    res = write_profile(config, "default", {"sx_mm_per_px": 0.2401, "sx_sigma": 0.0017})
+    after = config.read_text()
+    diff = changed_lines(before, after)
+    assert diff == ["- sx_mm_per_px = 0.1", "+ sx_mm_per_px = 0.2401", "+ sx_sigma = 0.0017"]
+    assert [ln for ln in before.splitlines() if ln.lstrip().startswith("#")] == [
+        ln for ln in after.splitlines() if ln.lstrip().startswith("#")
+    ]
+    s = load_settings(config)
+    assert s.calibration.profiles["default"].sx_mm_per_px == 0.2401
+    assert s.calibration.profiles["default"].sx_sigma == 0.0017
+    assert s.calibration.profiles["default"].sy_mm_per_px == 0.1  # not measured: untouched
+    assert not res.created_profile and res.keys == ("sx_mm_per_px", "sx_sigma")
+    assert res.backup.read_text() == before
+    assert res.backup.name.startswith("sonotrack.toml.") and res.backup.suffix == ".bak"
+
+
+def test_new_profile_gets_its_own_table(config) -> None:
+    before = config.read_text()
+    values = {"sx_mm_per_px": 0.31, "sx_sigma": 0.0022, "depth_mm": 100.0}
+    res = write_profile(config, "depth_100mm", values)
+    after = config.read_text()
+    assert res.created_profile
+    assert "[calibration.profiles.depth_100mm]" in after
+    for line in changed_lines(before, after):
+        body = line[2:]
+        assert line.startswith("+ ") and (
+            body in ("", "[calibration.profiles.depth_100mm]") or CAL_LINE.match(body)
+        ), line
+    prof = load_settings(config).calibration.profiles["depth_100mm"]
+    assert (prof.sx_mm_per_px, prof.sx_sigma, prof.depth_mm) == (0.31, 0.0022, 100.0)
+    # the next table still starts on its own line after a blank one
+    assert "\n\n[roi]" in after
+
+
+def test_second_pattern_completes_the_profile_and_each_write_keeps_a_backup(config) -> None:
+    r1 = write_profile(config, "d75", {"sx_mm_per_px": 0.24, "sx_sigma": 0.0016})
+    r2 = write_profile(config, "d75", {"sy_mm_per_px": 0.23, "sy_sigma": 0.0023})
+    prof = load_settings(config).calibration.profiles["d75"]
+    assert (prof.sx_mm_per_px, prof.sy_mm_per_px) == (0.24, 0.23)
+    assert r1.backup != r2.backup and r1.backup.exists() and r2.backup.exists()
+    assert "d75" not in r1.backup.read_text()
+    assert "[calibration.profiles.d75]" in r2.backup.read_text()
+
+
+def test_file_without_profiles_keeps_its_builtin_default(tmp_path) -> None:
+    """A new profiles table would replace the built-in ``default`` the file runs on (and the
+    active profile would vanish): it is written out along with the new one."""
+    p = tmp_path / "small.toml"
+    p.write_text('# cart 3\n[source]\nkind = "phantom"  # no grabber yet\n')
+    write_profile(p, "d130", {"sx_mm_per_px": 0.39, "sx_sigma": 0.003})
+    text = p.read_text()
+    assert text.startswith('# cart 3\n[source]\nkind = "phantom"  # no grabber yet\n')
+    cal = load_settings(p).calibration
+    assert cal.active == "default" and cal.profiles["default"].sx_mm_per_px == 0.1
+    assert cal.profiles["d130"].sx_mm_per_px == 0.39
+
+
+def test_inline_profile_table_is_updated_in_place() -> None:
+    text = (
+        "[calibration]\n"
+        "active = \"a\"\n"
+        "profiles = { a = { sx_mm_per_px = 0.1, sy_mm_per_px = 0.1 } }  # one line\n"
+    )
+    new, created = updated_text(text, "a", {"sy_mm_per_px": 0.29})
+    assert not created
+    assert new.endswith("# one line\n") and "sy_mm_per_px = 0.29" in new
+
+
+def test_invalid_result_writes_nothing(config) -> None:
+    """Validated before the rename: a value the model refuses leaves no trace."""
+    before = digest(config)
+    with pytest.raises(CalibrationError) as ei:
+        write_profile(config, "default", {"sx_mm_per_px": -0.24})
+    msg = str(ei.value)
+    assert "not written" in msg and "calibration.profiles.default.sx_mm_per_px" in msg
+    assert "\n" not in msg and ".tmp" not in msg
+    assert digest(config) == before
+    assert sorted(os.listdir(config.parent)) == ["sonotrack.toml"]
+
+
+def test_invalid_existing_file_is_not_touched(tmp_path) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text("[snake]\nharmonic = 6\n")
+    before = digest(p)
+    with pytest.raises(CalibrationError, match=r"snake\.harmonic: unknown key"):
+        write_profile(p, "default", {"sx_mm_per_px": 0.24})
+    assert digest(p) == before and sorted(os.listdir(tmp_path)) == ["bad.toml"]
+
+
+def test_mode_kept_no_temporary_left_symlink_followed(config, tmp_path) -> None:
+    os.chmod(config, 0o640)
+    link = tmp_path / "current.toml"
+    link.symlink_to(config.name)
+    res = write_profile(link, "default", {"sy_mm_per_px": 0.3})
+    assert link.is_symlink() and res.path == config.resolve()
+    assert load_settings(config).calibration.profiles["default"].sy_mm_per_px == 0.3
+    assert (config.stat().st_mode & 0o777) == 0o640
+    assert (res.backup.stat().st_mode & 0o777) == 0o640
+    assert not [n for n in os.listdir(tmp_path) if n.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("name", ["", "a.b", "with space", "x" * 65, "d75]"])
+def test_bad_profile_names(config, name) -> None:
+    before = digest(config)
+    with pytest.raises(CalibrationError, match="--profile"):
+        write_profile(config, name, {"sx_mm_per_px": 0.24})
+    assert digest(config) == before
+
+
+def test_missing_file(tmp_path) -> None:
+    with pytest.raises(CalibrationError, match="does not exist"):
+        write_profile(tmp_path / "nope.toml", "default", {"sx_mm_per_px": 0.24})
