@@ -248,9 +248,7 @@ def test_bad_input_is_one_line_exit_2_and_the_config_untouched(tmp_path, config,
     assert err.startswith("sonotrackd calibrate: error: ") and err.count("\n") == 1, err
     assert message in err
     assert digest(config) == before
-    assert sorted(os.listdir(config.parent)) == sorted(
-        ["sonotrack.toml"] + [n for n in os.listdir(tmp_path) if not n.startswith("sonotrack")]
-    )
+    assert [n for n in os.listdir(tmp_path) if n.endswith((".bak", ".tmp"))] == []
 
 
 @pytest.mark.parametrize("case", [_too_few, _too_uncertain])
