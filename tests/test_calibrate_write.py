@@ -107,6 +107,38 @@ def test_inline_profile_table_is_updated_in_place() -> None:
     assert new.endswith("# one line\n") and "sy_mm_per_px = 0.29" in new
 
 
+DOTTED = (
+    "[calibration]\n"
+    "active = \"default\"\n"
+    "profiles.default.sx_mm_per_px = 0.1  # dotted keys\n"
+    "profiles.default.sy_mm_per_px = 0.1\n"
+    "\n"
+    "[roi]\n"
+    "mode = \"auto\"\n"
+)
+
+
+def test_dotted_profile_keys_are_updated_in_place(tmp_path) -> None:
+    p = tmp_path / "dotted.toml"
+    p.write_text(DOTTED)
+    write_profile(p, "default", {"sx_mm_per_px": 0.24, "sx_sigma": 0.002})
+    text = p.read_text()
+    assert "profiles.default.sx_mm_per_px = 0.24  # dotted keys\n" in text
+    prof = load_settings(p).calibration.profiles["default"]
+    assert (prof.sx_mm_per_px, prof.sx_sigma, prof.sy_mm_per_px) == (0.24, 0.002, 0.1)
+
+
+def test_layout_the_editor_would_mangle_is_refused(tmp_path) -> None:
+    """tomlkit puts a new table amid dotted keys, which changes their meaning: the semantic
+    check (old document + new values == new document) refuses to write."""
+    p = tmp_path / "dotted.toml"
+    p.write_text(DOTTED)
+    before = digest(p)
+    with pytest.raises(CalibrationError, match="cannot edit this configuration's layout"):
+        write_profile(p, "d130", {"sx_mm_per_px": 0.39})
+    assert digest(p) == before and sorted(os.listdir(tmp_path)) == ["dotted.toml"]
+
+
 def test_invalid_result_writes_nothing(config) -> None:
     """Validated before the rename: a value the model refuses leaves no trace."""
     before = digest(config)

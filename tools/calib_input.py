@@ -38,7 +38,10 @@ def load_paths(paths: list[str], max_frames_per_video: int | None = None) -> lis
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            try:
+                files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            except OSError as err:
+                raise CalibrationError(f"{p}: cannot list: {err.strerror or err}") from None
             if not files:
                 raise CalibrationError(f"{p}: folder holds no image files")
             out.extend(read_image(f) for f in files)

@@ -18,12 +18,13 @@ import re
 import stat
 import tempfile
 import time
+import tomllib
+from collections.abc import MutableMapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import tomlkit
 from tomlkit.exceptions import TOMLKitError
-from tomlkit.items import InlineTable, Table
 
 from daemon.config import load_settings
 from daemon.errors import CalibrationError, ConfigError
@@ -86,7 +87,7 @@ def updated_text(
     if cal is None:
         cal = tomlkit.table()
         doc.add("calibration", cal)
-    if not isinstance(cal, Table | InlineTable):
+    if not isinstance(cal, MutableMapping):
         raise CalibrationError("calibration: is not a table in the configuration")
     profiles = cal.get("profiles")
     if profiles is None:
@@ -99,7 +100,7 @@ def updated_text(
                     implicit.add(k, v)
                 implicit.add(tomlkit.nl())
                 profiles.add(name, implicit)
-    if not isinstance(profiles, Table | InlineTable):
+    if not isinstance(profiles, MutableMapping):
         raise CalibrationError("calibration.profiles: is not a table in the configuration")
     created = profile not in profiles
     if created:
@@ -108,15 +109,43 @@ def updated_text(
             if k in values:
                 table.add(k, values[k])
         table.add(tomlkit.nl())
-        profiles.add(profile, table)
+        profiles[profile] = table
     else:
         table = profiles[profile]
-        if not isinstance(table, Table | InlineTable):
+        if not isinstance(table, MutableMapping):
             raise CalibrationError(f"calibration.profiles.{profile}: is not a table")
         for k in PROFILE_KEYS:
             if k in values:
                 table[k] = values[k]
-    return tomlkit.dumps(doc), created
+    new_text = tomlkit.dumps(doc)
+    _check_only_profile_changed(original, new_text, profile, values, implicit_profiles)
+    return new_text, created
+
+
+def _check_only_profile_changed(
+    original: str,
+    new_text: str,
+    profile: str,
+    values: dict[str, float],
+    implicit_profiles: dict[str, dict[str, float]] | None,
+) -> None:
+    """The edited document must mean the old one plus exactly the new values: a guard against
+    layouts the editor may mishandle (dotted keys spread over tables, for one)."""
+    try:
+        old, new = tomllib.loads(original), tomllib.loads(new_text)
+    except tomllib.TOMLDecodeError as err:
+        raise CalibrationError(f"edited configuration would not parse: {err}") from None
+    cal = old.setdefault("calibration", {})
+    if "profiles" not in cal:
+        cal["profiles"] = {k: dict(v) for k, v in (implicit_profiles or {}).items()}
+    cal["profiles"].setdefault(profile, {}).update(values)
+    if old != new:
+        raise CalibrationError(
+            f"cannot edit this configuration's layout safely (dotted keys?): write "
+            f"[calibration.profiles.{profile}] as a table of its own, or set "
+            + ", ".join(f"{k} = {v}" for k, v in values.items())
+            + " by hand"
+        )
 
 
 def write_profile(path: str | Path, profile: str, values: dict[str, float]) -> WriteResult:
