@@ -183,8 +183,8 @@ class CaptureThread:
     def _try_open(self) -> bool:
         try:
             self.source.open()
-        except SourceError as err:
-            msg = str(err)
+        except Exception as err:  # SourceError, or a driver bug: both mean "not open"
+            msg = str(err) if isinstance(err, SourceError) else f"{type(err).__name__}: {err}"
             first = self.open_failures == 0 and self.state != SourceState.LOST
             changed = msg != self.error
             self.open_failures += 1

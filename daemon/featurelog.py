@@ -22,6 +22,7 @@ that could not be written are counted in ``lost_lines`` and the loop goes on.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -44,6 +45,11 @@ MAX_QUEUED_LINES = 6000
 
 def vector_line(fv: FeatureVector, contours: bool = False) -> bytes:
     """One JSON line for ``fv`` (contour points only when asked: they are most of the size)."""
+    if not contours and any(t.contour_px is not None for t in fv.targets):
+        # drop the points before serialising: copying them is most of the cost
+        fv = dataclasses.replace(
+            fv, targets=tuple(dataclasses.replace(t, contour_px=None) for t in fv.targets)
+        )
     d = fv.to_json_dict()
     if not contours:
         for t in d["targets"]:

@@ -5,6 +5,10 @@ too (status page overlay, recorder). Both must return at once: an output takes a
 does its I/O in its own thread or event loop. ``start`` receives the command queue so an output
 that accepts commands (Modbus holding registers, the status page) can feed the loop.
 
+Optional, called only where present: ``publish_frame(frame, fv)`` (never blocks either) and
+``set_identity(identity: dict)``, called after a configuration reload that did not restart the
+output, so an output publishing ``config_checksum`` can show the new one.
+
 Driver modules are imported lazily, only when their section is enabled; a module that does not
 exist (yet) is skipped with one WARNING so the daemon keeps running without it. Any other
 import failure inside that module is a real bug and propagates.

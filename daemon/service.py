@@ -52,7 +52,7 @@ from daemon.features import (
 from daemon.frames import Frame, FrameSource
 from daemon.logsetup import set_level, setup_logging
 from daemon.notify import Notifier, watchdog_interval_s
-from daemon.outputs import Fanout, Output, build_outputs, build_recorder
+from daemon.outputs import Fanout, Output, build_outputs, build_recorder, identity
 from daemon.watchdog import DeadlineWatchdog
 
 log = logging.getLogger("sonotrack.service")
@@ -66,6 +66,10 @@ SUMMARY_INTERVAL_S = 60.0
 DEFAULT_RECORD_DIR = "out/record"
 #: capture read timeout: bounds how long stopping the capture thread can take
 CAPTURE_READ_TIMEOUT_S = 0.1
+#: kept free before the deadline for building and handing over the vector
+PUBLISH_MARGIN_S = 0.003
+#: the least budget a late frame still gets (the tracker needs a few iterations)
+MIN_BUDGET_S = 0.002
 
 
 # --------------------------------------------------------------------------- sources
@@ -289,7 +293,7 @@ class Service:
             self._maybe_auto_acquire(frame, t_start_s)
             if not self._auto_busy():
                 try:
-                    targets = tuple(self.pipeline.process(frame, self.budget_s))
+                    targets = tuple(self.pipeline.process(frame, self._budget_for(frame)))
                 except SonotrackError as err:  # the pipeline promises not to; fail safe anyway
                     bad = str(err)
                 except (ValueError, TypeError) as err:
@@ -313,6 +317,13 @@ class Service:
             self.notifier.ready(self._status_text(t_publish_s))
             log.info("ready: first frame processed (latency %.1f ms)", timing.latency_ms)
         return fv
+
+    def _budget_for(self, frame: Frame) -> float:
+        """The tracker budget, shortened for a frame that already waited, so that its result
+        still comes out within one period of its capture."""
+        age_s = time.monotonic() - frame.t_capture_s
+        remaining_s = self.period_s - age_s - PUBLISH_MARGIN_S
+        return max(min(self.budget_s, remaining_s), MIN_BUDGET_S)
 
     def _heartbeat(self) -> FeatureVector:
         now = time.monotonic()
@@ -581,6 +592,11 @@ class Service:
             self._restart_source(*new_source)
         if (new.modbus, new.serial, new.http) != (old.modbus, old.serial, old.http):
             self._restart_outputs(new, old)
+        else:  # outputs that publish the configuration checksum learn the new one
+            for out in self.fanout.outputs:
+                set_identity = getattr(out, "set_identity", None)
+                if callable(set_identity):
+                    set_identity(identity(new))
         self.reload_failed = False
         checksum = settings_checksum(new)
         log.info("configuration reloaded from %s (checksum %08x, profile %r)",
