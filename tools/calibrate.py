@@ -77,7 +77,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="real wire spacing (default 15 horizontal, 10 vertical, 7.5,5 diagonal)",
     )
     parser.add_argument(
-        "--tolerance-mm", type=_non_negative, default=nwire.DEFAULT_TOLERANCE_MM,
+        "--tolerance-mm", type=_non_negative, default=nwire.DEFAULT_TOLERANCE_MM, metavar="MM",
         help="machining tolerance of the spacing (default 0.1)",
     )
     parser.add_argument(
@@ -85,7 +85,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help=f"frames to grab from the source (default {DEFAULT_GRAB_FRAMES}); "
         "with video files: at most N frames of each",
     )
-    parser.add_argument("--depth-mm", type=_positive, help="record the depth setting too")
+    parser.add_argument(
+        "--depth-mm", type=_positive, metavar="MM", help="record the depth setting too"
+    )
     parser.add_argument(
         "--max-rel-sigma", type=_positive, default=DEFAULT_MAX_REL_SIGMA, metavar="R",
         help=f"refuse above this relative uncertainty (default {DEFAULT_MAX_REL_SIGMA})",
