@@ -7,6 +7,7 @@ the page describe what is really in the image.
 
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 import subprocess
@@ -44,8 +45,25 @@ def sample_image() -> np.ndarray:
     return img
 
 
+@functools.lru_cache(maxsize=1)
 def sample_truth() -> dict:
+    """The sample's truth.json (cached: treat as read-only)."""
     return json.loads((sample_dir() / "truth.json").read_text())
+
+
+@functools.lru_cache(maxsize=1)
+def sample_video_frames() -> tuple[np.ndarray, ...]:
+    """Every frame of the sample's lossless video, gray (OpenCV decodes 3 equal channels)."""
+    cap = cv2.VideoCapture(str(sample_dir().with_suffix(".avi")))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(np.ascontiguousarray(img[:, :, 0]))
+    cap.release()
+    assert len(frames) == sample_truth()["n_frames"]
+    return tuple(frames)
 
 
 def truth_targets(frame_index: int = 0, status: TargetStatus = TargetStatus.TRACKING):

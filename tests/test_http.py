@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import http.client
 import json
 import logging
 import math
@@ -488,6 +489,9 @@ def test_stop_closes_the_port_and_ends_streams(server):
     _feed(srv, 1)
     client = _StreamClient(srv)
     client.part()
+    keep_alive = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=5)
+    keep_alive.request("GET", "/api/status")
+    assert keep_alive.getresponse().read()  # HTTP/1.1: the connection stays open
     port = srv.port
     srv.stop()
     srv.stop()  # idempotent
@@ -495,5 +499,9 @@ def test_stop_closes_the_port_and_ends_streams(server):
         while True:
             client._fill()
     client.close()
+    with pytest.raises((OSError, http.client.HTTPException)):  # nobody answers any more
+        keep_alive.request("GET", "/api/status")
+        keep_alive.getresponse()
+    keep_alive.close()
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", port), timeout=2).close()

@@ -24,12 +24,14 @@ command queue. On a loopback address only loopback host names are answered (DNS 
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import logging
 import math
 import select
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -187,6 +189,7 @@ class StatusServer:
         if httpd is not None:
             httpd.shutdown()
             httpd.server_close()
+            httpd.close_connections()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -394,6 +397,30 @@ class _Server(ThreadingHTTPServer):
     allow_reuse_address = True
     status: StatusServer
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.open_connections: set[socket.socket] = set()
+        self.connections_lock = threading.Lock()
+        super().__init__(*args, **kwargs)
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that resets or times out is routine: one debug line, no traceback."""
+        err = sys.exc_info()[1]
+        if isinstance(err, OSError):
+            log.debug("http client %s: %s", client_address, err)
+        else:
+            log.error(
+                "http: request from %s failed: %s: %s", client_address, type(err).__name__, err
+            )
+            log.debug("http request failure", exc_info=True)
+
+    def close_connections(self) -> None:
+        """End every open connection (keep-alive, streams): a stopped server answers nobody."""
+        with self.connections_lock:
+            conns = list(self.open_connections)
+        for conn in conns:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+
 
 class _Server6(_Server):
     address_family = socket.AF_INET6
@@ -405,6 +432,17 @@ class _Handler(BaseHTTPRequestHandler):
     timeout = SOCKET_TIMEOUT_S
     server_version = "sonotrackd"
     sys_version = ""
+
+    def setup(self) -> None:
+        super().setup()
+        with self.server.connections_lock:
+            self.server.open_connections.add(self.connection)
+
+    def finish(self) -> None:
+        with self.server.connections_lock:
+            self.server.open_connections.discard(self.connection)
+        with contextlib.suppress(OSError):
+            super().finish()
 
     # quiet: requests go to the debug log, not stderr
     def log_message(self, format: str, *args: Any) -> None:

@@ -29,14 +29,14 @@ PAGE_HTML = """<!doctype html>
   .hdr-val { color:var(--dim); }
   .hdr-val b { color:var(--text); font-variant-numeric:tabular-nums; }
   main { display:flex; gap:14px; padding:14px; align-items:flex-start; flex-wrap:wrap; }
-  #view { position:relative; flex:1 1 640px; max-width:960px; background:#000;
+  #view { position:relative; background:#000;
           border:1px solid var(--line); line-height:0; }
   #frame { width:100%; height:auto; display:block; cursor:crosshair; min-height:200px; }
   #click-mark { position:absolute; width:18px; height:18px; margin:-9px 0 0 -9px;
                 border:2px solid var(--accent); border-radius:50%; pointer-events:none;
                 display:none; }
-  #hint { position:absolute; left:8px; bottom:8px; line-height:1.2; font-size:12px;
-          color:var(--dim); background:rgba(0,0,0,.55); padding:3px 6px; border-radius:3px; }
+  #left { flex:1 1 640px; max-width:960px; display:flex; flex-direction:column; gap:6px; }
+  #hint { font-size:12px; color:var(--dim); }
   aside { flex:0 1 380px; display:flex; flex-direction:column; gap:12px; }
   section { background:var(--panel); border:1px solid var(--line); border-radius:6px;
             padding:10px 12px; }
@@ -69,9 +69,11 @@ PAGE_HTML = """<!doctype html>
   <span class="hdr-val">source <b id="source">-</b></span>
 </header>
 <main>
-  <div id="view">
-    <img id="frame" alt="live ultrasound frame with the tracked contour">
-    <div id="click-mark"></div>
+  <div id="left">
+    <div id="view">
+      <img id="frame" alt="live ultrasound frame with the tracked contour">
+      <div id="click-mark"></div>
+    </div>
     <div id="hint">click on a target to acquire it</div>
   </div>
   <aside>
