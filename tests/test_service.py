@@ -352,13 +352,15 @@ def test_reload_good_and_bad_files(tmp_path: Path, caplog) -> None:
         assert svc.settings.loop.fps == 25.0 and col.fvs[-1].profile == "default"
         cfg.write_text('[calibration]\nactive = "deep"\n' + base)
         assert svc.reload() is True
-        for _ in range(5):
+        n_before = len(col.fvs)
+        t_end = time.monotonic() + 5
+        while (time.monotonic() < t_end and not col.fvs[-1].valid) or len(col.fvs) == n_before:
             svc.tick()
         fv = col.fvs[-1]
-        assert fv.profile == "deep" and fv.error_code == ErrorCode.NONE
-        if fv.valid:
-            t = fv.targets[0]
-            assert t.semi_minor_mm == pytest.approx(t.semi_minor_px * 0.25, rel=1e-6)
+        assert fv.valid and fv.profile == "deep" and fv.error_code == ErrorCode.NONE
+        t = fv.targets[0]
+        assert t.semi_minor_mm == pytest.approx(t.semi_minor_px * 0.25, rel=1e-6)
+        assert svc.settings.calibration.active == "deep"
     finally:
         svc.close()
 
