@@ -10,14 +10,14 @@ Steps of one frame (:func:`analyse_frame`):
 
 1. the scanner's image area (the B-mode region on the black canvas; overlays outside it are
    ignored), found automatically, or a given polygon;
-2. bright dots: a light Gaussian filter, a background-normalised top-hat, a robust threshold
-   (median + k MAD of the image area), connected regions around each seed at a level relative
-   to its peak, intensity-weighted centroids; blobs rejected by size, shape and contact with
-   the area's border;
+2. bright dots: a light Gaussian filter minus the local background (over the area only), a
+   robust threshold (median + k MAD of the image area), connected regions around each seed at
+   a level relative to its peak, intensity-weighted centroids; blobs rejected by size, shape
+   and contact with the area's border;
 3. the pattern's line: the straight line through the most dots within the pattern's direction
    (a horizontal row, a vertical column or a diagonal); dots off it are rejected;
 4. order along a minimal open path, consecutive distances; extra reflections on the line are
-   the dots off the lattice of the median spacing; distances spanning a missing wire ("gap")
+   the dots off the wires' lattice (one pitch); distances spanning a missing wire ("gap")
    and robust outliers (median / MAD) are rejected;
 5. per-axis mean pixel distance and its standard error.
 
