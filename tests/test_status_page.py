@@ -19,11 +19,17 @@ import cv2
 import pytest
 from http_support import (
     browser_available,
+    cell,
+    click_frame_pixel,
+    frame_rect,
     make_fv,
+    open_page,
     sample_video_frames,
     start_browser,
     stop_browser,
+    text,
     truth_targets,
+    wait_for,
 )
 
 from daemon import commands as cmd
@@ -92,61 +98,6 @@ def served():
     for srv, pub in made:
         pub.stop()
         srv.stop()
-
-
-def wait_for(driver, predicate, timeout_s: float = 10.0, what: str = "condition"):
-    end = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < end:
-        try:
-            last = predicate(driver)
-            if last:
-                return last
-        except Exception as err:  # element not there yet
-            last = err
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what} (last: {last!r})")
-
-
-def text(driver, element_id: str) -> str:
-    return driver.execute_script(f"return document.getElementById('{element_id}').textContent;")
-
-
-def cell(driver, target: int, field: str) -> str:
-    return driver.execute_script(
-        "const td = document.querySelector("
-        f'\'td[data-target="{target}"][data-field="{field}"]\'); return td ? td.textContent : null;'
-    )
-
-
-def open_page(driver, srv: StatusServer) -> None:
-    driver.get(srv.url)
-    wait_for(
-        driver,
-        lambda d: d.execute_script("return document.getElementById('frame').naturalWidth") == 640,
-        what="the live image",
-    )
-
-
-def frame_rect(driver) -> dict:
-    return driver.execute_script(
-        "const r = document.getElementById('frame').getBoundingClientRect();"
-        "return {x: r.left, y: r.top, w: r.width, h: r.height};"
-    )
-
-
-def click_frame_pixel(driver, x_px: float, y_px: float) -> None:
-    """Click where frame pixel (x_px, y_px) is displayed, wherever the page scaled it to."""
-    from selenium.webdriver.common.action_chains import ActionChains
-
-    r = frame_rect(driver)
-    s = r["w"] / 640.0
-    img = driver.find_element("id", "frame")
-    dx = (x_px + 0.5) * s - r["w"] / 2  # offsets from the element's centre
-    dy = (y_px + 0.5) * s - r["h"] / 2
-    ActionChains(driver).move_to_element_with_offset(
-        img, int(round(dx)), int(round(dy))
-    ).click().perform()
 
 
 def wait_command(q: cmd.CommandQueue, timeout_s: float = 5.0) -> list:
