@@ -19,6 +19,7 @@ from prometheus_client import (
     Enum,
     Gauge,
     Histogram,
+    Info,
     generate_latest,
 )
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
@@ -155,6 +156,7 @@ class Metrics:
         self._last_misses = 0
         self._targets_seen: set[int] = set()
         self._recording: Callable[[], RecordingStats | None] | None = None
+        self._info: Info | None = None
 
     # ------------------------------------------------------------------ updates
     def observe(self, fv: FeatureVector) -> None:
@@ -209,6 +211,16 @@ class Metrics:
 
     def _recording_stats(self) -> RecordingStats | None:
         return self._recording() if self._recording is not None else None
+
+    def set_identity(self, identity: dict[str, object]) -> None:
+        """``sonotrack_info``: version and configuration checksum, for dashboards."""
+        info = {
+            k: (f"{v:08x}" if k == "config_checksum" and isinstance(v, int) else str(v))
+            for k, v in identity.items()
+        }
+        if self._info is None:
+            self._info = Info("sonotrack", "daemon identity", registry=self.registry)
+        self._info.info(info)
 
     # ------------------------------------------------------------------ output
     def render(self) -> bytes:

@@ -505,3 +505,27 @@ def test_stop_closes_the_port_and_ends_streams(server):
     keep_alive.close()
     with pytest.raises(OSError):
         socket.create_connection(("127.0.0.1", port), timeout=2).close()
+
+
+def test_the_daemon_builds_the_server_with_its_identity():
+    from daemon.config import settings_checksum, settings_from_dict
+    from daemon.outputs import build_outputs
+
+    settings = settings_from_dict({"http": {"port": 0}, "modbus": {"tcp": {"enabled": False}}})
+    servers = [o for o in build_outputs(settings) if isinstance(o, StatusServer)]
+    assert len(servers) == 1
+    srv = servers[0]
+    srv.start(cmd.CommandQueue())
+    try:
+        ident = json.loads(_get(srv, "/api/status")[1])["identity"]
+        assert ident["config_checksum"] == settings_checksum(settings)
+        assert (
+            _metric(
+                srv,
+                "sonotrack_info",
+                {"config_checksum": f"{ident['config_checksum']:08x}", "version": ident["version"]},
+            )
+            == 1
+        )
+    finally:
+        srv.stop()

@@ -126,9 +126,18 @@ class StatusServer:
 
     name = "http"
 
-    def __init__(self, cfg: HttpConfig, metrics: Metrics | None = None) -> None:
+    def __init__(
+        self,
+        cfg: HttpConfig,
+        metrics: Metrics | None = None,
+        identity: dict[str, Any] | None = None,
+    ) -> None:
+        """``identity``: product, version, config checksum (shown on the page, in metrics)."""
         self.cfg = cfg
         self.metrics = metrics if metrics is not None else Metrics()
+        self.identity = dict(identity or {})
+        if self.identity:
+            self.metrics.set_identity(self.identity)
         self.port: int | None = None
         self._commands: cmd.CommandQueue | None = None
         self._httpd: _Server | None = None
@@ -223,6 +232,7 @@ class StatusServer:
         rec = self._recording() if self._recording is not None else None
         out: dict[str, Any] = {
             "have_data": fv is not None,
+            "identity": self.identity,
             "allow_writes": self.cfg.allow_writes,
             "stream_fps": self.cfg.stream_fps,
             "viewers": self._viewers,

@@ -118,7 +118,7 @@ PAGE_HTML = """<!doctype html>
 </main>
 <footer>
   <a href="/api/status">/api/status</a> &middot; <a href="/api/features">/api/features</a>
-  &middot; <a href="/metrics">/metrics</a>
+  &middot; <a href="/metrics">/metrics</a> &middot; <span id="identity"></span>
 </footer>
 <script>
 "use strict";
@@ -215,6 +215,10 @@ function render(s) {
   $("error").textContent = s.have_data ? s.error_code : "-";
   $("flags").textContent = s.have_data ? s.flag_names.join(" ") : "-";
   $("viewers").textContent = s.viewers;
+  const id = s.identity || {};
+  $("identity").textContent = (id.product || "sonotrack") + " " + (id.version || "") +
+      (id.config_checksum !== undefined ? ", configuration " +
+       (id.config_checksum >>> 0).toString(16).padStart(8, "0") : "");
   const r = s.recording;
   $("recording").textContent = !r ? "not available" : (r.active ? "on, " : "off, ") +
       r.frames_written + " written, " + r.frames_dropped + " dropped" +
