@@ -295,6 +295,9 @@ def test_allow_list_refuses_other_clients() -> None:
             except ConnectionResetError:
                 data = b""
             assert data == b""  # closed without an answer
+        deadline = time.monotonic() + 3
+        while out.stats().get("refused_connections") != 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert out.stats()["refused_connections"] == 1
     with running_modbus({"allow": ["127.0.0.1"]}) as (out, _q):
         c = _client(out)

@@ -128,7 +128,11 @@ def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
             assert p.reads >= 30, f"client {i} made only {p.reads} reads"
             assert len(set(p.seqs)) >= 10, f"client {i} saw too few frames: {set(p.seqs)}"
-        assert sum(p.reads for p in pollers) * 2 <= out.stats()["requests"]
+        served = sum(p.reads for p in pollers) * 2
+        deadline = time.monotonic() + 3  # the server reports its counters 4 times a second
+        while out.stats()["requests"] < served and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert out.stats()["requests"] >= served
 
 
 def _mbap(tid: int, unit: int, pdu: bytes, proto: int = 0) -> bytes:

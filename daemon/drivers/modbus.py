@@ -1,19 +1,22 @@
 """Modbus TCP and RTU server publishing the register map of ``daemon.registers``.
 
-pymodbus 3.16 runs in its own thread with its own asyncio loop; the real-time loop only hands
-over the newest FeatureVector (``publish`` never blocks). The writer coroutine encodes the whole
-read block and writes it, input registers and their holding mirror, without an await in between:
-a read is served either before or after that write, so no read returns half of one frame and half
-of the next.
+pymodbus 3.16 runs in a child process of its own (``ModbusOutput`` starts it), so serving many
+clients never competes with the real-time loop for the interpreter lock; the loop only puts the
+newest FeatureVector in a slot (``publish`` never blocks) and a feeder thread sends it over a
+pipe. In the server, the writer coroutine encodes the whole read block and writes it, input
+registers and their holding mirror, without an await in between: a read is served either before
+or after that write, so no read returns half of one frame and half of the next.
 
-Writes into holding registers are validated here (``_action``) before pymodbus stores them:
-out-of-range value or unknown command -> exception 03, nothing stored; read-only or unmapped
-address -> 02; function codes outside ``registers.SUPPORTED_FUNCTION_CODES`` -> 01; a full
-command queue -> 06. Accepted writes become ``daemon.commands`` objects on the CommandQueue.
+Writes into holding registers are validated in the server (``_Server._action``) before pymodbus
+stores them: out-of-range value or unknown command -> exception 03, nothing stored; read-only or
+unmapped address -> 02; function codes outside ``registers.SUPPORTED_FUNCTION_CODES`` -> 01; a
+full command queue -> 06. Accepted writes become ``daemon.commands`` objects that the daemon side
+submits to its CommandQueue (the answer, taken or full, goes back before the client is answered).
 
 When no FeatureVector arrives for ``stale_after_s`` the block is rewritten with RUNNING and
 FEATURES_VALID cleared, DATA_STALE set and every target's values 0 (fail safe), so a PLC never
-reads valid-looking values from a daemon that stopped.
+reads valid-looking values from a daemon that hangs; a daemon that dies takes the server with it
+(the pipe closes).
 """
 
 from __future__ import annotations
@@ -23,10 +26,13 @@ import contextlib
 import dataclasses
 import ipaddress
 import logging
+import os
+import signal
 import struct
 import threading
 import time
 from collections.abc import Sequence
+from multiprocessing.connection import Connection
 from typing import Any
 
 from pymodbus.constants import ExcCodes
@@ -48,7 +54,10 @@ from daemon.features import SERVO_FIELDS, FeatureVector, StatusFlags
 
 log = logging.getLogger("sonotrack.modbus")
 
-_START_TIMEOUT_S = 10.0
+_START_TIMEOUT_S = 20.0
+_REPLY_TIMEOUT_S = 1.0
+_SERVER_NICE = 5
+_STATS_PERIOD_S = 0.25
 _WATCH_PERIOD_S = 0.05
 _RTU_REOPEN_S = 2.0
 _WRITE_FCS = (6, 16)
@@ -174,33 +183,21 @@ def _device(unit_id: int, action: Any) -> SimDevice:
     return SimDevice(id=unit_id, simdata=(bits, list(bits), holding, inputs), action=action)
 
 
-class ModbusOutput:
-    """Output driver: ``start(commands)``, ``publish(fv)`` (never blocks), ``stop()``."""
+class _Server:
+    """The server side, in its own process: pymodbus on an asyncio loop, the data store, the
+    write validation. Talks to ``ModbusOutput`` in the daemon through ``_Channel``."""
 
-    name = "modbus"
-
-    def __init__(self, cfg: ModbusConfig, identity: dict[str, Any]) -> None:
+    def __init__(self, cfg: ModbusConfig, identity: dict[str, Any], channel: _Channel) -> None:
         self.cfg = cfg
-        self.identity = dict(identity)
-        self.identity.setdefault("product", rm.PRODUCT)
-        self.identity.setdefault("map_version", rm.MAP_VERSION)
-        if int(self.identity["map_version"]) != rm.MAP_VERSION:
-            raise OutputError(
-                f"modbus: identity map_version {self.identity['map_version']} does not match "
-                f"the register map served ({rm.MAP_VERSION})"
-            )
-        try:
-            self._allow = parse_allow(cfg.allow)
-        except ValueError as err:
-            raise OutputError(f"modbus.allow: {err}") from None
+        self.identity = identity
+        self.channel = channel
+        self._allow = parse_allow(cfg.allow)
         self._profiles: list[str] = list(self.identity.get("profiles", ()))
-        self._commands: cmds.CommandQueue | None = None
-        self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self._stop_event: asyncio.Event | None = None
-        self._started = threading.Event()
-        self._start_error: str | None = None
+        self._replies: dict[int, asyncio.Future[bool]] = {}
+        self._next_request = 0
         self._lock = threading.Lock()
         self._pending: FeatureVector | None = None
         self._scheduled = False
@@ -219,25 +216,9 @@ class ModbusOutput:
         self.writes_refused = 0
         self.frames_written = 0
 
-    # ------------------------------------------------------------------ Output interface
-    def start(self, commands: cmds.CommandQueue) -> None:
-        """Bind and serve; raises OutputError (one line) when the server cannot start."""
-        if self._thread is not None:
-            raise OutputError("modbus: already started")
-        if not (self.cfg.tcp.enabled or self.cfg.rtu.enabled):
-            log.info("modbus: neither tcp nor rtu enabled; not serving")
-            return
-        self._commands = commands
-        self._thread = threading.Thread(target=self._thread_main, name="modbus", daemon=True)
-        self._thread.start()
-        if not self._started.wait(_START_TIMEOUT_S):
-            self._start_error = self._start_error or "server did not start in time"
-        if self._start_error:
-            self.stop()
-            raise OutputError(f"modbus: {self._start_error}")
-
-    def publish(self, fv: FeatureVector) -> None:
-        """Hand the newest FeatureVector to the server thread (latest wins; never blocks)."""
+    # ------------------------------------------------------------------ from the daemon
+    def on_fv(self, fv: FeatureVector) -> None:
+        """(receiver thread) The newest FeatureVector: latest wins."""
         loop, wake = self._loop, self._wake
         with self._lock:
             self._pending = fv
@@ -248,17 +229,40 @@ class ModbusOutput:
         with contextlib.suppress(RuntimeError):  # the loop is closing
             loop.call_soon_threadsafe(wake.set)
 
-    def stop(self) -> None:
-        """Stop serving and release the port; idempotent."""
-        loop, stop_event, thread = self._loop, self._stop_event, self._thread
+    def on_reply(self, request: int, ok: bool) -> None:
+        """(receiver thread) The daemon's answer to a submitted command."""
+        loop = self._loop
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._resolve, request, ok)
+
+    def _resolve(self, request: int, ok: bool) -> None:
+        fut = self._replies.pop(request, None)
+        if fut is not None and not fut.done():
+            fut.set_result(ok)
+
+    def request_stop(self) -> None:
+        """(any thread) Stop serving."""
+        loop, stop_event = self._loop, self._stop_event
         if loop is not None and stop_event is not None:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(stop_event.set)
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=5.0)
-        self._thread = None
 
-    def stats(self) -> dict[str, int]:
+    async def _submit(self, command: cmds.Command) -> bool:
+        """Hand a command to the daemon's queue; False when it is full (or does not answer)."""
+        assert self._loop is not None
+        self._next_request += 1
+        request = self._next_request
+        fut: asyncio.Future[bool] = self._loop.create_future()
+        self._replies[request] = fut
+        self.channel.send(("cmd", request, command))
+        try:
+            return await asyncio.wait_for(fut, timeout=_REPLY_TIMEOUT_S)
+        except TimeoutError:
+            self._replies.pop(request, None)
+            return False
+
+    def stats(self) -> dict[str, Any]:
         return {
             "requests": self.requests,
             "frames_written": self.frames_written,
@@ -267,16 +271,8 @@ class ModbusOutput:
             "refused_connections": self._tcp.refused_connections if self._tcp else 0,
         }
 
-    # ------------------------------------------------------------------ server thread
-    def _thread_main(self) -> None:
-        try:
-            asyncio.run(self._main())
-        except Exception as err:  # noqa: BLE001 - reported through start() or the log
-            if not self._started.is_set():
-                self._start_error = str(err) or type(err).__name__
-                self._started.set()
-            else:
-                log.exception("modbus: server thread failed")
+    def _send_stats(self) -> None:
+        self.channel.send(("stats", self.stats()))
 
     def _screen(self, pdu: ModbusPDU, rtu: bool) -> ModbusPDU | None:
         """Count a request; answer (TCP) or ignore (RTU) one that is not for this unit."""
@@ -298,7 +294,8 @@ class ModbusOutput:
     def _trace_rtu_connect(self, connected: bool) -> None:
         self._rtu_connected = connected
 
-    async def _main(self) -> None:
+    async def run(self) -> None:
+        """Serve until ``request_stop``; the first message says started (or the error)."""
         self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
         self._stop_event = asyncio.Event()
@@ -319,10 +316,9 @@ class ModbusOutput:
                 try:
                     await self._tcp.serve_forever(background=True)
                 except RuntimeError:
-                    raise OutputError(
-                        f"cannot listen on {host}:{port} (modbus.tcp): address in use or "
-                        "not available"
-                    ) from None
+                    self.channel.send(("error", f"cannot listen on {host}:{port} (modbus.tcp): "
+                                                "address in use or not available"))
+                    return
                 sock = self._tcp.transport.sockets[0]  # type: ignore[union-attr]
                 self.tcp_address = sock.getsockname()[:2]
                 log.info("modbus: TCP on %s:%d unit %d", *self.tcp_address, self.cfg.unit_id)
@@ -330,7 +326,7 @@ class ModbusOutput:
                 await self._open_rtu(device, first=True)
             await self._write_frame(None)
             await self._write_initial_holding()
-            self._started.set()
+            self.channel.send(("started", self.tcp_address))
             await self._serve(device)
         finally:
             for s in [*servers, self._rtu]:
@@ -381,6 +377,7 @@ class ModbusOutput:
     async def _serve(self, device: SimDevice) -> None:
         assert self._wake is not None and self._stop_event is not None
         next_rtu_try = time.monotonic() + _RTU_REOPEN_S
+        next_stats = 0.0
         while not self._stop_event.is_set():
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), timeout=_WATCH_PERIOD_S)
@@ -400,6 +397,9 @@ class ModbusOutput:
                 await self._write_frame(self._stale(self._last_fv))
                 log.warning("modbus: no feature vector for %.2f s: published as stale",
                             self.cfg.stale_after_s)
+            if now >= next_stats:
+                next_stats = now + _STATS_PERIOD_S
+                self._send_stats()
             if self.cfg.rtu.enabled and not self._rtu_connected and now >= next_rtu_try:
                 next_rtu_try = now + _RTU_REOPEN_S
                 if await self._open_rtu(device):
@@ -423,6 +423,7 @@ class ModbusOutput:
         regs = rm.encode_read_block(self._context(fv))
         await self._internal_write(0, regs)
         self.frames_written += 1
+        self._send_stats()
 
     async def _write_initial_holding(self) -> None:
         self._internal = True
@@ -512,7 +513,7 @@ class ModbusOutput:
                           if mask & (1 << i))
             command = cmds.SetDesired(target_id=n, values=pairs)
         if command is not None:
-            if self._commands is None or not self._commands.submit(command):
+            if not await self._submit(command):
                 log.warning("modbus: command queue full; %s refused (busy)", command)
                 return ExcCodes.DEVICE_BUSY
             log.info("modbus: command %s", command)
@@ -520,6 +521,7 @@ class ModbusOutput:
             self.commands_accepted = (self.commands_accepted + 1) & 0xFFFF
             self.last_command = code
             await self._write_command_status()
+            self._send_stats()
         return None
 
     async def _write_command_status(self) -> None:
@@ -563,3 +565,263 @@ class ModbusOutput:
         if code == rm.Command.START_RECORDING:
             return cmds.StartRecording()
         return cmds.StopRecording()
+
+
+# --------------------------------------------------------------------------- the process split
+class _Channel:
+    """One end of the pipe between the daemon and the server process; ``send`` is thread-safe
+    and never raises (a dead peer is noticed by the receiving side)."""
+
+    def __init__(self, conn: Connection) -> None:
+        self.conn = conn
+        self._lock = threading.Lock()
+
+    def send(self, msg: tuple[Any, ...]) -> None:
+        with self._lock, contextlib.suppress(OSError, ValueError, EOFError):
+            self.conn.send(msg)
+
+
+class _ForwardLogs(logging.Handler):
+    """In the server process: every log record goes to the daemon, which logs it."""
+
+    def __init__(self, channel: _Channel) -> None:
+        super().__init__()
+        self.channel = channel
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage()
+            if record.exc_info:
+                text += "\n" + logging.Formatter().formatException(record.exc_info)
+            self.channel.send(("log", record.name, record.levelno, text, record.pathname,
+                               record.lineno))
+        except Exception:  # noqa: BLE001 - logging must never raise
+            pass
+
+
+def _lower_priority() -> None:
+    """The server yields the CPU to the loop: normal (not real-time) scheduling, nice 5."""
+    try:
+        if os.sched_getscheduler(0) not in (os.SCHED_OTHER, os.SCHED_BATCH):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.nice(_SERVER_NICE)
+    except (OSError, AttributeError):
+        pass
+
+
+def _server_main(cfg_data: dict[str, Any], identity: dict[str, Any], conn: Connection,
+                 level: int) -> None:
+    """Entry point of the server process."""
+    channel = _Channel(conn)
+    root = logging.getLogger()
+    root.handlers[:] = [_ForwardLogs(channel)]
+    root.setLevel(level)
+    logging.getLogger("pymodbus").setLevel(max(level, logging.WARNING))
+    _lower_priority()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon decides when we stop
+    server = _Server(ModbusConfig.model_validate(cfg_data), identity, channel)
+
+    def receive() -> None:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):  # the daemon is gone: stop serving at once
+                server.request_stop()
+                return
+            kind = msg[0]
+            if kind == "fv":
+                server.on_fv(msg[1])
+            elif kind == "reply":
+                server.on_reply(msg[1], msg[2])
+            elif kind == "stop":
+                server.request_stop()
+                return
+
+    threading.Thread(target=receive, name="modbus-receive", daemon=True).start()
+    try:
+        asyncio.run(server.run())
+    except Exception as err:  # noqa: BLE001 - reported to the daemon
+        channel.send(("error", f"server failed: {type(err).__name__}: {err}"))
+        log.exception("modbus: server failed")
+    finally:
+        channel.send(("stopped",))
+
+
+def _slim(fv: FeatureVector) -> FeatureVector:
+    """The vector without contours (the registers do not carry them; less to pickle)."""
+    if not any(t.contour_px is not None for t in fv.targets):
+        return fv
+    return dataclasses.replace(
+        fv, targets=tuple(dataclasses.replace(t, contour_px=None) for t in fv.targets)
+    )
+
+
+class ModbusOutput:
+    """Output driver: ``start(commands)``, ``publish(fv)`` (never blocks), ``stop()``.
+
+    The server runs in a child process (pymodbus's request handling would otherwise compete
+    with the real-time loop for the interpreter lock). ``publish`` puts the vector in a
+    latest-wins slot; a feeder thread sends it to the server; a reader thread submits the
+    server's commands to the CommandQueue and answers whether the queue took them.
+    """
+
+    name = "modbus"
+
+    def __init__(self, cfg: ModbusConfig, identity: dict[str, Any]) -> None:
+        self.cfg = cfg
+        self.identity = dict(identity)
+        self.identity.setdefault("product", rm.PRODUCT)
+        self.identity.setdefault("map_version", rm.MAP_VERSION)
+        if int(self.identity["map_version"]) != rm.MAP_VERSION:
+            raise OutputError(
+                f"modbus: identity map_version {self.identity['map_version']} does not match "
+                f"the register map served ({rm.MAP_VERSION})"
+            )
+        try:
+            parse_allow(cfg.allow)
+        except ValueError as err:
+            raise OutputError(f"modbus.allow: {err}") from None
+        self.tcp_address: tuple[str, int] | None = None
+        self._commands: cmds.CommandQueue | None = None
+        self._proc: Any = None
+        self._channel: _Channel | None = None
+        self._cond = threading.Condition()
+        self._latest: FeatureVector | None = None
+        self._closing = False
+        self._threads: list[threading.Thread] = []
+        self._started = threading.Event()
+        self._start_error: str | None = None
+        self._stats: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ Output interface
+    def start(self, commands: cmds.CommandQueue) -> None:
+        """Start the server process; raises OutputError (one line) when it cannot serve."""
+        if self._proc is not None:
+            raise OutputError("modbus: already started")
+        if not (self.cfg.tcp.enabled or self.cfg.rtu.enabled):
+            log.info("modbus: neither tcp nor rtu enabled; not serving")
+            return
+        self._commands = commands
+        ctx = _mp_context()
+        mine, theirs = ctx.Pipe(duplex=True)
+        self._channel = _Channel(mine)
+        level = logging.getLogger("sonotrack.modbus").getEffectiveLevel()
+        self._proc = ctx.Process(
+            target=_server_main, name="sonotrack-modbus", daemon=True,
+            args=(self.cfg.model_dump(mode="json"), self.identity, theirs, level),
+        )
+        try:
+            self._proc.start()
+        except OSError as err:
+            raise OutputError(f"modbus: cannot start the server process: {err}") from None
+        finally:
+            theirs.close()
+        self._closing = False
+        self._threads = [
+            threading.Thread(target=self._read, name="modbus-read", daemon=True),
+            threading.Thread(target=self._feed, name="modbus-feed", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+        if not self._started.wait(_START_TIMEOUT_S):
+            self._start_error = self._start_error or "the server did not start in time"
+        if self._start_error:
+            err = self._start_error
+            self.stop()
+            raise OutputError(f"modbus: {err}")
+
+    def publish(self, fv: FeatureVector) -> None:
+        """Put the newest FeatureVector in the slot (latest wins; never blocks)."""
+        with self._cond:
+            self._latest = fv
+            self._cond.notify()
+
+    def stop(self) -> None:
+        """Stop the server process and release the port; idempotent."""
+        proc, channel = self._proc, self._channel
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        if proc is not None:
+            if channel is not None:
+                channel.send(("stop",))
+            proc.join(timeout=5.0)
+            if proc.is_alive():
+                log.warning("modbus: server process did not stop; terminating it")
+                proc.terminate()
+                proc.join(timeout=2.0)
+        if channel is not None:
+            with contextlib.suppress(OSError):
+                channel.conn.close()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout=2.0)
+        self._threads = []
+        self._proc = None
+        self._channel = None
+
+    def stats(self) -> dict[str, Any]:
+        """The server's counters (requests, frames_written, commands_accepted, ...)."""
+        return dict(self._stats)
+
+    @property
+    def frames_written(self) -> int:
+        return int(self._stats.get("frames_written", 0))
+
+    # ------------------------------------------------------------------ daemon-side threads
+    def _feed(self) -> None:
+        while True:
+            with self._cond:
+                while self._latest is None and not self._closing:
+                    self._cond.wait(0.5)
+                if self._closing:
+                    return
+                fv, self._latest = self._latest, None
+            channel = self._channel
+            if channel is not None:
+                channel.send(("fv", _slim(fv)))
+
+    def _read(self) -> None:
+        channel = self._channel
+        assert channel is not None
+        while True:
+            try:
+                msg = channel.conn.recv()
+            except (EOFError, OSError):
+                break
+            kind = msg[0]
+            if kind == "stats":
+                self._stats = msg[1]
+            elif kind == "cmd":
+                ok = self._commands is not None and self._commands.submit(msg[2])
+                channel.send(("reply", msg[1], ok))
+            elif kind == "log":
+                _, name, levelno, text, pathname, lineno = msg
+                logger = logging.getLogger(name)
+                if logger.isEnabledFor(levelno):
+                    logger.handle(logging.makeLogRecord(
+                        {"name": name, "levelno": levelno, "msg": text, "pathname": pathname,
+                         "filename": os.path.basename(pathname), "lineno": lineno,
+                         "levelname": logging.getLevelName(levelno)}))
+            elif kind == "started":
+                self.tcp_address = tuple(msg[1]) if msg[1] else None  # type: ignore[assignment]
+                self._started.set()
+            elif kind == "error":
+                self._start_error = msg[1]
+                if self._started.is_set():
+                    log.error("modbus: %s", msg[1])
+                self._started.set()
+            elif kind == "stopped":
+                break
+        if not self._closing:
+            log.error("modbus: the server process ended; Modbus is not served")
+            self._started.set()
+
+
+def _mp_context() -> Any:
+    """forkserver: children start fast from a clean single-threaded server process."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["daemon.drivers.modbus"])
+    return ctx

@@ -1,0 +1,238 @@
+"""Modbus polling load: ``sonotrackd run`` on the phantom at 25 fps, read by 8 pymodbus clients.
+
+Three phases of ``SONOTRACK_MODBUS_BENCH_S`` seconds each (default 20) after a warm-up: no
+client, 8 clients each polling the whole read block (two requests: input registers 16..119 and
+120..199) at 100 Hz, and the same 8 clients back to back (no pause). Reported per phase: requests
+served per second, request latency p50/p99 seen by the clients, block reads that mixed two
+frames (``frame_seq`` copies disagreeing; must be 0), failed requests, and the loop's own
+processing time and latency (from the daemon's feature log, definitions of ``daemon.watchdog``).
+The target: the loop's p99 processing time under the 100 Hz load within 20 % of the unloaded one.
+
+On a machine with two or more cores the daemon is pinned to core 0 and the clients (this
+process) to core 1, as a PLC would poll from another machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+PHASE_S = float(os.environ.get("SONOTRACK_MODBUS_BENCH_S", "20"))
+WARMUP_S = 5.0
+CLIENTS = 8
+RATE_HZ = 100.0
+TARGET_P99_INCREASE = 0.20
+
+
+class _Poller(threading.Thread):
+    def __init__(self, port: int, rate_hz: float | None) -> None:
+        super().__init__(daemon=True)
+        self.port, self.period_s = port, (1.0 / rate_hz if rate_hz else 0.0)
+        self.stop_flag = threading.Event()
+        self.latencies_s: list[float] = []
+        self.inconsistent = 0
+        self.failed = 0
+
+    def run(self) -> None:
+        from pymodbus.client import ModbusTcpClient
+
+        from daemon import registers as rm
+
+        first = (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE)
+        second = (first[0] + first[1], rm.READ_BLOCK_COUNT - first[0] - first[1])
+        f = rm.BY_NAME
+        c = ModbusTcpClient("127.0.0.1", port=self.port, timeout=2, retries=0)
+        if not c.connect():
+            self.failed += 1
+            return
+        nxt = time.monotonic()
+        try:
+            while not self.stop_flag.is_set():
+                try:
+                    t0 = time.perf_counter()
+                    r1 = c.read_input_registers(first[0], count=first[1])
+                    t1 = time.perf_counter()
+                    r2 = c.read_input_registers(second[0], count=second[1])
+                    t2 = time.perf_counter()
+                except Exception:  # noqa: BLE001 - counted
+                    self.failed += 1
+                    continue
+                if r1.isError() or r2.isError():
+                    self.failed += 1
+                    continue
+                self.latencies_s += [t1 - t0, t2 - t1]
+                seqs1 = {rm.decode_field(f[n], r1.registers, first[0])
+                         for n in ("frame_seq", "t0_frame_seq", "t1_frame_seq")}
+                seqs2 = {rm.decode_field(f[n], r2.registers, second[0])
+                         for n in ("t2_frame_seq", "t3_frame_seq")}
+                if len(seqs1) != 1 or len(seqs2) != 1:
+                    self.inconsistent += 1
+                if self.period_s:
+                    nxt += self.period_s
+                    time.sleep(max(0.0, nxt - time.monotonic()))
+        finally:
+            c.close()
+
+
+def _phase(port: int, rate_hz: float | None, duration_s: float) -> dict:
+    pollers = [_Poller(port, rate_hz) for _ in range(CLIENTS)]
+    t_start = time.time()
+    for p in pollers:
+        p.start()
+    time.sleep(duration_s)
+    for p in pollers:
+        p.stop_flag.set()
+    for p in pollers:
+        p.join(timeout=10)
+    t_end = time.time()
+    lat = np.array([x for p in pollers for x in p.latencies_s]) * 1e3
+    return {
+        "t": (t_start, t_end),
+        "requests_per_s": len(lat) / (t_end - t_start),
+        "lat_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "lat_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "inconsistent": sum(p.inconsistent for p in pollers),
+        "failed": sum(p.failed for p in pollers),
+    }
+
+
+def _records(folder: Path) -> list[dict]:
+    out = []
+    for path in sorted(folder.glob("features.jsonl*")):
+        out += [json.loads(line) for line in path.read_text().splitlines() if line]
+    return [r for r in out if "seq" in r and r.get("proc_ms", 0) > 0]
+
+
+def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
+    sel = [r for r in recs if t[0] <= r["wall_time_s"] <= t[1]]
+    proc = np.array([r["proc_ms"] for r in sel])
+    lat = np.array([r["latency_ms"] for r in sel])
+    if not len(proc):
+        return {"frames": 0, "proc_p50_ms": float("nan"), "proc_p99_ms": float("nan"),
+                "latency_p99_ms": float("nan"), "valid": 0}
+    return {
+        "frames": len(sel),
+        "valid": sum(1 for r in sel if r["flags"] & 8),
+        "proc_p50_ms": float(np.percentile(proc, 50)),
+        "proc_p99_ms": float(np.percentile(proc, 99)),
+        "latency_p99_ms": float(np.percentile(lat, 99)),
+    }
+
+
+def measure(phase_s: float = PHASE_S) -> dict:
+    """Run the daemon and the three phases; the numbers as a dict."""
+    workdir = Path(tempfile.mkdtemp(prefix="mbbench", dir="/tmp"))
+    cores = sorted(os.sched_getaffinity(0))
+    daemon_cpu, client_cpu = (cores[0], cores[1]) if len(cores) >= 2 else (None, None)
+    cfg = workdir / "bench.toml"
+    cfg.write_text(
+        '[source]\nkind = "phantom"\n[source.phantom]\nsequence = "lateral"\nrealtime = true\n'
+        "[loop]\nfps = 25.0\n"
+        f'[feature_log]\ndirectory = "{workdir / "features"}"\nflush = "every_second"\n'
+        '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n[http]\nenabled = false\n'
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OPENCV_NUM_THREADS": "1"}
+    env.pop("JOURNAL_STREAM", None)
+    env.pop("NOTIFY_SOCKET", None)
+    stderr_path = workdir / "stderr"
+    old_affinity = os.sched_getaffinity(0)
+    pin = (lambda: os.sched_setaffinity(0, {daemon_cpu})) if daemon_cpu is not None else None
+    with open(stderr_path, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "daemon", "run", "--config", str(cfg)],
+            cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=err,
+            preexec_fn=pin,  # noqa: PLW1509
+        )
+    try:
+        port = None
+        deadline = time.monotonic() + 60.0
+        while port is None and time.monotonic() < deadline and proc.poll() is None:
+            m = re.search(r"modbus: TCP on 127\.0\.0\.1:(\d+)", stderr_path.read_text())
+            port = int(m.group(1)) if m else None
+            time.sleep(0.1)
+        if port is None:
+            raise RuntimeError(f"modbus bench: daemon did not serve:\n{stderr_path.read_text()}")
+        if client_cpu is not None:
+            os.sched_setaffinity(0, {client_cpu})
+        time.sleep(WARMUP_S)
+        idle = {"t": (time.time(), time.time() + phase_s), "requests_per_s": 0.0}
+        time.sleep(phase_s)
+        loaded = _phase(port, RATE_HZ, phase_s)
+        saturated = _phase(port, None, phase_s / 2)
+        time.sleep(1.5)  # the feature log flushes every second
+    finally:
+        os.sched_setaffinity(0, old_affinity)
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    recs = _records(workdir / "features")
+    shutil.rmtree(workdir, ignore_errors=True)
+    out = {"pinned": daemon_cpu is not None, "phase_s": phase_s}
+    for name, ph in (("idle", idle), ("loaded", loaded), ("saturated", saturated)):
+        out[name] = {**ph, **_loop_stats(recs, ph["t"])}
+    return out
+
+
+def _fmt(x: float, nd: int = 2) -> str:
+    return "-" if x != x else f"{x:.{nd}f}"  # NaN -> "-"
+
+
+def run() -> str:
+    r = measure()
+    i, l, s = r["idle"], r["loaded"], r["saturated"]
+    change = l["proc_p99_ms"] / i["proc_p99_ms"] - 1.0 if i["proc_p99_ms"] > 0 else float("nan")
+    met = "met" if change <= TARGET_P99_INCREASE else "**missed**"
+    ok = "met" if l["inconsistent"] == 0 and s["inconsistent"] == 0 else "**missed**"
+    where = ("daemon pinned to core 0, clients to core 1" if r["pinned"]
+             else "one core shared by daemon and clients")
+    rows = [
+        ("requests/s served", "0", _fmt(l["requests_per_s"], 0), _fmt(s["requests_per_s"], 0),
+         f"offered {CLIENTS} x 2 x {RATE_HZ:g}"),
+        ("request latency p50 / p99 (ms)", "-",
+         f"{_fmt(l['lat_p50_ms'])} / {_fmt(l['lat_p99_ms'])}",
+         f"{_fmt(s['lat_p50_ms'])} / {_fmt(s['lat_p99_ms'])}", ""),
+        ("block reads mixing two frames", "-", str(l["inconsistent"]), str(s["inconsistent"]),
+         f"0: {ok}"),
+        ("failed requests", "-", str(l["failed"]), str(s["failed"]), "0"),
+        ("loop processing p50 / p99 (ms)",
+         f"{_fmt(i['proc_p50_ms'])} / {_fmt(i['proc_p99_ms'])}",
+         f"{_fmt(l['proc_p50_ms'])} / {_fmt(l['proc_p99_ms'])}",
+         f"{_fmt(s['proc_p50_ms'])} / {_fmt(s['proc_p99_ms'])}", ""),
+        ("loop p99 change vs no load", "", f"{change * 100:+.0f} %", "",
+         f"<= +{TARGET_P99_INCREASE * 100:.0f} %: {met}"),
+        ("loop latency p99 (ms)", _fmt(i["latency_p99_ms"]), _fmt(l["latency_p99_ms"]),
+         _fmt(s["latency_p99_ms"]), ""),
+        ("frames processed / valid", f"{i['frames']} / {i['valid']}",
+         f"{l['frames']} / {l['valid']}", f"{s['frames']} / {s['valid']}", ""),
+    ]
+    lines = [
+        f"## modbus: {CLIENTS} clients polling the whole block, sonotrackd on the phantom "
+        f"at 25 fps ({r['phase_s']:g} s per phase)",
+        "",
+        f"{where}; each poll is two FC04 reads (104 + 80 registers).",
+        "",
+        f"| measure | no clients | {CLIENTS} x {RATE_HZ:g} Hz | {CLIENTS} back to back | "
+        "target |",
+        "|---|---|---|---|---|",
+    ]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(run())
