@@ -91,8 +91,10 @@ def daemon(tmp_path):
         "[http]\nport = 0\n"
         "[modbus.tcp]\nenabled = false\n"
         f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'
+        f'[record]\ndirectory = "{tmp_path / "recordings"}"\n'
     )
     d = Daemon(cfg)
+    d.record_dir = tmp_path / "recordings"
     yield d
     code = d.stop()
     assert code == 0, "\n".join(d.lines[-30:])
@@ -171,6 +173,21 @@ def test_click_in_the_browser_acquires_and_reacquires_in_the_daemon(daemon):
         wait_for(driver, lambda d: text(d, "badge") == "PAUSED", what="PAUSED badge")
         driver.find_element("id", "btn-resume").click()
         _wait_status(daemon, lambda s: not s["paused"] and s["valid"], "resumed")
+
+        # record from the page into the configured directory, then stop
+        driver.find_element("id", "btn-rec-start").click()
+        _wait_status(
+            daemon,
+            lambda s: (
+                (s["recording"] or {}).get("active") and s["recording"]["frames_written"] >= 5
+            ),
+            "a recording in progress",
+        )
+        wait_for(driver, lambda d: text(d, "recording").startswith("on, "), what="recording on")
+        driver.find_element("id", "btn-rec-stop").click()
+        st = _wait_status(daemon, lambda s: not s["recording"]["active"], "the recording stopped")
+        assert st["recording"]["frames_dropped"] == 0
+        assert len(list(daemon.record_dir.glob("frame_*.png"))) >= 5
     finally:
         stop_browser(driver)
     assert any("acquire at" in ln for ln in daemon.lines)

@@ -1,0 +1,86 @@
+"""`sonotrackd run --record DIR` records what the loop saw, bit for bit, and `sonotrackd replay
+DIR` plays the recording back through the tracker with the same result."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+from http_support import REPO
+
+from daemon.drivers.phantom import render, sequence_length
+from daemon.recorder import INDEX_NAME, META_NAME
+
+SEQUENCE = "distractor"
+
+
+def _run_daemon(cfg, record_dir, seconds: float) -> str:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--record", str(record_dir)],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(seconds)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err[-3000:]
+    assert "Traceback" not in err
+    return err
+
+
+def test_run_records_losslessly_and_replay_reproduces_the_tracking(tmp_path):
+    cfg = tmp_path / "sonotrack.toml"
+    cfg.write_text(
+        f'[source.phantom]\nsequence = "{SEQUENCE}"\n'
+        "[http]\nenabled = false\n[modbus.tcp]\nenabled = false\n"
+        f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'
+    )
+    rec = tmp_path / "rec"
+    err = _run_daemon(cfg, rec, 3.0)
+    assert re.search(r"recording .*closed: \d+ frames written, 0 dropped", err), err[-2000:]
+
+    lines = [json.loads(s) for s in (rec / INDEX_NAME).read_text().splitlines()]
+    framed = [ln for ln in lines if ln["file"]]
+    assert len(framed) >= 40  # about 25 fps for 3 s, less the start-up
+    meta = json.loads((rec / META_NAME).read_text())
+    assert meta["frames_written"] == len(framed) and meta["frames_dropped"] == 0
+    n = sequence_length(SEQUENCE)
+    for ln in framed[:: max(len(framed) // 8, 1)]:  # the phantom's frame, bit for bit
+        img = cv2.imread(str(rec / ln["file"]), cv2.IMREAD_UNCHANGED)
+        assert img.dtype == np.uint8 and img.ndim == 2
+        assert np.array_equal(img, render(SEQUENCE, ln["seq"] % n, 1)[0]), ln["file"]
+
+    # replay the folder: seeded where the daemon tracked, the same target comes out
+    first = next(ln for ln in framed if any(t["valid"] for t in ln["features"]["targets"]))
+    k0 = framed.index(first)
+    t0 = next(t for t in first["features"]["targets"] if t["valid"])
+    out = tmp_path / "replay.jsonl"
+    res = subprocess.run(
+        [sys.executable, "-m", "daemon", "replay", str(rec), "--out", str(out),
+         "--seed", f"{t0['cx_px']:.1f},{t0['cy_px']:.1f}"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    replayed = [json.loads(s) for s in out.read_text().splitlines() if s.strip()]
+    by_frame: dict[int, dict] = {}
+    for r in replayed:
+        by_frame.setdefault(r["frame"], r)
+    assert len(by_frame) == len(framed)  # every recorded frame replayed, in order
+    compared = 0
+    for k, ln in enumerate(framed[k0 + 5 :], start=k0 + 5):  # after both settled
+        live = next((t for t in ln["features"]["targets"] if t["valid"]), None)
+        again = by_frame.get(k)
+        if live is None or again is None or not again["valid"]:
+            continue
+        assert (
+            abs(again["cx_px"] - live["cx_px"]) < 1.5 and abs(again["cy_px"] - live["cy_px"]) < 1.5
+        )
+        compared += 1
+    assert compared >= 20
