@@ -4,9 +4,14 @@ exceptions, commands, read-only mode, allow-list, word order."""
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 import socket
 import struct
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient, ModbusTcpClient
@@ -372,3 +377,76 @@ def test_async_client_and_publish_never_blocks_on_a_stopped_server() -> None:
     for seq in range(1000):  # after stop: publish must still return at once
         out.publish(truth_fv(seq))
     assert time.monotonic() - t0 < 5.0
+
+
+_DAEMON_SCRIPT = """
+import sys, time
+sys.path[:0] = {paths!r}
+from test_modbus_peers import IDENTITY
+from daemon.commands import CommandQueue
+from daemon.config import ModbusConfig
+from daemon.drivers.modbus import ModbusOutput
+out = ModbusOutput(ModbusConfig.model_validate({{"tcp": {{"port": 0}}}}), IDENTITY)
+out.start(CommandQueue())
+print(out.tcp_address[1], out.server_pid, flush=True)
+time.sleep(60)
+"""
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    try:  # a zombie of ours does not count
+        return open(f"/proc/{pid}/stat").read().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def test_a_killed_daemon_takes_its_server_with_it() -> None:
+    here = Path(__file__).resolve().parent
+    script = _DAEMON_SCRIPT.format(paths=[str(here.parent), str(here)])
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        port, pid = (int(x) for x in proc.stdout.readline().split())
+        c = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+        assert c.connect() and not c.read_input_registers(0, count=1).isError()
+        c.close()
+        proc.kill()  # SIGKILL: no clean-up code runs in the daemon
+        proc.wait(5)
+        deadline = time.monotonic() + 5
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(pid), "the server process outlived the daemon"
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_dead_server_is_reported_and_restarted() -> None:
+    with running_modbus() as (out, _q):
+        pid = out.server_pid
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 5
+        raised = False
+        while time.monotonic() < deadline and not raised:
+            try:
+                out.publish(truth_fv(1))
+            except OutputError as err:
+                raised = "down" in str(err)
+            time.sleep(0.02)
+        assert raised, "publish did not report the dead server"
+        deadline = time.monotonic() + 10
+        while out.restarts == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert out.restarts == 1 and out.server_pid != pid
+        publish_and_wait(out, truth_fv(2))
+        c = _client(out)
+        try:
+            assert _read(c, rm.STATUS_BASE, 24)["frame_seq"] == 2
+        finally:
+            c.close()

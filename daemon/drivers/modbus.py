@@ -656,13 +656,27 @@ def _slim(fv: FeatureVector) -> FeatureVector:
     )
 
 
+class _Child:
+    """One server process and the daemon-side thread reading from it."""
+
+    def __init__(self, proc: Any, channel: _Channel) -> None:
+        self.proc = proc
+        self.channel = channel
+        self.started = threading.Event()
+        self.error: str | None = None
+        self.serving = False
+        self.reader: threading.Thread | None = None
+
+
 class ModbusOutput:
     """Output driver: ``start(commands)``, ``publish(fv)`` (never blocks), ``stop()``.
 
     The server runs in a child process (pymodbus's request handling would otherwise compete
     with the real-time loop for the interpreter lock). ``publish`` puts the vector in a
     latest-wins slot; a feeder thread sends it to the server; a reader thread submits the
-    server's commands to the CommandQueue and answers whether the queue took them.
+    server's commands to the CommandQueue and answers whether the queue took them. A server
+    process that dies is started again (backing off up to 10 s); meanwhile ``publish`` raises
+    OutputError so the loop reports OUTPUT_FAILED.
     """
 
     name = "modbus"
@@ -682,83 +696,49 @@ class ModbusOutput:
         except ValueError as err:
             raise OutputError(f"modbus.allow: {err}") from None
         self.tcp_address: tuple[str, int] | None = None
+        self.restarts = 0
         self._commands: cmds.CommandQueue | None = None
-        self._proc: Any = None
-        self._channel: _Channel | None = None
+        self._child: _Child | None = None
         self._cond = threading.Condition()
         self._latest: FeatureVector | None = None
         self._closing = False
-        self._threads: list[threading.Thread] = []
-        self._started = threading.Event()
-        self._start_error: str | None = None
+        self._down = False
+        self._feeder: threading.Thread | None = None
         self._stats: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ Output interface
     def start(self, commands: cmds.CommandQueue) -> None:
         """Start the server process; raises OutputError (one line) when it cannot serve."""
-        if self._proc is not None:
+        if self._child is not None:
             raise OutputError("modbus: already started")
         if not (self.cfg.tcp.enabled or self.cfg.rtu.enabled):
             log.info("modbus: neither tcp nor rtu enabled; not serving")
             return
         self._commands = commands
-        ctx = _mp_context()
-        mine, theirs = ctx.Pipe(duplex=True)
-        self._channel = _Channel(mine)
-        level = logging.getLogger("sonotrack.modbus").getEffectiveLevel()
-        self._proc = ctx.Process(
-            target=_server_main, name="sonotrack-modbus", daemon=True,
-            args=(self.cfg.model_dump(mode="json"), self.identity, theirs, level),
-        )
-        try:
-            self._proc.start()
-        except OSError as err:
-            raise OutputError(f"modbus: cannot start the server process: {err}") from None
-        finally:
-            theirs.close()
         self._closing = False
-        self._threads = [
-            threading.Thread(target=self._read, name="modbus-read", daemon=True),
-            threading.Thread(target=self._feed, name="modbus-feed", daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
-        if not self._started.wait(_START_TIMEOUT_S):
-            self._start_error = self._start_error or "the server did not start in time"
-        if self._start_error:
-            err = self._start_error
-            self.stop()
-            raise OutputError(f"modbus: {err}")
+        self._spawn()
+        self._feeder = threading.Thread(target=self._feed, name="modbus-feed", daemon=True)
+        self._feeder.start()
 
     def publish(self, fv: FeatureVector) -> None:
         """Put the newest FeatureVector in the slot (latest wins; never blocks)."""
         with self._cond:
             self._latest = fv
             self._cond.notify()
+        if self._down:
+            raise OutputError("modbus: the server process is down (restarting)")
 
     def stop(self) -> None:
         """Stop the server process and release the port; idempotent."""
-        proc, channel = self._proc, self._channel
         with self._cond:
             self._closing = True
             self._cond.notify_all()
-        if proc is not None:
-            if channel is not None:
-                channel.send(("stop",))
-            proc.join(timeout=5.0)
-            if proc.is_alive():
-                log.warning("modbus: server process did not stop; terminating it")
-                proc.terminate()
-                proc.join(timeout=2.0)
-        if channel is not None:
-            with contextlib.suppress(OSError):
-                channel.conn.close()
-        for t in self._threads:
-            if t is not threading.current_thread():
-                t.join(timeout=2.0)
-        self._threads = []
-        self._proc = None
-        self._channel = None
+        child, self._child = self._child, None
+        if child is not None:
+            self._end(child)
+        if self._feeder is not None and self._feeder is not threading.current_thread():
+            self._feeder.join(timeout=2.0)
+        self._feeder = None
 
     def stats(self) -> dict[str, Any]:
         """The server's counters (requests, frames_written, commands_accepted, ...)."""
@@ -767,6 +747,77 @@ class ModbusOutput:
     @property
     def frames_written(self) -> int:
         return int(self._stats.get("frames_written", 0))
+
+    @property
+    def server_pid(self) -> int | None:
+        child = self._child
+        return child.proc.pid if child is not None else None
+
+    # ------------------------------------------------------------------ the child process
+    def _spawn(self) -> None:
+        ctx = _mp_context()
+        mine, theirs = ctx.Pipe(duplex=True)
+        level = logging.getLogger("sonotrack.modbus").getEffectiveLevel()
+        proc = ctx.Process(
+            target=_server_main, name="sonotrack-modbus", daemon=True,
+            args=(self.cfg.model_dump(mode="json"), self.identity, theirs, level),
+        )
+        try:
+            proc.start()
+        except OSError as err:
+            mine.close()
+            raise OutputError(f"modbus: cannot start the server process: {err}") from None
+        finally:
+            theirs.close()
+        child = _Child(proc, _Channel(mine))
+        child.reader = threading.Thread(target=self._read, args=(child,), name="modbus-read",
+                                        daemon=True)
+        child.reader.start()
+        if not child.started.wait(_START_TIMEOUT_S):
+            child.error = child.error or "the server did not start in time"
+        if child.error:
+            self._end(child)
+            raise OutputError(f"modbus: {child.error}")
+        with self._cond:
+            closing = self._closing
+            if not closing:
+                self._child = child
+                self._down = False
+        if closing:  # stop() came while this one was starting
+            self._end(child)
+
+    def _end(self, child: _Child) -> None:
+        child.channel.send(("stop",))
+        child.proc.join(timeout=5.0)
+        if child.proc.is_alive():
+            log.warning("modbus: server process did not stop; terminating it")
+            child.proc.terminate()
+            child.proc.join(timeout=2.0)
+        with contextlib.suppress(OSError):
+            child.channel.conn.close()
+        if child.reader is not None and child.reader is not threading.current_thread():
+            child.reader.join(timeout=2.0)
+
+    def _restart(self) -> None:
+        """(reader thread of the dead child) Start a new server, backing off on failure."""
+        self._down = True
+        backoff_s = 1.0
+        while True:
+            with self._cond:
+                if self._closing:
+                    return
+                self._cond.wait(backoff_s)
+                if self._closing:
+                    return
+            try:
+                self._spawn()
+            except OutputError as err:
+                log.error("%s; retrying in %.0f s", err, min(2 * backoff_s, 10.0))
+                backoff_s = min(2 * backoff_s, 10.0)
+                continue
+            self.restarts += 1
+            log.warning("modbus: server process restarted")
+            return
 
     # ------------------------------------------------------------------ daemon-side threads
     def _feed(self) -> None:
@@ -777,13 +828,12 @@ class ModbusOutput:
                 if self._closing:
                     return
                 fv, self._latest = self._latest, None
-            channel = self._channel
-            if channel is not None:
-                channel.send(("fv", _slim(fv)))
+            child = self._child
+            if child is not None:
+                child.channel.send(("fv", _slim(fv)))
 
-    def _read(self) -> None:
-        channel = self._channel
-        assert channel is not None
+    def _read(self, child: _Child) -> None:
+        channel = child.channel
         while True:
             try:
                 msg = channel.conn.recv()
@@ -805,17 +855,25 @@ class ModbusOutput:
                          "levelname": logging.getLevelName(levelno)}))
             elif kind == "started":
                 self.tcp_address = tuple(msg[1]) if msg[1] else None  # type: ignore[assignment]
-                self._started.set()
+                child.serving = True
+                child.started.set()
             elif kind == "error":
-                self._start_error = msg[1]
-                if self._started.is_set():
+                if child.serving:
                     log.error("modbus: %s", msg[1])
-                self._started.set()
+                else:
+                    child.error = msg[1]
+                child.started.set()
             elif kind == "stopped":
                 break
-        if not self._closing:
-            log.error("modbus: the server process ended; Modbus is not served")
-            self._started.set()
+        child.started.set()
+        if child.serving and not self._closing and self._child is child:
+            child.proc.join(timeout=1.0)
+            log.error("modbus: the server process ended (exit code %s); Modbus is not served",
+                      child.proc.exitcode)
+            self._child = None
+            with contextlib.suppress(OSError):
+                channel.conn.close()
+            self._restart()
 
 
 def _mp_context() -> Any:
