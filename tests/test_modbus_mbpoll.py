@@ -112,3 +112,33 @@ def test_mbpoll_over_rtu_through_a_socat_pty_pair(tmp_path) -> None:
             assert r.returncode != 0
             r = mbpoll(*rtu, "-t", "3", "-r", str(A["map_version"].address), client_end)
             assert list(floats(r.stdout).values()) == [rm.MAP_VERSION]
+
+
+@need_socat
+def test_rtu_adapter_that_disappears_is_reopened(tmp_path) -> None:
+    import time
+
+    from test_modbus_peers import start_socat, stop_socat
+
+    a, b = tmp_path / "rtuA", tmp_path / "rtuB"
+    proc = start_socat(a, b)
+    overrides = {"tcp": {"enabled": False},
+                 "rtu": {"enabled": True, "port": str(a), "parity": "N"}}
+    rtu = ["-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1", "-o", "0.5",
+           "-t", "3", "-r", str(A["map_version"].address), str(b)]
+    try:
+        with running_modbus(overrides) as (out, _q):
+            assert mbpoll(*rtu).returncode == 0
+            stop_socat(proc)  # the USB adapter is pulled out
+            time.sleep(0.5)
+            proc = start_socat(a, b)  # and plugged in again
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                r = mbpoll(*rtu)
+                if r.returncode == 0:
+                    break
+                time.sleep(0.2)
+            assert r.returncode == 0, "not served again after the adapter came back"
+            assert list(floats(r.stdout).values()) == [rm.MAP_VERSION]
+    finally:
+        stop_socat(proc)
