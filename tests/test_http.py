@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import http.client
 import json
 import logging
@@ -529,3 +530,31 @@ def test_the_daemon_builds_the_server_with_its_identity():
         )
     finally:
         srv.stop()
+
+
+def test_without_new_frames_the_image_follows_the_newest_status(server):
+    """A source that stops: the last frame is shown again without its (now stale) contours
+    once heartbeats say the data is stale, so the image never keeps saying VALID."""
+    srv, _ = server(stream_fps=20.0)
+    _feed(srv, 1)
+    client = _StreamClient(srv)
+    try:
+        first = cv2.imdecode(np.frombuffer(client.part(), np.uint8), cv2.IMREAD_COLOR)
+        t = truth_targets(0)[0]
+        on_contour = [(int(round(y)), int(round(x))) for x, y in t.contour_px[::8]]
+        assert sum(_is_green(first[p]) for p in on_contour) >= 0.8 * len(on_contour)
+        stale = tuple(
+            dataclasses.replace(x, valid=False, status=TargetStatus.LOST, contour_px=None)
+            for x in truth_targets(0)
+        )
+        flags = StatusFlags.RUNNING | StatusFlags.DATA_STALE
+        end = time.monotonic() + 0.7
+        while time.monotonic() < end:  # heartbeats only, no frame
+            srv.publish(make_fv(0, stale, flags=flags))
+            time.sleep(0.05)
+        again = cv2.imdecode(np.frombuffer(client.part(), np.uint8), cv2.IMREAD_COLOR)
+    finally:
+        client.close()
+    assert sum(_is_green(again[p]) for p in on_contour) == 0
+    # same frame underneath: away from the overlay the pixels agree
+    assert np.abs(again[100:140, 200:260].astype(int) - first[100:140, 200:260]).mean() < 3

@@ -57,6 +57,9 @@ MAX_TARGET_ID = 7  # TrackingConfig.max_targets is at most 8; the loop checks it
 SOCKET_TIMEOUT_S = 10.0  # a stalled client frees its thread after this
 _LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
 _BOUNDARY = "sonotrackframe"
+#: with no new frame for this long, the last one is shown again under the newest status (the
+#: image must not keep saying VALID while the loop says the data is stale)
+STALE_REDRAW_S = 0.5
 
 
 class RequestError(Exception):
@@ -145,6 +148,7 @@ class StatusServer:
         self._stopping = threading.Event()
         self._fv: FeatureVector | None = None
         self._snap: _Snapshot | None = None
+        self._stale: _Snapshot | None = None
         self._rate = _RateMeter()
         self._encode_lock = threading.Lock()
         self._viewers = 0
@@ -218,6 +222,20 @@ class StatusServer:
         return self._viewers
 
     # ------------------------------------------------------------------ views (HTTP threads)
+    def current(self) -> _Snapshot | None:
+        """What a viewer should see now: the newest frame, under the newest status once no
+        frame has come for STALE_REDRAW_S (redrawn at most once a second)."""
+        snap, fv = self._snap, self._fv
+        if snap is None or fv is None or fv is snap.fv:
+            return snap
+        if fv.t_publish_s - snap.fv.t_publish_s < STALE_REDRAW_S:
+            return snap
+        old = self._stale
+        if old is not None and old.frame is snap.frame and fv.t_publish_s - old.fv.t_publish_s < 1:
+            return old
+        self._stale = _Snapshot(snap.frame, fv)
+        return self._stale
+
     def jpeg(self, snap: _Snapshot) -> bytes:
         """The overlay JPEG of a snapshot, drawn once and shared by every viewer."""
         if snap.jpeg is None:
@@ -520,7 +538,7 @@ class _Handler(BaseHTTPRequestHandler):
         elif path == "/metrics":
             self._send(HTTPStatus.OK, st.metrics.render(), METRICS_CONTENT_TYPE)
         elif path == "/frame.jpg":
-            snap = st._snap
+            snap = st.current()
             if snap is None:
                 self._error(HTTPStatus.SERVICE_UNAVAILABLE, "no frame published yet")
             else:
@@ -616,7 +634,7 @@ class _Handler(BaseHTTPRequestHandler):
             sent: _Snapshot | None = None
             next_s = time.monotonic()
             while not st._stopping.is_set():
-                snap = st._snap
+                snap = st.current()
                 if snap is not None and snap is not sent:
                     jpeg = st.jpeg(snap)
                     self.wfile.write(

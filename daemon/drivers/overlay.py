@@ -159,6 +159,10 @@ def draw_overlay(image: np.ndarray, fv: FeatureVector | None, fps: float | None)
             draw_label(img, t, taken)
     if fv is None:
         line, colour = "NO DATA", COLOURS[TargetStatus.LOST.value]
+    elif not fv.flags & StatusFlags.SOURCE_OK:
+        line, colour = "SOURCE LOST", COLOURS[TargetStatus.LOST.value]
+    elif fv.flags & StatusFlags.DATA_STALE:
+        line, colour = "STALE", COLOURS[TargetStatus.LOST.value]
     elif fv.flags & StatusFlags.PAUSED:
         line, colour = "PAUSED", COLOURS[TargetStatus.ACQUIRING.value]
     elif fv.valid:
