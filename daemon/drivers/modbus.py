@@ -58,6 +58,8 @@ _START_TIMEOUT_S = 20.0
 _REPLY_TIMEOUT_S = 1.0
 _SERVER_NICE = 5
 _STATS_PERIOD_S = 0.25
+_PYMODBUS_LOG_BURST = 5
+_PYMODBUS_LOG_WINDOW_S = 10.0
 _WATCH_PERIOD_S = 0.05
 _RTU_REOPEN_S = 2.0
 _WRITE_FCS = (6, 16)
@@ -582,14 +584,41 @@ class _Channel:
 
 
 class _ForwardLogs(logging.Handler):
-    """In the server process: every log record goes to the daemon, which logs it."""
+    """In the server process: log records go to the daemon, which logs them.
+
+    pymodbus logs one line per malformed request, so a client sending garbage could flood the
+    journal: its records are limited to ``_PYMODBUS_LOG_BURST`` per ``_PYMODBUS_LOG_WINDOW_S``,
+    the rest counted and reported in one line.
+    """
 
     def __init__(self, channel: _Channel) -> None:
         super().__init__()
         self.channel = channel
+        self._window_end_s = 0.0
+        self._in_window = 0
+        self._suppressed = 0
+
+    def _limited(self, record: logging.LogRecord) -> bool:
+        if not record.name.startswith("pymodbus"):
+            return False
+        now = time.monotonic()
+        if now >= self._window_end_s:
+            if self._suppressed:
+                self.channel.send(("log", log.name, logging.WARNING,
+                                   f"modbus: {self._suppressed} more pymodbus messages "
+                                   f"suppressed in {_PYMODBUS_LOG_WINDOW_S:.0f} s", "", 0))
+            self._window_end_s = now + _PYMODBUS_LOG_WINDOW_S
+            self._in_window = self._suppressed = 0
+        self._in_window += 1
+        if self._in_window > _PYMODBUS_LOG_BURST:
+            self._suppressed += 1
+            return True
+        return False
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
+            if self._limited(record):
+                return
             text = record.getMessage()
             if record.exc_info:
                 text += "\n" + logging.Formatter().formatException(record.exc_info)
