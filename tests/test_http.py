@@ -528,6 +528,9 @@ def test_the_daemon_builds_the_server_with_its_identity():
             )
             == 1
         )
+        srv.set_identity({**ident, "config_checksum": 0xABCDEF01})  # after a reload
+        assert json.loads(_get(srv, "/api/status")[1])["identity"]["config_checksum"] == 0xABCDEF01
+        assert _metric(srv, "sonotrack_info", {"config_checksum": "abcdef01"}) == 1
     finally:
         srv.stop()
 

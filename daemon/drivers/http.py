@@ -138,9 +138,9 @@ class StatusServer:
         """``identity``: product, version, config checksum (shown on the page, in metrics)."""
         self.cfg = cfg
         self.metrics = metrics if metrics is not None else Metrics()
-        self.identity = dict(identity or {})
-        if self.identity:
-            self.metrics.set_identity(self.identity)
+        self.identity: dict[str, Any] = {}
+        if identity:
+            self.set_identity(identity)
         self.port: int | None = None
         self._commands: cmd.CommandQueue | None = None
         self._httpd: _Server | None = None
@@ -208,6 +208,11 @@ class StatusServer:
             self._thread = None
 
     # ------------------------------------------------------------------ wiring
+    def set_identity(self, identity: dict[str, Any]) -> None:
+        """Product, version and configuration checksum (the service calls it after a reload)."""
+        self.identity = dict(identity)
+        self.metrics.set_identity(self.identity)
+
     def watch_recording(self, provider: Callable[[], RecordingStats | None]) -> None:
         """Show a recorder's state on the page and in the metrics."""
         self._recording = provider
