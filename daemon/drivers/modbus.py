@@ -201,6 +201,7 @@ class _Server:
         self._replies: dict[int, asyncio.Future[bool]] = {}
         self._next_request = 0
         self._lock = threading.Lock()
+        self._stop_requested = threading.Event()  # also before the loop exists
         self._pending: FeatureVector | None = None
         self._scheduled = False
         self._last_fv: FeatureVector | None = None
@@ -245,6 +246,7 @@ class _Server:
 
     def request_stop(self) -> None:
         """(any thread) Stop serving."""
+        self._stop_requested.set()
         loop, stop_event = self._loop, self._stop_event
         if loop is not None and stop_event is not None:
             with contextlib.suppress(RuntimeError):
@@ -380,10 +382,10 @@ class _Server:
         assert self._wake is not None and self._stop_event is not None
         next_rtu_try = time.monotonic() + _RTU_REOPEN_S
         next_stats = 0.0
-        while not self._stop_event.is_set():
+        while not (self._stop_event.is_set() or self._stop_requested.is_set()):
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), timeout=_WATCH_PERIOD_S)
-            if self._stop_event.is_set():
+            if self._stop_event.is_set() or self._stop_requested.is_set():
                 return
             now = time.monotonic()
             if self._wake.is_set():
