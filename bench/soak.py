@@ -7,8 +7,11 @@ The numbers come from the daemon's own feature log (every processed frame's ``pr
 ``latency_ms`` and the cumulative deadline-miss and dropped-frame counters). Definitions are
 those of ``daemon.watchdog``. ``SONOTRACK_SOAK_S`` shortens the run for a quick look;
 ``SONOTRACK_SOAK_KEEP=1`` keeps the working folder (feature log, stderr) for a closer look.
-The machine should be otherwise idle: other processes on the daemon's core show up as
-processing-time outliers (the tracker itself is descheduled), not as anything the daemon did.
+It runs twice where the user may use real-time scheduling: with normal scheduling and under
+SCHED_RR priority 20, as the unit file's optional drop-in does (``SONOTRACK_SOAK_RT=0`` or
+``=1`` runs only one of them). The machine should be otherwise
+idle: other processes on the daemon's core show up as processing-time outliers (the tracker
+itself is descheduled), not as anything the daemon did.
 """
 
 from __future__ import annotations
@@ -28,7 +31,6 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 DURATION_S = float(os.environ.get("SONOTRACK_SOAK_S", "60"))
-TARGETS = {"proc_p99_ms": 10.0, "latency_p99_ms": 15.0}
 
 
 def _free_port() -> int:
@@ -37,10 +39,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _pin(cpu: int | None):
-    if cpu is None:
-        return None
-    return lambda: os.sched_setaffinity(0, {cpu})
+def _pin(cpu: int | None, realtime: bool = False):
+    def setup() -> None:
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(20))
+
+    return setup if cpu is not None or realtime else None
 
 
 def _config(workdir: Path) -> Path:
@@ -67,8 +73,8 @@ def _records(workdir: Path) -> list[dict]:
     return out
 
 
-def soak(duration_s: float = DURATION_S) -> dict:
-    """Run the soak; the measured numbers as a dict."""
+def soak(duration_s: float = DURATION_S, realtime: bool = False) -> dict:
+    """Run the soak (the daemon under SCHED_RR 20 if ``realtime``); the numbers as a dict."""
     workdir = Path(tempfile.mkdtemp(prefix="soak", dir="/tmp"))
     cores = sorted(os.sched_getaffinity(0))
     daemon_cpu, hog_cpu = (cores[0], cores[1]) if len(cores) >= 2 else (None, None)
@@ -92,7 +98,7 @@ def soak(duration_s: float = DURATION_S) -> dict:
             [sys.executable, "-m", "daemon", "run", "--config", str(_config(workdir))],
             cwd=workdir, env=env, stdout=subprocess.DEVNULL,
             stderr=open(workdir / "stderr", "w"),  # noqa: SIM115
-            preexec_fn=_pin(daemon_cpu),  # noqa: PLW1509
+            preexec_fn=_pin(daemon_cpu, realtime),  # noqa: PLW1509
         )
         t_end = time.monotonic() + duration_s + 60.0  # generous start-up allowance
         started = None
@@ -125,6 +131,7 @@ def soak(duration_s: float = DURATION_S) -> dict:
     return {
         "duration_s": duration_s,
         "pinned": daemon_cpu is not None,
+        "realtime": realtime,
         "frames": len(frames),
         "valid": sum(1 for r in frames if r["flags"] & 8),
         "proc_p50_ms": float(np.percentile(proc_ms, 50)),
@@ -139,36 +146,68 @@ def soak(duration_s: float = DURATION_S) -> dict:
     }
 
 
-def _mark(ok: bool) -> str:
-    return "met" if ok else "**missed**"
+def _mark(value: float, limit: float) -> str:
+    return f"{value:g}" if value <= limit else f"**{value:g}**"
+
+
+def _realtime_allowed() -> bool:
+    import resource
+
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= 20
+
+
+def _variants() -> list[bool]:
+    """Which runs: normal scheduling, and SCHED_RR where this user may (SONOTRACK_SOAK_RT:
+    "0" normal only, "1" real-time only, unset both)."""
+    choice = os.environ.get("SONOTRACK_SOAK_RT", "")
+    if choice == "0":
+        return [False]
+    if choice:
+        return [True]
+    return [False, True] if _realtime_allowed() else [False]
+
+
+def _column(r: dict) -> list[str]:
+    return [
+        f"{r['proc_p50_ms']:.2f} / {_mark(round(r['proc_p99_ms'], 2), 10.0)} / "
+        f"{r['proc_max_ms']:.2f}",
+        f"{r['latency_p50_ms']:.2f} / {_mark(round(r['latency_p99_ms'], 2), 15.0)} "
+        f"({r['latency_max_ms']:.2f})",
+        _mark(r["deadline_misses"], 0),
+        _mark(r["dropped_frames"], 0),
+        f"{r['frames']} / {r['valid']}",
+        str(r["watchdog_pings"]),
+    ]
 
 
 def run() -> str:
-    r = soak()
-    where = ("daemon pinned to one core, a busy loop on the other" if r["pinned"]
-             else "single core: no pinning, the busy loop shares it")
-    rows = [
-        ("processing p50 / p99 / max (ms)",
-         f"{r['proc_p50_ms']:.2f} / {r['proc_p99_ms']:.2f} / {r['proc_max_ms']:.2f}",
-         "p99 <= 10", _mark(r["proc_p99_ms"] <= TARGETS["proc_p99_ms"])),
-        ("latency capture-to-publish p50 / p99 (max) (ms)",
-         f"{r['latency_p50_ms']:.2f} / {r['latency_p99_ms']:.2f} ({r['latency_max_ms']:.2f})",
-         "p99 <= 15", _mark(r["latency_p99_ms"] <= TARGETS["latency_p99_ms"])),
-        ("deadline misses (latency > 40 ms)", str(r["deadline_misses"]), "0",
-         _mark(r["deadline_misses"] == 0)),
-        ("dropped frames", str(r["dropped_frames"]), "0", _mark(r["dropped_frames"] == 0)),
-        ("frames processed / with valid features", f"{r['frames']} / {r['valid']}", "", ""),
-        ("WATCHDOG=1 sent (WATCHDOG_USEC 2 s)", str(r["watchdog_pings"]), "", ""),
+    results = [soak(realtime=realtime) for realtime in _variants()]
+    first = results[0]
+    where = ("the daemon pinned to one core, a busy loop pinned to the other" if first["pinned"]
+             else "a single core: no pinning, the busy loop shares it")
+    heads = ["SCHED_RR 20" if r["realtime"] else "normal scheduling" for r in results]
+    measures = [
+        ("processing p50 / p99 / max (ms)", "p99 <= 10"),
+        ("latency capture-to-publish p50 / p99 (max) (ms)", "p99 <= 15"),
+        ("deadline misses (latency > 40 ms)", "0"),
+        ("dropped frames", "0"),
+        ("frames processed / with valid features", ""),
+        ("WATCHDOG=1 sent (WATCHDOG_USEC 2 s)", ""),
     ]
+    cols = [_column(r) for r in results]
     lines = [
-        f"## soak: sonotrackd run, phantom 'lateral' at 25 fps, {r['duration_s']:g} s",
+        f"## soak: sonotrackd run, phantom 'lateral' at 25 fps, {first['duration_s']:g} s",
         "",
-        f"{where}; default outputs (Modbus TCP, status page) on loopback; feature log on.",
+        f"On {where}; default outputs (Modbus TCP, status page) on loopback; feature log on. "
+        "Values over target in bold. SCHED_RR is the unit file's optional drop-in "
+        "(CPUSchedulingPolicy=rr); other processes on the daemon's core show as outliers in "
+        "the normal-scheduling column.",
         "",
-        "| measure | value | target | |",
-        "|---|---|---|---|",
+        "| measure | " + " | ".join(heads) + " | target |",
+        "|---|" + "---|" * len(heads) + "---|",
     ]
-    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    for i, (name, target) in enumerate(measures):
+        lines.append(f"| {name} | " + " | ".join(c[i] for c in cols) + f" | {target} |")
     return "\n".join(lines)
 
 

@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -110,6 +111,24 @@ def calibration_loaded(settings: Settings, profile: str) -> bool:
     """True when the active profile is a configured one, not the built-in placeholder."""
     prof = settings.calibration.profiles.get(profile)
     return prof is not None and prof != CalibrationProfile()
+
+
+def _yield_to_the_loop() -> None:
+    """Lower the calling (worker) thread below the loop: under SCHED_RR/FIFO one step of
+    real-time priority (or normal scheduling), otherwise a higher nice value. Best effort."""
+    try:
+        policy = os.sched_getscheduler(0)  # Linux: 0 is the calling thread
+        if policy in (os.SCHED_RR, os.SCHED_FIFO):
+            prio = os.sched_getparam(0).sched_priority
+            if prio > 1:
+                os.sched_setscheduler(0, policy, os.sched_param(prio - 1))
+            else:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        else:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + 5, 19))
+    except (OSError, AttributeError):
+        pass
 
 
 def _invalid(targets: tuple[TargetFeatures, ...], reason: str) -> tuple[TargetFeatures, ...]:
@@ -439,6 +458,7 @@ class Service:
         self._auto.start()
 
     def _auto_acquire(self, image: Any) -> None:
+        _yield_to_the_loop()
         try:
             found = self.pipeline.auto_acquire(image)
         except (SonotrackError, ValueError) as err:
