@@ -1,12 +1,14 @@
 """Modbus polling load: ``sonotrackd run`` on the phantom at 25 fps, read by 8 pymodbus clients.
 
-Three phases of ``SONOTRACK_MODBUS_BENCH_S`` seconds each (default 20) after a warm-up: no
-client, 8 clients each polling the whole read block (two requests: input registers 16..119 and
-120..199) at 100 Hz, and the same 8 clients back to back (no pause). Reported per phase: requests
-served per second, request latency p50/p99 seen by the clients, block reads that mixed two
-frames (``frame_seq`` copies disagreeing; must be 0), failed requests, and the loop's own
-processing time and latency (from the daemon's feature log, definitions of ``daemon.watchdog``).
-The target: the loop's p99 processing time under the 100 Hz load within 20 % of the unloaded one.
+After a warm-up, ``SONOTRACK_MODBUS_BENCH_S`` seconds (default 20) without clients and as many
+with 8 clients each polling the whole read block (two requests: input registers 16..119 and
+120..199) at 100 Hz, alternating in five slices each so that a disturbance is as likely to hit
+either; then half as long with the same 8 clients back to back (no pause). Reported per
+phase: requests served per second, request latency p50/p99 seen by the clients, block reads
+that mixed two frames (``frame_seq`` copies disagreeing; must be 0), failed requests, and the
+loop's own processing time and latency (from the daemon's feature log, definitions of
+``daemon.watchdog``). The target: the loop's p99 processing time under the 100 Hz load within
+20 % of the unloaded one.
 
 On a machine with two or more cores the daemon is pinned to core 0 and the clients (this
 process) to core 1, as a PLC would poll from another machine.
@@ -33,6 +35,7 @@ PHASE_S = float(os.environ.get("SONOTRACK_MODBUS_BENCH_S", "20"))
 WARMUP_S = 5.0
 CLIENTS = 8
 RATE_HZ = 100.0
+ROUNDS = 5
 TARGET_P99_INCREASE = 0.20
 
 
@@ -100,11 +103,25 @@ def _phase(port: int, rate_hz: float | None, duration_s: float) -> dict:
     lat = np.array([x for p in pollers for x in p.latencies_s]) * 1e3
     return {
         "t": (t_start, t_end),
+        "lat_ms": lat,
         "requests_per_s": len(lat) / (t_end - t_start),
         "lat_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "lat_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "inconsistent": sum(p.inconsistent for p in pollers),
         "failed": sum(p.failed for p in pollers),
+    }
+
+
+def _merge(parts: list[dict]) -> dict:
+    lat = np.concatenate([p["lat_ms"] for p in parts])
+    duration_s = sum(p["t"][1] - p["t"][0] for p in parts)
+    return {
+        "t": [p["t"] for p in parts],
+        "requests_per_s": len(lat) / duration_s,
+        "lat_p50_ms": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "lat_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "inconsistent": sum(p["inconsistent"] for p in parts),
+        "failed": sum(p["failed"] for p in parts),
     }
 
 
@@ -115,19 +132,21 @@ def _records(folder: Path) -> list[dict]:
     return [r for r in out if "seq" in r and r.get("proc_ms", 0) > 0]
 
 
-def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
-    sel = [r for r in recs if t[0] <= r["wall_time_s"] <= t[1]]
-    proc = np.array([r["proc_ms"] for r in sel])
-    lat = np.array([r["latency_ms"] for r in sel])
-    if not len(proc):
-        return {"frames": 0, "proc_p50_ms": float("nan"), "proc_p99_ms": float("nan"),
-                "latency_p99_ms": float("nan"), "valid": 0}
+def _loop_stats(recs: list[dict], windows: list[tuple[float, float]]) -> dict:
+    sel = [r for r in recs if any(a <= r["wall_time_s"] <= b for a, b in windows)]
+    tracked = [r for r in sel if r["flags"] & 8]  # frames with valid features
+    nan = float("nan")
+
+    def pct(rows: list[dict], key: str, q: float) -> float:
+        return float(np.percentile([r[key] for r in rows], q)) if rows else nan
+
     return {
         "frames": len(sel),
-        "valid": sum(1 for r in sel if r["flags"] & 8),
-        "proc_p50_ms": float(np.percentile(proc, 50)),
-        "proc_p99_ms": float(np.percentile(proc, 99)),
-        "latency_p99_ms": float(np.percentile(lat, 99)),
+        "valid": len(tracked),
+        "proc_p50_ms": pct(sel, "proc_ms", 50),
+        "proc_p99_ms": pct(sel, "proc_ms", 99),
+        "proc_p99_tracked_ms": pct(tracked, "proc_ms", 99),
+        "latency_p99_ms": pct(sel, "latency_ms", 99),
     }
 
 
@@ -148,6 +167,7 @@ def measure(phase_s: float = PHASE_S) -> dict:
     env.pop("NOTIFY_SOCKET", None)
     stderr_path = workdir / "stderr"
     old_affinity = os.sched_getaffinity(0)
+    load_before = os.getloadavg()[0]
     pin = (lambda: os.sched_setaffinity(0, {daemon_cpu})) if daemon_cpu is not None else None
     with open(stderr_path, "w") as err:
         proc = subprocess.Popen(
@@ -167,10 +187,19 @@ def measure(phase_s: float = PHASE_S) -> dict:
         if client_cpu is not None:
             os.sched_setaffinity(0, {client_cpu})
         time.sleep(WARMUP_S)
-        idle = {"t": (time.time(), time.time() + phase_s), "requests_per_s": 0.0}
-        time.sleep(phase_s)
-        loaded = _phase(port, RATE_HZ, phase_s)
+        # idle and loaded alternate in ROUNDS slices, so a disturbance (another process, a
+        # re-acquisition) is as likely to fall into either
+        idle_t: list[tuple[float, float]] = []
+        loaded_parts: list[dict] = []
+        for _ in range(ROUNDS):
+            t0 = time.time()
+            time.sleep(phase_s / ROUNDS)
+            idle_t.append((t0, time.time()))
+            loaded_parts.append(_phase(port, RATE_HZ, phase_s / ROUNDS))
+        idle = {"t": idle_t, "requests_per_s": 0.0}
+        loaded = _merge(loaded_parts)
         saturated = _phase(port, None, phase_s / 2)
+        saturated["t"] = [saturated["t"]]
         time.sleep(1.5)  # the feature log flushes every second
     finally:
         os.sched_setaffinity(0, old_affinity)
@@ -182,9 +211,18 @@ def measure(phase_s: float = PHASE_S) -> dict:
             proc.wait()
     recs = _records(workdir / "features")
     shutil.rmtree(workdir, ignore_errors=True)
-    out = {"pinned": daemon_cpu is not None, "phase_s": phase_s}
+    out = {"pinned": daemon_cpu is not None, "phase_s": phase_s, "loadavg": load_before}
     for name, ph in (("idle", idle), ("loaded", loaded), ("saturated", saturated)):
+        ph = {k: v for k, v in ph.items() if k != "lat_ms"}
         out[name] = {**ph, **_loop_stats(recs, ph["t"])}
+    # per slice pair: p99 loaded / p99 idle; the median is robust to one disturbed slice
+    ratios = []
+    for ti, tl in zip(idle["t"], loaded["t"], strict=True):
+        pi = _loop_stats(recs, [ti])["proc_p99_ms"]
+        pl = _loop_stats(recs, [tl])["proc_p99_ms"]
+        if pi > 0:
+            ratios.append(pl / pi)
+    out["slice_ratio_median"] = float(np.median(ratios)) if ratios else float("nan")
     return out
 
 
@@ -213,8 +251,13 @@ def run() -> str:
          f"{_fmt(i['proc_p50_ms'])} / {_fmt(i['proc_p99_ms'])}",
          f"{_fmt(l['proc_p50_ms'])} / {_fmt(l['proc_p99_ms'])}",
          f"{_fmt(s['proc_p50_ms'])} / {_fmt(s['proc_p99_ms'])}", ""),
+        ("loop processing p99, frames with valid features (ms)",
+         _fmt(i["proc_p99_tracked_ms"]), _fmt(l["proc_p99_tracked_ms"]),
+         _fmt(s["proc_p99_tracked_ms"]), ""),
         ("loop p99 change vs no load", "", f"{change * 100:+.0f} %", "",
          f"<= +{TARGET_P99_INCREASE * 100:.0f} %: {met}"),
+        (f"same, median over {ROUNDS} alternating slice pairs", "",
+         f"{(r['slice_ratio_median'] - 1) * 100:+.0f} %", "", ""),
         ("loop latency p99 (ms)", _fmt(i["latency_p99_ms"]), _fmt(l["latency_p99_ms"]),
          _fmt(s["latency_p99_ms"]), ""),
         ("frames processed / valid", f"{i['frames']} / {i['valid']}",
@@ -224,7 +267,8 @@ def run() -> str:
         f"## modbus: {CLIENTS} clients polling the whole block, sonotrackd on the phantom "
         f"at 25 fps ({r['phase_s']:g} s per phase)",
         "",
-        f"{where}; each poll is two FC04 reads (104 + 80 registers).",
+        f"{where}; each poll is two FC04 reads (104 + 80 registers); load average "
+        f"{r['loadavg']:.2f} at the start (other work on the machine makes p99 noisy).",
         "",
         f"| measure | no clients | {CLIENTS} x {RATE_HZ:g} Hz | {CLIENTS} back to back | "
         "target |",

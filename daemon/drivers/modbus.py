@@ -56,7 +56,7 @@ log = logging.getLogger("sonotrack.modbus")
 
 _START_TIMEOUT_S = 20.0
 _REPLY_TIMEOUT_S = 1.0
-_SERVER_NICE = 5
+_SERVER_NICE = 19
 _STATS_PERIOD_S = 0.25
 _PYMODBUS_LOG_BURST = 5
 _PYMODBUS_LOG_WINDOW_S = 10.0
@@ -631,7 +631,7 @@ class _ForwardLogs(logging.Handler):
 
 
 def _lower_priority() -> None:
-    """The server yields the CPU to the loop: normal (not real-time) scheduling, nice 5."""
+    """The server yields the CPU to the loop: normal (not real-time) scheduling, nice 19."""
     try:
         if os.sched_getscheduler(0) not in (os.SCHED_OTHER, os.SCHED_BATCH):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
