@@ -198,7 +198,7 @@ def run() -> str:
     lines = [
         f"## soak: sonotrackd run, phantom 'lateral' at 25 fps, {first['duration_s']:g} s",
         "",
-        f"On {where}; default outputs (Modbus TCP, status page) on loopback; feature log on. "
+        f"Setup: {where}; default outputs (Modbus TCP, status page) on loopback; feature log on. "
         "Values over target in bold. SCHED_RR is the unit file's optional drop-in "
         "(CPUSchedulingPolicy=rr); other processes on the daemon's core show as outliers in "
         "the normal-scheduling column.",
