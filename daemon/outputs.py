@@ -23,10 +23,11 @@ from typing import Any, Protocol, runtime_checkable
 
 from daemon import __version__
 from daemon.commands import CommandQueue
-from daemon.config import Settings, settings_checksum
+from daemon.config import Settings
 from daemon.errors import OutputError
 from daemon.features import FeatureVector
 from daemon.frames import Frame
+from daemon.registers import identity_from_settings
 
 log = logging.getLogger(__name__)
 
@@ -54,12 +55,9 @@ class FrameOutput(Output, Protocol):
 
 
 def identity(settings: Settings) -> dict[str, Any]:
-    """What a PLC reads to know which daemon and which configuration it talks to."""
-    return {
-        "product": "sonotrack",
-        "version": __version__,
-        "config_checksum": settings_checksum(settings),
-    }
+    """What a PLC reads to know which daemon and configuration it talks to (and the profile
+    names, whose index selects a calibration profile over Modbus)."""
+    return identity_from_settings(settings, __version__)
 
 
 def _load(module: str, attr: str) -> Any | None:

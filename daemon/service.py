@@ -507,7 +507,12 @@ class Service:
                 if not math.isfinite(value):
                     raise ValueError(f"desired {name} = {value!r}: not a finite number")
                 values[name] = float(value)
-            self.desired.setdefault(c.target_id, {}).update(values)
+            # the complete set of s* for that target (what a PLC writes as one block);
+            # an empty set clears them
+            if values:
+                self.desired[c.target_id] = values
+            else:
+                self.desired.pop(c.target_id, None)
             log.info("desired features of target %d: %s", c.target_id, values)
         elif isinstance(c, cmd.Pause):
             self.paused = True
@@ -531,12 +536,18 @@ class Service:
             return
         self.fanout.add(rec, self.commands)
         self.recorder = rec
-        for out in self.fanout.outputs:  # let the status page show the recording
-            watch = getattr(out, "watch_recording", None)
-            stats = getattr(rec, "stats", None)
-            if watch is not None and callable(stats):
-                watch(stats)
+        self._watch_recording()
         log.info("recording into %s", where)
+
+    def _watch_recording(self) -> None:
+        """Let outputs that show the recording (the status page) follow the running one."""
+        stats = getattr(self.recorder, "stats", None)
+        if not callable(stats):
+            return
+        for out in self.fanout.outputs:
+            watch = getattr(out, "watch_recording", None)
+            if callable(watch):
+                watch(stats)
 
     def _stop_recording(self) -> None:
         if self.recorder is None:
@@ -673,6 +684,7 @@ class Service:
                 fresh = Fanout()
         fresh.outputs.extend(keep)
         self.fanout = fresh
+        self._watch_recording()
 
 
 # --------------------------------------------------------------------------- CLI

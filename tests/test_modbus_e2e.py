@@ -215,3 +215,51 @@ def test_valid_bit_goes_down_when_the_source_stops(tmp_path) -> None:
     finally:
         rc = d.stop()
     assert rc == 0, d.log()[-2000:]
+
+
+def test_select_profile_over_modbus_changes_the_mm_scale(tmp_path) -> None:
+    """Profiles are offered by index (sorted names); selecting one rescales mm at once."""
+    d = Daemon(
+        tmp_path,
+        "[calibration.profiles.default]\nsx_mm_per_px = 0.1\nsy_mm_per_px = 0.1\n"
+        "[calibration.profiles.deep]\nsx_mm_per_px = 0.2\nsy_mm_per_px = 0.25\n",
+    )
+    try:
+        x = d.wait(lambda x: x["status_flags"] & VALID, START_TIMEOUT_S, "valid features")
+        assert x["profile_index"] == 1  # sorted: deep, default
+        r = d.client.write_register(A["cmd_profile"].address, 0)
+        assert not r.isError(), r
+        r = d.client.write_register(A["cmd_code"].address, int(rm.Command.SELECT_PROFILE))
+        assert not r.isError(), r
+        x = d.wait(lambda x: x["profile_index"] == 0 and x["status_flags"] & VALID, 3.0, "deep")
+        area_ratio = x["t0_area_mm2"] / x["t0_area_px"]
+        assert area_ratio == pytest.approx(0.2 * 0.25, rel=1e-4)
+        # an index past the list is refused with exception 03 and nothing changes
+        r = d.client.write_register(A["cmd_profile"].address, 7)
+        r = d.client.write_register(A["cmd_code"].address, int(rm.Command.SELECT_PROFILE))
+        assert r.isError() and r.exception_code == 3
+        assert d.read()["profile_index"] == 0
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()[-2000:]
+
+
+def test_reload_publishes_the_new_configuration_checksum(tmp_path) -> None:
+    d = Daemon(tmp_path)
+    try:
+        x0 = d.read(0, 16)
+        cfg = tmp_path / "sonotrack.toml"
+        cfg.write_text(cfg.read_text() + "[calibration.profiles.default]\nsx_mm_per_px = 0.2\n")
+        d.proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            x = d.read(0, 16)
+            if x["config_checksum"] != x0["config_checksum"]:
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError(f"checksum unchanged after reload\n{d.log()[-2000:]}")
+        assert "configuration reloaded" in d.log()
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()[-2000:]

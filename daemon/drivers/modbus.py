@@ -220,6 +220,12 @@ class _Server:
         self.frames_written = 0
 
     # ------------------------------------------------------------------ from the daemon
+
+    def set_identity(self, identity: dict[str, Any]) -> None:
+        """New identity after a configuration reload (checksum, profile names)."""
+        self._profiles = list(identity.get("profiles", ()))
+        self.identity = identity
+
     def on_fv(self, fv: FeatureVector) -> None:
         """(receiver thread) The newest FeatureVector: latest wins."""
         loop, wake = self._loop, self._wake
@@ -649,7 +655,10 @@ def _server_main(cfg_data: dict[str, Any], identity: dict[str, Any], conn: Conne
     root.setLevel(level)
     logging.getLogger("pymodbus").setLevel(max(level, logging.WARNING))
     _lower_priority()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon decides when we stop
+    # the daemon decides when we stop (systemd signals the whole cgroup on stop; a dead
+    # daemon closes the pipe, which stops us too)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     server = _Server(ModbusConfig.model_validate(cfg_data), identity, channel)
 
     def receive() -> None:
@@ -664,6 +673,8 @@ def _server_main(cfg_data: dict[str, Any], identity: dict[str, Any], conn: Conne
                 server.on_fv(msg[1])
             elif kind == "reply":
                 server.on_reply(msg[1], msg[2])
+            elif kind == "identity":
+                server.set_identity(msg[1])
             elif kind == "stop":
                 server.request_stop()
                 return
@@ -750,6 +761,16 @@ class ModbusOutput:
         self._spawn()
         self._feeder = threading.Thread(target=self._feed, name="modbus-feed", daemon=True)
         self._feeder.start()
+
+    def set_identity(self, identity: dict[str, Any]) -> None:
+        """After a reload that kept this output: publish the new checksum and profiles."""
+        new = dict(identity)
+        new.setdefault("product", rm.PRODUCT)
+        new.setdefault("map_version", rm.MAP_VERSION)
+        self.identity = new
+        child = self._child
+        if child is not None:
+            child.channel.send(("identity", new))
 
     def publish(self, fv: FeatureVector) -> None:
         """Put the newest FeatureVector in the slot (latest wins; never blocks)."""
