@@ -96,21 +96,21 @@ def region_levels(
     The regions come from the contour offset along its outward normals (cheap polygon fills
     instead of large morphological dilations).
     """
+    # on every other row and column: a quarter of the pixels, the same medians in effect
+    sub = smoothed[::2, ::2]
+
     def fill(pts: np.ndarray) -> np.ndarray:
-        m = np.zeros(smoothed.shape, np.uint8)
-        cv2.fillPoly(m, [np.round(pts).astype(np.int32)], 1)
+        m = np.zeros(sub.shape, np.uint8)
+        cv2.fillPoly(m, [np.round(pts * 0.5).astype(np.int32)], 1)
         return m
 
     core = fill(contour - normals * max(1.0, ring_px / 3))
     near = fill(contour + normals * 2.0)
     far = fill(contour + normals * float(ring_px))
-    ring = (far > 0) & (near == 0)
-    # every other row and column: a quarter of the pixels, the same medians in effect
-    sub = np.s_[::2, ::2]
-    vin = smoothed[sub][core[sub] > 0]
+    vin = sub[core > 0]
     if vin.size == 0:
-        vin = smoothed[fill(contour) > 0]
-    vout = smoothed[sub][ring[sub]]
+        vin = sub[fill(contour) > 0]
+    vout = sub[(far > 0) & (near == 0)]
     if vin.size == 0 or vout.size == 0:
         return float(np.min(smoothed)), float(np.max(smoothed))
     return float(np.median(vin)), float(np.median(vout))
@@ -159,6 +159,6 @@ def force_field(
         )
         energy += (p.w_roi * 6.0) * well
     fx, fy = _grad(energy)
-    r = np.clip((tau - g) / delta, -1.0, 1.0)
-    stack = np.dstack([-fx, -fy, r]).astype(np.float32)
+    r = np.clip((tau - g) * np.float32(1.0 / delta), -1.0, 1.0)
+    stack = cv2.merge([-fx, -fy, r])
     return ForceField(stack, origin_px, tau, delta, p.w_region, g)

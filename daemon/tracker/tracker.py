@@ -323,7 +323,7 @@ class MultiTracker:
             outside = 1.0 - np.mean((roi[iy, ix] > 0) & inside_frame)
             if outside > p.max_outside_fraction:
                 reason = f"contour left the image area ({outside:.0%} outside)"
-            elif self_intersects(contour[::8]):
+            elif self_intersects(contour[::10]):
                 reason = "contour intersects itself"
         if reason:
             return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)
