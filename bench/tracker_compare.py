@@ -19,7 +19,7 @@ from daemon.tracker.descriptors import to_points
 from daemon.tracking import TrackingPipeline
 
 SEQUENCES = ("lateral", "tilt", "contraction", "distractor")
-SKIMAGE_FRAMES = 25  # per sequence: scikit-image is slow
+SKIMAGE_FRAMES = None  # per sequence (None: all, the same frames as the others)
 
 
 def _poly_features(pts: np.ndarray) -> tuple[float, float, float]:
@@ -134,7 +134,7 @@ def run() -> str:
         o_t += t
         o_s += sp
         o_e += e
-        t, e = skimage_snake(seq, SKIMAGE_FRAMES, init)
+        t, e = skimage_snake(seq, SKIMAGE_FRAMES or n, init)
         s_t += t
         s_e += e
         t, e = threshold_baseline(seq, n, init)

@@ -77,6 +77,9 @@ class PotentialConfig(_Section):
     region_level: float = Field(
         0.65, gt=0, lt=1, description="boundary level between inside (0) and outside (1)"
     )
+    local_levels: bool = Field(
+        True, description="outside level measured along each normal (depth gain, neighbours)"
+    )
 
 
 class CalibrationProfile(_Section):

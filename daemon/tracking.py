@@ -36,6 +36,7 @@ def track_params(settings: Settings) -> TrackParams:
         w_term=pot.w_term,
         w_region=pot.w_region,
         region_level=pot.region_level,
+        local_levels=pot.local_levels,
         bright=settings.target.polarity == "bright",
     )
     acq = AcquireParams(

@@ -72,6 +72,7 @@ def evolve(
     w_region = field.w_region
     ox, oy = field.origin_px
     stack = field.stack
+    tau_pts, inv_delta = field.tau_pts, field.inv_delta_pts
     N = n_pts
     stop = STOP_MAX_ITER
     it = 0
@@ -92,7 +93,8 @@ def evolve(
         if w_region > 0:
             tx = v[2 * N : 3 * N]
             ty = v[3 * N :]
-            w = (w_region * s[:, 2]) / (np.hypot(tx, ty) + 1e-9)
+            r = np.clip((tau_pts - s[:, 2]) * inv_delta, -1.0, 1.0)
+            w = (w_region * r) / (np.hypot(tx, ty) + 1e-9)
             F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
         else:
             F = np.concatenate([s[:, 0], s[:, 1]]).astype(float)

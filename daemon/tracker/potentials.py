@@ -32,14 +32,18 @@ class PotentialParams:
     w_term: float = 0.0
     w_region: float = 1.0
     region_level: float = 0.5  # boundary between the inside (0) and outside (1) levels
+    local_levels: bool = True  # outside level measured along each normal, not one for all
     bright: bool = False
 
 
 @dataclass(slots=True)
 class ForceField:
-    """Force components and region value on a window; ``origin_px`` is its top-left in the frame.
+    """Force components and intensity on a window; ``origin_px`` is its top-left in the frame.
 
-    ``stack`` is float32 (H, W, 3): fx, fy (the normalised image force) and r (region value).
+    ``stack`` is float32 (H, W, 3): fx, fy (the normalised image force) and the smoothed
+    intensity g. The region value at contour point i is clip((tau_i - g) / delta_i, -1, 1),
+    with the thresholds ``tau_pts`` and ``inv_delta_pts`` (one per contour point) measured on
+    the previous contour; ``tau`` and ``delta`` are their contour-wide values.
     """
 
     stack: np.ndarray
@@ -47,16 +51,8 @@ class ForceField:
     tau: float
     delta: float
     w_region: float
-    smoothed: np.ndarray  # the filtered intensity (dark target convention), float32
-
-    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear samples (N, 3) of fx, fy, r at frame coordinates x, y."""
-        mx = (x - self.origin_px[0]).astype(np.float32).reshape(1, -1)
-        my = (y - self.origin_px[1]).astype(np.float32).reshape(1, -1)
-        out = cv2.remap(
-            self.stack, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        return out.reshape(-1, 3)
+    tau_pts: np.ndarray
+    inv_delta_pts: np.ndarray
 
 
 def disk(radius: int) -> np.ndarray:
@@ -124,17 +120,29 @@ def force_field(
     origin_px: tuple[int, int],
     p: PotentialParams,
     ring_px: int = 12,
+    local: bool = True,
 ) -> ForceField:
     """The force field of the combined potential on one window.
 
     ``roi_window`` is the scanner's image area (uint8 0/1) aligned with ``window_u8``;
-    ``contour_window`` (M, 2) the previous contour in window coordinates and ``normals`` its
-    outward unit normals, which set the inside and outside levels.
+    ``contour_window`` (N, 2) the previous contour in window coordinates, at the points the
+    evolution will use, and ``normals`` its outward unit normals: they set the inside and
+    outside levels (per point with ``local_levels``, unless ``local`` is False: a contour just
+    acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
-    m_in, m_out = region_levels(g, contour_window, normals, ring_px)
+    m_in, m_out = region_levels(g, contour_window[::2], normals[::2], ring_px)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
+    n = contour_window.shape[0]
+    if p.local_levels and local:
+        out_i = local_outside_levels(g, contour_window, normals, ring_px)
+        out_i = np.maximum(out_i, m_in + 2.0)
+        tau_pts = m_in + p.region_level * (out_i - m_in)
+        inv_delta_pts = 2.0 / (out_i - m_in)
+    else:
+        tau_pts = np.full(n, tau)
+        inv_delta_pts = np.full(n, 1.0 / delta)
 
     energy = np.zeros_like(g)
     if p.w_line > 0:
@@ -159,6 +167,24 @@ def force_field(
         )
         energy += (p.w_roi * 6.0) * well
     fx, fy = _grad(energy)
-    r = np.clip((tau - g) * np.float32(1.0 / delta), -1.0, 1.0)
-    stack = cv2.merge([-fx, -fy, r])
-    return ForceField(stack, origin_px, tau, delta, p.w_region, g)
+    stack = cv2.merge([-fx, -fy, g])
+    return ForceField(stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts)
+
+
+def local_outside_levels(
+    smoothed: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int
+) -> np.ndarray:
+    """The outside level at each contour point: the median of the smoothed image along the
+    outward normal from 3 px to ring_px, then averaged over the neighbouring points (about
+    +-20 degrees of arc), so depth gain and nearby structures set a local threshold."""
+    offsets = np.arange(3.0, ring_px + 0.5, 2.0)
+    pts = contour[None, :, :] + offsets[:, None, None] * normals[None, :, :]
+    mx = pts[..., 0].astype(np.float32)
+    my = pts[..., 1].astype(np.float32)
+    vals = cv2.remap(smoothed, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    med = np.median(vals, axis=0)
+    n = med.shape[0]
+    k = max(1, n // 16)
+    kernel = np.ones(2 * k + 1) / (2 * k + 1)
+    wrapped = np.r_[med[-k:], med, med[:k]]
+    return np.convolve(wrapped, kernel, mode="valid")

@@ -263,9 +263,15 @@ class MultiTracker:
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return self._mark_lost(t, "contour left the frame")
             win = frame[y0:y1, x0:x1]
-            pts, normals = contour_normals(q, 128)
+            pts, normals = contour_normals(q, p.design.points)
             field = force_field(
-                win, roi[y0:y1, x0:x1], pts - (x0, y0), normals, (x0, y0), p.potential
+                win,
+                roi[y0:y1, x0:x1],
+                pts - (x0, y0),
+                normals,
+                (x0, y0),
+                p.potential,
+                local=not t.fresh,
             )
             t_pre += time.perf_counter() - ta
             res = evolve(
