@@ -1,13 +1,18 @@
 """Tracker benchmark: ours vs scikit-image's active_contour vs a threshold baseline.
 
-Same phantom frames, same initial contour (acquired on the first frame), one OpenCV thread,
-all three methods in one run. Per-frame times exclude the acquisition frame; accuracy is the
-centroid and area error against the phantom's ground truth.
+Same frames, same initial contour (acquired by ours on the first frame), one OpenCV thread.
+The three methods run interleaved frame by frame, so a busy moment of the shared machine
+costs all of them alike. Per-frame times exclude the acquisition frame; accuracy is the
+centroid and area error against ground truth: the built-in phantom's sequences, and the
+physics-simulated pymust samples in ../shared (one target at a time).
 """
 
 from __future__ import annotations
 
+import json
 import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,56 +23,70 @@ from daemon.frames import Frame
 from daemon.tracker.descriptors import to_points
 from daemon.tracking import TrackingPipeline
 
-SEQUENCES = ("lateral", "tilt", "contraction", "distractor")
-SKIMAGE_FRAMES = None  # per sequence (None: all, the same frames as the others)
+PHANTOM = ("lateral", "tilt", "contraction", "distractor")
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+
+Truth = tuple[float, float, float]  # cx_px, cy_px, area_px
 
 
-def _poly_features(pts: np.ndarray) -> tuple[float, float, float]:
-    m = cv2.moments(pts.astype(np.float32))
-    a = abs(m["m00"])
-    return a, m["m10"] / m["m00"], m["m01"] / m["m00"]
-
-
-def _errors(area: float, cx: float, cy: float, truth) -> tuple[float, float]:
-    return float(np.hypot(cx - truth.cx_px, cy - truth.cy_px)), abs(
-        area - truth.area_px
-    ) / truth.area_px
-
-
-def ours(seq: str, n: int):
-    pipe = TrackingPipeline(Settings())
-    times, split, errs = [], [], []
-    for i in range(n):
+def phantom_frames(seq: str) -> Iterator[tuple[np.ndarray, Truth]]:
+    for i in range(sequence_length(seq)):
         img, truths = render(seq, i, 1)
-        tg = truths[0]
-        if i == 0:
-            pipe.acquire_seed(img, tg.cx_px, tg.cy_px)
-            init = to_points(pipe.tracker._targets[0].q, 256)  # noqa: SLF001
-        t0 = time.perf_counter()
-        (f,) = pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
-        dt = (time.perf_counter() - t0) * 1e3
-        if i == 0:
-            continue
-        times.append(dt)
-        tm = pipe.timings_ms
-        split.append((tm["preprocess"], tm["evolve"], tm["features"]))
-        errs.append(_errors(f.area_px, f.cx_px, f.cy_px, tg))
-    return times, split, errs, init
+        t = truths[0]
+        yield img, (t.cx_px, t.cy_px, t.area_px)
 
 
-def skimage_snake(seq: str, n: int, init: np.ndarray):
-    from skimage.filters import gaussian
-    from skimage.segmentation import active_contour
+def sample_frames(name: str, target: int) -> Iterator[tuple[np.ndarray, Truth]]:
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    for rec in truth["frames"]:
+        ok, fr = cap.read()
+        if not ok:
+            break
+        t = rec.get("targets", [rec["target"]])[target]
+        yield np.ascontiguousarray(fr[:, :, 0]), (t["cx"], t["cy"], t["area_px2"])
+    cap.release()
 
-    snake = init[:, ::-1].copy()  # (row, col)
-    times, errs = [], []
-    for i in range(n):
-        img, truths = render(seq, i, 1)
-        t0 = time.perf_counter()
-        smooth = gaussian(img, 3, preserve_range=False)
-        snake = active_contour(
+
+def _errors(area: float, cx: float, cy: float, truth: Truth) -> tuple[float, float]:
+    return float(np.hypot(cx - truth[0], cy - truth[1])), abs(area - truth[2]) / truth[2]
+
+
+class Ours:
+    name = "sonotrack (Fourier snake)"
+
+    def __init__(self, img: np.ndarray, truth: Truth) -> None:
+        self.pipe = TrackingPipeline(Settings())
+        self.pipe.acquire_seed(img, truth[0], truth[1])
+        self.split: list[tuple[float, float, float]] = []
+
+    def init_contour(self) -> np.ndarray:
+        return to_points(self.pipe.tracker._targets[0].q, 256)  # noqa: SLF001
+
+    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+        (f,) = self.pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
+        tm = self.pipe.timings_ms
+        self.split.append((tm["preprocess"], tm["evolve"], tm["features"]))
+        return f.area_px, f.cx_px, f.cy_px
+
+
+class SkimageSnake:
+    """scikit-image's classic snake, warm-started from the previous frame's result."""
+
+    name = "scikit-image active_contour"
+
+    def __init__(self, init_xy: np.ndarray) -> None:
+        from skimage.filters import gaussian
+        from skimage.segmentation import active_contour
+
+        self._gaussian, self._snake_fn = gaussian, active_contour
+        self.snake = init_xy[:, ::-1].copy()  # (row, col)
+
+    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+        smooth = self._gaussian(img, 3, preserve_range=False)
+        self.snake = self._snake_fn(
             smooth,
-            snake,
+            self.snake,
             alpha=0.01,
             beta=1.0,
             gamma=0.01,
@@ -77,85 +96,102 @@ def skimage_snake(seq: str, n: int, init: np.ndarray):
             convergence=0.05,
             boundary_condition="periodic",
         )
-        dt = (time.perf_counter() - t0) * 1e3
-        if i == 0:
-            continue
-        times.append(dt)
-        a, cx, cy = _poly_features(snake[:, ::-1])
-        errs.append(_errors(a, cx, cy, truths[0]))
-    return times, errs
+        m = cv2.moments(self.snake[:, ::-1].astype(np.float32))
+        return abs(m["m00"]), m["m10"] / m["m00"], m["m01"] / m["m00"]
 
 
-def threshold_baseline(seq: str, n: int, init: np.ndarray):
-    cx, cy = init.mean(axis=0)
-    times, errs = [], []
-    for i in range(n):
-        img, truths = render(seq, i, 1)
-        t0 = time.perf_counter()
+class Threshold:
+    """Median + Gaussian, Otsu in a window around the last centre, the region holding it."""
+
+    name = "threshold + contours"
+
+    def __init__(self, init_xy: np.ndarray) -> None:
+        self.cx, self.cy = init_xy.mean(axis=0)
+
+    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+        cx, cy = self.cx, self.cy
         x0, y0 = int(max(cx - 90, 0)), int(max(cy - 90, 0))
         win = cv2.medianBlur(img[y0 : y0 + 180, x0 : x0 + 180], 5)
         win = cv2.GaussianBlur(win, (0, 0), 1.5)
         _, bw = cv2.threshold(win, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
         bw = cv2.morphologyEx(bw, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         cnts, _ = cv2.findContours(bw, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        best = min(
-            cnts,
-            key=lambda c: (
-                abs(cv2.pointPolygonTest(c, (cx - x0, cy - y0), True))
-                if cv2.pointPolygonTest(c, (cx - x0, cy - y0), False) < 0
-                else -cv2.contourArea(c)
-            ),
-        )
-        m = cv2.moments(best)
-        a, cx, cy = m["m00"], m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
-        dt = (time.perf_counter() - t0) * 1e3
-        if i == 0:
-            continue
-        times.append(dt)
-        errs.append(_errors(a, cx, cy, truths[0]))
-    return times, errs
+        seed = (cx - x0, cy - y0)
+
+        def rank(c: np.ndarray) -> float:
+            if cv2.pointPolygonTest(c, seed, False) >= 0:
+                return -cv2.contourArea(c)
+            return abs(cv2.pointPolygonTest(c, seed, True))
+
+        m = cv2.moments(min(cnts, key=rank))
+        self.cx, self.cy = m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
+        return m["m00"], self.cx, self.cy
 
 
-def _row(name: str, times, errs) -> str:
-    t = np.asarray(times)
-    e = np.asarray(errs)
-    return (
-        f"| {name} | {len(t)} | {np.median(t):.2f} | {np.percentile(t, 99):.2f} | "
-        f"{np.median(e[:, 0]):.2f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
-        f"{100 * e[:, 1].max():.1f} |"
-    )
+def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list, list]]:
+    """Run the three methods interleaved on one sequence: name -> (times ms, errors)."""
+    img0, truth0 = next(frames)
+    ours = Ours(img0, truth0)
+    init = ours.init_contour()
+    methods = [ours, SkimageSnake(init), Threshold(init)]
+    for m in methods:  # the first frame (acquisition) is not timed
+        m.step(img0, 0)
+    ours.split.clear()
+    out: dict[str, tuple[list, list]] = {m.name: ([], []) for m in methods}
+    for i, (img, truth) in enumerate(frames, start=1):
+        for m in methods:
+            t0 = time.perf_counter()
+            area, cx, cy = m.step(img, i)
+            out[m.name][0].append((time.perf_counter() - t0) * 1e3)
+            out[m.name][1].append(_errors(area, cx, cy, truth))
+    out["_split"] = (ours.split, [])
+    return out
 
 
-def run() -> str:
-    o_t, o_s, o_e, s_t, s_e, b_t, b_e = [], [], [], [], [], [], []
-    for seq in SEQUENCES:
-        n = sequence_length(seq)
-        t, sp, e, init = ours(seq, n)
-        o_t += t
-        o_s += sp
-        o_e += e
-        t, e = skimage_snake(seq, SKIMAGE_FRAMES or n, init)
-        s_t += t
-        s_e += e
-        t, e = threshold_baseline(seq, n, init)
-        b_t += t
-        b_e += e
-    sp = np.asarray(o_s)
-    speedup = np.median(s_t) / np.median(o_t)
+def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
+    names = [k for k in runs[0] if not k.startswith("_")]
     lines = [
-        "## Tracker: per-frame time and accuracy (phantom: " + ", ".join(SEQUENCES) + ")",
-        "",
-        "h = 6, Np = 256, 640x480 frames; times in ms per frame (acquisition frame excluded).",
+        title,
         "",
         "| method | frames | median ms | p99 ms | centroid err median px | max px | "
         "area err median % | max % |",
         "|---|---|---|---|---|---|---|---|",
-        _row("sonotrack (Fourier snake)", o_t, o_e),
-        _row("scikit-image active_contour", s_t, s_e),
-        _row("threshold + contours", b_t, b_e),
+    ]
+    med = {}
+    for name in names:
+        t = np.concatenate([r[name][0] for r in runs])
+        e = np.concatenate([r[name][1] for r in runs])
+        med[name] = np.median(t)
+        lines.append(
+            f"| {name} | {len(t)} | {np.median(t):.2f} | {np.percentile(t, 99):.2f} | "
+            f"{np.median(e[:, 0]):.2f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
+            f"{100 * e[:, 1].max():.1f} |"
+        )
+    sp = np.concatenate([np.asarray(r["_split"][0]) for r in runs])
+    lines += [
         "",
         f"sonotrack split (median ms): pre-process {np.median(sp[:, 0]):.2f}, evolve "
-        f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; "
-        f"speed-up over scikit-image (medians): x{speedup:.0f}",
+        f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; speed-up over "
+        f"scikit-image (medians): x{med[names[1]] / med[names[0]]:.0f}",
     ]
+    return lines
+
+
+def run() -> str:
+    lines = _table(
+        "## Tracker: per-frame time and accuracy, built-in phantom (" + ", ".join(PHANTOM) + ")\n\n"
+        "h = 6, Np = 256, 640x480 frames, ms per frame (acquisition frame excluded); the methods "
+        "run interleaved frame by frame.",
+        [compare(phantom_frames(s)) for s in PHANTOM],
+    )
+    if SAMPLES.is_dir():
+        runs = [
+            compare(sample_frames("sample01_irregular", 0)),
+            compare(sample_frames("sample02_two_targets", 0)),
+            compare(sample_frames("sample02_two_targets", 1)),
+        ]
+        lines += [""] + _table(
+            "## Tracker on the pymust samples (irregular target; two targets, one at a time)",
+            runs,
+        )
     return "\n".join(lines)

@@ -16,6 +16,7 @@ Targets are handled as dark: a bright target's window is inverted first.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -83,33 +84,42 @@ def _grad(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
-def region_levels(
+@lru_cache(maxsize=8)
+def _level_offsets(ring_px: int) -> tuple[int, np.ndarray]:
+    """Offsets along the normal (px): inside 4 .. ring_px - 2 deep, outside 3 .. ring_px."""
+    inner = -np.arange(4.0, max(ring_px - 2, 5) + 0.5, 2.0)
+    outer = np.arange(3.0, ring_px + 0.5, 2.0)
+    return inner.size, np.r_[inner, outer][:, None, None]
+
+
+def contour_levels(
     smoothed: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int
-) -> tuple[float, float]:
-    """(inside level, outside level) of the contour: medians of the smoothed image in the
-    region shrunk by ring_px / 3 and in a ring from 2 px to ring_px outside it.
+) -> tuple[float, float, np.ndarray]:
+    """(inside level, outside level, outside level per point) around a contour.
 
-    The regions come from the contour offset along its outward normals (cheap polygon fills
-    instead of large morphological dilations).
+    The smoothed image is sampled along every normal, inside and outside (see
+    ``_level_offsets``). The two levels are medians (robust to speckle); the per-point outside
+    level is the mean along that normal averaged over the neighbouring points (about +-20
+    degrees of arc), so depth gain and nearby structures set a local level.
     """
-    # on every other row and column: a quarter of the pixels, the same medians in effect
-    sub = smoothed[::2, ::2]
-
-    def fill(pts: np.ndarray) -> np.ndarray:
-        m = np.zeros(sub.shape, np.uint8)
-        cv2.fillPoly(m, [np.round(pts * 0.5).astype(np.int32)], 1)
-        return m
-
-    core = fill(contour - normals * max(1.0, ring_px / 3))
-    near = fill(contour + normals * 2.0)
-    far = fill(contour + normals * float(ring_px))
-    vin = sub[core > 0]
-    if vin.size == 0:
-        vin = sub[fill(contour) > 0]
-    vout = sub[(far > 0) & (near == 0)]
-    if vin.size == 0 or vout.size == 0:
-        return float(np.min(smoothed)), float(np.max(smoothed))
-    return float(np.median(vin)), float(np.median(vout))
+    n_in, offsets = _level_offsets(ring_px)
+    pts = contour[None, :, :] + offsets * normals[None, :, :]
+    vals = cv2.remap(
+        smoothed,
+        pts[..., 0].astype(np.float32),
+        pts[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    v_out = vals[n_in:]
+    m_in = float(np.median(vals[:n_in]))
+    m_out = float(np.median(v_out))
+    per_point = v_out.mean(axis=0, dtype=np.float64)
+    n = per_point.shape[0]
+    k = max(1, n // 16)
+    cs = np.cumsum(np.concatenate([per_point[-k - 1 :], per_point, per_point[:k]]))
+    local = (cs[2 * k + 1 :] - cs[: n]) / (2 * k + 1)
+    return m_in, m_out, local
 
 
 def force_field(
@@ -131,12 +141,11 @@ def force_field(
     acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
-    m_in, m_out = region_levels(g, contour_window[::2], normals[::2], ring_px)
+    m_in, m_out, out_i = contour_levels(g, contour_window, normals, ring_px)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
     n = contour_window.shape[0]
     if p.local_levels and local:
-        out_i = local_outside_levels(g, contour_window, normals, ring_px)
         out_i = np.maximum(out_i, m_in + 2.0)
         tau_pts = m_in + p.region_level * (out_i - m_in)
         inv_delta_pts = 2.0 / (out_i - m_in)
@@ -169,22 +178,3 @@ def force_field(
     fx, fy = _grad(energy)
     stack = cv2.merge([-fx, -fy, g])
     return ForceField(stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts)
-
-
-def local_outside_levels(
-    smoothed: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int
-) -> np.ndarray:
-    """The outside level at each contour point: the median of the smoothed image along the
-    outward normal from 3 px to ring_px, then averaged over the neighbouring points (about
-    +-20 degrees of arc), so depth gain and nearby structures set a local threshold."""
-    offsets = np.arange(3.0, ring_px + 0.5, 2.0)
-    pts = contour[None, :, :] + offsets[:, None, None] * normals[None, :, :]
-    mx = pts[..., 0].astype(np.float32)
-    my = pts[..., 1].astype(np.float32)
-    vals = cv2.remap(smoothed, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    med = np.median(vals, axis=0)
-    n = med.shape[0]
-    k = max(1, n // 16)
-    kernel = np.ones(2 * k + 1) / (2 * k + 1)
-    wrapped = np.r_[med[-k:], med, med[:k]]
-    return np.convolve(wrapped, kernel, mode="valid")

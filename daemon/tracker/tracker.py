@@ -47,6 +47,7 @@ class TrackParams:
     max_iterations: int = 200
     first_frame_iterations: int = 400
     acquire_rounds: int = 3
+    max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
     tolerance_px: float = 0.3
     window: int = 10
     window_margin_px: int = 24
@@ -301,12 +302,16 @@ class MultiTracker:
         reason = ""
         if not np.all(np.isfinite(q)):
             return self._mark_lost(t, "contour diverged")
-        q = resample_descriptors(q, p.design.points)
+        contour = to_points(q, p.design.points)
+        seg = np.hypot(*(np.roll(contour, -1, axis=0) - contour).T)
+        if seg.max() > p.max_spacing_ratio * max(seg.min(), 1e-9):
+            # points bunched up: re-parametrise by arc length (thesis step 5)
+            q = resample_descriptors(q, p.design.points)
+            contour = to_points(q, p.design.points)
         try:
             f = features(q)
         except ValueError:
             return self._mark_lost(t, "contour collapsed")
-        contour = to_points(q, p.design.points)
         t3 = time.perf_counter()
         self.timings.preprocess_ms += (t1 - t0) * 1e3
         self.timings.evolve_ms += (t2 - t1) * 1e3
