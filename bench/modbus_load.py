@@ -16,13 +16,8 @@ process) to core 1, as a PLC would poll from another machine.
 
 from __future__ import annotations
 
-import json
 import os
-import re
 import shutil
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -30,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from bench.daemon_proc import Daemon, fmt, read_feature_log, split_cores, write_config
+
 PHASE_S = float(os.environ.get("SONOTRACK_MODBUS_BENCH_S", "20"))
 WARMUP_S = 5.0
 CLIENTS = 8
@@ -125,13 +121,6 @@ def _merge(parts: list[dict]) -> dict:
     }
 
 
-def _records(folder: Path) -> list[dict]:
-    out = []
-    for path in sorted(folder.glob("features.jsonl*")):
-        out += [json.loads(line) for line in path.read_text().splitlines() if line]
-    return [r for r in out if "seq" in r and r.get("proc_ms", 0) > 0]
-
-
 def _loop_stats(recs: list[dict], windows: list[tuple[float, float]]) -> dict:
     sel = [r for r in recs if any(a <= r["wall_time_s"] <= b for a, b in windows)]
     tracked = [r for r in sel if r["flags"] & 8]  # frames with valid features
@@ -153,39 +142,14 @@ def _loop_stats(recs: list[dict], windows: list[tuple[float, float]]) -> dict:
 def measure(phase_s: float = PHASE_S) -> dict:
     """Run the daemon and the three phases; the numbers as a dict."""
     workdir = Path(tempfile.mkdtemp(prefix="mbbench", dir="/tmp"))
-    cores = sorted(os.sched_getaffinity(0))
-    daemon_cpu, client_cpu = (cores[0], cores[1]) if len(cores) >= 2 else (None, None)
-    cfg = workdir / "bench.toml"
-    cfg.write_text(
-        '[source]\nkind = "phantom"\n[source.phantom]\nsequence = "lateral"\nrealtime = true\n'
-        "[loop]\nfps = 25.0\n"
-        f'[feature_log]\ndirectory = "{workdir / "features"}"\nflush = "every_second"\n'
-        '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n[http]\nenabled = false\n'
+    daemon_cpu, client_cpu = split_cores()
+    cfg = write_config(
+        workdir, '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n[http]\nenabled = false\n'
     )
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OPENCV_NUM_THREADS": "1"}
-    env.pop("JOURNAL_STREAM", None)
-    env.pop("NOTIFY_SOCKET", None)
-    stderr_path = workdir / "stderr"
-    old_affinity = os.sched_getaffinity(0)
     load_before = os.getloadavg()[0]
-    pin = (lambda: os.sched_setaffinity(0, {daemon_cpu})) if daemon_cpu is not None else None
-    with open(stderr_path, "w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon", "run", "--config", str(cfg)],
-            cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=err,
-            preexec_fn=pin,  # noqa: PLW1509
-        )
-    try:
-        port = None
-        deadline = time.monotonic() + 60.0
-        while port is None and time.monotonic() < deadline and proc.poll() is None:
-            m = re.search(r"modbus: TCP on 127\.0\.0\.1:(\d+)", stderr_path.read_text())
-            port = int(m.group(1)) if m else None
-            time.sleep(0.1)
-        if port is None:
-            raise RuntimeError(f"modbus bench: daemon did not serve:\n{stderr_path.read_text()}")
-        if client_cpu is not None:
-            os.sched_setaffinity(0, {client_cpu})
+    pattern = r"modbus: TCP on 127\.0\.0\.1:(\d+)"
+    with Daemon(cfg, pattern, daemon_cpu, client_cpu, "modbus bench") as d:
+        port = d.port
         time.sleep(WARMUP_S)
         # idle and loaded alternate in ROUNDS slices, so a disturbance (another process, a
         # re-acquisition) is as likely to fall into either
@@ -201,15 +165,7 @@ def measure(phase_s: float = PHASE_S) -> dict:
         saturated = _phase(port, None, phase_s / 2)
         saturated["t"] = [saturated["t"]]
         time.sleep(1.5)  # the feature log flushes every second
-    finally:
-        os.sched_setaffinity(0, old_affinity)
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    recs = _records(workdir / "features")
+    recs = read_feature_log(workdir / "features")
     shutil.rmtree(workdir, ignore_errors=True)
     out = {"pinned": daemon_cpu is not None, "phase_s": phase_s, "loadavg": load_before}
     for name, ph in (("idle", idle), ("loaded", loaded), ("saturated", saturated)):
@@ -226,10 +182,6 @@ def measure(phase_s: float = PHASE_S) -> dict:
     return out
 
 
-def _fmt(x: float, nd: int = 2) -> str:
-    return "-" if x != x else f"{x:.{nd}f}"  # NaN -> "-"
-
-
 def run() -> str:
     r = measure()
     i, l, s = r["idle"], r["loaded"], r["saturated"]
@@ -239,27 +191,27 @@ def run() -> str:
     where = ("daemon pinned to core 0, clients to core 1" if r["pinned"]
              else "one core shared by daemon and clients")
     rows = [
-        ("requests/s served", "0", _fmt(l["requests_per_s"], 0), _fmt(s["requests_per_s"], 0),
+        ("requests/s served", "0", fmt(l["requests_per_s"], 0), fmt(s["requests_per_s"], 0),
          f"offered {CLIENTS} x 2 x {RATE_HZ:g}"),
         ("request latency p50 / p99 (ms)", "-",
-         f"{_fmt(l['lat_p50_ms'])} / {_fmt(l['lat_p99_ms'])}",
-         f"{_fmt(s['lat_p50_ms'])} / {_fmt(s['lat_p99_ms'])}", ""),
+         f"{fmt(l['lat_p50_ms'])} / {fmt(l['lat_p99_ms'])}",
+         f"{fmt(s['lat_p50_ms'])} / {fmt(s['lat_p99_ms'])}", ""),
         ("block reads mixing two frames", "-", str(l["inconsistent"]), str(s["inconsistent"]),
          f"0: {ok}"),
         ("failed requests", "-", str(l["failed"]), str(s["failed"]), "0"),
         ("loop processing p50 / p99 (ms)",
-         f"{_fmt(i['proc_p50_ms'])} / {_fmt(i['proc_p99_ms'])}",
-         f"{_fmt(l['proc_p50_ms'])} / {_fmt(l['proc_p99_ms'])}",
-         f"{_fmt(s['proc_p50_ms'])} / {_fmt(s['proc_p99_ms'])}", ""),
+         f"{fmt(i['proc_p50_ms'])} / {fmt(i['proc_p99_ms'])}",
+         f"{fmt(l['proc_p50_ms'])} / {fmt(l['proc_p99_ms'])}",
+         f"{fmt(s['proc_p50_ms'])} / {fmt(s['proc_p99_ms'])}", ""),
         ("loop processing p99, frames with valid features (ms)",
-         _fmt(i["proc_p99_tracked_ms"]), _fmt(l["proc_p99_tracked_ms"]),
-         _fmt(s["proc_p99_tracked_ms"]), ""),
+         fmt(i["proc_p99_tracked_ms"]), fmt(l["proc_p99_tracked_ms"]),
+         fmt(s["proc_p99_tracked_ms"]), ""),
         ("loop p99 change vs no load", "", f"{change * 100:+.0f} %", "",
          f"<= +{TARGET_P99_INCREASE * 100:.0f} %: {met}"),
         (f"same, median over {ROUNDS} alternating slice pairs", "",
          f"{(r['slice_ratio_median'] - 1) * 100:+.0f} %", "", ""),
-        ("loop latency p99 (ms)", _fmt(i["latency_p99_ms"]), _fmt(l["latency_p99_ms"]),
-         _fmt(s["latency_p99_ms"]), ""),
+        ("loop latency p99 (ms)", fmt(i["latency_p99_ms"]), fmt(l["latency_p99_ms"]),
+         fmt(s["latency_p99_ms"]), ""),
         ("frames processed / valid", f"{i['frames']} / {i['valid']}",
          f"{l['frames']} / {l['valid']}", f"{s['frames']} / {s['valid']}", ""),
     ]

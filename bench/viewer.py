@@ -14,14 +14,10 @@ with the loop for that core: the harsh case) and the viewers (this process) to c
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
-import signal
 import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -29,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from bench.daemon_proc import Daemon, fmt, read_feature_log, split_cores, write_config
+
 PHASE_S = float(os.environ.get("SONOTRACK_VIEWER_BENCH_S", "15"))
 WARMUP_S = 4.0
 MAX_VIEWERS = 4
@@ -107,13 +104,6 @@ def _phase(port: int, viewers: int, duration_s: float) -> dict:
     }
 
 
-def _records(folder: Path) -> list[dict]:
-    out = []
-    for path in sorted(folder.glob("features.jsonl*")):
-        out += [json.loads(line) for line in path.read_text().splitlines() if line]
-    return [r for r in out if "seq" in r and r.get("proc_ms", 0) > 0]
-
-
 def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
     sel = [r for r in recs if t[0] <= r["wall_time_s"] <= t[1]]
     if not sel:
@@ -134,61 +124,23 @@ def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
 def measure(phase_s: float = PHASE_S) -> dict:
     """Run the daemon and the three phases; the numbers as a dict."""
     workdir = Path(tempfile.mkdtemp(prefix="viewerbench", dir="/tmp"))
-    cores = sorted(os.sched_getaffinity(0))
-    daemon_cpu, client_cpu = (cores[0], cores[1]) if len(cores) >= 2 else (None, None)
-    cfg = workdir / "bench.toml"
-    cfg.write_text(
-        '[source]\nkind = "phantom"\n[source.phantom]\nsequence = "lateral"\nrealtime = true\n'
-        "[loop]\nfps = 25.0\n"
-        f'[feature_log]\ndirectory = "{workdir / "features"}"\nflush = "every_second"\n'
-        f"[http]\nport = 0\nstream_fps = {STREAM_FPS}\n[modbus.tcp]\nenabled = false\n"
+    daemon_cpu, client_cpu = split_cores()
+    cfg = write_config(
+        workdir, f"[http]\nport = 0\nstream_fps = {STREAM_FPS}\n[modbus.tcp]\nenabled = false\n"
     )
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OPENCV_NUM_THREADS": "1"}
-    env.pop("JOURNAL_STREAM", None)
-    env.pop("NOTIFY_SOCKET", None)
-    stderr_path = workdir / "stderr"
-    old_affinity = os.sched_getaffinity(0)
-    pin = (lambda: os.sched_setaffinity(0, {daemon_cpu})) if daemon_cpu is not None else None
-    with open(stderr_path, "w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon", "run", "--config", str(cfg)],
-            cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=err,
-            preexec_fn=pin,  # noqa: PLW1509
-        )  # fmt: skip
-    try:
-        port = None
-        deadline = time.monotonic() + 60.0
-        while port is None and time.monotonic() < deadline and proc.poll() is None:
-            m = re.search(r"status page at http://127\.0\.0\.1:(\d+)/", stderr_path.read_text())
-            port = int(m.group(1)) if m else None
-            time.sleep(0.1)
-        if port is None:
-            raise RuntimeError(f"viewer bench: daemon did not serve:\n{stderr_path.read_text()}")
-        if client_cpu is not None:
-            os.sched_setaffinity(0, {client_cpu})
+    pattern = r"status page at http://127\.0\.0\.1:(\d+)/"
+    with Daemon(cfg, pattern, daemon_cpu, client_cpu, "viewer bench") as d:
         time.sleep(WARMUP_S)
-        idle = _phase(port, 0, phase_s)
-        one = _phase(port, 1, phase_s)
-        many = _phase(port, MAX_VIEWERS, phase_s)
+        idle = _phase(d.port, 0, phase_s)
+        one = _phase(d.port, 1, phase_s)
+        many = _phase(d.port, MAX_VIEWERS, phase_s)
         time.sleep(1.5)  # the feature log flushes every second
-    finally:
-        os.sched_setaffinity(0, old_affinity)
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    recs = _records(workdir / "features")
+    recs = read_feature_log(workdir / "features")
     shutil.rmtree(workdir, ignore_errors=True)
     out = {"pinned": daemon_cpu is not None, "phase_s": phase_s}
     for name, ph in (("idle", idle), ("one", one), ("many", many)):
         out[name] = {**ph, **_loop_stats(recs, ph["t"])}
     return out
-
-
-def _fmt(x: float, nd: int = 2) -> str:
-    return "-" if x != x else f"{x:.{nd}f}"  # NaN -> "-"
 
 
 def run() -> str:
@@ -204,17 +156,17 @@ def run() -> str:
              else "one core shared by daemon and viewers")  # fmt: skip
     rows = [
         ("loop processing p50 / p99 (ms)",
-         f"{_fmt(i['proc_p50_ms'])} / {_fmt(i['proc_p99_ms'])}",
-         f"{_fmt(o['proc_p50_ms'])} / {_fmt(o['proc_p99_ms'])}",
-         f"{_fmt(m['proc_p50_ms'])} / {_fmt(m['proc_p99_ms'])}", ""),
+         f"{fmt(i['proc_p50_ms'])} / {fmt(i['proc_p99_ms'])}",
+         f"{fmt(o['proc_p50_ms'])} / {fmt(o['proc_p99_ms'])}",
+         f"{fmt(m['proc_p50_ms'])} / {fmt(m['proc_p99_ms'])}", ""),
         ("loop p99 change vs no viewer", "", f"{c1 * 100:+.0f} %", f"{cm * 100:+.0f} %",
          f"<= +{TARGET_P99_INCREASE * 100:.0f} % with one viewer: {met}"),
-        ("loop latency p99 (ms)", _fmt(i["latency_p99_ms"]), _fmt(o["latency_p99_ms"]),
-         _fmt(m["latency_p99_ms"]), ""),
+        ("loop latency p99 (ms)", fmt(i["latency_p99_ms"]), fmt(o["latency_p99_ms"]),
+         fmt(m["latency_p99_ms"]), ""),
         ("deadline misses", str(i["misses"]), str(o["misses"]), str(m["misses"]), "0"),
-        ("JPEG frames/s per viewer", "-", _fmt(o["jpeg_per_s"], 1), _fmt(m["jpeg_per_s"], 1),
+        ("JPEG frames/s per viewer", "-", fmt(o["jpeg_per_s"], 1), fmt(m["jpeg_per_s"], 1),
          f"<= {STREAM_FPS:g} (http.stream_fps)"),
-        ("JPEG size (KiB)", "-", _fmt(o["jpeg_kb"], 1), _fmt(m["jpeg_kb"], 1), ""),
+        ("JPEG size (KiB)", "-", fmt(o["jpeg_kb"], 1), fmt(m["jpeg_kb"], 1), ""),
         ("frames processed", str(i["frames"]), str(o["frames"]), str(m["frames"]), ""),
     ]  # fmt: skip
     errors = o["errors"] + m["errors"]

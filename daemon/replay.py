@@ -15,25 +15,9 @@ from typing import IO, Any
 
 from daemon.config import Settings, load_settings
 from daemon.errors import SourceError
-from daemon.features import TargetFeatures, TargetStatus
+from daemon.features import FEATURE_FIELDS, TargetFeatures, TargetStatus
 from daemon.frames import Frame, FrameSource
 from daemon.tracking import TrackingPipeline
-
-RECORD_FIELDS = (
-    "area_px",
-    "cx_px",
-    "cy_px",
-    "theta_deg",
-    "semi_major_px",
-    "semi_minor_px",
-    "eccentricity",
-    "area_mm2",
-    "cx_mm",
-    "cy_mm",
-    "theta_mm_deg",
-    "semi_major_mm",
-    "semi_minor_mm",
-)
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -92,7 +76,7 @@ def record(frame: Frame, f: TargetFeatures, proc_ms: float, contour: bool) -> di
         "status": str(f.status),
         "valid": f.valid,
     }
-    for k in RECORD_FIELDS:
+    for k in FEATURE_FIELDS:
         rec[k] = round(float(getattr(f, k)), 6) if f.valid or f.status == "tracking" else None
     rec.update(iterations=f.iterations, stop=f.stop, proc_ms=round(proc_ms, 3))
     if f.reason:
