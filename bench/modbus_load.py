@@ -139,12 +139,22 @@ def _loop_stats(recs: list[dict], windows: list[tuple[float, float]]) -> dict:
     }
 
 
-def measure(phase_s: float = PHASE_S) -> dict:
-    """Run the daemon and the three phases; the numbers as a dict."""
+def measure(phase_s: float = PHASE_S, server_off_loop_core: bool = False) -> dict:
+    """Run the daemon and the three phases; the numbers as a dict.
+
+    With ``server_off_loop_core`` the Modbus server process runs on the clients' core
+    (``modbus.server_cpus``), the deployment the README recommends on a two-core cart.
+    """
     workdir = Path(tempfile.mkdtemp(prefix="mbbench", dir="/tmp"))
     daemon_cpu, client_cpu = split_cores()
+    server = (
+        f"[modbus]\nserver_cpus = [{client_cpu}]\n"
+        if server_off_loop_core and client_cpu is not None
+        else ""
+    )
     cfg = write_config(
-        workdir, '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n[http]\nenabled = false\n'
+        workdir,
+        server + '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n[http]\nenabled = false\n',
     )
     load_before = os.getloadavg()[0]
     pattern = r"modbus: TCP on 127\.0\.0\.1:(\d+)"
@@ -167,7 +177,12 @@ def measure(phase_s: float = PHASE_S) -> dict:
         time.sleep(1.5)  # the feature log flushes every second
     recs = read_feature_log(workdir / "features")
     shutil.rmtree(workdir, ignore_errors=True)
-    out = {"pinned": daemon_cpu is not None, "phase_s": phase_s, "loadavg": load_before}
+    out = {
+        "pinned": daemon_cpu is not None,
+        "phase_s": phase_s,
+        "loadavg": load_before,
+        "server_moved": bool(server),
+    }
     for name, ph in (("idle", idle), ("loaded", loaded), ("saturated", saturated)):
         ph = {k: v for k, v in ph.items() if k != "lat_ms"}
         out[name] = {**ph, **_loop_stats(recs, ph["t"])}
@@ -183,13 +198,21 @@ def measure(phase_s: float = PHASE_S) -> dict:
 
 
 def run() -> str:
-    r = measure()
+    return "\n\n".join(_table(measure(server_off_loop_core=moved)) for moved in (False, True))
+
+
+def _table(r: dict) -> str:
     i, l, s = r["idle"], r["loaded"], r["saturated"]
     change = l["proc_p99_ms"] / i["proc_p99_ms"] - 1.0 if i["proc_p99_ms"] > 0 else float("nan")
     met = "met" if change <= TARGET_P99_INCREASE else "**missed**"
     ok = "met" if l["inconsistent"] == 0 and s["inconsistent"] == 0 else "**missed**"
     where = ("daemon pinned to core 0, clients to core 1" if r["pinned"]
              else "one core shared by daemon and clients")
+    where += (
+        "; Modbus server process on core 1 (modbus.server_cpus)"
+        if r["server_moved"]
+        else "; Modbus server process on the daemon's core (default: inherited)"
+    )
     rows = [
         ("requests/s served", "0", fmt(l["requests_per_s"], 0), fmt(s["requests_per_s"], 0),
          f"offered {CLIENTS} x 2 x {RATE_HZ:g}"),

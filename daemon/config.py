@@ -234,6 +234,10 @@ class ModbusConfig(_Section):
     stale_after_s: float = Field(
         0.5, gt=0, description="no feature vector for this long: published as stale"
     )
+    server_cpus: list[int] = Field(
+        default_factory=list,
+        description="CPUs for the server process (keep it off the loop's core); empty: inherit",
+    )
     tcp: ModbusTcpConfig = ModbusTcpConfig()
     rtu: ModbusRtuConfig = ModbusRtuConfig()
 

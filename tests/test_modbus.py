@@ -450,3 +450,18 @@ def test_a_dead_server_is_reported_and_restarted() -> None:
             assert _read(c, rm.STATUS_BASE, 24)["frame_seq"] == 2
         finally:
             c.close()
+
+
+def test_server_process_runs_on_the_configured_cpus() -> None:
+    """modbus.server_cpus keeps the request handling off the real-time loop's core."""
+    cpus = sorted(os.sched_getaffinity(0))
+    want = {cpus[-1]}
+    out = ModbusOutput(
+        ModbusConfig.model_validate({"tcp": {"port": 0}, "server_cpus": sorted(want)}), IDENTITY
+    )
+    out.start(CommandQueue())
+    try:
+        assert os.sched_getaffinity(out.server_pid) == want
+        assert os.sched_getaffinity(0) == set(cpus)  # the daemon itself is not moved
+    finally:
+        out.stop()

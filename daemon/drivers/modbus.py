@@ -655,11 +655,17 @@ def _server_main(cfg_data: dict[str, Any], identity: dict[str, Any], conn: Conne
     root.setLevel(level)
     logging.getLogger("pymodbus").setLevel(max(level, logging.WARNING))
     _lower_priority()
+    cfg = ModbusConfig.model_validate(cfg_data)
+    if cfg.server_cpus:
+        try:
+            os.sched_setaffinity(0, set(cfg.server_cpus))
+        except (OSError, ValueError) as err:
+            log.warning("modbus.server_cpus = %s: not applied (%s)", cfg.server_cpus, err)
     # the daemon decides when we stop (systemd signals the whole cgroup on stop; a dead
     # daemon closes the pipe, which stops us too)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    server = _Server(ModbusConfig.model_validate(cfg_data), identity, channel)
+    server = _Server(cfg, identity, channel)
 
     def receive() -> None:
         while True:
