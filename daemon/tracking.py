@@ -94,7 +94,7 @@ class TrackingPipeline:
         old = self.tracker
         self.settings = settings
         self.tracker = MultiTracker(track_params(settings))
-        self.tracker._targets = old._targets  # noqa: SLF001 - same package, state hand-over
+        self.tracker.adopt_targets(old)
         if self.profile not in settings.calibration.profiles:
             self.profile = settings.calibration.active
 

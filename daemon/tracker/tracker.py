@@ -11,7 +11,7 @@ re-acquired around its last centre.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -125,6 +125,10 @@ class MultiTracker:
     @property
     def target_ids(self) -> list[int]:
         return sorted(self._targets)
+
+    def adopt_targets(self, other: MultiTracker) -> None:
+        """Carry another tracker's targets over (a reconfiguration keeps what is tracked)."""
+        self._targets = other._targets
 
     def release(self, target_id: int | None = None) -> None:
         if target_id is None:
@@ -379,7 +383,7 @@ class MultiTracker:
             roi,
             t.last_centre,
             self.params.potential,
-            replace(self.params.acquire, search_radius_px=self.params.acquire.search_radius_px),
+            self.params.acquire,
             exclude=self._exclusion(frame.shape, t.target_id),
         )
         if not acq.ok:
