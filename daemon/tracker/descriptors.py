@@ -62,8 +62,8 @@ def to_points(q: np.ndarray, n_points: int) -> np.ndarray:
     """Evaluate the contour at Np evenly spaced u: (Np, 2) array of (x, y)."""
     h = harmonics_of(q)
     phi = basis(h, n_points)
-    qx, qy = split(q)
-    return np.column_stack([phi @ qx, phi @ qy])
+    n = 2 * h + 1
+    return phi @ q.reshape(2, n).T  # (Np, 2): x and y in one product
 
 
 def contour_normals(q: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +71,11 @@ def contour_normals(q: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarra
     h = harmonics_of(q)
     qx, qy = split(q)
     phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
-    pts = np.column_stack([phi @ qx, phi @ qy])
-    tx, ty = dphi @ qx, dphi @ qy
-    norm = np.hypot(tx, ty) + 1e-12
-    return pts, np.column_stack([ty / norm, -tx / norm])
+    qq = np.stack([qx, qy], axis=1)
+    pts = phi @ qq
+    t = dphi @ qq
+    norm = np.hypot(t[:, 0], t[:, 1])[:, None] + 1e-12
+    return pts, (t[:, ::-1] * (1.0, -1.0)) / norm
 
 
 def from_points(points: np.ndarray, h: int) -> np.ndarray:
@@ -163,26 +164,22 @@ def ellipse_descriptors(
     return make_positive(q)
 
 
+@lru_cache(maxsize=8)
+def _non_adjacent(n: int) -> np.ndarray:
+    """(n, n) mask of segment pairs of a closed n-gon that share no vertex."""
+    idx = np.arange(n)
+    gap = np.abs(idx[:, None] - idx[None, :])
+    return np.minimum(gap, n - gap) > 1
+
+
 def self_intersects(points: np.ndarray) -> bool:
     """True when the closed polygon crosses itself (vectorised segment test, O(N^2))."""
     p = np.asarray(points, dtype=float)
-    q = np.roll(p, -1, axis=0)
-    n = p.shape[0]
-    d = q - p  # segment directions
-
-    # orientation of r relative to segment i: cross(d_i, r - p_i)
-    def cross(ax, ay, bx, by):  # noqa: E306
-        return ax * by - ay * bx
-
-    o1 = cross(
-        d[:, None, 0], d[:, None, 1], p[None, :, 0] - p[:, None, 0], p[None, :, 1] - p[:, None, 1]
-    )
-    o2 = cross(
-        d[:, None, 0], d[:, None, 1], q[None, :, 0] - p[:, None, 0], q[None, :, 1] - p[:, None, 1]
-    )
-    hit = (o1 * o2 < 0) & (o1.T * o2.T < 0)
-    idx = np.arange(n)
-    near = np.abs(idx[:, None] - idx[None, :])
-    near = np.minimum(near, n - near) <= 1
-    hit &= ~near
-    return bool(hit.any())
+    q = np.concatenate([p[1:], p[:1]])
+    dx, dy = (q - p).T  # segment directions
+    px, py, qx, qy = p[:, 0], p[:, 1], q[:, 0], q[:, 1]
+    # side of each endpoint of segment j relative to the line of segment i: cross(d_i, r - p_i)
+    o1 = dx[:, None] * (py[None, :] - py[:, None]) - dy[:, None] * (px[None, :] - px[:, None])
+    o2 = dx[:, None] * (qy[None, :] - py[:, None]) - dy[:, None] * (qx[None, :] - px[:, None])
+    s = o1 * o2 < 0  # segment j straddles the line of segment i
+    return bool((s & s.T & _non_adjacent(p.shape[0])).any())

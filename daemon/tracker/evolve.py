@@ -82,7 +82,7 @@ def evolve(
         hist[slot] = v[: 2 * N]
         if it > window:
             d = v[: 2 * N] - hist[(it - window) % (window + 1)]
-            disp = float(np.mean(np.hypot(d[:N], d[N:])))
+            disp = float(np.add.reduce(np.hypot(d[:N], d[N:]))) / N
             if disp < tolerance_px:
                 stop = STOP_CONVERGED
                 it -= 1
@@ -93,7 +93,7 @@ def evolve(
         if w_region > 0:
             tx = v[2 * N : 3 * N]
             ty = v[3 * N :]
-            r = np.clip((tau_pts - s[:, 2]) * inv_delta, -1.0, 1.0)
+            r = np.minimum(np.maximum((tau_pts - s[:, 2]) * inv_delta, -1.0), 1.0)
             w = (w_region * r) / (np.hypot(tx, ty) + 1e-9)
             F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
         else:

@@ -62,12 +62,14 @@ def raw_moments(q: np.ndarray) -> tuple[float, float, float, float, float, float
     y = qy[0] + cos @ qy[1 : h + 1] + sin @ qy[h + 1 :]
     dy = dcos @ qy[1 : h + 1] + dsin @ qy[h + 1 :]
     w = (2 * np.pi / m) * dy
-    m00 = float(np.sum(x * w))
-    m10 = float(np.sum(x * x * w) / 2)
-    m01 = float(np.sum(x * y * w))
-    m20 = float(np.sum(x**3 * w) / 3)
-    m11 = float(np.sum(x * x * y * w) / 2)
-    m02 = float(np.sum(x * y * y * w))
+    xw = x * w
+    xxw = x * xw
+    m00 = float(np.add.reduce(xw))
+    m10 = float(np.add.reduce(xxw)) / 2
+    m01 = float(xw @ y)
+    m20 = float(xxw @ x) / 3
+    m11 = float(xxw @ y) / 2
+    m02 = float(xw @ (y * y))
     return m00, m10, m01, m20, m11, m02
 
 

@@ -15,6 +15,7 @@ Targets are handled as dark: a bright target's window is inverted first.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -72,16 +73,31 @@ def smooth(image_u8: np.ndarray, p: PotentialParams) -> np.ndarray:
     elif r > 0 and p.speckle_filter == "mean":
         k = disk(r).astype(np.float32)
         img = cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REPLICATE)
-    out = img.astype(np.float32)
     if p.gaussian_sigma_px > 0:
-        out = cv2.GaussianBlur(out, (0, 0), p.gaussian_sigma_px, borderType=cv2.BORDER_REPLICATE)
-    return out
+        k = _gaussian_kernel(p.gaussian_sigma_px)  # uint8 in, float32 out, one pass
+        return cv2.sepFilter2D(img, cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
+    return img.astype(np.float32)
 
 
-def _grad(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+@lru_cache(maxsize=8)
+def _gaussian_kernel(sigma_px: float) -> np.ndarray:
+    """A normalised 1-D Gaussian of +-4 sigma (float32)."""
+    half = max(1, math.ceil(4 * sigma_px))
+    return cv2.getGaussianKernel(2 * half + 1, sigma_px, cv2.CV_32F)
+
+
+def _grad(img: np.ndarray, scale: float = 0.125) -> tuple[np.ndarray, np.ndarray]:
+    """(d/dx, d/dy) per pixel (Sobel / 8); a negative scale gives -grad in the same pass."""
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=scale)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=scale)
     return gx, gy
+
+
+def _median(a: np.ndarray) -> float:
+    """The (upper) median of all values: one partition, no wrapper overhead on the hot path."""
+    flat = a.ravel()
+    k = flat.size // 2
+    return float(np.partition(flat, k)[k])
 
 
 @lru_cache(maxsize=8)
@@ -112,8 +128,8 @@ def contour_levels(
         borderMode=cv2.BORDER_REPLICATE,
     )
     v_out = vals[n_in:]
-    m_in = float(np.median(vals[:n_in]))
-    m_out = float(np.median(v_out))
+    m_in = _median(vals[:n_in])
+    m_out = _median(v_out)
     per_point = v_out.mean(axis=0, dtype=np.float64)
     n = per_point.shape[0]
     k = max(1, n // 16)
@@ -153,9 +169,9 @@ def force_field(
         tau_pts = np.full(n, tau)
         inv_delta_pts = np.full(n, 1.0 / delta)
 
-    energy = np.zeros_like(g)
+    terms: list[np.ndarray] = []
     if p.w_line > 0:
-        energy += (p.w_line / delta) * g
+        terms.append((p.w_line / delta) * g)
     if p.w_edge > 0 or p.w_term > 0:
         gx, gy = _grad(g)
         mag2 = gx * gx + gy * gy
@@ -163,18 +179,22 @@ def force_field(
             # normalised so a step of 2 delta blurred by sigma has an edge well of depth ~1
             s = max(p.gaussian_sigma_px, 1.0)
             scale = (2 * delta / (np.sqrt(2 * np.pi) * s)) ** 2
-            energy -= (p.w_edge * s / scale) * mag2
+            terms.append(np.float32(-p.w_edge * s / scale) * mag2)
         if p.w_term > 0:
             gxx, gxy = _grad(gx)
             _, gyy = _grad(gy)
             eps = (0.05 * delta) ** 2
             curv = (gyy * gx * gx - 2 * gxy * gx * gy + gxx * gy * gy) / (eps + mag2) ** 1.5
-            energy += p.w_term * np.clip(curv, -1.0, 1.0)
+            terms.append(p.w_term * np.clip(curv, -1.0, 1.0))
     if p.w_roi > 0 and not roi_window.all():
         well = cv2.GaussianBlur(
             (1.0 - roi_window.astype(np.float32)), (0, 0), 3.0, borderType=cv2.BORDER_REPLICATE
         )
-        energy += (p.w_roi * 6.0) * well
-    fx, fy = _grad(energy)
-    stack = cv2.merge([-fx, -fy, g])
+        terms.append((p.w_roi * 6.0) * well)
+    if terms:
+        energy = terms[0] if len(terms) == 1 else sum(terms[1:], terms[0])
+        fx, fy = _grad(energy, -0.125)  # f = -grad E
+    else:
+        fx = fy = np.zeros_like(g)
+    stack = cv2.merge([fx, fy, g])
     return ForceField(stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts)

@@ -10,6 +10,7 @@ re-acquired around its last centre.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -97,6 +98,16 @@ class Timings:
 
 class FrameShapeError(ValueError):
     """A frame that is not a 2-D uint8 array."""
+
+
+def inside_fraction(contour: np.ndarray, roi: np.ndarray) -> float:
+    """The fraction of contour points on the image area (points off the frame count out)."""
+    h, w = roi.shape
+    ixy = np.rint(contour).astype(np.intp)
+    on_frame = (ixy[:, 0] >= 0) & (ixy[:, 0] < w) & (ixy[:, 1] >= 0) & (ixy[:, 1] < h)
+    ix = np.minimum(np.maximum(ixy[:, 0], 0), w - 1)
+    iy = np.minimum(np.maximum(ixy[:, 1], 0), h - 1)
+    return np.count_nonzero((roi[iy, ix] > 0) & on_frame) / contour.shape[0]
 
 
 def check_frame(frame: np.ndarray) -> None:
@@ -241,10 +252,11 @@ class MultiTracker:
             + p.potential.speckle_radius_px
             + int(3 * p.potential.gaussian_sigma_px)
         )
-        x0 = max(int(np.floor(pts[:, 0].min())) - pad, 0)
-        y0 = max(int(np.floor(pts[:, 1].min())) - pad, 0)
-        x1 = min(int(np.ceil(pts[:, 0].max())) + pad + 1, shape[1])
-        y1 = min(int(np.ceil(pts[:, 1].max())) + pad + 1, shape[0])
+        (lo_x, lo_y), (hi_x, hi_y) = pts.min(axis=0), pts.max(axis=0)
+        x0 = max(math.floor(lo_x) - pad, 0)
+        y0 = max(math.floor(lo_y) - pad, 0)
+        x1 = min(math.ceil(hi_x) + pad + 1, shape[1])
+        y1 = min(math.ceil(hi_y) + pad + 1, shape[0])
         return x0, y0, x1, y1
 
     def _step_one(
@@ -307,7 +319,8 @@ class MultiTracker:
         if not np.all(np.isfinite(q)):
             return self._mark_lost(t, "contour diverged")
         contour = to_points(q, p.design.points)
-        seg = np.hypot(*(np.roll(contour, -1, axis=0) - contour).T)
+        step = np.diff(contour, axis=0, append=contour[:1])
+        seg = np.hypot(step[:, 0], step[:, 1])
         if seg.max() > p.max_spacing_ratio * max(seg.min(), 1e-9):
             # points bunched up: re-parametrise by arc length (thesis step 5)
             q = resample_descriptors(q, p.design.points)
@@ -327,15 +340,7 @@ class MultiTracker:
         elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
             reason = f"area changed x{ratio:.2f} in one frame"
         else:
-            ix = np.clip(np.round(contour[:, 0]).astype(int), 0, frame.shape[1] - 1)
-            iy = np.clip(np.round(contour[:, 1]).astype(int), 0, frame.shape[0] - 1)
-            inside_frame = (
-                (contour[:, 0] >= 0)
-                & (contour[:, 0] <= frame.shape[1] - 1)
-                & (contour[:, 1] >= 0)
-                & (contour[:, 1] <= frame.shape[0] - 1)
-            )
-            outside = 1.0 - np.mean((roi[iy, ix] > 0) & inside_frame)
+            outside = 1.0 - inside_fraction(contour, roi)
             if outside > p.max_outside_fraction:
                 reason = f"contour left the image area ({outside:.0%} outside)"
             elif self_intersects(contour[::10]):
