@@ -24,8 +24,9 @@ STOP_BUDGET = "budget"
 
 
 @lru_cache(maxsize=16)
-def _operators(h: int, n_points: int) -> np.ndarray:
-    """(4N, 4h+2): q -> (x, y, dx/du, dy/du) at the N points, stacked (read-only)."""
+def _operators(h: int, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(4N, 4h+2): q -> (x, y, dx/du, dy/du) at the N points, stacked (read-only), in float64
+    and float32."""
     phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
     n = 2 * h + 1
     ops = np.zeros((4 * n_points, 2 * n))
@@ -34,7 +35,9 @@ def _operators(h: int, n_points: int) -> np.ndarray:
     ops[2 * n_points : 3 * n_points, :n] = dphi
     ops[3 * n_points :, n:] = dphi
     ops.setflags(write=False)
-    return ops
+    ops32 = ops.astype(np.float32)
+    ops32.setflags(write=False)
+    return ops, ops32
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,22 +65,28 @@ def evolve(
     ``stop = "budget"`` and returns the current contour (the caller's deadline wins).
     """
     n_pts = design.points
-    ops = _operators(design.harmonics, n_pts)  # rows: x, y, tx, ty at the points
+    ops, ops32 = _operators(design.harmonics, n_pts)  # rows: x, y, tx, ty at the points
     b = np.diag(design.B) * design.force_scale
-    bjt = b[:, None] * ops[: 2 * n_pts].T  # B (N0/N) J^T: forces -> state increment
+    bjt = (b[:, None] * ops[: 2 * n_pts].T).astype(np.float32)  # B (N0/N) J^T
     A = design.A
-    q = np.array(q0, dtype=float)
-    hist = np.empty((window + 1, 2 * n_pts))
-    disp = float("inf")
-    w_region = field.w_region
+    # evolve in window coordinates (shift a0, c0: A and B leave the constant terms alone),
+    # so the points computed in float32 are the sampling maps as they are
     ox, oy = field.origin_px
+    n_blk = q0.shape[0] // 2
+    shift = np.zeros_like(q0, dtype=float)
+    shift[0], shift[n_blk] = ox, oy
+    q = np.array(q0, dtype=float) - shift
+    hist = np.empty((window + 1, 2 * n_pts), np.float32)
+    disp = float("inf")
+    w_region = np.float32(field.w_region)
     stack = field.stack
-    tau_pts, inv_delta = field.tau_pts, field.inv_delta_pts
+    tau_pts = field.tau_pts.astype(np.float32)
+    inv_delta = field.inv_delta_pts.astype(np.float32)
     N = n_pts
     stop = STOP_MAX_ITER
     it = 0
     for it in range(1, max_iterations + 1):
-        v = ops @ q
+        v = ops32 @ q.astype(np.float32)
         slot = it % (window + 1)
         hist[slot] = v[: 2 * N]
         if it > window:
@@ -87,9 +96,10 @@ def evolve(
                 stop = STOP_CONVERGED
                 it -= 1
                 break
-        mx = (v[:N] - ox).astype(np.float32).reshape(1, N)
-        my = (v[N : 2 * N] - oy).astype(np.float32).reshape(1, N)
-        s = cv2.remap(stack, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+        s = cv2.remap(
+            stack, v[:N].reshape(1, N), v[N : 2 * N].reshape(1, N), cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )[0]  # fmt: skip
         if w_region > 0:
             tx = v[2 * N : 3 * N]
             ty = v[3 * N :]
@@ -97,9 +107,10 @@ def evolve(
             w = (w_region * r) / (np.hypot(tx, ty) + 1e-9)
             F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
         else:
-            F = np.concatenate([s[:, 0], s[:, 1]]).astype(float)
+            F = np.concatenate([s[:, 0], s[:, 1]])
         q = A @ q + bjt @ F
         if deadline_s is not None and clock() >= deadline_s:
             stop = STOP_BUDGET
             break
+    q = q + shift
     return EvolveResult(q, it, stop, disp)
