@@ -326,8 +326,9 @@ class _Server:
                 try:
                     await self._tcp.serve_forever(background=True)
                 except RuntimeError:
+                    why = _start_failure.take() or "address in use or not available"
                     self.channel.send(("error", f"cannot listen on {host}:{port} (modbus.tcp): "
-                                                "address in use or not available"))
+                                                f"{why}"))
                     return
                 sock = self._tcp.transport.sockets[0]  # type: ignore[union-attr]
                 self.tcp_address = sock.getsockname()[:2]
@@ -372,9 +373,10 @@ class _Server:
         try:
             await self._rtu.serve_forever(background=True)
         except RuntimeError:
+            why = _start_failure.take()
             if first:
-                log.warning("modbus: cannot open %s (modbus.rtu); retrying every %.0f s",
-                            rtu.port, _RTU_REOPEN_S)
+                log.warning("modbus: cannot open %s (modbus.rtu): %s; retrying every %.0f s",
+                            rtu.port, why or "not available", _RTU_REOPEN_S)
             self._rtu_connected = False
             return False
         # the transport connects in the next loop iteration
@@ -591,6 +593,33 @@ class _Channel:
             self.conn.send(msg)
 
 
+class _StartFailure:
+    """pymodbus says why a server could not start only in a log line ("Failed to start
+    server [Errno 98] ..."), then raises a bare RuntimeError: the line is kept here for our own
+    message (one line with the reason) instead of being logged, as is its "Repeating....".
+    """
+
+    PREFIX = "Failed to start server "
+
+    def __init__(self) -> None:
+        self._text = ""
+
+    def swallow(self, record: logging.LogRecord, text: str) -> bool:
+        if not record.name.startswith("pymodbus"):
+            return False
+        if text.startswith(self.PREFIX):
+            self._text = text.removeprefix(self.PREFIX)
+            return True
+        return text == "Repeating...."
+
+    def take(self) -> str:
+        text, self._text = self._text, ""
+        return text
+
+
+_start_failure = _StartFailure()
+
+
 class _ForwardLogs(logging.Handler):
     """In the server process: log records go to the daemon, which logs them.
 
@@ -625,9 +654,9 @@ class _ForwardLogs(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            if self._limited(record):
-                return
             text = record.getMessage()
+            if _start_failure.swallow(record, text) or self._limited(record):
+                return
             if record.exc_info:
                 text += "\n" + logging.Formatter().formatException(record.exc_info)
             self.channel.send(("log", record.name, record.levelno, text, record.pathname,
@@ -821,10 +850,13 @@ class ModbusOutput:
             args=(self.cfg.model_dump(mode="json"), self.identity, theirs, level),
         )
         try:
-            proc.start()
-        except OSError as err:
+            with _stop_signals_blocked():
+                proc.start()
+        except (OSError, EOFError) as err:  # EOFError: the forkserver died under us
             mine.close()
-            raise OutputError(f"modbus: cannot start the server process: {err}") from None
+            raise OutputError(
+                f"modbus: cannot start the server process: {err or type(err).__name__}"
+            ) from None
         finally:
             theirs.close()
         child = _Child(proc, _Channel(mine))
@@ -847,14 +879,16 @@ class ModbusOutput:
     def _end(self, child: _Child) -> None:
         child.channel.send(("stop",))
         child.proc.join(timeout=5.0)
-        if child.proc.is_alive():
-            log.warning("modbus: server process did not stop; terminating it")
-            child.proc.terminate()
+        if child.proc.is_alive():  # it ignores SIGTERM (see _server_main): kill it
+            log.warning("modbus: server process did not stop; killing it")
+            child.proc.kill()
             child.proc.join(timeout=2.0)
-        with contextlib.suppress(OSError):
-            child.channel.conn.close()
+        # the reader ends on the child's "stopped" or on the pipe's end; the pipe is closed
+        # only after that (closing it under a blocked recv breaks the reader)
         if child.reader is not None and child.reader is not threading.current_thread():
             child.reader.join(timeout=2.0)
+        with contextlib.suppress(OSError):
+            child.channel.conn.close()
 
     def _restart(self) -> None:
         """(reader thread of the dead child) Start a new server, backing off on failure."""
@@ -895,7 +929,7 @@ class ModbusOutput:
         while True:
             try:
                 msg = channel.conn.recv()
-            except (EOFError, OSError):
+            except (EOFError, OSError, TypeError, ValueError):  # ended, or closed meanwhile
                 break
             kind = msg[0]
             if kind == "stats":
@@ -932,6 +966,27 @@ class ModbusOutput:
             with contextlib.suppress(OSError):
                 channel.conn.close()
             self._restart()
+
+
+@contextlib.contextmanager
+def _stop_signals_blocked() -> Any:
+    """SIGINT and SIGTERM blocked in this thread meanwhile. The forkserver that the first
+    ``Process.start`` launches inherits the mask, so a Ctrl-C in the terminal or systemd's
+    SIGTERM to the whole cgroup cannot kill it (it only ignores SIGINT after its imports, and
+    never SIGTERM) and take the server with it: it ends when the daemon does. A signal sent to
+    the daemon meanwhile waits, or is taken by another thread; none is lost.
+
+    The resource tracker is started first: starting it unblocks both signals in the calling
+    thread (CPython's own guard for it), which would undo the mask before the forkserver."""
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+    stop = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, stop)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _mp_context() -> Any:
