@@ -7,8 +7,10 @@ A module named here provides ``configure(parser)`` and ``run(args) -> int``. Typ
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import os
 import sys
 
 from daemon import __version__
@@ -40,13 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        parser = build_parser()  # imports every command's module: Ctrl-C may come meanwhile
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        return 130
     if getattr(args, "_import_error", None):
         print(f"sonotrackd {args.command}: not available: {args._import_error}", file=sys.stderr)
         return 2
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
+        code = int(importlib.import_module(args._module).run(args) or 0)
+        sys.stdout.flush()  # a full disk or a closed pipe shows here, not at interpreter exit
+        return code
     except SonotrackError as err:
         logging.getLogger("sonotrack").debug("error", exc_info=True)
         print(f"sonotrackd {args.command}: error: {err}", file=sys.stderr)
@@ -54,4 +61,27 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:
+        _drop_stdout()
         return 0
+    except OSError as err:
+        # a write that failed for want of room or of the device (stdout on a full disk, a
+        # vanished terminal): the command's result could not be delivered
+        if err.filename is not None or err.errno not in _WRITE_FAILURES:
+            raise
+        _drop_stdout()
+        print(f"sonotrackd {args.command}: error: cannot write the output: "
+              f"{err.strerror or err}", file=sys.stderr)
+        return 2
+
+
+_WRITE_FAILURES = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO})
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass

@@ -12,7 +12,14 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from daemon.errors import ConfigError
 from daemon.tracker.dynamics import DesignError, SnakeDesign, design_snake
@@ -23,7 +30,11 @@ PositiveFloat = Annotated[float, Field(gt=0)]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=True)
+    # strict: TOML values have types, so "5020" is not a port and true is not 1 harmonic;
+    # no NaN or infinity (a NaN time step or an infinite stale limit would be silent nonsense)
+    model_config = ConfigDict(
+        extra="forbid", validate_assignment=True, frozen=True, strict=True, allow_inf_nan=False
+    )
 
 
 # --------------------------------------------------------------------------- tracker sections
@@ -118,6 +129,14 @@ class RoiConfig(_Section):
     polygon: list[tuple[float, float]] | None = None
     margin_px: int = Field(4, ge=0, le=64, description="erosion of the found area")
 
+    @field_validator("polygon", mode="before")
+    @classmethod
+    def _vertices_as_pairs(cls, value: Any) -> Any:
+        """TOML gives each [x, y] vertex as an array; strict validation wants a pair."""
+        if isinstance(value, list):
+            return [tuple(v) if isinstance(v, list) else v for v in value]
+        return value
+
     @model_validator(mode="after")
     def _polygon_needed(self) -> RoiConfig:
         if self.mode == "polygon" and (self.polygon is None or len(self.polygon) < 3):
@@ -157,7 +176,7 @@ class VideoSourceConfig(_Section):
 
 
 class V4l2SourceConfig(_Section):
-    device: str = "/dev/video0"
+    device: str = Field("/dev/video0", min_length=1)
     usb_id: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
     fourcc: str = Field("YUYV", min_length=4, max_length=4)
     width: int = Field(640, ge=16)
@@ -220,7 +239,7 @@ class ModbusTcpConfig(_Section):
 
 class ModbusRtuConfig(_Section):
     enabled: bool = False
-    port: str = "/dev/ttyUSB0"
+    port: str = Field("/dev/ttyUSB0", min_length=1)
     baudrate: int = Field(19200, gt=0)
     parity: Literal["N", "E", "O"] = "E"
     stopbits: Literal[1, 2] = 1
@@ -257,7 +276,7 @@ class ModbusConfig(_Section):
 
 class SerialStreamConfig(_Section):
     enabled: bool = False
-    port: str = "/dev/ttyUSB1"
+    port: str = Field("/dev/ttyUSB1", min_length=1)
     baudrate: int = Field(115200, gt=0)
     format: Literal["binary", "ascii"] = "binary"
     queue_size: int = Field(8, ge=1, le=1024, description="telegrams waiting; more are dropped")
@@ -320,17 +339,48 @@ def snake_design(s: SnakeConfig) -> SnakeDesign:
     )
 
 
+def _key_path(loc: tuple[int | str, ...]) -> str:
+    """``("roi", "polygon", 1)`` -> ``roi.polygon[1]`` (the way a TOML reader names it)."""
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _shown(value: Any) -> str:
+    """A value as the file spells it: arrays in brackets, true/false in lower case."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(_shown(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "a table"
+    return repr(value)
+
+
 def _format_errors(err: ValidationError, origin: str) -> str:
     lines = []
     for e in err.errors():
-        path = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        loc = tuple(e["loc"])
+        path = _key_path(loc)
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
-            lines.append(f"{origin}: {path}: unknown key (value {e['input']!r})")
-        elif msg.startswith(path.split(".")[0]) or msg.startswith(path):
+            lines.append(f"{origin}: {path}: unknown key (value {_shown(e['input'])})")
+        elif e["type"] in ("model_type", "model_attributes_type", "dict_type"):
+            lines.append(
+                f"{origin}: {path} = {_shown(e['input'])}: must be a table "
+                f"([{path}] with keys), not a single value"
+            )
+        elif e["type"] == "missing" and loc and isinstance(loc[-1], int):
+            # a short array: pydantic names the missing item and gives the whole array
+            lines.append(
+                f"{origin}: {_key_path(loc[:-1])} = {_shown(e['input'])}: "
+                f"needs {loc[-1] + 1} or more items"
+            )
+        elif msg.startswith(str(loc[0]) if loc else path):
             lines.append(f"{origin}: {msg}")
         else:
-            lines.append(f"{origin}: {path} = {e['input']!r}: {msg}")
+            lines.append(f"{origin}: {path} = {_shown(e['input'])}: {msg}")
     return "; ".join(lines)
 
 
@@ -344,6 +394,10 @@ def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> Settin
         settings.design()
     except DesignError as err:
         raise ConfigError(f"{origin}: {err}") from None
+    except (ValueError, ArithmeticError) as err:  # numerics of a design far out of range
+        raise ConfigError(
+            f"{origin}: [snake]: no usable snake design from these values ({err})"
+        ) from None
     return settings
 
 

@@ -25,3 +25,7 @@ class OutputError(SonotrackError):
 
 class CalibrationError(SonotrackError):
     """A calibration could not be computed or written; the old one stays."""
+
+
+class UsageError(SonotrackError):
+    """A command-line option is wrong for the input (names the option and the value)."""

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
 from typing import IO, Any
 
 from daemon.config import Settings, load_settings
-from daemon.errors import SourceError
+from daemon.errors import SourceError, UsageError
 from daemon.features import FEATURE_FIELDS, TargetFeatures, TargetStatus
 from daemon.frames import Frame, FrameSource
 from daemon.tracking import TrackingPipeline
@@ -27,7 +28,28 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"{what} needs {n} numbers separated by commas") from None
     if len(vals) != n:
         raise argparse.ArgumentTypeError(f"{what} needs {n} numbers separated by commas")
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"{what} {text}: every number must be finite")
     return vals
+
+
+def _ellipse(text: str) -> tuple[float, ...]:
+    vals = _floats(text, 5, "--init-ellipse")
+    if not (vals[2] > 0 and vals[3] > 0):
+        raise argparse.ArgumentTypeError(
+            f"--init-ellipse {text}: the semi-axes A and B must be above 0 px"
+        )
+    return vals
+
+
+def _frame_count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -45,12 +67,12 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--init-ellipse",
         action="append",
         metavar="CX,CY,A,B,DEG",
-        type=lambda s: _floats(s, 5, "--init-ellipse"),
+        type=_ellipse,
         help="initial ellipse: centre, semi-axes (px), angle (deg, CCW on screen)",
     )
     p.add_argument("--out", metavar="FILE.jsonl", help="write JSON lines here (default stdout)")
     p.add_argument("--contour", action="store_true", help="include the contour points")
-    p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument("--max-frames", type=_frame_count, metavar="N", help="stop after N frames")
 
 
 def open_source(spec: str, settings: Settings) -> FrameSource:
@@ -99,6 +121,7 @@ def replay(
 ) -> int:
     """Track every frame of ``source``; returns the number of frames processed."""
     started = False
+    told: set[str] = set()  # a seed that finds nothing is said once, not on every frame
     n = 0
     while max_frames is None or n < max_frames:
         try:
@@ -117,7 +140,7 @@ def replay(
             ) or (TargetFeatures(-1, TargetStatus.LOST, False, reason=why),)
         else:
             if not started:
-                started = _start(pipeline, frame, seeds, ellipses)
+                started = _start(pipeline, frame, seeds, ellipses, told)
             if started:
                 targets = pipeline.process(frame, None, with_contour=contour)
             else:
@@ -136,16 +159,32 @@ def _start(
     frame: Frame,
     seeds: list[tuple[float, ...]] | None,
     ellipses: list[tuple[float, ...]] | None,
+    told: set[str] | None = None,
 ) -> bool:
+    h, w = frame.image.shape[:2]
+
+    def inside(option: str, x: float, y: float) -> None:
+        if not (0 <= x < w and 0 <= y < h):
+            raise UsageError(f"{option} {x:g},{y:g}: outside the {w}x{h} px frame")
+
     if ellipses:
         for cx, cy, a, b, deg in ellipses:
-            pipeline.acquire_ellipse(frame.image, cx, cy, a, b, deg)
+            inside("--init-ellipse", cx, cy)
+            try:
+                pipeline.acquire_ellipse(frame.image, cx, cy, a, b, deg)
+            except ValueError as err:
+                raise UsageError(f"--init-ellipse {cx:g},{cy:g},{a:g},{b:g},{deg:g}: {err}") \
+                    from None
         return True
     if seeds:
+        told = set() if told is None else told
         for x, y in seeds:
+            inside("--seed", x, y)
             res = pipeline.acquire_seed(frame.image, x, y)
-            if res.target_id < 0:
-                print(f"sonotrackd replay: seed ({x:g}, {y:g}): {res.reason}", file=sys.stderr)
+            line = f"sonotrackd replay: seed ({x:g}, {y:g}): {res.reason}"
+            if res.target_id < 0 and line not in told:
+                told.add(line)
+                print(f"{line} (trying again on the next frames)", file=sys.stderr)
         return bool(pipeline.targets)
     return pipeline.auto_acquire(frame.image) is not None
 

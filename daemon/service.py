@@ -71,12 +71,20 @@ CAPTURE_READ_TIMEOUT_S = 0.1
 PUBLISH_MARGIN_S = 0.003
 #: the least budget a late frame still gets (the tracker needs a few iterations)
 MIN_BUDGET_S = 0.002
+#: at most one "frame not valid" line this often (a damaged source must not flood the journal)
+BAD_FRAME_LOG_INTERVAL_S = 10.0
 
 
 # --------------------------------------------------------------------------- sources
-def build_source(settings: Settings) -> tuple[FrameSource, dict[str, Any]]:
-    """The configured frame source and the capture-thread options that suit it."""
+def build_source(
+    settings: Settings, origin: str | Path | None = None
+) -> tuple[FrameSource, dict[str, Any]]:
+    """The configured frame source and the capture-thread options that suit it.
+
+    A source the configuration names wrongly (unknown phantom sequence, missing video file)
+    is a ConfigError naming ``origin`` (the configuration file), the key and the value."""
     src = settings.source
+    where = f"{origin}: " if origin is not None else ""
     opts: dict[str, Any] = {"read_timeout_s": CAPTURE_READ_TIMEOUT_S}
     if src.kind == "phantom":
         from daemon.drivers.phantom import PhantomSource
@@ -87,14 +95,14 @@ def build_source(settings: Settings) -> tuple[FrameSource, dict[str, Any]]:
                 p.sequence, seed=p.seed, loop=p.loop, realtime=p.realtime, fps=settings.loop.fps
             )
         except SourceError as err:
-            raise ConfigError(f"source.phantom.sequence = {p.sequence!r}: {err}") from None
+            raise ConfigError(f"{where}source.phantom.sequence = {p.sequence!r}: {err}") from None
         opts["lossless"] = not p.realtime
     elif src.kind == "video":
         from daemon.drivers.video import VideoSource
 
         v = src.video
         if not Path(v.path).exists():
-            raise ConfigError(f"source.video.path = {v.path!r}: no such file or folder")
+            raise ConfigError(f"{where}source.video.path = {v.path!r}: no such file or folder")
         source = VideoSource(v.path, realtime=v.realtime, loop=v.loop)
         opts["lossless"] = not v.realtime
     else:
@@ -165,7 +173,7 @@ class Service:
             pipeline = TrackingPipeline(settings)
         self.pipeline = pipeline
         if source is None:
-            source, opts = build_source(settings)
+            source, opts = build_source(settings, self.config_path)
             capture_options = {**opts, **(capture_options or {})}
         self.source = source
         self.capture_options = capture_options or {"read_timeout_s": CAPTURE_READ_TIMEOUT_S}
@@ -202,6 +210,8 @@ class Service:
         self._was_stale = True
         self._logged_flags: StatusFlags | None = None
         self._started = False
+        self._bad_quiet_until_s = 0.0
+        self._bad_unlogged = 0
 
     # ------------------------------------------------------------------ derived
     @property
@@ -282,10 +292,11 @@ class Service:
             )
             self.feature_log.close()
         self.notifier.close()
-        log.info(
-            "stopped after %d frames: %d deadline misses, %d dropped frames",
-            self.watchdog.frames, self.watchdog.deadline_misses, self.dropped_frames,
-        )
+        if self._started:  # a start that failed says why itself (the CLI's error line)
+            log.info(
+                "stopped after %d frames: %d deadline misses, %d dropped frames",
+                self.watchdog.frames, self.watchdog.deadline_misses, self.dropped_frames,
+            )
 
     # ------------------------------------------------------------------ one iteration
     def tick(self) -> FeatureVector | None:
@@ -329,13 +340,24 @@ class Service:
             stale=stale, bad=bad,
         )
         if bad:
-            log.warning("frame %d not valid: %s", frame.seq, bad)
+            self._log_bad_frame(frame.seq, bad, t_publish_s)
         self._publish(fv, None if bad else frame, logged=True)
         if not self.ready and not bad:
             self.ready = True
             self.notifier.ready(self._status_text(t_publish_s))
             log.info("ready: first frame processed (latency %.1f ms)", timing.latency_ms)
         return fv
+
+    def _log_bad_frame(self, seq: int, why: str, now_s: float) -> None:
+        """One line per ``BAD_FRAME_LOG_INTERVAL_S``; the others are counted in the next."""
+        if now_s < self._bad_quiet_until_s:
+            self._bad_unlogged += 1
+            return
+        more = (f" ({self._bad_unlogged} more bad frames since the last report)"
+                if self._bad_unlogged else "")
+        log.warning("frame %d not valid: %s%s", seq, why, more)
+        self._bad_unlogged = 0
+        self._bad_quiet_until_s = now_s + BAD_FRAME_LOG_INTERVAL_S
 
     def _budget_for(self, frame: Frame) -> float:
         """The tracker budget, shortened for a frame that already waited, so that its result
@@ -606,7 +628,7 @@ class Service:
         try:
             new = load_settings(path)
             source_change = new.source != old.source or new.loop.fps != old.loop.fps
-            new_source = build_source(new) if source_change else None
+            new_source = build_source(new, path) if source_change else None
             self.pipeline.reconfigure(new)
         except SonotrackError as err:
             self._refuse(err)
@@ -617,21 +639,32 @@ class Service:
         self.settings = new
         set_level(new.logging.level)
         self.watchdog.reconfigure(self.period_s, new.loop.stale_periods)
-        if new.feature_log != old.feature_log:
-            self._restart_feature_log(new)
+        # parts that could not take the new settings: the reload counts as failed (ERROR bit,
+        # CONFIG_RELOAD_FAILED) until a good one, and the settings say what really runs
+        missed: list[str] = []
+        if new.feature_log != old.feature_log and not self._restart_feature_log(new):
+            missed.append("feature log (not writing)")
         if new_source is not None:
             self._restart_source(*new_source)
         if (new.modbus, new.serial, new.http) != (old.modbus, old.serial, old.http):
-            self._restart_outputs(new, old)
+            if not self._restart_outputs(new, old):
+                new = new.model_copy(
+                    update={"modbus": old.modbus, "serial": old.serial, "http": old.http}
+                )
+                self.settings = new
+                missed.append("outputs (they keep the old modbus, serial and http settings)")
+                self._set_identity(new)
         else:  # outputs that publish the configuration checksum learn the new one
-            for out in self.fanout.outputs:
-                set_identity = getattr(out, "set_identity", None)
-                if callable(set_identity):
-                    set_identity(identity(new))
-        self.reload_failed = False
+            self._set_identity(new)
+        self.reload_failed = bool(missed)
         checksum = settings_checksum(new)
-        log.info("configuration reloaded from %s (checksum %08x, profile %r)",
-                 path or "<built-in default>", checksum, self.profile)
+        if missed:
+            log.error("configuration reloaded from %s except the %s (checksum %08x, profile %r)",
+                      path or "<built-in default>", " and the ".join(missed), checksum,
+                      self.profile)
+        else:
+            log.info("configuration reloaded from %s (checksum %08x, profile %r)",
+                     path or "<built-in default>", checksum, self.profile)
         if self.feature_log is not None:
             self.feature_log.append_event("reload", config=str(path or ""),
                                           config_checksum=checksum, profile=self.profile)
@@ -643,7 +676,14 @@ class Service:
         if self.feature_log is not None:
             self.feature_log.append_event("reload_refused", error=str(err))
 
-    def _restart_feature_log(self, new: Settings) -> None:
+    def _set_identity(self, settings: Settings) -> None:
+        for out in self.fanout.outputs:
+            set_identity = getattr(out, "set_identity", None)
+            if callable(set_identity):
+                set_identity(identity(settings))
+
+    def _restart_feature_log(self, new: Settings) -> bool:
+        """False when the new feature log could not be opened (then none is written)."""
         if self.feature_log is not None:
             self.feature_log.close()
             self.feature_log = None
@@ -653,8 +693,9 @@ class Service:
                 fl.start()
             except OutputError as err:
                 log.error("feature log not restarted: %s", err)
-                return
+                return False
             self.feature_log = fl
+        return True
 
     def _restart_source(self, source: FrameSource, opts: dict[str, Any]) -> None:
         self.capture.stop(1.0)
@@ -666,7 +707,9 @@ class Service:
         self.capture.start()
         log.info("source changed to %s", getattr(source, "name", "?"))
 
-    def _restart_outputs(self, new: Settings, old: Settings) -> None:
+    def _restart_outputs(self, new: Settings, old: Settings) -> bool:
+        """False when the new outputs could not start (the old ones run again, if they can)."""
+        ok = True
         keep = [self.recorder] if self.recorder is not None else []
         for out in list(self.fanout.outputs):
             if out not in keep:
@@ -676,6 +719,7 @@ class Service:
             fresh.start(self.commands)
         except OutputError as err:
             log.error("outputs not restarted with the new settings (%s); restoring the old", err)
+            ok = False
             fresh = Fanout(build_outputs(old))
             try:
                 fresh.start(self.commands)
@@ -685,6 +729,7 @@ class Service:
         fresh.outputs.extend(keep)
         self.fanout = fresh
         self._watch_recording()
+        return ok
 
 
 # --------------------------------------------------------------------------- CLI

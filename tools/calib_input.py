@@ -5,11 +5,15 @@ driver) naming the file or the source."""
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
+# FFmpeg's own lines for damaged frames stay quiet, as in daemon.drivers.video
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
+
+import cv2  # noqa: E402
 import numpy as np
 
 from daemon.config import SourceConfig

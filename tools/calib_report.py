@@ -5,6 +5,7 @@ rejected distances and dots in red with the reason)."""
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -241,7 +242,7 @@ def render_png(
     except cv2.error:
         ok = False
     if not ok:
-        raise CalibrationError(f"{p}: cannot write the PNG report")
+        raise CalibrationError(f"{p}: cannot write the PNG report ({_why_unwritable(p)})")
     return p
 
 
@@ -287,3 +288,22 @@ def _dashed(img, pa, pb, colour, dash_px: int = 6) -> None:
         p0 = (int(pa[0] + (pb[0] - pa[0]) * t0), int(pa[1] + (pb[1] - pa[1]) * t0))
         p1 = (int(pa[0] + (pb[0] - pa[0]) * t1), int(pa[1] + (pb[1] - pa[1]) * t1))
         cv2.line(img, p0, p1, colour, 2, cv2.LINE_AA)
+
+
+def _why_unwritable(p: Path) -> str:
+    """The likely reason OpenCV could not write ``p`` (it says nothing itself)."""
+    if p.is_dir():
+        return "it is a folder"
+    if p.suffix.lower() != ".png":
+        return "the name must end in .png"
+    folder = p.parent
+    if not folder.is_dir():
+        return f"no folder {folder}"
+    if not os.access(folder, os.W_OK):
+        return f"folder {folder} is not writable"
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return f"folder {folder} is on a read-only file system"
+    except OSError:
+        pass
+    return "disk full or write refused"

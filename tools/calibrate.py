@@ -170,9 +170,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         frames = calib_input.grab_frames(settings.source, args.frames or DEFAULT_GRAB_FRAMES)
     params = nwire.DetectionParams(area_margin_px=settings.roi.margin_px)
-    analyses = [nwire.analyse_frame(f.image, pattern, f.label, params, polygon) for f in frames]
-
-    bad = next((i for i, a in enumerate(analyses) if a.problem), None)
+    analyses: list[nwire.FrameAnalysis] = []
+    bad: int | None = None
+    for i, f in enumerate(frames):  # stop at the first unusable frame: say so at once
+        analyses.append(nwire.analyse_frame(f.image, pattern, f.label, params, polygon))
+        if analyses[-1].problem:
+            bad = i
+            break
     if bad is not None:
         where = ""
         if args.png:

@@ -13,10 +13,16 @@ other frames. Files are decoded by OpenCV (FFmpeg); colour is reduced to gray.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
-import cv2
+# FFmpeg prints its own lines for every damaged frame ("slice CRC mismatch ..."); a damaged
+# frame is reported once, as a bad frame, so only its fatal messages pass (read by OpenCV when
+# it first uses FFmpeg; set OPENCV_FFMPEG_LOGLEVEL=16 to see them again)
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
+
+import cv2  # noqa: E402
 import numpy as np
 
 from daemon.errors import SourceError
@@ -73,6 +79,13 @@ class VideoSource:
                 raise SourceError(f"{p}: no image files ({', '.join(sorted(IMAGE_SUFFIXES))})")
             self._files = files
             self._frame_count = len(files)
+            self.fps = self._fps_override or DEFAULT_FPS
+        elif p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
+            # one picture: decoded as an image, not through FFmpeg (which warns about colour)
+            if cv2.imread(str(p), cv2.IMREAD_UNCHANGED) is None:
+                raise SourceError(f"{p}: cannot be decoded as an image")
+            self._files = [p]
+            self._frame_count = 1
             self.fps = self._fps_override or DEFAULT_FPS
         elif p.is_file():
             self._open_file()
@@ -166,7 +179,7 @@ class VideoSource:
                 bad_index = self._index
                 self._index += 1
                 reason = f"{self.path.name}: frame {bad_index} could not be decoded"
-                log.warning("%s; skipped", reason)
+                log.debug("%s; skipped", reason)  # the frame says it: meta["bad"]
                 return self._black(), reason
         log.warning(
             "%s: ends at frame %d of %d announced (truncated?)",
