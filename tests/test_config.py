@@ -81,3 +81,8 @@ def test_unstable_designs_are_rejected_with_their_bound() -> None:
         settings_from_dict({"snake": {"dt": 1.5 / lam_max}})
     with pytest.raises(ConfigError, match=r"snake\.dt .*stability bound"):
         settings_from_dict({"snake": {"dt": 2.5 / lam_max}})
+
+
+def test_design_with_non_finite_gains_is_rejected() -> None:
+    with pytest.raises(ConfigError, match=r"derived gamma = inf"):
+        settings_from_dict({"snake": {"force_norm": 1e308}})

@@ -141,6 +141,13 @@ def design_snake(
     gamma0 = force_norm / (sensitivity * np.pi)
     k1_0 = alpha * beta * gamma0 / ((beta + 1) * h0**2)
     k2_0 = alpha * gamma0 / ((beta + 1) * h0**4)
+    derived = {"gamma": gamma0, "k1": k1_0, "k2": k2_0}
+    for name, val in derived.items():
+        if not (math.isfinite(val) and val > 0):
+            raise DesignError(
+                f"snake: the derived {name} = {val:g} is not a finite positive number "
+                f"(check force_norm, sensitivity, alpha, beta)"
+            )
     rho_max = (2 * k1_0 + 8 * k2_0) / (k1_0 + k2_0)
     if not 0 <= rho < rho_max:
         raise DesignError(
