@@ -27,9 +27,10 @@ import numpy as np
 
 from bench.daemon_proc import Daemon, fmt, read_feature_log, split_cores, write_config
 
-PHASE_S = float(os.environ.get("SONOTRACK_VIEWER_BENCH_S", "15"))
+PHASE_S = float(os.environ.get("SONOTRACK_VIEWER_BENCH_S", "20"))
 WARMUP_S = 4.0
 MAX_VIEWERS = 4
+ROUNDS = 5  # alternating no-viewer / one-viewer slices
 STREAM_FPS = 10.0
 TARGET_P99_INCREASE = 0.20
 
@@ -104,8 +105,10 @@ def _phase(port: int, viewers: int, duration_s: float) -> dict:
     }
 
 
-def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
-    sel = [r for r in recs if t[0] <= r["wall_time_s"] <= t[1]]
+def _loop_stats(recs: list[dict], windows: list[tuple[float, float]]) -> dict:
+    """Loop timings of the frames published inside any of the time windows."""
+    parts = [[r for r in recs if t0 <= r["wall_time_s"] <= t1] for t0, t1 in windows]
+    sel = [r for part in parts for r in part]
     if not sel:
         nan = float("nan")
         return {"frames": 0, "proc_p50_ms": nan, "proc_p99_ms": nan, "latency_p99_ms": nan,
@@ -117,7 +120,7 @@ def _loop_stats(recs: list[dict], t: tuple[float, float]) -> dict:
         "proc_p50_ms": float(np.percentile(proc, 50)),
         "proc_p99_ms": float(np.percentile(proc, 99)),
         "latency_p99_ms": float(np.percentile(lat, 99)),
-        "misses": int(sel[-1]["deadline_misses"] - sel[0]["deadline_misses"]),
+        "misses": sum(int(p[-1]["deadline_misses"] - p[0]["deadline_misses"]) for p in parts if p),
     }
 
 
@@ -131,15 +134,34 @@ def measure(phase_s: float = PHASE_S) -> dict:
     pattern = r"status page at http://127\.0\.0\.1:(\d+)/"
     with Daemon(cfg, pattern, daemon_cpu, client_cpu, "viewer bench") as d:
         time.sleep(WARMUP_S)
-        idle = _phase(d.port, 0, phase_s)
-        one = _phase(d.port, 1, phase_s)
+        # no viewer and one viewer alternate in ROUNDS slices, so a disturbance of the shared
+        # machine is as likely to fall into either
+        idle_parts, one_parts = [], []
+        for _ in range(ROUNDS):
+            idle_parts.append(_phase(d.port, 0, phase_s / ROUNDS))
+            one_parts.append(_phase(d.port, 1, phase_s / ROUNDS))
         many = _phase(d.port, MAX_VIEWERS, phase_s)
         time.sleep(1.5)  # the feature log flushes every second
     recs = read_feature_log(workdir / "features")
     shutil.rmtree(workdir, ignore_errors=True)
+    idle = {**idle_parts[0], "t": [p["t"] for p in idle_parts]}
+    one = {
+        "t": [p["t"] for p in one_parts],
+        "viewers": 1,
+        "jpeg_per_s": float(np.mean([p["jpeg_per_s"] for p in one_parts])),
+        "jpeg_kb": float(np.nanmean([p["jpeg_kb"] for p in one_parts])),
+        "errors": [e for p in one_parts for e in p["errors"]],
+    }
+    many["t"] = [many["t"]]
     out = {"pinned": daemon_cpu is not None, "phase_s": phase_s}
     for name, ph in (("idle", idle), ("one", one), ("many", many)):
         out[name] = {**ph, **_loop_stats(recs, ph["t"])}
+    ratios = [
+        _loop_stats(recs, [b["t"]])["proc_p99_ms"] / p99
+        for a, b in zip(idle_parts, one_parts, strict=True)
+        if (p99 := _loop_stats(recs, [a["t"]])["proc_p99_ms"]) > 0
+    ]
+    out["slice_ratio_median"] = float(np.median(ratios)) if ratios else float("nan")
     return out
 
 
@@ -161,6 +183,8 @@ def run() -> str:
          f"{fmt(m['proc_p50_ms'])} / {fmt(m['proc_p99_ms'])}", ""),
         ("loop p99 change vs no viewer", "", f"{c1 * 100:+.0f} %", f"{cm * 100:+.0f} %",
          f"<= +{TARGET_P99_INCREASE * 100:.0f} % with one viewer: {met}"),
+        (f"same, median over {ROUNDS} alternating slice pairs", "",
+         f"{(r['slice_ratio_median'] - 1) * 100:+.0f} %", "", ""),
         ("loop latency p99 (ms)", fmt(i["latency_p99_ms"]), fmt(o["latency_p99_ms"]),
          fmt(m["latency_p99_ms"]), ""),
         ("deadline misses", str(i["misses"]), str(o["misses"]), str(m["misses"]), "0"),
