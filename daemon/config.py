@@ -86,7 +86,7 @@ class PotentialConfig(_Section):
     w_term: float = Field(0.0, ge=0)
     w_region: float = Field(1.0, ge=0, description="inside/outside mean-intensity balance")
     region_level: float = Field(
-        0.65, gt=0, lt=1, description="boundary level between inside (0) and outside (1)"
+        0.6, gt=0, lt=1, description="boundary level between inside (0) and outside (1)"
     )
     local_levels: bool = Field(
         True, description="outside level measured along each normal (depth gain, neighbours)"
