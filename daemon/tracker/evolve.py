@@ -75,7 +75,8 @@ def evolve(
     n_blk = q0.shape[0] // 2
     shift = np.zeros_like(q0, dtype=float)
     shift[0], shift[n_blk] = ox, oy
-    q = np.array(q0, dtype=float) - shift
+    q = (np.array(q0, dtype=float) - shift).astype(np.float32)
+    A32 = A.astype(np.float32)
     hist = np.empty((window + 1, 2 * n_pts), np.float32)
     disp = float("inf")
     w_region = np.float32(field.w_region)
@@ -86,7 +87,7 @@ def evolve(
     stop = STOP_MAX_ITER
     it = 0
     for it in range(1, max_iterations + 1):
-        v = ops32 @ q.astype(np.float32)
+        v = ops32 @ q
         slot = it % (window + 1)
         hist[slot] = v[: 2 * N]
         if it > window:
@@ -104,13 +105,13 @@ def evolve(
             tx = v[2 * N : 3 * N]
             ty = v[3 * N :]
             r = np.minimum(np.maximum((tau_pts - s[:, 2]) * inv_delta, -1.0), 1.0)
-            w = (w_region * r) / (np.hypot(tx, ty) + 1e-9)
+            w = (w_region * r) / (np.hypot(tx, ty) + np.float32(1e-6))
             F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
         else:
             F = np.concatenate([s[:, 0], s[:, 1]])
-        q = A @ q + bjt @ F
+        q = A32 @ q + bjt @ F
         if deadline_s is not None and clock() >= deadline_s:
             stop = STOP_BUDGET
             break
-    q = q + shift
+    q = q.astype(float) + shift
     return EvolveResult(q, it, stop, disp)
