@@ -74,7 +74,7 @@ class TrackingPipeline:
         self.profile = settings.calibration.active
         self.timings_ms: dict[str, float] = {"preprocess": 0.0, "evolve": 0.0, "features": 0.0}
         self._image_origin: tuple[float, float] = (0.0, 0.0)
-        self._roi_shape: tuple[int, ...] | None = None
+        self._roi_seen: np.ndarray | None = None
 
     # ---------------------------------------------------------------- configuration
     @property
@@ -156,10 +156,11 @@ class TrackingPipeline:
             "features": tm.features_ms,
         }
         t0 = time.perf_counter()
-        if self._roi_shape != frame.image.shape:
-            ys, xs = np.nonzero(self.tracker.roi(frame.image))
+        roi = self.tracker.roi(frame.image)
+        if roi is not self._roi_seen:  # found again (new size, new acquisition): new origin
+            ys, xs = np.nonzero(roi)
             self._image_origin = (float(xs.min()), float(ys.min())) if xs.size else (0.0, 0.0)
-            self._roi_shape = frame.image.shape
+            self._roi_seen = roi
         out = tuple(self._to_features(r, with_contour) for r in results)
         self.timings_ms["features"] += (time.perf_counter() - t0) * 1e3
         return out

@@ -194,3 +194,47 @@ def test_deterministic() -> None:
         pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px)
         out.append(pipe.process(Frame(img, 0, 0.0), None))
     assert out[0] == out[1]
+
+
+def test_a_contour_that_did_not_converge_is_not_published_as_valid() -> None:
+    """Fail safe: the iteration cap stops the evolution, the features are marked invalid."""
+    from daemon.config import settings_from_dict
+
+    pipe = TrackingPipeline(settings_from_dict({"snake": {"max_iterations": 1}}))
+    img, truths = render("lateral", 0, seed=1)
+    pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px)
+    pipe.process(Frame(img, 0, 0.0), None)
+    img1, _ = render("lateral", 1, seed=1)
+    (f,) = pipe.process(Frame(img1, 1, 0.0), None)
+    assert f.status == TargetStatus.TRACKING and f.stop == "max_iter"
+    assert not f.valid and "not converged" in f.reason and f.values() == (0.0,) * 13
+
+
+def test_image_area_is_found_again_at_acquisition() -> None:
+    """A blank first frame (grabber warming up) must not fix the image area, nor the mm origin."""
+    pipe = TrackingPipeline(Settings())
+    blank = np.zeros((480, 640), np.uint8)
+    assert pipe.acquire_seed(blank, 320, 240).target_id < 0
+    img, truths = render("lateral", 0, seed=1)
+    assert pipe.acquire_seed(img, truths[0].cx_px, truths[0].cy_px).target_id == 0
+    (f,) = pipe.process(Frame(img, 0, 0.0), None)
+    # mm are measured from the image area's corner (the phantom's B-mode area: 112, 48), not 0
+    x0, y0 = f.cx_px - f.cx_mm / 0.1, f.cy_px - f.cy_mm / 0.1
+    assert 108 < x0 < 120 and 44 < y0 < 56, (x0, y0)
+
+
+def test_acquisition_from_a_polygon() -> None:
+    img, truths = render("tilt", 0, seed=1)
+    t = truths[0]
+    u = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    th = np.deg2rad(t.angle_deg)
+    # a rough polygon inside the target, 80 % of its size
+    x = t.cx_px + 0.8 * (t.a_px * np.cos(u) * np.cos(th) + t.b_px * np.sin(u) * np.sin(th))
+    y = t.cy_px + 0.8 * (-t.a_px * np.cos(u) * np.sin(th) + t.b_px * np.sin(u) * np.cos(th))
+    pipe = TrackingPipeline(Settings())
+    tid = pipe.tracker.acquire_polygon(np.column_stack([x, y]))
+    (f,) = pipe.process(Frame(img, 0, 0.0), None)
+    assert f.target_id == tid and f.valid
+    assert np.hypot(f.cx_px - t.cx_px, f.cy_px - t.cy_px) < 1.0
+    assert abs(f.area_px - t.area_px) / t.area_px < 0.06
+    assert abs(angle_diff(f.theta_deg, t.angle_deg)) < 3.0

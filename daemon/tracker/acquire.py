@@ -28,11 +28,13 @@ class Acquisition:
 
 @dataclass(frozen=True, slots=True)
 class AcquireParams:
-    harmonics: int = 6
-    points: int = 256
-    otsu_levels: int = 4
-    morph_radius_px: int = 3
-    min_area_px: float = 40.0
+    """The configured values (no defaults: they live in ``daemon/config.py``), then constants."""
+
+    harmonics: int
+    points: int
+    otsu_levels: int
+    morph_radius_px: int
+    min_area_px: float
     max_area_fraction: float = 0.25  # of the image area
     min_solidity: float = 0.6
     search_radius_px: float = 80.0  # how far from the seed a region may be

@@ -25,17 +25,20 @@ import numpy as np
 
 @dataclass(frozen=True, slots=True)
 class PotentialParams:
-    speckle_filter: str = "median"  # median | mean | none
-    speckle_radius_px: int = 3
-    gaussian_sigma_px: float = 2.5
-    w_roi: float = 1.0
-    w_line: float = 0.3
-    w_edge: float = 1.2
-    w_term: float = 0.0
-    w_region: float = 1.0
-    region_level: float = 0.5  # boundary between the inside (0) and outside (1) levels
-    local_levels: bool = True  # outside level measured along each normal, not one for all
-    bright: bool = False
+    """Pre-processing and potential weights (values from the configuration, no defaults here:
+    they live in ``daemon/config.py``)."""
+
+    speckle_filter: str  # median | mean | none
+    speckle_radius_px: int
+    gaussian_sigma_px: float
+    w_roi: float
+    w_line: float
+    w_edge: float
+    w_term: float
+    w_region: float
+    region_level: float  # boundary between the inside (0) and outside (1) levels
+    local_levels: bool  # outside level measured along each normal, not one for all
+    bright: bool
 
 
 @dataclass(slots=True)

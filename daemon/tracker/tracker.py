@@ -40,26 +40,27 @@ STATUS_ACQUIRING = "acquiring"
 
 @dataclass(frozen=True, slots=True)
 class TrackParams:
-    """Everything the tracker needs, already validated (the core builds it from config)."""
+    """Everything the tracker needs, already validated. The configured values come first,
+    without defaults (those live in ``daemon/config.py``); the tracker's own constants last."""
 
     design: SnakeDesign
     potential: PotentialParams
     acquire: AcquireParams
-    max_iterations: int = 200
-    first_frame_iterations: int = 400
+    max_iterations: int
+    first_frame_iterations: int
+    tolerance_px: float
+    window: int
+    window_margin_px: int
+    loss_area_factor: float
+    max_unconverged_frames: int
+    min_area_px: float
+    reacquire: bool
+    roi_polygon: tuple[tuple[float, float], ...] | None
+    roi_margin_px: int
     acquire_rounds: int = 3
     max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
-    tolerance_px: float = 0.3
-    window: int = 10
-    window_margin_px: int = 24
-    loss_area_factor: float = 1.6
-    max_unconverged_frames: int = 8
-    min_area_px: float = 40.0
     max_outside_fraction: float = 0.2
     min_contrast_fraction: float = 0.35  # of the contrast at acquisition
-    reacquire: bool = True
-    roi_polygon: tuple[tuple[float, float], ...] | None = None
-    roi_margin_px: int = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,9 +148,11 @@ class MultiTracker:
         else:
             self._targets.pop(target_id, None)
 
-    def roi(self, frame: np.ndarray) -> np.ndarray:
-        """The image area for frames of this shape (found once, or from the polygon)."""
-        if self._roi is None or self._roi_shape != frame.shape:
+    def roi(self, frame: np.ndarray, refresh: bool = False) -> np.ndarray:
+        """The image area for frames of this shape: from the polygon, or found in the frame
+        when first needed, when the frame size changes, and with ``refresh`` (each
+        acquisition), so a blank first frame does not fix it for good."""
+        if refresh or self._roi is None or self._roi_shape != frame.shape:
             p = self.params
             if p.roi_polygon is not None:
                 m = np.zeros(frame.shape, np.uint8)
@@ -159,9 +162,6 @@ class MultiTracker:
                 self._roi = image_area(frame, p.roi_margin_px)
             self._roi_shape = frame.shape
         return self._roi
-
-    def reset_roi(self) -> None:
-        self._roi = None
 
     def _free_id(self) -> int:
         i = 0
@@ -188,7 +188,7 @@ class MultiTracker:
         tid = self._free_id() if target_id is None else target_id
         acq = acquire(
             frame,
-            self.roi(frame),
+            self.roi(frame, refresh=True),
             seed_xy,
             self.params.potential,
             self.params.acquire,
@@ -357,8 +357,9 @@ class MultiTracker:
                 )
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
         t.last_centre = (f.cx, f.cy)
-        # a contour stopped by the budget is used for the next frame but not published as valid
-        valid = res.stop != STOP_BUDGET
+        # a contour stopped by the budget or the iteration cap carries on to the next frame,
+        # but only a converged one is published as valid (fail safe)
+        valid = res.stop == STOP_CONVERGED
         return TargetResult(
             t.target_id,
             STATUS_TRACKING,
@@ -368,7 +369,7 @@ class MultiTracker:
             contour,
             res.iterations,
             res.stop,
-            "" if valid else "stopped by the time budget",
+            "" if valid else f"not converged (stopped by {res.stop})",
         )
 
     def _mark_lost(
@@ -383,18 +384,31 @@ class MultiTracker:
         return TargetResult(t.target_id, STATUS_LOST, False, None, None, None, 0, "", reason)
 
     def _reacquire(self, t: _Target, frame: np.ndarray, roi: np.ndarray) -> TargetResult:
+        """Search around the last centre only: a window of the search radius plus the target's
+        size, so a lost target costs a few ms a frame, not a whole-frame acquisition."""
+        a = self.params.acquire
+        half = int(a.search_radius_px + 2.0 * math.sqrt(max(t.area, 1.0)))
+        cx, cy = t.last_centre
+        h, w = frame.shape
+        x0, y0 = max(int(cx) - half, 0), max(int(cy) - half, 0)
+        x1, y1 = min(int(cx) + half + 1, w), min(int(cy) + half + 1, h)
+        exclude = self._exclusion(frame.shape, t.target_id)
         acq = acquire(
-            frame,
-            roi,
-            t.last_centre,
+            frame[y0:y1, x0:x1],
+            roi[y0:y1, x0:x1],
+            (cx - x0, cy - y0),
             self.params.potential,
-            self.params.acquire,
-            exclude=self._exclusion(frame.shape, t.target_id),
+            a,
+            exclude=None if exclude is None else exclude[y0:y1, x0:x1],
         )
         if not acq.ok:
             return self._lost(t, f"re-acquisition failed: {acq.reason}")
-        f = features(acq.q)
-        t.q, t.area, t.fresh, t.status, t.unconverged = acq.q, f.area, True, STATUS_ACQUIRING, 0
+        q = acq.q.copy()
+        n = q.shape[0] // 2
+        q[0] += x0
+        q[n] += y0
+        f = features(q)
+        t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
         return TargetResult(
-            t.target_id, STATUS_ACQUIRING, False, None, acq.q, None, 0, "", "re-acquired"
+            t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"
         )
