@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 from typing import IO, Any
 
+from daemon.argtypes import count, floats
 from daemon.config import Settings, load_settings
 from daemon.errors import SourceError, UsageError
 from daemon.features import FEATURE_FIELDS, TargetFeatures, TargetStatus
@@ -21,35 +21,13 @@ from daemon.frames import Frame, FrameSource
 from daemon.tracking import TrackingPipeline
 
 
-def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{what} needs {n} numbers separated by commas") from None
-    if len(vals) != n:
-        raise argparse.ArgumentTypeError(f"{what} needs {n} numbers separated by commas")
-    if not all(math.isfinite(v) for v in vals):
-        raise argparse.ArgumentTypeError(f"{what} {text}: every number must be finite")
-    return vals
-
-
 def _ellipse(text: str) -> tuple[float, ...]:
-    vals = _floats(text, 5, "--init-ellipse")
+    vals = floats(5, "--init-ellipse")(text)
     if not (vals[2] > 0 and vals[3] > 0):
         raise argparse.ArgumentTypeError(
             f"--init-ellipse {text}: the semi-axes A and B must be above 0 px"
         )
     return vals
-
-
-def _frame_count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -60,7 +38,7 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--seed",
         action="append",
         metavar="X,Y",
-        type=lambda s: _floats(s, 2, "--seed"),
+        type=floats(2, "--seed"),
         help="a point inside a target on the first frame (repeat for several targets)",
     )
     g.add_argument(
@@ -72,7 +50,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", metavar="FILE.jsonl", help="write JSON lines here (default stdout)")
     p.add_argument("--contour", action="store_true", help="include the contour points")
-    p.add_argument("--max-frames", type=_frame_count, metavar="N", help="stop after N frames")
+    p.add_argument("--max-frames", type=count, metavar="N", help="stop after N frames")
 
 
 def open_source(spec: str, settings: Settings) -> FrameSource:

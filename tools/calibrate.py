@@ -21,6 +21,7 @@ import sys
 
 import numpy as np
 
+from daemon.argtypes import count, non_negative_float, positive_float
 from daemon.config import load_settings
 from daemon.errors import CalibrationError
 from tools import calib_input, calib_report, config_write, nwire
@@ -32,36 +33,6 @@ DEFAULT_MIN_DOTS = 5
 #: accuracy the self-test demands of the synthetic phantom, relative, per pattern
 SELF_TEST_TOLERANCE = {"horizontal": 0.01, "vertical": 0.01, "diagonal": 0.02}
 SELF_TEST_MM_PER_PX = (0.24, 0.31, 0.39)  # the thesis's 7.5, 10 and 13 cm settings
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return v
-
-
-def _non_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be zero or positive, got {text!r}")
-    return v
-
-
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -77,23 +48,23 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="real wire spacing (default 15 horizontal, 10 vertical, 7.5,5 diagonal)",
     )
     parser.add_argument(
-        "--tolerance-mm", type=_non_negative, default=nwire.DEFAULT_TOLERANCE_MM, metavar="MM",
+        "--tolerance-mm", type=non_negative_float, default=nwire.DEFAULT_TOLERANCE_MM, metavar="MM",
         help="machining tolerance of the spacing (default 0.1)",
     )
     parser.add_argument(
-        "--frames", type=_count, metavar="N",
+        "--frames", type=count, metavar="N",
         help=f"frames to grab from the source (default {DEFAULT_GRAB_FRAMES}); "
         "with video files: at most N frames of each",
     )
     parser.add_argument(
-        "--depth-mm", type=_positive, metavar="MM", help="record the depth setting too"
+        "--depth-mm", type=positive_float, metavar="MM", help="record the depth setting too"
     )
     parser.add_argument(
-        "--max-rel-sigma", type=_positive, default=DEFAULT_MAX_REL_SIGMA, metavar="R",
+        "--max-rel-sigma", type=positive_float, default=DEFAULT_MAX_REL_SIGMA, metavar="R",
         help=f"refuse above this relative uncertainty (default {DEFAULT_MAX_REL_SIGMA})",
     )
     parser.add_argument(
-        "--min-dots", type=_count, default=DEFAULT_MIN_DOTS, metavar="N",
+        "--min-dots", type=count, default=DEFAULT_MIN_DOTS, metavar="N",
         help=f"refuse with fewer usable wires in a frame (default {DEFAULT_MIN_DOTS})",
     )
     parser.add_argument(
