@@ -66,7 +66,7 @@ class FeatureLog:
         self.path = self.directory / FILE_NAME
         self.lost_lines = 0
         self.written_lines = 0
-        self._queue: deque[bytes] = deque()
+        self._queue: deque[bytes | FeatureVector] = deque()
         self._cond = threading.Condition()
         self._closing = False
         self._file: Any = None
@@ -105,14 +105,15 @@ class FeatureLog:
 
     # ------------------------------------------------------------------ producers (loop)
     def append(self, fv: FeatureVector) -> None:
-        self._put(vector_line(fv, self.cfg.contours))
+        """Queue the (immutable) vector; the writer thread serialises it, not the loop."""
+        self._put(fv)
 
     def append_event(self, event: str, **data: Any) -> None:
         """A non-frame record (reload, source lost/back, start, stop) in the same file."""
         rec = {"event": event, "wall_time_s": time.time(), **data}
         self._put((json.dumps(rec, separators=(",", ":"), default=str) + "\n").encode())
 
-    def _put(self, line: bytes) -> None:
+    def _put(self, line: bytes | FeatureVector) -> None:
         with self._cond:
             if len(self._queue) >= MAX_QUEUED_LINES:
                 self._queue.popleft()
@@ -142,10 +143,20 @@ class FeatureLog:
             if closing:
                 return
 
-    def _write(self, lines: list[bytes]) -> None:
+    def _write(self, items: list[bytes | FeatureVector]) -> None:
         if self._file is None:
-            self.lost_lines += len(lines)
+            self.lost_lines += len(items)
             return
+        lines = []
+        for item in items:
+            if isinstance(item, bytes):
+                lines.append(item)
+                continue
+            try:
+                lines.append(vector_line(item, self.cfg.contours))
+            except (TypeError, ValueError) as err:  # a value JSON cannot hold: count, go on
+                self.lost_lines += 1
+                log.warning("feature log: frame %s not logged: %s", item.seq, err)
         try:
             for line in lines:
                 if self._size > 0 and self._size + len(line) > self.cfg.max_bytes:
