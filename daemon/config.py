@@ -45,9 +45,9 @@ class SnakeConfig(_Section):
     points: int = Field(256, ge=16, le=4096, description="contour points Np (h < Np/2)")
     max_iterations: int = Field(200, ge=1, le=10000)
     tolerance_px: float = Field(
-        0.15, gt=0, description="mean point displacement over the convergence window"
+        0.1, gt=0, description="mean point displacement over the convergence window"
     )
-    convergence_window: int = Field(6, ge=1, le=100, description="iterations compared")
+    convergence_window: int = Field(4, ge=1, le=100, description="iterations compared")
     alpha: PositiveFloat = 0.0027
     beta: PositiveFloat = 0.4020
     sensitivity: PositiveFloat = 0.03

@@ -16,7 +16,7 @@ from daemon.errors import ConfigError
 from daemon.features import TargetFeatures, TargetStatus
 from daemon.frames import Frame
 from daemon.tracker.acquire import AcquireParams
-from daemon.tracker.moments import features_mm
+from daemon.tracker.moments import to_mm
 from daemon.tracker.potentials import PotentialParams
 from daemon.tracker.tracker import FrameShapeError, MultiTracker, TargetResult, TrackParams
 
@@ -172,7 +172,7 @@ class TrackingPipeline:
                 r.target_id, status, False, iterations=r.iterations, stop=r.stop, reason=r.reason
             )
         prof = self.settings.calibration.profiles[self.profile]
-        mm = features_mm(r.q, prof.sx_mm_per_px, prof.sy_mm_per_px, self._image_origin)
+        mm = to_mm(r.shape, prof.sx_mm_per_px, prof.sy_mm_per_px, self._image_origin)
         f = r.shape
         contour = (
             tuple((float(x), float(y)) for x, y in r.contour)

@@ -137,3 +137,17 @@ def test_design_places_lowest_pole_at_p_and_keeps_balances_across_sizes() -> Non
     db = snake_design(base.model_copy(update={"rho": 1.8}))
     assert db.ratios()["rho"] == pytest.approx(1.8, rel=1e-9)
     assert np.sum(db.poles > 1 + 1e-12) == 2  # the (a1, d1) and (b1, c1) inflation modes
+
+
+def test_mm_features_equal_those_of_the_mapped_contour() -> None:
+    """to_mm from pixel moments equals the features of the contour mapped to mm first."""
+    pts = D.to_points(D.ellipse_descriptors(120.0, 80.0, 30.0, 12.0, 25.0, 5), 64)
+    pts = pts + np.column_stack([3 * np.sin(5 * np.linspace(0, 2 * np.pi, 64)), np.zeros(64)])
+    q = D.make_positive(D.from_points(pts, 5))
+    sx, sy, origin = 0.12, 0.31, (17.0, -4.0)
+    mapped = (D.to_points(q, 64) - origin) * (sx, sy)
+    direct = features(D.make_positive(D.from_points(mapped, 5)))
+    mm = features_mm(q, sx, sy, origin)
+    for name in ("area", "cx", "cy", "mu20", "mu02", "mu11", "semi_major", "semi_minor"):
+        assert getattr(mm, name) == pytest.approx(getattr(direct, name), rel=1e-9, abs=1e-12)
+    assert mm.theta_deg == pytest.approx(direct.theta_deg, abs=1e-7)

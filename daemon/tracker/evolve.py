@@ -23,10 +23,28 @@ STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
 
 
+@dataclass(frozen=True, slots=True)
+class Operators:
+    """The constant matrices of one design, built once per configuration (not per frame).
+
+    ``geometry`` (4N, 4h+2) maps q to the blocks x, y, dx/du, dy/du at the N points (float64,
+    for the results). The loop's float32 ``loop_geometry`` gives the points interleaved
+    (x0, y0, x1, y1, ...) followed by the rotated tangents (dy/du, -dx/du) interleaved: the
+    first half is a CV_32FC2 sampling map as it is, the second points along the outward
+    normal. ``step`` is A and ``force`` is B (N0/N) J^T with J's rows in that interleaved
+    order.
+    """
+
+    points: int
+    geometry: np.ndarray
+    loop_geometry: np.ndarray
+    step: np.ndarray
+    force: np.ndarray
+
+
 @lru_cache(maxsize=16)
-def _operators(h: int, n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """(4N, 4h+2): q -> (x, y, dx/du, dy/du) at the N points, stacked (read-only), in float64
-    and float32."""
+def _geometry_operator(h: int, n_points: int) -> np.ndarray:
+    """(4N, 4h+2): q -> (x, y, dx/du, dy/du) at the N points, stacked (read-only)."""
     phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
     n = 2 * h + 1
     ops = np.zeros((4 * n_points, 2 * n))
@@ -35,9 +53,34 @@ def _operators(h: int, n_points: int) -> tuple[np.ndarray, np.ndarray]:
     ops[2 * n_points : 3 * n_points, :n] = dphi
     ops[3 * n_points :, n:] = dphi
     ops.setflags(write=False)
-    ops32 = ops.astype(np.float32)
-    ops32.setflags(write=False)
-    return ops, ops32
+    return ops
+
+
+def operators(design: SnakeDesign) -> Operators:
+    """The evolution's operators for a design."""
+    n = design.points
+    geo = _geometry_operator(design.harmonics, n)
+    x, y, tx, ty = geo[:n], geo[n : 2 * n], geo[2 * n : 3 * n], geo[3 * n :]
+    loop = np.empty_like(geo)
+    loop[0 : 2 * n : 2], loop[1 : 2 * n : 2] = x, y
+    loop[2 * n :: 2], loop[2 * n + 1 :: 2] = ty, -tx
+    jac = loop[: 2 * n]  # dC/dq, rows interleaved
+    b = np.diag(design.B) * design.force_scale
+    force = (b[:, None] * jac.T).astype(np.float32)
+    # column-major: q -> points is a faster matrix-vector product that way round
+    loop32 = np.asfortranarray(loop, dtype=np.float32)
+    return Operators(n, geo, loop32, np.asfortranarray(design.A, np.float32), force)
+
+
+def geometry(q: np.ndarray, ops: Operators) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (N, 2), outward unit normals (N, 2) and speed |dC/du| (N,) of a positive
+    contour, from one product."""
+    n = ops.points
+    v = ops.geometry @ q
+    tx, ty = v[2 * n : 3 * n], v[3 * n :]
+    speed = np.hypot(tx, ty)
+    inv = 1.0 / (speed + 1e-12)
+    return v[: 2 * n].reshape(2, n).T, np.column_stack([ty * inv, -tx * inv]), speed
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,60 +101,61 @@ def evolve(
     window: int,
     deadline_s: float | None = None,
     clock=time.perf_counter,
+    ops: Operators | None = None,
 ) -> EvolveResult:
     """Iterate the discrete dynamics from q0 on a fixed force field.
 
     ``deadline_s`` is an absolute time on ``clock``: when it passes, the loop stops with
     ``stop = "budget"`` and returns the current contour (the caller's deadline wins).
+    ``ops`` are the design's operators (built here when not given).
     """
-    n_pts = design.points
-    ops, ops32 = _operators(design.harmonics, n_pts)  # rows: x, y, tx, ty at the points
-    b = np.diag(design.B) * design.force_scale
-    bjt = (b[:, None] * ops[: 2 * n_pts].T).astype(np.float32)  # B (N0/N) J^T
-    A = design.A
+    if ops is None:
+        ops = operators(design)
+    N = ops.points
+    geo, A32, bjt = ops.loop_geometry, ops.step, ops.force
     # evolve in window coordinates (shift a0, c0: A and B leave the constant terms alone),
-    # so the points computed in float32 are the sampling maps as they are
+    # so the points computed in float32 are the sampling map as it is
     ox, oy = field.origin_px
     n_blk = q0.shape[0] // 2
-    shift = np.zeros_like(q0, dtype=float)
+    shift = np.zeros(q0.shape[0])
     shift[0], shift[n_blk] = ox, oy
-    q = (np.array(q0, dtype=float) - shift).astype(np.float32)
-    A32 = A.astype(np.float32)
-    hist = np.empty((window + 1, 2 * n_pts), np.float32)
+    q = (q0 - shift).astype(np.float32)
+    wn = window + 1
+    ring: list[np.ndarray] = [q] * wn  # the point vectors of the last window + 1 iterations
     disp = float("inf")
-    w_region = np.float32(field.w_region)
     stack = field.stack
-    tau_pts = field.tau_pts.astype(np.float32)
-    inv_delta = field.inv_delta_pts.astype(np.float32)
-    N = n_pts
+    # region force, along the normal: clip(offset - gain g, -bound, bound) times the rotated
+    # tangent, whose length the field's gains divide out (measured where the frame began:
+    # the contour moves a fraction of a pixel in a frame)
+    region = field.w_region > 0
+    gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
+    lo = -hi
+    n2 = 2 * N
     stop = STOP_MAX_ITER
     it = 0
     for it in range(1, max_iterations + 1):
-        v = ops32 @ q
-        slot = it % (window + 1)
-        hist[slot] = v[: 2 * N]
+        v = geo @ q  # points (x, y interleaved), then rotated tangents
         if it > window:
-            d = v[: 2 * N] - hist[(it - window) % (window + 1)]
-            disp = float(np.add.reduce(np.hypot(d[:N], d[N:]))) / N
+            d = v[:n2] - ring[(it - window) % wn][:n2]
+            disp = float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) / N
             if disp < tolerance_px:
                 stop = STOP_CONVERGED
                 it -= 1
                 break
+        ring[it % wn] = v
         s = cv2.remap(
-            stack, v[:N].reshape(1, N), v[N : 2 * N].reshape(1, N), cv2.INTER_LINEAR,
+            stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
-        )[0]  # fmt: skip
-        if w_region > 0:
-            tx = v[2 * N : 3 * N]
-            ty = v[3 * N :]
-            r = np.minimum(np.maximum((tau_pts - s[:, 2]) * inv_delta, -1.0), 1.0)
-            w = (w_region * r) / (np.hypot(tx, ty) + np.float32(1e-6))
-            F = np.concatenate([s[:, 0] + w * ty, s[:, 1] - w * tx])
+        )[0]  # fmt: skip  (N, 3): fx, fy, g
+        if region:
+            w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
+            F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
+            F += s[:, :2]
+            F = F.ravel()
         else:
-            F = np.concatenate([s[:, 0], s[:, 1]])
+            F = s[:, :2].ravel()
         q = A32 @ q + bjt @ F
         if deadline_s is not None and clock() >= deadline_s:
             stop = STOP_BUDGET
             break
-    q = q.astype(float) + shift
-    return EvolveResult(q, it, stop, disp)
+    return EvolveResult(q.astype(float) + shift, it, stop, disp)

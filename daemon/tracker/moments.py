@@ -82,13 +82,20 @@ def features_from_moments(
     if m00 <= 0:
         raise ValueError("degenerate contour: zero area")
     cx, cy = m10 / m00, m01 / m00
-    mu20 = m20 / m00 - cx * cx
-    mu02 = m02 / m00 - cy * cy
-    mu11 = m11 / m00 - cx * cy
+    return features_from_central(
+        m00, cx, cy, m20 / m00 - cx * cx, m02 / m00 - cy * cy, m11 / m00 - cx * cy
+    )
+
+
+def features_from_central(
+    area: float, cx: float, cy: float, mu20: float, mu02: float, mu11: float
+) -> ShapeFeatures:
+    """Orientation and equivalent-ellipse axes from area, centroid and the normalised central
+    moments."""
     root = math.sqrt(max((mu20 - mu02) ** 2 + 4 * mu11 * mu11, 0.0))
     lam1 = (mu20 + mu02 + root) / 2
     lam2 = max((mu20 + mu02 - root) / 2, 0.0)
-    a = 2 * math.sqrt(lam1)
+    a = 2 * math.sqrt(max(lam1, 0.0))
     b = 2 * math.sqrt(lam2)
     # image-axis angle of the major axis (y down), then flipped to CCW-on-screen
     phi_img = 0.5 * math.degrees(math.atan2(2 * mu11, mu20 - mu02))
@@ -96,7 +103,7 @@ def features_from_moments(
     if root <= 1e-12 * max(mu20 + mu02, 1e-300):
         theta = 0.0  # a circle: no axis
     ecc = math.sqrt(max(1.0 - (b * b) / (a * a), 0.0)) if a > 0 else 0.0
-    return ShapeFeatures(m00, cx, cy, mu20, mu02, mu11, theta, a, b, ecc)
+    return ShapeFeatures(area, cx, cy, mu20, mu02, mu11, theta, a, b, ecc)
 
 
 def wrap_axis_deg(theta: float) -> float:
@@ -117,20 +124,28 @@ def features(q: np.ndarray) -> ShapeFeatures:
 def features_mm(
     q: np.ndarray, sx_mm_per_px: float, sy_mm_per_px: float, origin_px: tuple[float, float]
 ) -> ShapeFeatures:
-    """The same features in millimetres, with anisotropic pixels handled exactly.
+    """The features of the contour q in millimetres (see ``to_mm``)."""
+    return to_mm(features(q), sx_mm_per_px, sy_mm_per_px, origin_px)
 
-    Coordinates are mapped x_mm = sx (x - x0), y_mm = sy (y - y0) before the moments are taken
-    (a linear map of the region), so area, second moments, orientation and axes are physical.
-    ``origin_px`` is where (0, 0) mm lies in the image, e.g. the image area's top-left corner.
+
+def to_mm(
+    f: ShapeFeatures, sx_mm_per_px: float, sy_mm_per_px: float, origin_px: tuple[float, float]
+) -> ShapeFeatures:
+    """Pixel features mapped to millimetres, with anisotropic pixels handled exactly.
+
+    The map x_mm = sx (x - x0), y_mm = sy (y - y0) is linear, so the moments of the mapped
+    region follow from those in pixels: area * sx sy, centroid mapped, mu20 * sx^2,
+    mu02 * sy^2, mu11 * sx sy; orientation and axes are then taken from those (physical, not
+    the pixel ones scaled). ``origin_px`` is where (0, 0) mm lies in the image, e.g. the image
+    area's top-left corner.
     """
     x0, y0 = origin_px
-    m00, m10, m01, m20, m11, m02 = raw_moments(q)
-    # moments of the mapped region: x' = sx (x - x0), y' = sy (y - y0)
-    j = sx_mm_per_px * sy_mm_per_px
-    M00 = j * m00
-    M10 = j * sx_mm_per_px * (m10 - x0 * m00)
-    M01 = j * sy_mm_per_px * (m01 - y0 * m00)
-    M20 = j * sx_mm_per_px**2 * (m20 - 2 * x0 * m10 + x0 * x0 * m00)
-    M02 = j * sy_mm_per_px**2 * (m02 - 2 * y0 * m01 + y0 * y0 * m00)
-    M11 = j * sx_mm_per_px * sy_mm_per_px * (m11 - x0 * m01 - y0 * m10 + x0 * y0 * m00)
-    return features_from_moments(M00, M10, M01, M20, M11, M02)
+    sx, sy = sx_mm_per_px, sy_mm_per_px
+    return features_from_central(
+        f.area * sx * sy,
+        sx * (f.cx - x0),
+        sy * (f.cy - y0),
+        f.mu20 * sx * sx,
+        f.mu02 * sy * sy,
+        f.mu11 * sx * sy,
+    )

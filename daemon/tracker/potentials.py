@@ -46,9 +46,13 @@ class ForceField:
     """Force components and intensity on a window; ``origin_px`` is its top-left in the frame.
 
     ``stack`` is float32 (H, W, 3): fx, fy (the normalised image force) and the smoothed
-    intensity g. The region value at contour point i is clip((tau_i - g) / delta_i, -1, 1),
-    with the thresholds ``tau_pts`` and ``inv_delta_pts`` (one per contour point) measured on
-    the previous contour; ``tau`` and ``delta`` are their contour-wide values.
+    intensity g. The region force at contour point i is w_region clip((tau_i - g) / delta_i,
+    -1, 1) along the unit normal, with the thresholds tau_i and 1 / delta_i (``tau_pts``,
+    ``inv_delta_pts``) measured on the contour the field was built for; ``tau`` and ``delta``
+    are their contour-wide values. For the evolution it is kept as clip(offset - gain g,
+    -bound, bound) per point, with w_region / |dC/du| folded in (``region_gain``,
+    ``region_offset``, ``region_bound``, float32), so multiplying by the rotated tangent
+    (dy/du, -dx/du) gives the force along the unit normal.
     """
 
     stack: np.ndarray
@@ -58,6 +62,9 @@ class ForceField:
     w_region: float
     tau_pts: np.ndarray
     inv_delta_pts: np.ndarray
+    region_gain: np.ndarray
+    region_offset: np.ndarray
+    region_bound: np.ndarray
 
 
 def disk(radius: int) -> np.ndarray:
@@ -98,17 +105,17 @@ def _grad(img: np.ndarray, scale: float = 0.125) -> tuple[np.ndarray, np.ndarray
 
 def _median(a: np.ndarray) -> float:
     """The (upper) median of all values: one partition, no wrapper overhead on the hot path."""
-    flat = a.ravel()
-    k = flat.size // 2
-    return float(np.partition(flat, k)[k])
+    k = a.size // 2
+    return float(np.partition(a, k, axis=None)[k])
 
 
 @lru_cache(maxsize=8)
 def _level_offsets(ring_px: int) -> tuple[int, np.ndarray]:
-    """Offsets along the normal (px): inside 4 .. ring_px - 2 deep, outside 3 .. ring_px."""
+    """Offsets along the normal (px): inside 4 .. ring_px - 2 deep, outside 3 .. ring_px,
+    shaped (K, 1, 1) for (K, N, 2) sampling maps (float32)."""
     inner = -np.arange(4.0, max(ring_px - 2, 5) + 0.5, 2.0)
     outer = np.arange(3.0, ring_px + 0.5, 2.0)
-    return inner.size, np.r_[inner, outer][:, None, None]
+    return inner.size, np.r_[inner, outer].astype(np.float32)[:, None, None]
 
 
 def contour_levels(
@@ -122,30 +129,26 @@ def contour_levels(
     degrees of arc), so depth gain and nearby structures set a local level.
     """
     n_in, offsets = _level_offsets(ring_px)
-    pts = contour[None, :, :] + offsets * normals[None, :, :]
-    vals = cv2.remap(
-        smoothed,
-        pts[..., 0].astype(np.float32),
-        pts[..., 1].astype(np.float32),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
+    pts = offsets * normals.astype(np.float32)
+    pts += contour.astype(np.float32)  # (K, N, 2): one CV_32FC2 map
+    vals = cv2.remap(smoothed, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     v_out = vals[n_in:]
     m_in = _median(vals[:n_in])
     m_out = _median(v_out)
-    per_point = v_out.mean(axis=0, dtype=np.float64)
-    n = per_point.shape[0]
+    n = v_out.shape[1]
     k = max(1, n // 16)
-    cs = np.cumsum(np.concatenate([per_point[-k - 1 :], per_point, per_point[:k]]))
-    local = (cs[2 * k + 1 :] - cs[: n]) / (2 * k + 1)
+    sums = np.add.reduce(v_out, axis=0, dtype=np.float64)  # along each normal
+    cs = np.concatenate([sums[-k - 1 :], sums, sums[:k]]).cumsum()
+    local = (cs[2 * k + 1 :] - cs[:n]) * (1.0 / ((2 * k + 1) * v_out.shape[0]))
     return m_in, m_out, local
 
 
 def force_field(
     window_u8: np.ndarray,
-    roi_window: np.ndarray,
+    roi_window: np.ndarray | None,
     contour_window: np.ndarray,
     normals: np.ndarray,
+    speed: np.ndarray,
     origin_px: tuple[int, int],
     p: PotentialParams,
     ring_px: int = 12,
@@ -153,10 +156,11 @@ def force_field(
 ) -> ForceField:
     """The force field of the combined potential on one window.
 
-    ``roi_window`` is the scanner's image area (uint8 0/1) aligned with ``window_u8``;
-    ``contour_window`` (N, 2) the previous contour in window coordinates, at the points the
-    evolution will use, and ``normals`` its outward unit normals: they set the inside and
-    outside levels (per point with ``local_levels``, unless ``local`` is False: a contour just
+    ``roi_window`` is the scanner's image area (uint8 0/1) aligned with ``window_u8``, or None
+    when the window lies wholly inside it; ``contour_window`` (N, 2) the previous contour in
+    window coordinates, at the points the evolution will use, ``normals`` its outward unit
+    normals and ``speed`` its |dC/du| at those points: they set the inside and outside
+    levels (per point with ``local_levels``, unless ``local`` is False: a contour just
     acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
@@ -165,39 +169,52 @@ def force_field(
     tau = m_in + p.region_level * (m_out - m_in)
     n = contour_window.shape[0]
     if p.local_levels and local:
-        out_i = np.maximum(out_i, m_in + 2.0)
-        tau_pts = m_in + p.region_level * (out_i - m_in)
-        inv_delta_pts = 2.0 / (out_i - m_in)
+        rise = np.maximum(out_i - m_in, 2.0)  # outside minus inside level, per point
+        inv_delta_pts = 2.0 / rise
+        tau_pts = m_in + p.region_level * rise
     else:
         tau_pts = np.full(n, tau)
         inv_delta_pts = np.full(n, 1.0 / delta)
+    scale = p.w_region / (speed + 1e-6)
+    gain = (scale * inv_delta_pts).astype(np.float32)
+    offset = gain * tau_pts.astype(np.float32)
+    bound = scale.astype(np.float32)
 
-    terms: list[np.ndarray] = []
-    if p.w_line > 0:
-        terms.append((p.w_line / delta) * g)
+    # the image force f = -grad E; with an edge term, E is kept divided by its gain c (> 0)
+    # and c goes into the last gradient's scale, one pass fewer over the window
+    c = 1.0
+    if p.w_edge > 0:
+        # normalised so a step of 2 delta blurred by sigma has an edge well of depth ~1
+        s = max(p.gaussian_sigma_px, 1.0)
+        c = p.w_edge * s / (2 * delta / (np.sqrt(2 * np.pi) * s)) ** 2
+    neg: np.ndarray | None = None  # -E / c
     if p.w_edge > 0 or p.w_term > 0:
         gx, gy = _grad(g)
-        mag2 = gx * gx + gy * gy
         if p.w_edge > 0:
-            # normalised so a step of 2 delta blurred by sigma has an edge well of depth ~1
-            s = max(p.gaussian_sigma_px, 1.0)
-            scale = (2 * delta / (np.sqrt(2 * np.pi) * s)) ** 2
-            terms.append(np.float32(-p.w_edge * s / scale) * mag2)
+            neg = cv2.multiply(gx, gx)
+            cv2.accumulateSquare(gy, neg)
         if p.w_term > 0:
+            mag2 = gx * gx + gy * gy
             gxx, gxy = _grad(gx)
             _, gyy = _grad(gy)
             eps = (0.05 * delta) ** 2
             curv = (gyy * gx * gx - 2 * gxy * gx * gy + gxx * gy * gy) / (eps + mag2) ** 1.5
-            terms.append(p.w_term * np.clip(curv, -1.0, 1.0))
-    if p.w_roi > 0 and not roi_window.all():
+            term = np.float32(-p.w_term / c) * np.clip(curv, -1.0, 1.0)
+            neg = term if neg is None else neg + term
+    if p.w_line > 0:
+        line = np.float32(-p.w_line / (delta * c)) * g
+        neg = line if neg is None else neg + line
+    if p.w_roi > 0 and roi_window is not None and not roi_window.all():
         well = cv2.GaussianBlur(
             (1.0 - roi_window.astype(np.float32)), (0, 0), 3.0, borderType=cv2.BORDER_REPLICATE
         )
-        terms.append((p.w_roi * 6.0) * well)
-    if terms:
-        energy = terms[0] if len(terms) == 1 else sum(terms[1:], terms[0])
-        fx, fy = _grad(energy, -0.125)  # f = -grad E
+        term = np.float32(-p.w_roi * 6.0 / c) * well
+        neg = term if neg is None else neg + term
+    if neg is not None:
+        fx, fy = _grad(neg, 0.125 * c)  # f = -grad E = c grad(-E / c)
     else:
         fx = fy = np.zeros_like(g)
     stack = cv2.merge([fx, fy, g])
-    return ForceField(stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts)
+    return ForceField(
+        stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts, gain, offset, bound
+    )  # fmt: skip

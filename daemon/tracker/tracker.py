@@ -19,9 +19,9 @@ import numpy as np
 
 from daemon.tracker.acquire import AcquireParams, Acquisition, acquire, image_area
 from daemon.tracker.descriptors import (
-    contour_normals,
     ellipse_descriptors,
     from_points,
+    harmonics_of,
     make_positive,
     resample_descriptors,
     resample_polygon,
@@ -29,7 +29,7 @@ from daemon.tracker.descriptors import (
     to_points,
 )
 from daemon.tracker.dynamics import SnakeDesign
-from daemon.tracker.evolve import STOP_BUDGET, STOP_CONVERGED, evolve
+from daemon.tracker.evolve import STOP_BUDGET, STOP_CONVERGED, evolve, geometry, operators
 from daemon.tracker.moments import ShapeFeatures, features
 from daemon.tracker.potentials import PotentialParams, force_field
 
@@ -83,6 +83,9 @@ class _Target:
     target_id: int
     q: np.ndarray
     area: float
+    points: np.ndarray  # (N, 2) contour of q, its outward unit normals and |dC/du|
+    normals: np.ndarray
+    speed: np.ndarray
     status: str = STATUS_TRACKING
     unconverged: int = 0
     fresh: bool = True  # first frame after acquisition: more iterations allowed
@@ -101,14 +104,37 @@ class FrameShapeError(ValueError):
     """A frame that is not a 2-D uint8 array."""
 
 
-def inside_fraction(contour: np.ndarray, roi: np.ndarray) -> float:
-    """The fraction of contour points on the image area (points off the frame count out)."""
+def inside_fraction(
+    contour: np.ndarray, roi: np.ndarray, roi_depth: np.ndarray | None = None
+) -> float:
+    """The fraction of contour points on the image area (points off the frame count out).
+
+    ``roi_depth`` (the distance of each pixel to the nearest pixel off the image area or off
+    the frame, see ``area_depth``) gives the answer 1.0 at once for a contour whose bounding
+    box lies well inside the image area.
+    """
+    if roi_depth is not None:
+        (lo_x, lo_y), (hi_x, hi_y) = contour.min(axis=0), contour.max(axis=0)
+        cx, cy = (lo_x + hi_x) / 2, (lo_y + hi_y) / 2
+        h, w = roi_depth.shape
+        if 0 <= cx < w and 0 <= cy < h:
+            reach = math.hypot(hi_x - lo_x, hi_y - lo_y) / 2 + 2.0  # + rounding and sampling
+            if roi_depth[int(cy), int(cx)] > reach:
+                return 1.0
     h, w = roi.shape
     ixy = np.rint(contour).astype(np.intp)
     on_frame = (ixy[:, 0] >= 0) & (ixy[:, 0] < w) & (ixy[:, 1] >= 0) & (ixy[:, 1] < h)
     ix = np.minimum(np.maximum(ixy[:, 0], 0), w - 1)
     iy = np.minimum(np.maximum(ixy[:, 1], 0), h - 1)
     return np.count_nonzero((roi[iy, ix] > 0) & on_frame) / contour.shape[0]
+
+
+def area_depth(roi: np.ndarray) -> np.ndarray:
+    """Distance (px) of every pixel to the nearest pixel off the image area, with everything
+    beyond the frame counted as off it."""
+    padded = cv2.copyMakeBorder(roi, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return dist[1:-1, 1:-1]
 
 
 def check_frame(frame: np.ndarray) -> None:
@@ -130,7 +156,9 @@ class MultiTracker:
         self.params = params
         self._targets: dict[int, _Target] = {}
         self._roi: np.ndarray | None = None
+        self._roi_depth: np.ndarray | None = None
         self._roi_shape: tuple[int, int] | None = None
+        self._ops = operators(params.design)
         self.timings = Timings()
 
     # ------------------------------------------------------------------ state
@@ -139,7 +167,17 @@ class MultiTracker:
         return sorted(self._targets)
 
     def adopt_targets(self, other: MultiTracker) -> None:
-        """Carry another tracker's targets over (a reconfiguration keeps what is tracked)."""
+        """Carry another tracker's targets over (a reconfiguration keeps what is tracked).
+
+        A contour of another number of harmonics is re-expressed in this one's (and starts
+        again as fresh); points and normals are re-taken at this design's points.
+        """
+        d = self.params.design
+        for t in other._targets.values():
+            if harmonics_of(t.q) != d.harmonics:
+                t.q = make_positive(from_points(to_points(t.q, d.points), d.harmonics))
+                t.fresh = True
+            t.points, t.normals, t.speed = geometry(t.q, self._ops)
         self._targets = other._targets
 
     def release(self, target_id: int | None = None) -> None:
@@ -160,6 +198,7 @@ class MultiTracker:
                 self._roi = m
             else:
                 self._roi = image_area(frame, p.roi_margin_px)
+            self._roi_depth = area_depth(self._roi)
             self._roi_shape = frame.shape
         return self._roi
 
@@ -223,7 +262,10 @@ class MultiTracker:
 
     def _start(self, tid: int, q: np.ndarray) -> None:
         f = features(q)
-        self._targets[tid] = _Target(tid, q, f.area, last_centre=(f.cx, f.cy))
+        pts, normals, speed = geometry(q, self._ops)
+        self._targets[tid] = _Target(
+            tid, q, f.area, pts, normals, speed, last_centre=(f.cx, f.cy)
+        )
 
     # ------------------------------------------------------------------ tracking
     def step(self, frame: np.ndarray, deadline_s: float | None = None) -> list[TargetResult]:
@@ -243,10 +285,11 @@ class MultiTracker:
         return out
 
     def _window(
-        self, q: np.ndarray, shape: tuple[int, int], grow: int = 1
+        self, pts: np.ndarray, shape: tuple[int, int], grow: int = 1
     ) -> tuple[int, int, int, int]:
+        """The window the contour ``pts`` needs: its bounding box plus the margin and the
+        filters' reach."""
         p = self.params
-        pts = to_points(q, 64)
         pad = (
             grow * p.window_margin_px
             + p.potential.speckle_radius_px
@@ -259,6 +302,14 @@ class MultiTracker:
         y1 = min(math.ceil(hi_y) + pad + 1, shape[0])
         return x0, y0, x1, y1
 
+    def _inside_area(self, x0: int, y0: int, x1: int, y1: int) -> bool:
+        """True when the window [x0, x1) x [y0, y1) lies wholly on the image area."""
+        depth = self._roi_depth
+        if depth is None:
+            return False
+        reach = math.hypot(x1 - x0, y1 - y0) / 2 + 1.0
+        return bool(depth[(y0 + y1) // 2, (x0 + x1) // 2] > reach)
+
     def _step_one(
         self, t: _Target, frame: np.ndarray, roi: np.ndarray, deadline_s: float | None
     ) -> TargetResult:
@@ -268,24 +319,26 @@ class MultiTracker:
                 return self._reacquire(t, frame, roi)
             return self._lost(t, "lost")
         t0 = time.perf_counter()
-        q = t.q
+        q, pts, normals, speed = t.q, t.points, t.normals, t.speed
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
         iters = p.first_frame_iterations if t.fresh else p.max_iterations
         t_pre = 0.0
-        for _ in range(rounds):
+        for k in range(rounds):
             ta = time.perf_counter()
-            x0, y0, x1, y1 = self._window(q, frame.shape, grow)
+            if k:
+                pts, normals, speed = geometry(q, self._ops)
+            x0, y0, x1, y1 = self._window(pts, frame.shape, grow)
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return self._mark_lost(t, "contour left the frame")
             win = frame[y0:y1, x0:x1]
-            pts, normals = contour_normals(q, p.design.points)
             field = force_field(
                 win,
-                roi[y0:y1, x0:x1],
+                None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
                 pts - (x0, y0),
                 normals,
+                speed,
                 (x0, y0),
                 p.potential,
                 local=not t.fresh,
@@ -299,6 +352,7 @@ class MultiTracker:
                 tolerance_px=p.tolerance_px,
                 window=p.window,
                 deadline_s=deadline_s,
+                ops=self._ops,
             )
             q = res.q
             if res.stop == STOP_BUDGET or not np.all(np.isfinite(q)):
@@ -318,13 +372,12 @@ class MultiTracker:
         reason = ""
         if not np.all(np.isfinite(q)):
             return self._mark_lost(t, "contour diverged")
-        contour = to_points(q, p.design.points)
-        step = np.diff(contour, axis=0, append=contour[:1])
-        seg = np.hypot(step[:, 0], step[:, 1])
-        if seg.max() > p.max_spacing_ratio * max(seg.min(), 1e-9):
-            # points bunched up: re-parametrise by arc length (thesis step 5)
+        contour, normals, speed = geometry(q, self._ops)
+        if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
+            # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
+            # length (thesis step 5)
             q = resample_descriptors(q, p.design.points)
-            contour = to_points(q, p.design.points)
+            contour, normals, speed = geometry(q, self._ops)
         try:
             f = features(q)
         except ValueError:
@@ -340,7 +393,7 @@ class MultiTracker:
         elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
             reason = f"area changed x{ratio:.2f} in one frame"
         else:
-            outside = 1.0 - inside_fraction(contour, roi)
+            outside = 1.0 - inside_fraction(contour, roi, self._roi_depth)
             if outside > p.max_outside_fraction:
                 reason = f"contour left the image area ({outside:.0%} outside)"
             elif self_intersects(contour[::10]):
@@ -356,6 +409,7 @@ class MultiTracker:
                     t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
                 )
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
+        t.points, t.normals, t.speed = contour, normals, speed
         t.last_centre = (f.cx, f.cy)
         # a contour stopped by the budget or the iteration cap carries on to the next frame,
         # but only a converged one is published as valid (fail safe)
@@ -409,6 +463,7 @@ class MultiTracker:
         q[n] += y0
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
+        t.points, t.normals, t.speed = geometry(q, self._ops)
         return TargetResult(
             t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"
         )
