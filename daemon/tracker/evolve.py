@@ -27,12 +27,11 @@ STOP_BUDGET = "budget"
 class Operators:
     """The constant matrices of one design, built once per configuration (not per frame).
 
-    ``geometry`` (4N, 4h+2) maps q to the blocks x, y, dx/du, dy/du at the N points (float64,
-    for the results). The loop's float32 ``loop_geometry`` gives the points interleaved
-    (x0, y0, x1, y1, ...) followed by the rotated tangents (dy/du, -dx/du) interleaved: the
-    first half is a CV_32FC2 sampling map as it is, the second points along the outward
-    normal. ``step`` is A and ``force`` is B (N0/N) J^T with J's rows in that interleaved
-    order.
+    ``geometry`` (4N, 4h+2) maps q to the points interleaved (x0, y0, x1, y1, ...) followed by
+    the rotated tangents (dy/du, -dx/du) interleaved: the first half is a CV_32FC2 sampling
+    map as it is, the second points along the outward normal. It is float64 for the results
+    and column-major float32 (``loop_geometry``) for the evolution. ``step`` is A and
+    ``force`` is B (N0/N) J^T with J's rows in that interleaved order.
     """
 
     points: int
@@ -69,18 +68,28 @@ def operators(design: SnakeDesign) -> Operators:
     force = (b[:, None] * jac.T).astype(np.float32)
     # column-major: q -> points is a faster matrix-vector product that way round
     loop32 = np.asfortranarray(loop, dtype=np.float32)
-    return Operators(n, geo, loop32, np.asfortranarray(design.A, np.float32), force)
+    loop.setflags(write=False)
+    return Operators(n, loop, loop32, np.asfortranarray(design.A, np.float32), force)
 
 
-def geometry(q: np.ndarray, ops: Operators) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points (N, 2), outward unit normals (N, 2) and speed |dC/du| (N,) of a positive
-    contour, from one product."""
+@dataclass(frozen=True, slots=True)
+class Geometry:
+    """A contour at the design's N points: positions (N, 2), outward unit normals (N, 2),
+    speed |dC/du| and dy/du (N,)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    speed: np.ndarray
+    dy_du: np.ndarray
+
+
+def geometry(q: np.ndarray, ops: Operators) -> Geometry:
+    """The contour of q (positively oriented) at the N points, from one product."""
     n = ops.points
     v = ops.geometry @ q
-    tx, ty = v[2 * n : 3 * n], v[3 * n :]
-    speed = np.hypot(tx, ty)
-    inv = 1.0 / (speed + 1e-12)
-    return v[: 2 * n].reshape(2, n).T, np.column_stack([ty * inv, -tx * inv]), speed
+    rot = v[2 * n :].reshape(n, 2)  # (dy/du, -dx/du): along the outward normal
+    speed = np.hypot(rot[:, 0], rot[:, 1])
+    return Geometry(v[: 2 * n].reshape(n, 2), rot / (speed[:, None] + 1e-12), speed, rot[:, 0])
 
 
 @dataclass(frozen=True, slots=True)

@@ -56,20 +56,31 @@ def raw_moments(q: np.ndarray) -> tuple[float, float, float, float, float, float
     negated, which ``features`` undoes.
     """
     h = harmonics_of(q)
-    cos, sin, dcos, dsin, m = _trig_tables(h)
+    cos, sin, dcos, dsin, _ = _trig_tables(h)
     qx, qy = split(q)
     x = qx[0] + cos @ qx[1 : h + 1] + sin @ qx[h + 1 :]
     y = qy[0] + cos @ qy[1 : h + 1] + sin @ qy[h + 1 :]
     dy = dcos @ qy[1 : h + 1] + dsin @ qy[h + 1 :]
-    w = (2 * np.pi / m) * dy
-    xw = x * w
+    return sampled_moments(x, y, dy)
+
+
+def sampled_moments(
+    x: np.ndarray, y: np.ndarray, dy_du: np.ndarray
+) -> tuple[float, float, float, float, float, float]:
+    """The raw moments from M evenly spaced samples of x, y and dy/du along the contour.
+
+    Exact (trapezoid rule on a trigonometric polynomial) when M > 4h: the contour's own
+    points and tangents, already computed, serve as well as the tables.
+    """
+    xw = x * dy_du
     xxw = x * xw
-    m00 = float(np.add.reduce(xw))
-    m10 = float(np.add.reduce(xxw)) / 2
-    m01 = float(xw @ y)
-    m20 = float(xxw @ x) / 3
-    m11 = float(xxw @ y) / 2
-    m02 = float(xw @ (y * y))
+    c = 2 * np.pi / x.shape[0]
+    m00 = c * float(np.add.reduce(xw))
+    m10 = c * float(np.add.reduce(xxw)) / 2
+    m01 = c * float(xw @ y)
+    m20 = c * float(xxw @ x) / 3
+    m11 = c * float(xxw @ y) / 2
+    m02 = c * float((xw * y) @ y)
     return m00, m10, m01, m20, m11, m02
 
 

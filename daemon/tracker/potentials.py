@@ -191,8 +191,8 @@ def force_field(
     if p.w_edge > 0 or p.w_term > 0:
         gx, gy = _grad(g)
         if p.w_edge > 0:
-            neg = cv2.multiply(gx, gx)
-            cv2.accumulateSquare(gy, neg)
+            neg = gx * gx
+            neg += gy * gy
         if p.w_term > 0:
             mag2 = gx * gx + gy * gy
             gxx, gxy = _grad(gx)

@@ -29,8 +29,20 @@ from daemon.tracker.descriptors import (
     to_points,
 )
 from daemon.tracker.dynamics import SnakeDesign
-from daemon.tracker.evolve import STOP_BUDGET, STOP_CONVERGED, evolve, geometry, operators
-from daemon.tracker.moments import ShapeFeatures, features
+from daemon.tracker.evolve import (
+    STOP_BUDGET,
+    STOP_CONVERGED,
+    Geometry,
+    evolve,
+    geometry,
+    operators,
+)
+from daemon.tracker.moments import (
+    ShapeFeatures,
+    features,
+    features_from_moments,
+    sampled_moments,
+)
 from daemon.tracker.potentials import PotentialParams, force_field
 
 STATUS_TRACKING = "tracking"
@@ -83,9 +95,7 @@ class _Target:
     target_id: int
     q: np.ndarray
     area: float
-    points: np.ndarray  # (N, 2) contour of q, its outward unit normals and |dC/du|
-    normals: np.ndarray
-    speed: np.ndarray
+    geom: Geometry  # q's contour at the design's points
     status: str = STATUS_TRACKING
     unconverged: int = 0
     fresh: bool = True  # first frame after acquisition: more iterations allowed
@@ -114,7 +124,7 @@ def inside_fraction(
     box lies well inside the image area.
     """
     if roi_depth is not None:
-        (lo_x, lo_y), (hi_x, hi_y) = contour.min(axis=0), contour.max(axis=0)
+        (lo_x, lo_y), (hi_x, hi_y) = np.minimum.reduce(contour), np.maximum.reduce(contour)
         cx, cy = (lo_x + hi_x) / 2, (lo_y + hi_y) / 2
         h, w = roi_depth.shape
         if 0 <= cx < w and 0 <= cy < h:
@@ -177,7 +187,7 @@ class MultiTracker:
             if harmonics_of(t.q) != d.harmonics:
                 t.q = make_positive(from_points(to_points(t.q, d.points), d.harmonics))
                 t.fresh = True
-            t.points, t.normals, t.speed = geometry(t.q, self._ops)
+            t.geom = geometry(t.q, self._ops)
         self._targets = other._targets
 
     def release(self, target_id: int | None = None) -> None:
@@ -262,9 +272,8 @@ class MultiTracker:
 
     def _start(self, tid: int, q: np.ndarray) -> None:
         f = features(q)
-        pts, normals, speed = geometry(q, self._ops)
         self._targets[tid] = _Target(
-            tid, q, f.area, pts, normals, speed, last_centre=(f.cx, f.cy)
+            tid, q, f.area, geometry(q, self._ops), last_centre=(f.cx, f.cy)
         )
 
     # ------------------------------------------------------------------ tracking
@@ -295,12 +304,21 @@ class MultiTracker:
             + p.potential.speckle_radius_px
             + int(3 * p.potential.gaussian_sigma_px)
         )
-        (lo_x, lo_y), (hi_x, hi_y) = pts.min(axis=0), pts.max(axis=0)
+        (lo_x, lo_y), (hi_x, hi_y) = np.minimum.reduce(pts), np.maximum.reduce(pts)
         x0 = max(math.floor(lo_x) - pad, 0)
         y0 = max(math.floor(lo_y) - pad, 0)
         x1 = min(math.ceil(hi_x) + pad + 1, shape[1])
         y1 = min(math.ceil(hi_y) + pad + 1, shape[0])
         return x0, y0, x1, y1
+
+    def _features(self, q: np.ndarray, geom: Geometry) -> ShapeFeatures:
+        """Exact features, from the contour's points when they are enough (N > 4h) for the
+        trapezoid rule to be exact, else from the descriptors' own tables."""
+        d = self.params.design
+        if d.points > 4 * d.harmonics:
+            pts = geom.points
+            return features_from_moments(*sampled_moments(pts[:, 0], pts[:, 1], geom.dy_du))
+        return features(q)
 
     def _inside_area(self, x0: int, y0: int, x1: int, y1: int) -> bool:
         """True when the window [x0, x1) x [y0, y1) lies wholly on the image area."""
@@ -319,7 +337,7 @@ class MultiTracker:
                 return self._reacquire(t, frame, roi)
             return self._lost(t, "lost")
         t0 = time.perf_counter()
-        q, pts, normals, speed = t.q, t.points, t.normals, t.speed
+        q, geom = t.q, t.geom
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
@@ -328,17 +346,17 @@ class MultiTracker:
         for k in range(rounds):
             ta = time.perf_counter()
             if k:
-                pts, normals, speed = geometry(q, self._ops)
-            x0, y0, x1, y1 = self._window(pts, frame.shape, grow)
+                geom = geometry(q, self._ops)
+            x0, y0, x1, y1 = self._window(geom.points, frame.shape, grow)
             if x1 - x0 < 8 or y1 - y0 < 8:
                 return self._mark_lost(t, "contour left the frame")
             win = frame[y0:y1, x0:x1]
             field = force_field(
                 win,
                 None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
-                pts - (x0, y0),
-                normals,
-                speed,
+                geom.points - (x0, y0),
+                geom.normals,
+                geom.speed,
                 (x0, y0),
                 p.potential,
                 local=not t.fresh,
@@ -355,7 +373,7 @@ class MultiTracker:
                 ops=self._ops,
             )
             q = res.q
-            if res.stop == STOP_BUDGET or not np.all(np.isfinite(q)):
+            if res.stop == STOP_BUDGET or not np.isfinite(q).all():
                 break
         t1 = t0 + t_pre
         t2 = time.perf_counter()
@@ -370,16 +388,18 @@ class MultiTracker:
                 res.stop,
             )
         reason = ""
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             return self._mark_lost(t, "contour diverged")
-        contour, normals, speed = geometry(q, self._ops)
+        geom = geometry(q, self._ops)
+        speed = geom.speed
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
             # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
             # length (thesis step 5)
             q = resample_descriptors(q, p.design.points)
-            contour, normals, speed = geometry(q, self._ops)
+            geom = geometry(q, self._ops)
+        contour = geom.points
         try:
-            f = features(q)
+            f = self._features(q, geom)
         except ValueError:
             return self._mark_lost(t, "contour collapsed")
         t3 = time.perf_counter()
@@ -409,7 +429,7 @@ class MultiTracker:
                     t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
                 )
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
-        t.points, t.normals, t.speed = contour, normals, speed
+        t.geom = geom
         t.last_centre = (f.cx, f.cy)
         # a contour stopped by the budget or the iteration cap carries on to the next frame,
         # but only a converged one is published as valid (fail safe)
@@ -463,7 +483,7 @@ class MultiTracker:
         q[n] += y0
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
-        t.points, t.normals, t.speed = geometry(q, self._ops)
+        t.geom = geometry(q, self._ops)
         return TargetResult(
             t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"
         )
