@@ -142,29 +142,33 @@ def evolve(
     n2 = 2 * N
     stop = STOP_MAX_ITER
     it = 0
-    for it in range(1, max_iterations + 1):
-        v = geo @ q  # points (x, y interleaved), then rotated tangents
-        if it > window:
-            d = v[:n2] - ring[(it - window) % wn][:n2]
-            disp = float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) / N
-            if disp < tolerance_px:
-                stop = STOP_CONVERGED
-                it -= 1
+    # a diverging contour (a bad start) overflows float32 quietly: the caller judges it
+    with np.errstate(over="ignore", invalid="ignore"):
+        for it in range(1, max_iterations + 1):
+            v = geo @ q  # points (x, y interleaved), then rotated tangents
+            if it > window:
+                d = v[:n2] - ring[(it - window) % wn][:n2]
+                disp = float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) / N
+                if disp < tolerance_px:
+                    stop = STOP_CONVERGED
+                    it -= 1
+                    break
+                if not disp < 1e6:  # diverged (or not finite): no use going on
+                    break
+            ring[it % wn] = v
+            s = cv2.remap(
+                stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )[0]  # fmt: skip  (N, 3): fx, fy, g
+            if region:
+                w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
+                F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
+                F += s[:, :2]
+                F = F.ravel()
+            else:
+                F = s[:, :2].ravel()
+            q = A32 @ q + bjt @ F
+            if deadline_s is not None and clock() >= deadline_s:
+                stop = STOP_BUDGET
                 break
-        ring[it % wn] = v
-        s = cv2.remap(
-            stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_REPLICATE,
-        )[0]  # fmt: skip  (N, 3): fx, fy, g
-        if region:
-            w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
-            F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
-            F += s[:, :2]
-            F = F.ravel()
-        else:
-            F = s[:, :2].ravel()
-        q = A32 @ q + bjt @ F
-        if deadline_s is not None and clock() >= deadline_s:
-            stop = STOP_BUDGET
-            break
     return EvolveResult(q.astype(float) + shift, it, stop, disp)

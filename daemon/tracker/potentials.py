@@ -143,6 +143,25 @@ def contour_levels(
     return m_in, m_out, local
 
 
+def _placed_levels(g: np.ndarray, m_in: float, m_out: float) -> tuple[float, float]:
+    """The inside and outside levels for a contour just placed (acquired, given as an ellipse
+    or polygon), which may lie well inside or outside the target: when the two rings around
+    it differ by less than half the contrast of the window's two Otsu classes (both rings in
+    the target, or both out of it), the class means stand in for the ring that missed."""
+    g8 = cv2.convertScaleAbs(g)
+    t, dark = cv2.threshold(g8, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+    n_dark = int(cv2.countNonZero(dark))
+    if n_dark == 0 or n_dark == dark.size:
+        return m_in, m_out
+    total = float(np.add.reduce(g, axis=None))
+    dark_sum = float(cv2.sumElems(cv2.multiply(g, dark, dtype=cv2.CV_32F))[0])
+    c_dark = dark_sum / n_dark
+    c_bright = (total - dark_sum) / (dark.size - n_dark)
+    if m_out - m_in >= 0.5 * (c_bright - c_dark):
+        return m_in, m_out
+    return min(m_in, c_dark), max(m_out, c_bright)
+
+
 def force_field(
     window_u8: np.ndarray,
     roi_window: np.ndarray | None,
@@ -165,6 +184,8 @@ def force_field(
     """
     g = smooth(window_u8, p)
     m_in, m_out, out_i = contour_levels(g, contour_window, normals, ring_px)
+    if not local:
+        m_in, m_out = _placed_levels(g, m_in, m_out)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
     n = contour_window.shape[0]
