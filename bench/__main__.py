@@ -7,7 +7,11 @@ import os
 import platform
 import sys
 
-import cv2
+# one core for every method: numpy's BLAS (scikit-image's snake) on one thread as well
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import cv2  # noqa: E402
 
 BENCHES = {
     "tracker": "bench.tracker_compare",
@@ -22,7 +26,8 @@ def main(argv: list[str]) -> int:
     names = argv or list(BENCHES)
     print(
         f"# sonotrack benchmarks\n\nmachine: {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores; OpenCV {cv2.__version__} on 1 thread; "
+        f"{os.cpu_count()} cores; OpenCV {cv2.__version__} on 1 thread, BLAS on "
+        f"{os.environ['OPENBLAS_NUM_THREADS']}; "
         f"Python {platform.python_version()}\n"
     )
     status = 0

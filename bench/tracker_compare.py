@@ -3,8 +3,9 @@
 Same frames, same initial contour (acquired by ours on the first frame), one OpenCV thread.
 The three methods run interleaved frame by frame, so a busy moment of the shared machine
 costs all of them alike. Per-frame times exclude the acquisition frame; accuracy is the
-centroid and area error against ground truth: the built-in phantom's sequences, and the
-physics-simulated pymust samples in ../shared (one target at a time).
+centroid and area error against ground truth and the overlap (IoU) of the region each method
+outlines with the true region: the built-in phantom's sequences (true ellipses), and the
+physics-simulated pymust samples in ../shared (true polygons; one target at a time).
 """
 
 from __future__ import annotations
@@ -26,14 +27,48 @@ from daemon.tracking import TrackingPipeline
 PHANTOM = ("lateral", "tilt", "contraction", "distractor")
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
 
-Truth = tuple[float, float, float]  # cx_px, cy_px, area_px
+Truth = tuple[float, float, float, np.ndarray]  # cx_px, cy_px, area_px, boundary (M, 2)
+Outline = tuple[float, float, float, np.ndarray]  # area_px, cx_px, cy_px, contour (N, 2)
+Step = tuple[float, float, float]  # area_px, cx_px, cy_px
+
+
+def ellipse_polygon(
+    cx: float, cy: float, a: float, b: float, angle_deg: float, n: int = 512
+) -> np.ndarray:
+    """The boundary of an ellipse (a-axis at angle_deg, counter-clockwise on screen)."""
+    t = np.deg2rad(angle_deg)
+    u = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    ax, ay = np.cos(t), -np.sin(t)  # a-axis in image coordinates (y down)
+    x = cx + a * np.cos(u) * ax - b * np.sin(u) * ay
+    y = cy + a * np.cos(u) * ay + b * np.sin(u) * ax
+    return np.column_stack([x, y])
+
+
+def iou(p: np.ndarray, q: np.ndarray, supersample: int = 8) -> float:
+    """Intersection over union of the regions inside two closed polygons (rasterised on a
+    grid `supersample` times finer than the pixels)."""
+    lo = np.minimum(p.min(axis=0), q.min(axis=0)) - 1.0
+    hi = np.maximum(p.max(axis=0), q.max(axis=0)) + 1.0
+    w, h = (np.ceil((hi - lo) * supersample)).astype(int) + 1
+    if w * h > 4e6:  # a contour gone astray: no overlap worth rasterising
+        return 0.0
+    masks = []
+    for poly in (p, q):
+        m = np.zeros((h, w), np.uint8)
+        pts = np.round((poly - lo) * supersample * 16).astype(np.int32)
+        cv2.fillPoly(m, [pts], 1, lineType=cv2.LINE_8, shift=4)
+        masks.append(m)
+    inter = np.count_nonzero(masks[0] & masks[1])
+    union = np.count_nonzero(masks[0] | masks[1])
+    return inter / union if union else 0.0
 
 
 def phantom_frames(seq: str) -> Iterator[tuple[np.ndarray, Truth]]:
     for i in range(sequence_length(seq)):
         img, truths = render(seq, i, 1)
         t = truths[0]
-        yield img, (t.cx_px, t.cy_px, t.area_px)
+        poly = ellipse_polygon(t.cx_px, t.cy_px, t.a_px, t.b_px, t.angle_deg)
+        yield img, (t.cx_px, t.cy_px, t.area_px, poly)
 
 
 def sample_frames(name: str, target: int) -> Iterator[tuple[np.ndarray, Truth]]:
@@ -44,12 +79,19 @@ def sample_frames(name: str, target: int) -> Iterator[tuple[np.ndarray, Truth]]:
         if not ok:
             break
         t = rec.get("targets", [rec["target"]])[target]
-        yield np.ascontiguousarray(fr[:, :, 0]), (t["cx"], t["cy"], t["area_px2"])
+        poly = np.asarray(t["polygon"], float)
+        yield np.ascontiguousarray(fr[:, :, 0]), (t["cx"], t["cy"], t["area_px2"], poly)
     cap.release()
 
 
-def _errors(area: float, cx: float, cy: float, truth: Truth) -> tuple[float, float]:
-    return float(np.hypot(cx - truth[0], cy - truth[1])), abs(area - truth[2]) / truth[2]
+def _errors(out: Outline, truth: Truth) -> tuple[float, float, float]:
+    """(centroid error px, relative area error, IoU with the true region)."""
+    area, cx, cy, contour = out
+    return (
+        float(np.hypot(cx - truth[0], cy - truth[1])),
+        abs(area - truth[2]) / truth[2],
+        iou(contour, truth[3]),
+    )
 
 
 class Ours:
@@ -63,11 +105,14 @@ class Ours:
     def init_contour(self) -> np.ndarray:
         return to_points(self.pipe.tracker._targets[0].q, 256)  # noqa: SLF001
 
-    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+    def step(self, img: np.ndarray, i: int) -> Step:
         (f,) = self.pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
         tm = self.pipe.timings_ms
         self.split.append((tm["preprocess"], tm["evolve"], tm["features"]))
         return f.area_px, f.cx_px, f.cy_px
+
+    def contour(self) -> np.ndarray:
+        return self.init_contour()
 
 
 class SkimageSnake:
@@ -82,7 +127,7 @@ class SkimageSnake:
         self._gaussian, self._snake_fn = gaussian, active_contour
         self.snake = init_xy[:, ::-1].copy()  # (row, col)
 
-    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+    def step(self, img: np.ndarray, i: int) -> Step:
         smooth = self._gaussian(img, 3, preserve_range=False)
         self.snake = self._snake_fn(
             smooth,
@@ -99,6 +144,9 @@ class SkimageSnake:
         m = cv2.moments(self.snake[:, ::-1].astype(np.float32))
         return abs(m["m00"]), m["m10"] / m["m00"], m["m01"] / m["m00"]
 
+    def contour(self) -> np.ndarray:
+        return self.snake[:, ::-1]
+
 
 class Threshold:
     """Median + Gaussian, Otsu in a window around the last centre, the region holding it."""
@@ -108,7 +156,7 @@ class Threshold:
     def __init__(self, init_xy: np.ndarray) -> None:
         self.cx, self.cy = init_xy.mean(axis=0)
 
-    def step(self, img: np.ndarray, i: int) -> tuple[float, float, float]:
+    def step(self, img: np.ndarray, i: int) -> Step:
         cx, cy = self.cx, self.cy
         x0, y0 = int(max(cx - 90, 0)), int(max(cy - 90, 0))
         win = cv2.medianBlur(img[y0 : y0 + 180, x0 : x0 + 180], 5)
@@ -123,9 +171,14 @@ class Threshold:
                 return -cv2.contourArea(c)
             return abs(cv2.pointPolygonTest(c, seed, True))
 
-        m = cv2.moments(min(cnts, key=rank))
+        best = min(cnts, key=rank)
+        m = cv2.moments(best)
         self.cx, self.cy = m["m10"] / m["m00"] + x0, m["m01"] / m["m00"] + y0
+        self._contour = best[:, 0, :] + (x0, y0)
         return m["m00"], self.cx, self.cy
+
+    def contour(self) -> np.ndarray:
+        return self._contour.astype(float)
 
 
 def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list, list]]:
@@ -143,7 +196,7 @@ def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list,
             t0 = time.perf_counter()
             area, cx, cy = m.step(img, i)
             out[m.name][0].append((time.perf_counter() - t0) * 1e3)
-            out[m.name][1].append(_errors(area, cx, cy, truth))
+            out[m.name][1].append(_errors((area, cx, cy, m.contour()), truth))
     out["_split"] = (ours.split, [])
     return out
 
@@ -154,8 +207,8 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
         title,
         "",
         "| method | frames | median ms | p99 ms | centroid err median px | max px | "
-        "area err median % | max % |",
-        "|---|---|---|---|---|---|---|---|",
+        "area err median % | max % | IoU median | min |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     med = {}
     for name in names:
@@ -164,8 +217,8 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
         med[name] = np.median(t)
         lines.append(
             f"| {name} | {len(t)} | {np.median(t):.2f} | {np.percentile(t, 99):.2f} | "
-            f"{np.median(e[:, 0]):.2f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
-            f"{100 * e[:, 1].max():.1f} |"
+            f"{np.median(e[:, 0]):.3f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
+            f"{100 * e[:, 1].max():.1f} | {np.median(e[:, 2]):.3f} | {e[:, 2].min():.3f} |"
         )
     sp = np.concatenate([np.asarray(r["_split"][0]) for r in runs])
     lines += [
