@@ -182,7 +182,13 @@ class Threshold:
 
 
 def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list, list]]:
-    """Run the three methods interleaved on one sequence: name -> (times ms, errors)."""
+    """Run the three methods interleaved on one sequence: name -> (times ms, errors).
+
+    Then ours again alone on the same frames, back to back (``_alone``): how much of its
+    interleaved time is the other methods' work evicting its code and data from the caches.
+    """
+    seq = list(frames)
+    frames = iter(seq)
     img0, truth0 = next(frames)
     ours = Ours(img0, truth0)
     init = ours.init_contour()
@@ -198,6 +204,14 @@ def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list,
             out[m.name][0].append((time.perf_counter() - t0) * 1e3)
             out[m.name][1].append(_errors((area, cx, cy, m.contour()), truth))
     out["_split"] = (ours.split, [])
+    alone = Ours(img0, truth0)
+    alone.step(img0, 0)
+    times = []
+    for i, (img, _) in enumerate(seq[1:], start=1):
+        t0 = time.perf_counter()
+        alone.step(img, i)
+        times.append((time.perf_counter() - t0) * 1e3)
+    out["_alone"] = (times, [])
     return out
 
 
@@ -221,11 +235,14 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
             f"{100 * e[:, 1].max():.1f} | {np.median(e[:, 2]):.3f} | {e[:, 2].min():.3f} |"
         )
     sp = np.concatenate([np.asarray(r["_split"][0]) for r in runs])
+    alone = np.concatenate([r["_alone"][0] for r in runs])
     lines += [
         "",
         f"sonotrack split (median ms): pre-process {np.median(sp[:, 0]):.2f}, evolve "
         f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; speed-up over "
-        f"scikit-image (medians): x{med[names[1]] / med[names[0]]:.0f}",
+        f"scikit-image (medians): x{med[names[1]] / med[names[0]]:.0f}. "
+        f"sonotrack alone on the same frames, back to back (warm caches): median "
+        f"{np.median(alone):.2f} ms, p99 {np.percentile(alone, 99):.2f} ms.",
     ]
     return lines
 
