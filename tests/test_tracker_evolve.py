@@ -23,7 +23,7 @@ from daemon.tracker.evolve import (
 )
 from daemon.tracker.moments import features, features_from_moments, sampled_moments
 from daemon.tracker.potentials import force_field
-from daemon.tracker.tracker import area_depth, inside_fraction
+from daemon.tracker.tracker import area_depth, inside_fraction, simple_star
 from daemon.tracking import TrackingPipeline, track_params
 
 
@@ -202,3 +202,29 @@ def test_a_diverging_evolution_stops_early_without_numpy_warnings(recwarn) -> No
     assert res.stop == STOP_MAX_ITER and res.iterations < 50
     assert not res.displacement_px < 1e6
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+def test_star_shortcut_never_passes_a_crossing_contour() -> None:
+    """Random contours with strong harmonics: whenever the star test says "simple", the dense
+    segment test finds no crossing; and it does say so for most of the tame ones."""
+    d = track_params(Settings()).design
+    ops = operators(d)
+    rng = np.random.default_rng(7)
+    passed = crossing = 0
+    for _ in range(400):
+        q = np.zeros(4 * d.harmonics + 2)
+        n = 2 * d.harmonics + 1
+        q[0], q[n] = 200.0, 150.0
+        q[1], q[n + d.harmonics + 1] = 40.0, 40.0  # a circle of radius 40 ...
+        ell = np.tile(np.arange(1, d.harmonics + 1), 2)  # harmonic of each coefficient
+        size = rng.uniform(2, 30)  # ... with random harmonics, weaker as they go up
+        q[1:n] += rng.normal(0, size, n - 1) / ell
+        q[n + 1 :] += rng.normal(0, size, n - 1) / ell
+        q = D.make_positive(q)
+        f = features(q)
+        star = simple_star(geometry(q, ops), f.cx, f.cy)
+        crosses = D.self_intersects(D.to_points(q, 360))
+        assert not (star and crosses)
+        passed += star
+        crossing += crosses
+    assert passed > 50 and crossing > 50  # both kinds were drawn

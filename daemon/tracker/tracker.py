@@ -139,6 +139,21 @@ def inside_fraction(
     return np.count_nonzero((roi[iy, ix] > 0) & on_frame) / contour.shape[0]
 
 
+def simple_star(geom: Geometry, cx: float, cy: float) -> bool:
+    """True when the contour is star-shaped around (cx, cy) and winds once around it, so it
+    cannot cross itself: the outward normal has a positive component along the ray from the
+    centre at every point (the polar angle rises monotonically), and the angle turns once
+    (the trapezoid rule on dtheta/du, exact enough at the design's N points). A cheap,
+    sufficient test; the full segment test runs only when it fails."""
+    d = geom.points - (cx, cy)
+    radial = np.add.reduce(d * geom.normals, axis=1)  # (p - c) . n
+    if not np.minimum.reduce(radial) > 0.0:
+        return False
+    r2 = np.add.reduce(d * d, axis=1)
+    turns = float(np.add.reduce(radial * geom.speed / r2)) / radial.shape[0]
+    return 0.5 < turns < 1.5
+
+
 def area_depth(roi: np.ndarray) -> np.ndarray:
     """Distance (px) of every pixel to the nearest pixel off the image area, with everything
     beyond the frame counted as off it."""
@@ -416,7 +431,7 @@ class MultiTracker:
             outside = 1.0 - inside_fraction(contour, roi, self._roi_depth)
             if outside > p.max_outside_fraction:
                 reason = f"contour left the image area ({outside:.0%} outside)"
-            elif self_intersects(contour[::10]):
+            elif not simple_star(geom, f.cx, f.cy) and self_intersects(contour[::8]):
                 reason = "contour intersects itself"
         if reason:
             return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)
