@@ -89,7 +89,9 @@ class PotentialConfig(_Section):
         0.6, gt=0, lt=1, description="boundary level between inside (0) and outside (1)"
     )
     local_levels: bool = Field(
-        True, description="outside level measured along each normal (depth gain, neighbours)"
+        True,
+        description="outside level measured along each normal (depth gain, neighbours), "
+        "inside level following its depth trend",
     )
 
 

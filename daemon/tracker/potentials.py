@@ -120,13 +120,18 @@ def _level_offsets(ring_px: int) -> tuple[int, np.ndarray]:
 
 def contour_levels(
     smoothed: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int
-) -> tuple[float, float, np.ndarray]:
-    """(inside level, outside level, outside level per point) around a contour.
+) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """(inside level, outside level, outside and inside levels per point) around a contour.
 
     The smoothed image is sampled along every normal, inside and outside (see
-    ``_level_offsets``). The two levels are medians (robust to speckle); the per-point outside
+    ``_level_offsets``). The two levels are medians (robust to speckle). The per-point outside
     level is the mean along that normal averaged over the neighbouring points (about +-20
-    degrees of arc), so depth gain and nearby structures set a local level.
+    degrees of arc), so depth gain and nearby structures set a local level. The per-point
+    inside level is the inside median shifted with depth as the outside level is: depth gain
+    adds the same grey levels inside and outside a target in a log-compressed image, and the
+    bright outside shows the trend far better than the dark, speckled inside. The shift is
+    kept within a quarter of the contrast, so a bright structure above or below cannot drag
+    the inside level far.
     """
     n_in, offsets = _level_offsets(ring_px)
     pts = offsets * normals.astype(np.float32)
@@ -137,10 +142,14 @@ def contour_levels(
     m_out = _median(v_out)
     n = v_out.shape[1]
     k = max(1, n // 16)
-    sums = np.add.reduce(v_out, axis=0, dtype=np.float64)  # along each normal
-    cs = np.concatenate([sums[-k - 1 :], sums, sums[:k]]).cumsum()
-    local = (cs[2 * k + 1 :] - cs[:n]) * (1.0 / ((2 * k + 1) * v_out.shape[0]))
-    return m_in, m_out, local
+    means = np.add.reduce(v_out, axis=0, dtype=np.float64) * (1.0 / v_out.shape[0])
+    cs = np.concatenate([means[-k - 1 :], means, means[:k]]).cumsum()
+    local = (cs[2 * k + 1 :] - cs[:n]) * (1.0 / (2 * k + 1))
+    depth = contour[:, 1] - float(np.add.reduce(contour[:, 1])) / n
+    slope = float(depth @ means) / max(float(depth @ depth), 1e-9)  # grey levels / px
+    reach = 0.25 * max(m_out - m_in, 0.0)
+    inside = m_in + np.minimum(np.maximum(slope * depth, -reach), reach)
+    return m_in, m_out, local, inside
 
 
 def _placed_levels(g: np.ndarray, m_in: float, m_out: float) -> tuple[float, float]:
@@ -183,16 +192,16 @@ def force_field(
     acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
-    m_in, m_out, out_i = contour_levels(g, contour_window, normals, ring_px)
+    m_in, m_out, out_i, in_i = contour_levels(g, contour_window, normals, ring_px)
     if not local:
         m_in, m_out = _placed_levels(g, m_in, m_out)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
     n = contour_window.shape[0]
     if p.local_levels and local:
-        rise = np.maximum(out_i - m_in, 2.0)  # outside minus inside level, per point
+        rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
         inv_delta_pts = 2.0 / rise
-        tau_pts = m_in + p.region_level * rise
+        tau_pts = in_i + p.region_level * rise
     else:
         tau_pts = np.full(n, tau)
         inv_delta_pts = np.full(n, 1.0 / delta)
