@@ -228,3 +228,29 @@ def test_star_shortcut_never_passes_a_crossing_contour() -> None:
         passed += star
         crossing += crosses
     assert passed > 50 and crossing > 50  # both kinds were drawn
+
+
+def _graded_disk(gain_per_px: float, seed: int) -> np.ndarray:
+    """A dark disk (r 45 px at 320, 240) on 150 grey, with a depth gain of gain_per_px grey
+    levels a row added inside and out alike (as TGC or attenuation do), and noise."""
+    h, w, ss = 480, 640, 8
+    m = np.zeros((h * ss, w * ss), np.uint8)
+    cv2.circle(m, (320 * ss + ss // 2, 240 * ss + ss // 2), 45 * ss, 255, -1, cv2.LINE_AA)
+    cover = cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+    rows = np.arange(h, dtype=np.float32)[:, None] - 240.0
+    img = 150.0 - 100.0 * cover + gain_per_px * rows
+    img += np.random.default_rng(seed).normal(0.0, 6.0, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_depth_gain_does_not_shift_the_centroid() -> None:
+    """The inside level follows the outside's depth trend: with +-27 grey levels of gain
+    across the disk, the centroid stays within 0.2 px in depth (one inside level for the
+    whole contour put it 0.3 px off)."""
+    pipe = TrackingPipeline(Settings())
+    pipe.acquire_ellipse(None, 320.0, 240.0, 45.0, 45.0, 0.0)
+    for i in range(5):
+        (f,) = pipe.process(Frame(_graded_disk(0.6, i), i, 0.0))
+    assert f.valid
+    assert abs(f.cy_px - 240.0) < 0.2 and abs(f.cx_px - 320.0) < 0.2
+    assert f.area_px == pytest.approx(math.pi * 45.0**2, rel=0.03)
