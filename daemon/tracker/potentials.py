@@ -158,7 +158,7 @@ def _placed_levels(g: np.ndarray, m_in: float, m_out: float) -> tuple[float, flo
     it differ by less than half the contrast of the window's two Otsu classes (both rings in
     the target, or both out of it), the class means stand in for the ring that missed."""
     g8 = cv2.convertScaleAbs(g)
-    t, dark = cv2.threshold(g8, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
+    _, dark = cv2.threshold(g8, 0, 1, cv2.THRESH_BINARY_INV + cv2.THRESH_OTSU)
     n_dark = int(cv2.countNonZero(dark))
     if n_dark == 0 or n_dark == dark.size:
         return m_in, m_out
