@@ -47,21 +47,18 @@ class ForceField:
 
     ``stack`` is float32 (H, W, 3): fx, fy (the normalised image force) and the smoothed
     intensity g. The region force at contour point i is w_region clip((tau_i - g) / delta_i,
-    -1, 1) along the unit normal, with the thresholds tau_i and 1 / delta_i (``tau_pts``,
-    ``inv_delta_pts``) measured on the contour the field was built for; ``tau`` and ``delta``
-    are their contour-wide values. For the evolution it is kept as clip(offset - gain g,
-    -bound, bound) per point, with w_region / |dC/du| folded in (``region_gain``,
-    ``region_offset``, ``region_bound``, float32), so multiplying by the rotated tangent
-    (dy/du, -dx/du) gives the force along the unit normal.
+    -1, 1) along the unit normal, with the level tau_i and half-contrast delta_i measured on
+    the contour the field was built for; ``delta`` is the contour-wide half-contrast. For the
+    evolution it is kept as clip(offset - gain g, -bound, bound) per point, with
+    w_region / |dC/du| folded in (``region_gain``, ``region_offset``, ``region_bound``,
+    float32), so multiplying by the rotated tangent (dy/du, -dx/du) gives the force along the
+    unit normal.
     """
 
     stack: np.ndarray
     origin_px: tuple[int, int]
-    tau: float
     delta: float
     w_region: float
-    tau_pts: np.ndarray
-    inv_delta_pts: np.ndarray
     region_gain: np.ndarray
     region_offset: np.ndarray
     region_bound: np.ndarray
@@ -197,18 +194,13 @@ def force_field(
         m_in, m_out = _placed_levels(g, m_in, m_out)
     delta = max((m_out - m_in) / 2.0, 1.0)
     tau = m_in + p.region_level * (m_out - m_in)
-    n = contour_window.shape[0]
     if p.local_levels and local:
         rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
-        inv_delta_pts = 2.0 / rise
-        tau_pts = in_i + p.region_level * rise
+        inv_delta, level = 2.0 / rise, in_i + p.region_level * rise
     else:
-        tau_pts = np.full(n, tau)
-        inv_delta_pts = np.full(n, 1.0 / delta)
+        inv_delta, level = 1.0 / delta, tau
     scale = p.w_region / (speed + 1e-6)
-    gain = (scale * inv_delta_pts).astype(np.float32)
-    offset = gain * tau_pts.astype(np.float32)
-    bound = scale.astype(np.float32)
+    gain = scale * inv_delta
 
     # the image force f = -grad E; with an edge term, E is kept divided by its gain c (> 0)
     # and c goes into the last gradient's scale, one pass fewer over the window
@@ -246,5 +238,6 @@ def force_field(
         fx = fy = np.zeros_like(g)
     stack = cv2.merge([fx, fy, g])
     return ForceField(
-        stack, origin_px, tau, delta, p.w_region, tau_pts, inv_delta_pts, gain, offset, bound
+        stack, origin_px, delta, p.w_region, gain.astype(np.float32),
+        (gain * level).astype(np.float32), scale.astype(np.float32),
     )  # fmt: skip
