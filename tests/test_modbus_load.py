@@ -110,6 +110,16 @@ class Publisher(threading.Thread):
             time.sleep(max(0.0, nxt - time.monotonic()))
 
 
+def _stop(pollers: list[Poller], pub: Publisher) -> None:
+    """Stop the clients, then the publisher, waiting for each thread."""
+    for p in pollers:
+        p.stop_flag.set()
+    for p in pollers:
+        p.join(timeout=10)
+    pub.stop_flag.set()
+    pub.join(timeout=5)
+
+
 def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
     with running_modbus({"stale_after_s": 5.0}) as (out, _q):
         pub = Publisher(out)
@@ -118,12 +128,7 @@ def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
         for p in pollers:
             p.start()
         time.sleep(3.0)
-        for p in pollers:
-            p.stop_flag.set()
-        for p in pollers:
-            p.join(timeout=10)
-        pub.stop_flag.set()
-        pub.join(timeout=5)
+        _stop(pollers, pub)
         for i, p in enumerate(pollers):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
             assert p.reads >= 30, f"client {i} made only {p.reads} reads"
@@ -203,12 +208,7 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
         for s in idle:
             s.close()
         time.sleep(0.5)
-        for p in good:
-            p.stop_flag.set()
-        for p in good:
-            p.join(timeout=10)
-        pub.stop_flag.set()
-        pub.join(timeout=5)
+        _stop(good, pub)
         for i, p in enumerate(good):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
         assert reads_during > 20, "the good clients were not served during the abuse"
