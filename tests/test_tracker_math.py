@@ -10,7 +10,7 @@ import pytest
 
 from daemon.config import SnakeConfig, snake_design
 from daemon.tracker import descriptors as D  # noqa: N812
-from daemon.tracker.moments import features, features_mm
+from daemon.tracker.moments import features, to_mm
 
 
 def test_round_trip_points_descriptors() -> None:
@@ -99,7 +99,7 @@ def test_moments_match_polygon_moments() -> None:
 def test_anisotropic_pixels_are_physical() -> None:
     """A 40 x 20 px axis-aligned ellipse with 0.1 x 0.2 mm pixels is a 4 mm circle."""
     q = D.ellipse_descriptors(100.0, 60.0, 40.0, 20.0, 0.0, 4)
-    mm = features_mm(q, 0.1, 0.2, (20.0, 10.0))
+    mm = to_mm(features(q), 0.1, 0.2, (20.0, 10.0))
     assert mm.area == pytest.approx(math.pi * 16, rel=1e-9)
     assert mm.semi_major == pytest.approx(4.0, rel=1e-9)
     assert mm.semi_minor == pytest.approx(4.0, rel=1e-9)
@@ -107,7 +107,7 @@ def test_anisotropic_pixels_are_physical() -> None:
     # tilted: the physical angle differs from the pixel angle
     q2 = D.ellipse_descriptors(100.0, 60.0, 40.0, 10.0, 45.0, 4)
     px = features(q2)
-    mm2 = features_mm(q2, 0.1, 0.2, (0.0, 0.0))
+    mm2 = to_mm(features(q2), 0.1, 0.2, (0.0, 0.0))
     assert px.theta_deg == pytest.approx(45.0)
     assert mm2.theta_deg == pytest.approx(math.degrees(math.atan2(0.2, 0.1)), abs=2.0)
 
@@ -147,7 +147,7 @@ def test_mm_features_equal_those_of_the_mapped_contour() -> None:
     sx, sy, origin = 0.12, 0.31, (17.0, -4.0)
     mapped = (D.to_points(q, 64) - origin) * (sx, sy)
     direct = features(D.make_positive(D.from_points(mapped, 5)))
-    mm = features_mm(q, sx, sy, origin)
+    mm = to_mm(features(q), sx, sy, origin)
     for name in ("area", "cx", "cy", "mu20", "mu02", "mu11", "semi_major", "semi_minor"):
         assert getattr(mm, name) == pytest.approx(getattr(direct, name), rel=1e-9, abs=1e-12)
     assert mm.theta_deg == pytest.approx(direct.theta_deg, abs=1e-7)

@@ -66,18 +66,6 @@ def to_points(q: np.ndarray, n_points: int) -> np.ndarray:
     return phi @ q.reshape(2, n).T  # (Np, 2): x and y in one product
 
 
-def contour_normals(q: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 2) and outward unit normals (N, 2) of a positively oriented contour."""
-    h = harmonics_of(q)
-    qx, qy = split(q)
-    phi, dphi = basis(h, n_points), basis_derivative(h, n_points)
-    qq = np.stack([qx, qy], axis=1)
-    pts = phi @ qq
-    t = dphi @ qq
-    norm = np.hypot(t[:, 0], t[:, 1])[:, None] + 1e-12
-    return pts, (t[:, ::-1] * (1.0, -1.0)) / norm
-
-
 def from_points(points: np.ndarray, h: int) -> np.ndarray:
     """Descriptors of a closed polygon sampled at evenly spaced u (through the FFT).
 

@@ -132,13 +132,6 @@ def features(q: np.ndarray) -> ShapeFeatures:
     return features_from_moments(*raw_moments(q))
 
 
-def features_mm(
-    q: np.ndarray, sx_mm_per_px: float, sy_mm_per_px: float, origin_px: tuple[float, float]
-) -> ShapeFeatures:
-    """The features of the contour q in millimetres (see ``to_mm``)."""
-    return to_mm(features(q), sx_mm_per_px, sy_mm_per_px, origin_px)
-
-
 def to_mm(
     f: ShapeFeatures, sx_mm_per_px: float, sy_mm_per_px: float, origin_px: tuple[float, float]
 ) -> ShapeFeatures:
