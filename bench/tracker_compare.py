@@ -102,9 +102,6 @@ class Ours:
         self.pipe.acquire_seed(img, truth[0], truth[1])
         self.split: list[tuple[float, float, float]] = []
 
-    def init_contour(self) -> np.ndarray:
-        return to_points(self.pipe.tracker._targets[0].q, 256)  # noqa: SLF001
-
     def step(self, img: np.ndarray, i: int) -> Step:
         (f,) = self.pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
         tm = self.pipe.timings_ms
@@ -112,7 +109,8 @@ class Ours:
         return f.area_px, f.cx_px, f.cy_px
 
     def contour(self) -> np.ndarray:
-        return self.init_contour()
+        """The tracked contour (at acquisition: the initial one the others start from)."""
+        return to_points(self.pipe.tracker._targets[0].q, 256)  # noqa: SLF001
 
 
 class SkimageSnake:
@@ -191,7 +189,7 @@ def compare(frames: Iterator[tuple[np.ndarray, Truth]]) -> dict[str, tuple[list,
     frames = iter(seq)
     img0, truth0 = next(frames)
     ours = Ours(img0, truth0)
-    init = ours.init_contour()
+    init = ours.contour()
     methods = [ours, SkimageSnake(init), Threshold(init)]
     for m in methods:  # the first frame (acquisition) is not timed
         m.step(img0, 0)
