@@ -22,7 +22,7 @@ from pydantic import (
 )
 
 from daemon.errors import ConfigError
-from daemon.tracker.dynamics import DesignError, SnakeDesign, design_snake
+from daemon.tracker.dynamics import DesignError, SnakeDesign
 
 REPO_DEFAULT_PATH = Path(__file__).resolve().parent.parent / "config" / "default.toml"
 
@@ -321,24 +321,9 @@ class Settings(_Section):
 
     def design(self) -> SnakeDesign:
         """Derived physical parameters and matrices (raises DesignError)."""
+        from daemon.tracking import snake_design  # the one config -> tracker translation
+
         return snake_design(self.snake)
-
-
-def snake_design(s: SnakeConfig) -> SnakeDesign:
-    return design_snake(
-        harmonics=s.harmonics,
-        points=s.points,
-        alpha=s.alpha,
-        beta=s.beta,
-        sensitivity=s.sensitivity,
-        rho=s.rho,
-        balloon_sign=-1.0 if s.balloon == "expand" else 1.0,
-        p=s.p,
-        force_norm=s.force_norm,
-        base_harmonics=s.base_harmonics,
-        base_points=s.base_points,
-        dt=s.dt,
-    )
 
 
 def _key_path(loc: tuple[int | str, ...]) -> str:

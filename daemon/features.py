@@ -2,15 +2,21 @@
 
 Fail safe by construction: ``TargetFeatures.valid`` and ``StatusFlags.FEATURES_VALID`` are only
 set when a fresh frame and a converged contour stand behind the numbers; consumers publish zeros
-and a cleared valid bit otherwise.
+and a cleared valid bit otherwise (``target_publishable`` is that rule, for every output).
+
+The feature fields of ``TargetFeatures`` are the one list of features (name, unit, meaning,
+label, where the tracker's value comes from): ``FEATURES`` and ``FEATURE_FIELDS`` are read from
+them, and the register map, the telegrams, the feature log, the status page and the tracking
+pipeline derive from those, never from a copy.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass, field
 from enum import IntFlag, StrEnum
-from typing import Any
+from typing import Any, Literal
 
 
 class TargetStatus(StrEnum):
@@ -46,47 +52,72 @@ class ErrorCode:
     BAD_FRAME = 5
 
 
-#: the per-target feature fields, in the order consumers (registers, telegrams) lay them out
-FEATURE_FIELDS: tuple[str, ...] = (
-    "area_px",
-    "cx_px",
-    "cy_px",
-    "theta_deg",
-    "semi_major_px",
-    "semi_minor_px",
-    "eccentricity",
-    "area_mm2",
-    "cx_mm",
-    "cy_mm",
-    "theta_mm_deg",
-    "semi_major_mm",
-    "semi_minor_mm",
-)
+@dataclass(frozen=True, slots=True)
+class Feature:
+    """What every consumer knows of one per-target feature, besides its name.
 
-#: features a controller can servo on; desired values s* and errors e = s - s* exist for these
-SERVO_FIELDS: tuple[str, ...] = ("area_mm2", "cx_mm", "cy_mm", "theta_mm_deg")
+    ``frame`` and ``shape`` say where the tracker's value comes from: attribute ``shape`` of
+    the contour's shape in image pixels (``"px"``) or in the active calibration (``"mm"``).
+    ``servo`` marks the features a controller can servo on: desired values s* and errors
+    e = s - s* exist for those.
+    """
+
+    name: str
+    unit: str
+    description: str
+    label: str
+    frame: Literal["px", "mm"]
+    shape: str
+    servo: bool = False
+
+
+def _feature(unit: str, description: str, label: str, frame: Literal["px", "mm"], shape: str,
+             servo: bool = False) -> Any:
+    """A feature field of ``TargetFeatures`` (0.0 until tracked), described once."""
+    about = Feature("", unit, description, label, frame, shape, servo)
+    return field(default=0.0, metadata={"feature": about})
 
 
 @dataclass(frozen=True, slots=True)
 class TargetFeatures:
-    """One target in one frame. Values are meaningful only when ``valid``."""
+    """One target in one frame. Values are meaningful only when ``valid``.
+
+    The feature fields below are the one list of features: ``FEATURES``, ``FEATURE_FIELDS``
+    and ``SERVO_FIELDS`` are read from them, in this order (the order of the registers and
+    the telegrams), and every consumer derives from those.
+    """
 
     target_id: int
     status: TargetStatus
     valid: bool
-    area_px: float = 0.0
-    cx_px: float = 0.0
-    cy_px: float = 0.0
-    theta_deg: float = 0.0
-    semi_major_px: float = 0.0
-    semi_minor_px: float = 0.0
-    eccentricity: float = 0.0
-    area_mm2: float = 0.0
-    cx_mm: float = 0.0
-    cy_mm: float = 0.0
-    theta_mm_deg: float = 0.0
-    semi_major_mm: float = 0.0
-    semi_minor_mm: float = 0.0
+    area_px: float = _feature("px2", "area in the image", "area", "px", "area")
+    cx_px: float = _feature(
+        "px", "centre x in the image (x right, origin at the top-left pixel centre)",
+        "x", "px", "cx")
+    cy_px: float = _feature("px", "centre y in the image (y down)", "y", "px", "cy")
+    theta_deg: float = _feature(
+        "deg", "orientation of the major axis in the image, [-90, 90)", "angle", "px",
+        "theta_deg")
+    semi_major_px: float = _feature(
+        "px", "semi-major axis in the image", "semi-major", "px", "semi_major")
+    semi_minor_px: float = _feature(
+        "px", "semi-minor axis in the image", "semi-minor", "px", "semi_minor")
+    eccentricity: float = _feature(
+        "", "eccentricity of the equivalent ellipse, [0, 1)", "eccentricity", "px",
+        "eccentricity")
+    area_mm2: float = _feature(
+        "mm2", "area (active calibration)", "area", "mm", "area", servo=True)
+    cx_mm: float = _feature(
+        "mm", "centre x (active calibration)", "x (lateral)", "mm", "cx", servo=True)
+    cy_mm: float = _feature(
+        "mm", "centre y (active calibration)", "y (depth)", "mm", "cy", servo=True)
+    theta_mm_deg: float = _feature(
+        "deg", "orientation of the major axis in mm space, [-90, 90)", "angle", "mm",
+        "theta_deg", servo=True)
+    semi_major_mm: float = _feature(
+        "mm", "semi-major axis (active calibration)", "semi-major", "mm", "semi_major")
+    semi_minor_mm: float = _feature(
+        "mm", "semi-minor axis (active calibration)", "semi-minor", "mm", "semi_minor")
     iterations: int = 0
     stop: str = ""
     reason: str = ""
@@ -110,6 +141,30 @@ class TargetFeatures:
                 e = (e + 90.0) % 180.0 - 90.0  # an axis angle: wrap to [-90, 90)
             out.append(e)
         return tuple(out)
+
+
+#: the per-target features, in the order consumers (registers, telegrams) lay them out
+FEATURES: tuple[Feature, ...] = tuple(
+    dataclasses.replace(f.metadata["feature"], name=f.name)
+    for f in dataclasses.fields(TargetFeatures)
+    if "feature" in f.metadata
+)
+FEATURE_FIELDS: tuple[str, ...] = tuple(f.name for f in FEATURES)
+#: features a controller can servo on; desired values s* and errors e = s - s* exist for these
+SERVO_FIELDS: tuple[str, ...] = tuple(f.name for f in FEATURES if f.servo)
+BY_NAME: dict[str, Feature] = {f.name: f for f in FEATURES}
+
+
+def _finite32(x: float) -> bool:
+    return math.isfinite(x) and abs(x) <= 3.4e38
+
+
+def target_publishable(fv: FeatureVector | None, t: TargetFeatures | None) -> bool:
+    """A target's values go out only when the frame and the target are valid and every value
+    is finite in float32 (the fail-safe rule of every output: registers, telegrams)."""
+    if fv is None or t is None or not fv.valid or not t.valid:
+        return False
+    return all(_finite32(v) for v in t.values())
 
 
 @dataclass(frozen=True, slots=True)

@@ -24,14 +24,16 @@ from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 from typing import Any
 
+from daemon.features import BY_NAME as FEATURE_BY_NAME
 from daemon.features import (
-    FEATURE_FIELDS,
+    FEATURES,
     SERVO_FIELDS,
     ErrorCode,
     FeatureVector,
     StatusFlags,
     TargetFeatures,
     TargetStatus,
+    target_publishable,
 )
 
 MAP_VERSION = 1
@@ -133,38 +135,6 @@ _ERROR_CODE_HELP: dict[int, str] = {
     ErrorCode.BAD_FRAME: "a frame had the wrong type or shape",
 }
 
-_FEATURE_UNITS: dict[str, str] = {
-    "area_px": "px2",
-    "cx_px": "px",
-    "cy_px": "px",
-    "theta_deg": "deg",
-    "semi_major_px": "px",
-    "semi_minor_px": "px",
-    "eccentricity": "",
-    "area_mm2": "mm2",
-    "cx_mm": "mm",
-    "cy_mm": "mm",
-    "theta_mm_deg": "deg",
-    "semi_major_mm": "mm",
-    "semi_minor_mm": "mm",
-}
-
-_FEATURE_HELP: dict[str, str] = {
-    "area_px": "area in the image",
-    "cx_px": "centre x in the image (x right, origin at the top-left pixel centre)",
-    "cy_px": "centre y in the image (y down)",
-    "theta_deg": "orientation of the major axis in the image, [-90, 90)",
-    "semi_major_px": "semi-major axis in the image",
-    "semi_minor_px": "semi-minor axis in the image",
-    "eccentricity": "eccentricity of the equivalent ellipse, [0, 1)",
-    "area_mm2": "area (active calibration)",
-    "cx_mm": "centre x (active calibration)",
-    "cy_mm": "centre y (active calibration)",
-    "theta_mm_deg": "orientation of the major axis in mm space, [-90, 90)",
-    "semi_major_mm": "semi-major axis (active calibration)",
-    "semi_minor_mm": "semi-minor axis (active calibration)",
-}
-
 #: accepted range of each desired feature s*
 DESIRED_RANGES: dict[str, tuple[float, float]] = {
     "area_mm2": (0.0, 1.0e6),
@@ -191,7 +161,7 @@ class Context:
     def __post_init__(self) -> None:
         self.slots = _slot_targets(self.fv)
         self.ok = [target_publishable(self.fv, t) for t in self.slots]
-        zeros_v = (0.0,) * len(FEATURE_FIELDS)
+        zeros_v = (0.0,) * len(FEATURES)
         zeros_e = (0.0,) * len(SERVO_FIELDS)
         self.vals = []
         self.errs = []
@@ -304,13 +274,6 @@ def _slot_targets(fv: FeatureVector | None) -> list[TargetFeatures | None]:
 
 def _finite32(x: float) -> bool:
     return math.isfinite(x) and abs(x) <= 3.4e38
-
-
-def target_publishable(fv: FeatureVector | None, t: TargetFeatures | None) -> bool:
-    """A target's values go out only when the frame and the target are valid and finite."""
-    if fv is None or t is None or not fv.valid or not t.valid:
-        return False
-    return all(_finite32(v) for v in t.values())
 
 
 def _target_flags(ctx: Context, n: int) -> int:
@@ -435,13 +398,12 @@ def _build_fields() -> tuple[Field, ...]:
             get=lambda c, n=n: _target_state(c, n))
         add(f"t{n}_iterations", I, a + 4, U16, "", "contour iterations in this frame", g,
             target=n, get=lambda c, n=n: _target_iterations(c, n))
-        for i, fname in enumerate(FEATURE_FIELDS):
-            add(f"t{n}_{fname}", I, a + 6 + 2 * i, F32, _FEATURE_UNITS[fname],
-                _FEATURE_HELP[fname], g, target=n,
-                get=lambda c, n=n, i=i: c.vals[n][i])
-        base_e = a + 6 + 2 * len(FEATURE_FIELDS)
+        for i, feat in enumerate(FEATURES):
+            add(f"t{n}_{feat.name}", I, a + 6 + 2 * i, F32, feat.unit, feat.description, g,
+                target=n, get=lambda c, n=n, i=i: c.vals[n][i])
+        base_e = a + 6 + 2 * len(FEATURES)
         for i, fname in enumerate(SERVO_FIELDS):
-            add(f"t{n}_e_{fname}", I, base_e + 2 * i, F32, _FEATURE_UNITS[fname],
+            add(f"t{n}_e_{fname}", I, base_e + 2 * i, F32, FEATURE_BY_NAME[fname].unit,
                 f"error e = s - s* of {fname} (0 when no s* is set)", g, target=n,
                 get=lambda c, n=n, i=i: c.errs[n][i])
 
@@ -475,7 +437,7 @@ def _build_fields() -> tuple[Field, ...]:
         g = f"desired {n}"
         for i, fname in enumerate(SERVO_FIELDS):
             lo, hi = DESIRED_RANGES[fname]
-            add(f"t{n}_desired_{fname}", H, a + 2 * i, F32, _FEATURE_UNITS[fname],
+            add(f"t{n}_desired_{fname}", H, a + 2 * i, F32, FEATURE_BY_NAME[fname].unit,
                 f"desired {fname} s*", g, target=n, writable=True, minimum=lo, maximum=hi)
         add(f"t{n}_desired_mask", H, a + 2 * len(SERVO_FIELDS), U16, "",
             "which s* are set; every accepted write to this block sends the set s* "

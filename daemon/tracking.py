@@ -1,7 +1,8 @@
 """The seam between the pure tracker and the daemon: config in, TargetFeatures (px and mm) out.
 
 Both ``sonotrackd replay`` and the real-time service use this class, so they give the same
-numbers for the same frames.
+numbers for the same frames. The configuration becomes the tracker's parameters here and only
+here (``snake_design``, ``track_params``); the features come out named by ``features.FEATURES``.
 """
 
 from __future__ import annotations
@@ -11,11 +12,12 @@ import time
 
 import numpy as np
 
-from daemon.config import Settings
+from daemon.config import Settings, SnakeConfig
 from daemon.errors import ConfigError
-from daemon.features import TargetFeatures, TargetStatus
+from daemon.features import FEATURES, TargetFeatures, TargetStatus
 from daemon.frames import Frame
 from daemon.tracker.acquire import AcquireParams
+from daemon.tracker.dynamics import SnakeDesign, design_snake
 from daemon.tracker.moments import to_mm
 from daemon.tracker.potentials import PotentialParams
 from daemon.tracker.tracker import FrameShapeError, MultiTracker, TargetResult, TrackParams
@@ -23,9 +25,31 @@ from daemon.tracker.tracker import FrameShapeError, MultiTracker, TargetResult, 
 log = logging.getLogger(__name__)
 
 
+def snake_design(s: SnakeConfig) -> SnakeDesign:
+    """The snake's derived physical parameters and matrices (raises DesignError)."""
+    return design_snake(
+        harmonics=s.harmonics,
+        points=s.points,
+        alpha=s.alpha,
+        beta=s.beta,
+        sensitivity=s.sensitivity,
+        rho=s.rho,
+        balloon_sign=-1.0 if s.balloon == "expand" else 1.0,
+        p=s.p,
+        force_norm=s.force_norm,
+        base_harmonics=s.base_harmonics,
+        base_points=s.base_points,
+        dt=s.dt,
+    )
+
+
 def track_params(settings: Settings) -> TrackParams:
-    """The tracker's parameters from a validated configuration."""
+    """The tracker's parameters from a validated configuration.
+
+    Harmonics and points are read once, into the design; acquisition takes them from there.
+    """
     s, pre, pot, trk = settings.snake, settings.preprocess, settings.potential, settings.tracking
+    design = snake_design(s)
     potential = PotentialParams(
         speckle_filter=pre.speckle_filter,
         speckle_radius_px=pre.speckle_radius_px,
@@ -40,15 +64,15 @@ def track_params(settings: Settings) -> TrackParams:
         bright=settings.target.polarity == "bright",
     )
     acq = AcquireParams(
-        harmonics=s.harmonics,
-        points=s.points,
+        harmonics=design.harmonics,
+        points=design.points,
         otsu_levels=trk.otsu_levels,
         morph_radius_px=trk.morph_radius_px,
         min_area_px=trk.min_area_px,
     )
     roi = settings.roi
     return TrackParams(
-        design=settings.design(),
+        design=design,
         potential=potential,
         acquire=acq,
         max_iterations=s.max_iterations,
@@ -173,7 +197,8 @@ class TrackingPipeline:
             )
         prof = self.settings.calibration.profiles[self.profile]
         mm = to_mm(r.shape, prof.sx_mm_per_px, prof.sy_mm_per_px, self._image_origin)
-        f = r.shape
+        shapes = {"px": r.shape, "mm": mm}
+        values = {f.name: getattr(shapes[f.frame], f.shape) for f in FEATURES}
         contour = (
             tuple((float(x), float(y)) for x, y in r.contour)
             if with_contour and r.contour is not None
@@ -183,21 +208,9 @@ class TrackingPipeline:
             target_id=r.target_id,
             status=status,
             valid=r.valid,
-            area_px=f.area,
-            cx_px=f.cx,
-            cy_px=f.cy,
-            theta_deg=f.theta_deg,
-            semi_major_px=f.semi_major,
-            semi_minor_px=f.semi_minor,
-            eccentricity=f.eccentricity,
-            area_mm2=mm.area,
-            cx_mm=mm.cx,
-            cy_mm=mm.cy,
-            theta_mm_deg=mm.theta_deg,
-            semi_major_mm=mm.semi_major,
-            semi_minor_mm=mm.semi_minor,
             iterations=r.iterations,
             stop=r.stop,
             reason=r.reason,
             contour_px=contour,
+            **values,
         )

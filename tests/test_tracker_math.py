@@ -8,9 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from daemon.config import SnakeConfig, snake_design
+from daemon.config import SnakeConfig
 from daemon.tracker import descriptors as D  # noqa: N812
 from daemon.tracker.moments import features, to_mm
+from daemon.tracking import snake_design
 
 
 def test_round_trip_points_descriptors() -> None:

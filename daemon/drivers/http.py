@@ -42,7 +42,7 @@ from typing import Any
 from daemon import commands as cmd
 from daemon.config import HttpConfig
 from daemon.drivers import overlay
-from daemon.drivers.status_page import PAGE_HTML
+from daemon.drivers.status_page import PAGE_HTML, TABLE_FEATURES
 from daemon.errors import OutputError
 from daemon.features import FeatureVector, StatusFlags
 from daemon.frames import Frame
@@ -55,6 +55,9 @@ MAX_BODY_BYTES = 4096
 MAX_VIEWERS = 4
 MAX_TARGET_ID = 7  # TrackingConfig.max_targets is at most 8; the loop checks its own limit
 SOCKET_TIMEOUT_S = 10.0  # a stalled client frees its thread after this
+#: in a target of /api/status beside the page table's features (TABLE_FEATURES): the page's
+#: centre in px, and the eccentricity
+STATUS_EXTRA_FEATURES: tuple[str, ...] = ("eccentricity", "cx_px", "cy_px")
 _LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
 _BOUNDARY = "sonotrackframe"
 #: with no new frame for this long, the last one is shown again under the newest status (the
@@ -305,15 +308,8 @@ class StatusServer:
                         "status": str(t.status),
                         "valid": t.valid,
                         "reason": t.reason,
-                        "area_mm2": t.area_mm2,
-                        "cx_mm": t.cx_mm,
-                        "cy_mm": t.cy_mm,
-                        "theta_deg": t.theta_mm_deg,
-                        "semi_major_mm": t.semi_major_mm,
-                        "semi_minor_mm": t.semi_minor_mm,
-                        "eccentricity": t.eccentricity,
-                        "cx_px": t.cx_px,
-                        "cy_px": t.cy_px,
+                        **{key: getattr(t, f.name) for key, f in TABLE_FEATURES},
+                        **{name: getattr(t, name) for name in STATUS_EXTRA_FEATURES},
                         "iterations": t.iterations,
                     }
                     for t in fv.targets

@@ -30,8 +30,7 @@ import serial  # pyserial
 
 from daemon.commands import CommandQueue
 from daemon.config import SerialStreamConfig
-from daemon.features import FEATURE_FIELDS, SERVO_FIELDS, FeatureVector
-from daemon.registers import target_publishable
+from daemon.features import FEATURE_FIELDS, SERVO_FIELDS, FeatureVector, target_publishable
 
 log = logging.getLogger("sonotrack.serial")
 

@@ -5,9 +5,33 @@ technician sees is exactly what the tracker used); the numbers come from polling
 /api/status. A click on the image maps display coordinates to frame pixels (pixel centres at
 integers) and POSTs /api/acquire. The stream is dropped while the tab is hidden, so an idle
 browser costs the daemon nothing.
+
+The target table's rows are the calibrated features of ``daemon.features.FEATURES``
+(``TABLE_FEATURES``, also the feature keys of /api/status's targets).
 """
 
-PAGE_HTML = """<!doctype html>
+import json
+
+from daemon.features import FEATURES, Feature
+
+#: the target table: (key in /api/status, feature) for every calibrated feature; the angle
+#: keeps the key "theta_deg" that the page and /api/status have always used
+TABLE_FEATURES: tuple[tuple[str, Feature], ...] = tuple(
+    ("theta_deg" if f.name == "theta_mm_deg" else f.name, f) for f in FEATURES if f.frame == "mm"
+)
+_DIGITS = {"mm2": 1, "deg": 1}  # decimals shown (others: 2)
+_SHOWN_UNIT = {"mm2": "mm\u00b2", "deg": "\u00b0"}
+
+
+def _rows() -> str:
+    """The page's ROWS: [label, key in a target of /api/status, decimals, unit]."""
+    rows: list[list[object]] = [["status", "status", None, ""]]
+    rows += [[f.label, key, _DIGITS.get(f.unit, 2), _SHOWN_UNIT.get(f.unit, f.unit)]
+             for key, f in TABLE_FEATURES]
+    rows += [["centre px", "centre_px", None, ""], ["iterations", "iterations", 0, ""]]
+    return json.dumps(rows)
+
+_PAGE = """<!doctype html>
 <html lang="en">
 <head>
 <meta charset="utf-8">
@@ -123,13 +147,7 @@ PAGE_HTML = """<!doctype html>
 <script>
 "use strict";
 const $ = (id) => document.getElementById(id);
-const ROWS = [
-  ["status", "status", null, ""], ["area", "area_mm2", 1, "mm\\u00b2"],
-  ["x (lateral)", "cx_mm", 2, "mm"], ["y (depth)", "cy_mm", 2, "mm"],
-  ["angle", "theta_deg", 1, "\\u00b0"], ["semi-major", "semi_major_mm", 2, "mm"],
-  ["semi-minor", "semi_minor_mm", 2, "mm"], ["centre px", "centre_px", null, ""],
-  ["iterations", "iterations", 0, ""],
-];
+const ROWS = /*ROWS*/;
 let last = null;
 let streamWanted = false;
 
@@ -300,3 +318,5 @@ window.addEventListener("load", () => { if (!document.hidden) startStream(); pol
 </body>
 </html>
 """
+
+PAGE_HTML = _PAGE.replace("/*ROWS*/", _rows())
