@@ -155,7 +155,8 @@ SERVO_FIELDS: tuple[str, ...] = tuple(f.name for f in FEATURES if f.servo)
 BY_NAME: dict[str, Feature] = {f.name: f for f in FEATURES}
 
 
-def _finite32(x: float) -> bool:
+def finite32(x: float) -> bool:
+    """Whether ``x`` is a finite float32 (what registers and telegrams can carry)."""
     return math.isfinite(x) and abs(x) <= 3.4e38
 
 
@@ -164,7 +165,7 @@ def target_publishable(fv: FeatureVector | None, t: TargetFeatures | None) -> bo
     is finite in float32 (the fail-safe rule of every output: registers, telegrams)."""
     if fv is None or t is None or not fv.valid or not t.valid:
         return False
-    return all(_finite32(v) for v in t.values())
+    return all(finite32(v) for v in t.values())
 
 
 @dataclass(frozen=True, slots=True)

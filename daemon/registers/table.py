@@ -1,8 +1,9 @@
 """The Modbus register map as data: one table of fields, from which everything else is derived.
 
-The encoder (``encode_read_block``), the decoder used to validate writes (``decode_field``),
-``sonotrackd registers`` (text and ``--json``) and ``docs/registers.md`` all read ``FIELDS``;
-nothing else lists an address. Addresses are zero-based protocol addresses.
+The codec (``codec.encode_read_block``, ``codec.decode_field``), the write semantics
+(``writes.decide_write``), ``sonotrackd registers`` (text and ``--json``) and
+``docs/registers.md`` all read ``FIELDS``; nothing else lists an address. Addresses are
+zero-based protocol addresses. The per-target feature fields follow ``features.FEATURES``.
 
 Layout (MAP_VERSION 1):
 
@@ -18,8 +19,7 @@ high word first, big-endian, the default) or CDAB (the low word first).
 from __future__ import annotations
 
 import math
-import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 from typing import Any
@@ -33,6 +33,7 @@ from daemon.features import (
     StatusFlags,
     TargetFeatures,
     TargetStatus,
+    finite32,
     target_publishable,
 )
 
@@ -172,7 +173,7 @@ class Context:
                 continue
             self.vals.append(t.values())
             e = t.errors(self.fv.desired.get(n))
-            self.errs.append(tuple(x if _finite32(x) else 0.0 for x in e))
+            self.errs.append(tuple(x if finite32(x) else 0.0 for x in e))
 
 
 Getter = Callable[[Context], Any]
@@ -270,10 +271,6 @@ def _slot_targets(fv: FeatureVector | None) -> list[TargetFeatures | None]:
         if 0 <= t.target_id < MAX_TARGETS:
             out[t.target_id] = t
     return out
-
-
-def _finite32(x: float) -> bool:
-    return math.isfinite(x) and abs(x) <= 3.4e38
 
 
 def _target_flags(ctx: Context, n: int) -> int:
@@ -462,103 +459,6 @@ def holding_ranges() -> list[tuple[int, int]]:
         else:
             runs.append((f.address, f.end))
     return runs
-
-
-# --------------------------------------------------------------------------- codec
-def _swap_words(b: bytes) -> bytes:
-    return b[2:4] + b[0:2]
-
-
-def encode_value(f: Field, value: Any, word_order: str = "ABCD") -> list[int]:
-    """Registers of one field's value (big-endian bytes; 32-bit values in word_order)."""
-    if f.type == RegType.STRING:
-        raw = str(value).encode("ascii", "replace")[: f.chars].ljust(2 * f.count, b"\0")
-    elif f.type == RegType.UINT16:
-        raw = struct.pack(">H", int(value) & 0xFFFF)
-    elif f.type == RegType.UINT32:
-        raw = struct.pack(">I", int(value) & 0xFFFFFFFF)
-    else:
-        x = float(value)
-        raw = struct.pack(">f", x if _finite32(x) or math.isnan(x) else math.nan)
-    if f.count == 2 and f.type != RegType.STRING and word_order == "CDAB":
-        raw = _swap_words(raw)
-    return list(struct.unpack(f">{len(raw) // 2}H", raw))
-
-
-def decode_value(f: Field, regs: Sequence[int], word_order: str = "ABCD") -> Any:
-    """The value of one field from its registers (the inverse of ``encode_value``)."""
-    raw = struct.pack(f">{f.count}H", *regs[: f.count])
-    if f.count == 2 and f.type != RegType.STRING and word_order == "CDAB":
-        raw = _swap_words(raw)
-    if f.type == RegType.STRING:
-        return raw.rstrip(b"\0").decode("ascii", "replace")
-    if f.type == RegType.UINT16:
-        return struct.unpack(">H", raw)[0]
-    if f.type == RegType.UINT32:
-        return struct.unpack(">I", raw)[0]
-    return struct.unpack(">f", raw)[0]
-
-
-def decode_field(f: Field, regs: Sequence[int], start: int, word_order: str = "ABCD") -> Any:
-    """Decode field ``f`` from registers read starting at address ``start``."""
-    off = f.address - start
-    if off < 0 or off + f.count > len(regs):
-        raise ValueError(f"{f.name} ({f.address}..{f.end - 1}) is outside the registers read")
-    return decode_value(f, regs[off : off + f.count], word_order)
-
-
-def decode_block(
-    regs: Sequence[int], start: int, table: Table = Table.INPUT, word_order: str = "ABCD"
-) -> dict[str, Any]:
-    """Every field of ``table`` lying wholly inside registers read from ``start``."""
-    out = {}
-    end = start + len(regs)
-    for f in FIELDS:
-        if f.table == table and f.address >= start and f.end <= end:
-            out[f.name] = decode_field(f, regs, start, word_order)
-    return out
-
-
-_U16 = struct.Struct(">H")
-_U32 = struct.Struct(">I")
-_F32 = struct.Struct(">f")
-_BLOCK = struct.Struct(f">{READ_BLOCK_COUNT}H")
-
-
-def encode_read_block(ctx: Context) -> list[int]:
-    """The whole read-only block (registers 0..READ_BLOCK_COUNT-1) for one frame."""
-    buf = bytearray(2 * READ_BLOCK_COUNT)
-    cdab = ctx.word_order == "CDAB"
-    for f in READ_FIELDS:
-        assert f.get is not None
-        off = 2 * f.address
-        v = f.get(ctx)
-        if f.type == RegType.UINT16:
-            _U16.pack_into(buf, off, int(v) & 0xFFFF)
-            continue
-        if f.type == RegType.STRING:
-            raw = str(v).encode("ascii", "replace")[: f.chars]
-            buf[off : off + len(raw)] = raw
-            continue
-        if f.type == RegType.UINT32:
-            _U32.pack_into(buf, off, int(v) & 0xFFFFFFFF)
-        else:
-            x = float(v)
-            _F32.pack_into(buf, off, x if _finite32(x) or math.isnan(x) else math.nan)
-        if cdab:
-            buf[off : off + 4] = buf[off + 2 : off + 4] + buf[off : off + 2]
-    return list(_BLOCK.unpack(buf))
-
-
-def value_in_range(f: Field, value: Any) -> bool:
-    """Whether a written value is acceptable for a writable field."""
-    if f.type == RegType.FLOAT32 and not math.isfinite(value):
-        return False
-    if value in f.also:
-        return True
-    if f.minimum is not None and value < f.minimum:
-        return False
-    return not (f.maximum is not None and value > f.maximum)
 
 
 def fields_overlapping(table: Table, start: int, count: int) -> list[Field]:

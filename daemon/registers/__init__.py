@@ -1,0 +1,80 @@
+"""The Modbus register map and what its registers mean, apart from any protocol stack.
+
+As pymodbus keeps its data store apart from the server, the map is data and semantics here and
+the server lives in ``daemon.drivers.modbus``:
+
+- ``table``: the fields (addresses, types, units, ranges, value getters) and the identity;
+- ``codec``: registers <-> values, the whole read block of one frame in one go;
+- ``writes``: the count limit of reads, the validation of writes and the command they carry.
+
+Every public name of the three is importable from ``daemon.registers`` (``rm.FIELDS``,
+``rm.encode_read_block``, ``rm.decide_write``, ...).
+"""
+
+from daemon.features import target_publishable
+from daemon.registers.codec import (
+    decode_block,
+    decode_field,
+    decode_value,
+    encode_read_block,
+    encode_value,
+)
+from daemon.registers.table import (
+    ANY_TARGET,
+    BY_NAME,
+    COMMAND_BASE,
+    COMMAND_HELP,
+    DESIRED_BASE,
+    DESIRED_RANGES,
+    DESIRED_STRIDE,
+    FIELDS,
+    FLOAT_CHECK_VALUE,
+    IDENTITY_BASE,
+    MAP_VERSION,
+    MAX_IMAGE_PX,
+    MAX_READ_COUNT,
+    MAX_TARGETS,
+    NO_PROFILE,
+    PRODUCT,
+    READ_BLOCK_COUNT,
+    READ_FIELDS,
+    STATUS_BASE,
+    SUPPORTED_FUNCTION_CODES,
+    TARGET_BASE,
+    TARGET_FLAG_DESIRED_SET,
+    TARGET_FLAG_VALID,
+    TARGET_STATE_CODES,
+    TARGET_STRIDE,
+    WRITE_FIELDS,
+    Command,
+    Context,
+    Field,
+    Getter,
+    RegType,
+    Table,
+    fields_overlapping,
+    holding_ranges,
+    identity_from_settings,
+)
+from daemon.registers.writes import (
+    WRITE_FUNCTION_CODES,
+    Refusal,
+    WriteDecision,
+    check_read,
+    decide_write,
+    decode_command,
+    value_in_range,
+)
+
+__all__ = [
+    "ANY_TARGET", "BY_NAME", "COMMAND_BASE", "COMMAND_HELP", "DESIRED_BASE", "DESIRED_RANGES",
+    "DESIRED_STRIDE", "FIELDS", "FLOAT_CHECK_VALUE", "IDENTITY_BASE", "MAP_VERSION",
+    "MAX_IMAGE_PX", "MAX_READ_COUNT", "MAX_TARGETS", "NO_PROFILE", "PRODUCT", "READ_BLOCK_COUNT",
+    "READ_FIELDS", "STATUS_BASE", "SUPPORTED_FUNCTION_CODES", "TARGET_BASE",
+    "TARGET_FLAG_DESIRED_SET", "TARGET_FLAG_VALID", "TARGET_STATE_CODES", "TARGET_STRIDE",
+    "WRITE_FIELDS", "WRITE_FUNCTION_CODES", "Command", "Context", "Field", "Getter", "RegType",
+    "Refusal", "Table", "WriteDecision", "check_read", "decide_write", "decode_block",
+    "decode_command", "decode_field", "decode_value", "encode_read_block", "encode_value",
+    "fields_overlapping", "holding_ranges", "identity_from_settings", "target_publishable",
+    "value_in_range",
+]
