@@ -56,10 +56,11 @@ class ErrorCode:
 class Feature:
     """What every consumer knows of one per-target feature, besides its name.
 
-    ``frame`` and ``shape`` say where the tracker's value comes from: attribute ``shape`` of
-    the contour's shape in image pixels (``"px"``) or in the active calibration (``"mm"``).
-    ``servo`` marks the features a controller can servo on: desired values s* and errors
-    e = s - s* exist for those.
+    ``unit`` and ``description`` go into the register map and its documentation; ``label`` is
+    a short name for people (the status page's rows). ``frame`` and ``shape`` say where the
+    tracker's value comes from: attribute ``shape`` of the contour's shape in image pixels
+    (``"px"``) or in the active calibration (``"mm"``). ``servo`` marks the features a
+    controller can servo on: desired values s* and errors e = s - s* exist for those.
     """
 
     name: str
@@ -71,8 +72,8 @@ class Feature:
     servo: bool = False
 
 
-def _feature(unit: str, description: str, label: str, frame: Literal["px", "mm"], shape: str,
-             servo: bool = False) -> Any:
+def _feature(unit: str, description: str, *, label: str, frame: Literal["px", "mm"],
+             shape: str, servo: bool = False) -> Any:
     """A feature field of ``TargetFeatures`` (0.0 until tracked), described once."""
     about = Feature("", unit, description, label, frame, shape, servo)
     return field(default=0.0, metadata={"feature": about})
@@ -90,34 +91,42 @@ class TargetFeatures:
     target_id: int
     status: TargetStatus
     valid: bool
-    area_px: float = _feature("px2", "area in the image", "area", "px", "area")
+    area_px: float = _feature("px2", "area in the image", label="area", frame="px", shape="area")
     cx_px: float = _feature(
         "px", "centre x in the image (x right, origin at the top-left pixel centre)",
-        "x", "px", "cx")
-    cy_px: float = _feature("px", "centre y in the image (y down)", "y", "px", "cy")
+        label="x", frame="px", shape="cx")
+    cy_px: float = _feature(
+        "px", "centre y in the image (y down)", label="y", frame="px", shape="cy")
     theta_deg: float = _feature(
-        "deg", "orientation of the major axis in the image, [-90, 90)", "angle", "px",
-        "theta_deg")
+        "deg", "orientation of the major axis in the image, [-90, 90)", label="angle",
+        frame="px", shape="theta_deg")
     semi_major_px: float = _feature(
-        "px", "semi-major axis in the image", "semi-major", "px", "semi_major")
+        "px", "semi-major axis in the image", label="semi-major", frame="px",
+        shape="semi_major")
     semi_minor_px: float = _feature(
-        "px", "semi-minor axis in the image", "semi-minor", "px", "semi_minor")
+        "px", "semi-minor axis in the image", label="semi-minor", frame="px",
+        shape="semi_minor")
     eccentricity: float = _feature(
-        "", "eccentricity of the equivalent ellipse, [0, 1)", "eccentricity", "px",
-        "eccentricity")
+        "", "eccentricity of the equivalent ellipse, [0, 1)", label="eccentricity",
+        frame="px", shape="eccentricity")
     area_mm2: float = _feature(
-        "mm2", "area (active calibration)", "area", "mm", "area", servo=True)
+        "mm2", "area (active calibration)", label="area", frame="mm", shape="area",
+        servo=True)
     cx_mm: float = _feature(
-        "mm", "centre x (active calibration)", "x (lateral)", "mm", "cx", servo=True)
+        "mm", "centre x (active calibration)", label="x (lateral)", frame="mm", shape="cx",
+        servo=True)
     cy_mm: float = _feature(
-        "mm", "centre y (active calibration)", "y (depth)", "mm", "cy", servo=True)
+        "mm", "centre y (active calibration)", label="y (depth)", frame="mm", shape="cy",
+        servo=True)
     theta_mm_deg: float = _feature(
-        "deg", "orientation of the major axis in mm space, [-90, 90)", "angle", "mm",
-        "theta_deg", servo=True)
+        "deg", "orientation of the major axis in mm space, [-90, 90)", label="angle",
+        frame="mm", shape="theta_deg", servo=True)
     semi_major_mm: float = _feature(
-        "mm", "semi-major axis (active calibration)", "semi-major", "mm", "semi_major")
+        "mm", "semi-major axis (active calibration)", label="semi-major", frame="mm",
+        shape="semi_major")
     semi_minor_mm: float = _feature(
-        "mm", "semi-minor axis (active calibration)", "semi-minor", "mm", "semi_minor")
+        "mm", "semi-minor axis (active calibration)", label="semi-minor", frame="mm",
+        shape="semi_minor")
     iterations: int = 0
     stop: str = ""
     reason: str = ""
