@@ -18,6 +18,19 @@ Messages are tuples whose first item is their kind. Kinds of the plumbing: child
 ``("log", name, levelno, text, pathname, lineno)``, ``("stopped",)``; daemon -> child
 ``("stop",)``. Every other kind is the output's own. A child whose daemon dies sees the pipe
 close and stops: it never outlives the daemon.
+
+An output out of process, in short (``daemon.drivers.modbus`` is the worked example)::
+
+    def main(side: ChildSide, cfg: dict) -> None:     # module level: run in the child
+        done = threading.Event()
+        side.receive(lambda msg: ..., done.set)        # the daemon's messages; stop
+        side.started(payload)                          # or side.failed("one line"); return
+        done.wait()                                    # serve until stopped
+
+    proc = ChildProcess("name", main, lambda: (cfg,), on_message=..., role="server")
+    proc.start()           # OutputError (one line) when the child cannot start
+    proc.send(("x", ...))  # never raises; proc.down while a dead child is restarted
+    proc.stop()
 """
 
 from __future__ import annotations

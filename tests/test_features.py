@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 from daemon import registers as rm
@@ -107,3 +109,12 @@ def test_publishable_needs_a_valid_frame_a_valid_target_and_finite_values() -> N
         for bad in (float("nan"), float("inf"), 1e39):
             t = dataclasses.replace(good, **{name: bad})
             assert not target_publishable(_fv(t), t), (name, bad)
+
+
+def test_the_serial_output_does_not_need_the_modbus_map() -> None:
+    """The fail-safe rule is the feature contract's, not the register map's."""
+    code = ("import sys, daemon.drivers.serial; "
+            "sys.exit(sorted(m for m in sys.modules if m.startswith('daemon.registers')) or None)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
