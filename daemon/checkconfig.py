@@ -9,11 +9,11 @@ refused at start for its source (an absent grabber is only noted: the daemon wai
 from __future__ import annotations
 
 import argparse
-import os
 
 import numpy as np
 
-from daemon.config import Settings, load_settings, settings_checksum
+from daemon.config import load_settings, settings_checksum
+from daemon.sources import build_source, describe_source
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -22,8 +22,6 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     settings = load_settings(args.file)
-    from daemon.service import build_source  # the drivers: only once the file is valid
-
     build_source(settings, args.file)
     d = settings.design()
     s = settings.snake
@@ -56,18 +54,6 @@ def run(args: argparse.Namespace) -> int:
         f"calibration: profile {settings.calibration.active!r}: "
         f"{prof.sx_mm_per_px:g} x {prof.sy_mm_per_px:g} mm/px"
     )
-    print(f"source: {_describe_source(settings)}")
+    print(f"source: {describe_source(settings)}")
     return 0
 
-
-def _describe_source(settings: Settings) -> str:
-    src = settings.source
-    if src.kind == "phantom":
-        return f"phantom {src.phantom.sequence!r} (seed {src.phantom.seed})"
-    if src.kind == "video":
-        return f"video {src.video.path}"
-    c = src.v4l2
-    device = f"USB {c.usb_id}" if c.usb_id else c.device
-    present = "" if c.usb_id or os.path.exists(c.device) else " (not present now: the daemon " \
-        "reports the source lost and waits for it)"
-    return f"v4l2 {device} {c.width}x{c.height} {c.fourcc} at {c.fps:g} fps{present}"

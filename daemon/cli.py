@@ -18,7 +18,7 @@ from daemon.errors import SonotrackError
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("daemon.service", "run the real-time tracking daemon"),
+    "run": ("daemon.run", "run the real-time tracking daemon"),
     "replay": ("daemon.replay", "track a video file, image folder or phantom sequence"),
     "check-config": ("daemon.checkconfig", "validate a configuration, print derived parameters"),
     "devices": ("daemon.devices", "list V4L2 capture devices"),

@@ -17,10 +17,12 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    create_model,
     field_validator,
     model_validator,
 )
 
+from daemon import registry
 from daemon.errors import ConfigError
 from daemon.tracker.dynamics import DesignError, SnakeDesign, design_snake
 
@@ -29,12 +31,17 @@ REPO_DEFAULT_PATH = Path(__file__).resolve().parent.parent / "config" / "default
 PositiveFloat = Annotated[float, Field(gt=0)]
 
 
-class _Section(BaseModel):
+class Section(BaseModel):
+    """Base of every configuration table (drivers' tables too)."""
+
     # strict: TOML values have types, so "5020" is not a port and true is not 1 harmonic;
     # no NaN or infinity (a NaN time step or an infinite stale limit would be silent nonsense)
     model_config = ConfigDict(
         extra="forbid", validate_assignment=True, frozen=True, strict=True, allow_inf_nan=False
     )
+
+
+_Section = Section
 
 
 # --------------------------------------------------------------------------- tracker sections
@@ -164,45 +171,6 @@ class TrackingConfig(_Section):
 
 
 # --------------------------------------------------------------------------- daemon sections
-class PhantomSourceConfig(_Section):
-    sequence: str = "lateral"
-    seed: int = 1
-    loop: bool = True
-    realtime: bool = True
-
-
-class VideoSourceConfig(_Section):
-    path: str = ""
-    realtime: bool = True
-    loop: bool = False
-
-
-class V4l2SourceConfig(_Section):
-    device: str = Field("/dev/video0", min_length=1)
-    usb_id: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
-    fourcc: str = Field("YUYV", min_length=4, max_length=4)
-    width: int = Field(640, ge=16)
-    height: int = Field(480, ge=16)
-    fps: float = Field(25.0, gt=0)
-    read_timeout_s: float = Field(0.5, gt=0)
-    reopen_backoff_min_s: float = Field(0.5, gt=0)
-    reopen_backoff_max_s: float = Field(8.0, gt=0)
-    usb_reset_after: int = Field(0, ge=0, description="failed reopens before a USB reset; 0 off")
-
-
-class SourceConfig(_Section):
-    kind: Literal["phantom", "video", "v4l2"] = "phantom"
-    phantom: PhantomSourceConfig = PhantomSourceConfig()
-    video: VideoSourceConfig = VideoSourceConfig()
-    v4l2: V4l2SourceConfig = V4l2SourceConfig()
-
-    @model_validator(mode="after")
-    def _video_path(self) -> SourceConfig:
-        if self.kind == "video" and not self.video.path:
-            raise ValueError("source.video.path: kind 'video' needs a file or folder path")
-        return self
-
-
 class LoopConfig(_Section):
     fps: float = Field(25.0, gt=0, le=240)
     budget_ms: float = Field(25.0, gt=0, description="tracker time budget per frame")
@@ -220,88 +188,36 @@ class LoopConfig(_Section):
         return self
 
 
-class FeatureLogConfig(_Section):
-    enabled: bool = True
-    directory: str = "out/features"
-    max_bytes: int = Field(20_000_000, ge=4096)
-    backups: int = Field(10, ge=0)
-    flush: Literal["every_frame", "every_second"] = "every_second"
-    contours: bool = Field(False, description="also log contour points (about 10 kB a frame)")
-
-
 class LoggingConfig(_Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
 
-class ModbusTcpConfig(_Section):
-    enabled: bool = True
-    host: str = "127.0.0.1"
-    port: int = Field(5020, ge=0, le=65535, description="0: any free port")
+# --------------------------------------------------------------------------- assembled
+#: ``source.kind`` when the file names none (the built-in simulator: runs without hardware)
+DEFAULT_SOURCE_KIND = "phantom"
 
 
-class ModbusRtuConfig(_Section):
-    enabled: bool = False
-    port: str = Field("/dev/ttyUSB0", min_length=1)
-    baudrate: int = Field(19200, gt=0)
-    parity: Literal["N", "E", "O"] = "E"
-    stopbits: Literal[1, 2] = 1
+class SourceConfigBase(_Section):
+    """``[source]``: ``kind`` and one ``[source.<kind>]`` table per registered source driver
+    (the fields are added by ``settings_model`` from the registry)."""
 
-
-class ModbusConfig(_Section):
-    unit_id: int = Field(1, ge=0, le=247)
-    word_order: Literal["ABCD", "CDAB"] = "ABCD"
-    read_only: bool = False
-    allow: list[str] = Field(default_factory=list, description="client addresses; empty: any")
-    stale_after_s: float = Field(
-        0.5, gt=0, description="no feature vector for this long: published as stale"
-    )
-    server_cpus: list[int] = Field(
-        default_factory=list,
-        description="CPUs for the server process (keep it off the loop's core); empty: inherit",
-    )
-    tcp: ModbusTcpConfig = ModbusTcpConfig()
-    rtu: ModbusRtuConfig = ModbusRtuConfig()
+    kind: str = DEFAULT_SOURCE_KIND
 
     @model_validator(mode="after")
-    def _allow_parses(self) -> ModbusConfig:
-        import ipaddress
-
-        for i, entry in enumerate(self.allow):
-            try:
-                ipaddress.ip_network(entry.strip(), strict=False)
-            except ValueError:
-                raise ValueError(
-                    f"modbus.allow[{i}] = {entry!r}: not an IP address or network"
-                ) from None
+    def _selected_source_checks(self) -> SourceConfigBase:
+        driver = registry.source_drivers().get(self.kind)
+        if driver is not None and driver.check is not None:
+            driver.check(getattr(self, self.kind))
         return self
 
-
-class SerialStreamConfig(_Section):
-    enabled: bool = False
-    port: str = Field("/dev/ttyUSB1", min_length=1)
-    baudrate: int = Field(115200, gt=0)
-    format: Literal["binary", "ascii"] = "binary"
-    queue_size: int = Field(8, ge=1, le=1024, description="telegrams waiting; more are dropped")
-    write_timeout_s: float = Field(0.5, gt=0)
-    reopen_interval_s: float = Field(1.0, gt=0, description="retry period while the port is gone")
+    def selected(self) -> Any:
+        """The config model of the selected kind (``[source.<kind>]``)."""
+        return getattr(self, self.kind)
 
 
-class HttpConfig(_Section):
-    enabled: bool = True
-    host: str = "127.0.0.1"
-    port: int = Field(8080, ge=0, le=65535)
-    allow_writes: bool = True
-    stream_fps: float = Field(10.0, gt=0, le=25)
-
-
-class RecordConfig(_Section):
-    directory: str = ""
-    max_queue_frames: int = Field(50, ge=1)
-
-
-# --------------------------------------------------------------------------- root
-class Settings(_Section):
-    """The whole configuration of one daemon."""
+class SettingsBase(_Section):
+    """The whole configuration of one daemon: the core sections here, ``source`` and one
+    section per output driver added from the registry (see ``settings_model``)."""
 
     snake: SnakeConfig = SnakeConfig()
     preprocess: PreprocessConfig = PreprocessConfig()
@@ -310,18 +226,57 @@ class Settings(_Section):
     roi: RoiConfig = RoiConfig()
     target: TargetConfig = TargetConfig()
     tracking: TrackingConfig = TrackingConfig()
-    source: SourceConfig = SourceConfig()
     loop: LoopConfig = LoopConfig()
-    feature_log: FeatureLogConfig = FeatureLogConfig()
     logging: LoggingConfig = LoggingConfig()
-    modbus: ModbusConfig = ModbusConfig()
-    serial: SerialStreamConfig = SerialStreamConfig()
-    http: HttpConfig = HttpConfig()
-    record: RecordConfig = RecordConfig()
 
     def design(self) -> SnakeDesign:
         """Derived physical parameters and matrices (raises DesignError)."""
         return snake_design(self.snake)
+
+
+_models: dict[int, tuple[type[SettingsBase], type[SourceConfigBase]]] = {}
+
+
+def settings_model() -> type[SettingsBase]:
+    """The ``Settings`` class of the drivers registered now (assembled once per set)."""
+    return _assembled()[0]
+
+
+def source_model() -> type[SourceConfigBase]:
+    """The ``[source]`` model of the drivers registered now."""
+    return _assembled()[1]
+
+
+def _assembled() -> tuple[type[SettingsBase], type[SourceConfigBase]]:
+    gen = registry.generation()
+    got = _models.get(gen)
+    if got is not None:
+        return got
+    sources = registry.source_drivers()
+    kinds = tuple(sources) or (DEFAULT_SOURCE_KIND,)
+    default_kind = DEFAULT_SOURCE_KIND if DEFAULT_SOURCE_KIND in kinds else kinds[0]
+    source_fields: dict[str, Any] = {"kind": (Literal[kinds], default_kind)}  # type: ignore[valid-type]
+    for kind, d in sources.items():
+        source_fields[kind] = (d.config_model, d.config_model())
+    source_cls = create_model("SourceConfig", __base__=SourceConfigBase, **source_fields)
+    fields: dict[str, Any] = {"source": (source_cls, source_cls())}
+    for d in registry.output_drivers():
+        if d.section in SettingsBase.model_fields or d.section == "source":
+            raise RuntimeError(f"output driver section {d.section!r} clashes with a core section")
+        fields[d.section] = (d.config_model, d.config_model())
+    settings_cls = create_model("Settings", __base__=SettingsBase, **fields)
+    _models.clear()
+    _models[gen] = (settings_cls, source_cls)
+    return settings_cls, source_cls
+
+
+def __getattr__(name: str) -> Any:
+    """``Settings`` and ``SourceConfig``: the models assembled from the registry."""
+    if name == "Settings":
+        return settings_model()
+    if name == "SourceConfig":
+        return source_model()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def snake_design(s: SnakeConfig) -> SnakeDesign:
@@ -386,10 +341,10 @@ def _format_errors(err: ValidationError, origin: str) -> str:
     return "; ".join(lines)
 
 
-def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> Settings:
+def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> SettingsBase:
     """Validate a parsed TOML document, including the stability of the snake design."""
     try:
-        settings = Settings.model_validate(data)
+        settings = settings_model().model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_errors(err, origin)) from None
     try:
@@ -403,7 +358,7 @@ def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> Settin
     return settings
 
 
-def load_settings(path: str | Path | None = None) -> Settings:
+def load_settings(path: str | Path | None = None) -> SettingsBase:
     """Load and validate a TOML file; with no path, the built-in defaults."""
     if path is None:
         return settings_from_dict({}, "<built-in default>")
@@ -419,7 +374,7 @@ def load_settings(path: str | Path | None = None) -> Settings:
     return settings_from_dict(data, str(p))
 
 
-def settings_checksum(settings: Settings) -> int:
+def settings_checksum(settings: SettingsBase) -> int:
     """A 32-bit checksum of the effective configuration (published to PLCs)."""
     blob = settings.model_dump_json().encode()
     return int.from_bytes(hashlib.sha256(blob).digest()[:4], "big")

@@ -1,40 +1,60 @@
-"""Outputs of the real-time loop: the Output protocol, the builders, and the fan-out.
+"""Outputs of the real-time loop: the Output protocol (with its base class), the builder from
+the registry, and the fan-out.
 
-An output receives every FeatureVector (``publish``) and, if it has ``publish_frame``, the frame
-too (status page overlay, recorder). Both must return at once: an output takes a snapshot and
-does its I/O in its own thread or event loop. ``start`` receives the command queue so an output
-that accepts commands (Modbus holding registers, the status page) can feed the loop.
+An output receives every FeatureVector and must return at once: it takes a snapshot and does
+its I/O in its own thread, process or event loop. ``start`` receives the command queue so an
+output that accepts commands (Modbus holding registers, the status page) can feed the loop.
 
-Optional, called only where present: ``publish_frame(frame, fv)`` (never blocks either) and
-``set_identity(identity: dict)``, called after a configuration reload that did not restart the
-output, so an output publishing ``config_checksum`` can show the new one.
+Every method of the protocol is called on every output; ``OutputBase`` gives the defaults
+(do nothing, or hand on to ``publish``), so a driver overrides only what it uses:
 
-Driver modules are imported lazily, only when their section is enabled; a module that does not
-exist (yet) is skipped with one WARNING so the daemon keeps running without it. Any other
-import failure inside that module is a real bug and propagates.
+- ``publish(fv)``: the vector of a processed frame (every frame, bad ones included);
+- ``publish_frame(frame, fv)``: the image of a good frame, just before ``publish(fv)``;
+- ``publish_heartbeat(fv)``: a tick without a new frame (default: ``publish(fv)``);
+- ``set_identity(identity)``: after a reload that did not restart this output (new checksum);
+- ``event(name, fields)``: a service event (start, reload, reload_refused, stop) to record;
+- ``watch_recording(provider)``: a recording started; ``provider()`` gives its stats;
+- ``recording_stats()``: a recording output's stats (the others: None).
 """
 
 from __future__ import annotations
 
 import importlib
-import inspect
 import logging
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
-from daemon import __version__
+from daemon import __version__, registry
 from daemon.commands import CommandQueue
-from daemon.config import Settings
 from daemon.errors import OutputError
 from daemon.features import FeatureVector
 from daemon.frames import Frame
-from daemon.registers import identity_from_settings
+
+if TYPE_CHECKING:
+    from daemon.config import SettingsBase as Settings
 
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True, slots=True)
+class RecordingStats:
+    """What a recorder reports to the metrics and the status page."""
+
+    active: bool
+    directory: str
+    frames_written: int
+    frames_dropped: int
+    queued: int
+    last_error: str = ""
+
+
+RecordingProvider = Callable[[], "RecordingStats | None"]
+
+
 @runtime_checkable
 class Output(Protocol):
-    """What the loop hands FeatureVectors to."""
+    """What the loop hands FeatureVectors to (see the module docstring)."""
 
     name: str
 
@@ -44,19 +64,66 @@ class Output(Protocol):
     def publish(self, fv: FeatureVector) -> None:
         """Take the vector; never blocks."""
 
+    def publish_frame(self, frame: Frame, fv: FeatureVector) -> None:
+        """Take the image too (never blocks either)."""
+
+    def publish_heartbeat(self, fv: FeatureVector) -> None:
+        """A tick without a new frame."""
+
+    def set_identity(self, identity: dict[str, Any]) -> None:
+        """The identity after a reload (configuration checksum, profiles)."""
+
+    def event(self, name: str, fields: dict[str, Any]) -> None:
+        """A service event worth recording."""
+
+    def watch_recording(self, provider: RecordingProvider) -> None:
+        """Follow the running recording through ``provider()``."""
+
+    def recording_stats(self) -> RecordingStats | None:
+        """This output's recording stats, if it records."""
+
     def stop(self) -> None:
         """Close everything; idempotent."""
 
 
-class FrameOutput(Output, Protocol):
-    """An output that also wants the image (optional method; never blocks either)."""
+class OutputBase:
+    """The defaults of every optional part of the Output protocol."""
 
-    def publish_frame(self, frame: Frame, fv: FeatureVector) -> None: ...
+    name = "output"
+
+    def start(self, commands: CommandQueue) -> None:
+        pass
+
+    def publish(self, fv: FeatureVector) -> None:
+        pass
+
+    def publish_frame(self, frame: Frame, fv: FeatureVector) -> None:
+        pass
+
+    def publish_heartbeat(self, fv: FeatureVector) -> None:
+        self.publish(fv)
+
+    def set_identity(self, identity: dict[str, Any]) -> None:
+        pass
+
+    def event(self, name: str, fields: dict[str, Any]) -> None:
+        pass
+
+    def watch_recording(self, provider: RecordingProvider) -> None:
+        pass
+
+    def recording_stats(self) -> RecordingStats | None:
+        return None
+
+    def stop(self) -> None:
+        pass
 
 
 def identity(settings: Settings) -> dict[str, Any]:
     """What a PLC reads to know which daemon and configuration it talks to (and the profile
     names, whose index selects a calibration profile over Modbus)."""
+    from daemon.registers import identity_from_settings
+
     return identity_from_settings(settings, __version__)
 
 
@@ -72,90 +139,90 @@ def _load(module: str, attr: str) -> Any | None:
     return getattr(mod, attr)
 
 
-def _construct(cls: Any, *args: Any, **optional: Any) -> Any:
-    """``cls(*args, **kw)`` passing only the optional keywords its signature accepts."""
-    try:
-        params = inspect.signature(cls).parameters
-    except (TypeError, ValueError):
-        return cls(*args)
-    accepts_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    kw = {k: v for k, v in optional.items() if accepts_any or k in params}
-    return cls(*args, **kw)
+def build_section(
+    driver: registry.OutputDriver, settings: Settings, record_dir: str | None = None
+) -> Output | None:
+    """The output of one section (None: that section does not enable one)."""
+    ctx = registry.OutputContext(settings, identity(settings), record_dir)
+    return driver.build(getattr(settings, driver.section), ctx)
 
 
 def build_outputs(settings: Settings) -> list[Output]:
-    """The outputs the configuration enables (not started)."""
-    outs: list[Output] = []
-    mb = settings.modbus
-    if mb.tcp.enabled or mb.rtu.enabled:
-        cls = _load("daemon.drivers.modbus", "ModbusOutput")
-        if cls is not None:
-            outs.append(cls(mb, identity(settings)))
-    if settings.serial.enabled:
-        cls = _load("daemon.drivers.serial", "SerialOutput")
-        if cls is not None:
-            outs.append(cls(settings.serial))
-    if settings.http.enabled:
-        cls = _load("daemon.drivers.http", "StatusServer")
-        if cls is not None:
-            outs.append(_construct(cls, settings.http, settings=settings,
-                                   identity=identity(settings)))
+    """The outputs the configuration enables (not started), in start order; recording
+    outputs are built only when a recording starts."""
+    return [out for _, out in build_sections(settings)]
+
+
+def build_sections(
+    settings: Settings, sections: set[str] | None = None
+) -> list[tuple[str, Output]]:
+    """(section, output) for every enabled output (of ``sections`` only, if given)."""
+    outs: list[tuple[str, Output]] = []
+    for d in registry.output_drivers():
+        if d.recording or (sections is not None and d.section not in sections):
+            continue
+        out = build_section(d, settings)
+        if out is not None:
+            outs.append((d.section, out))
     return outs
 
 
-def build_recorder(settings: Settings, directory: str) -> Output | None:
-    """A recorder writing into ``directory`` (None if the recorder module is not available)."""
-    cls = _load("daemon.recorder", "Recorder")
-    if cls is None:
-        return None
-    return _construct(cls, directory, max_queue_frames=settings.record.max_queue_frames)
+def recording_driver() -> registry.OutputDriver | None:
+    """The driver that records (StartRecording); None when none is registered."""
+    return next((d for d in registry.output_drivers() if d.recording), None)
 
 
 class Fanout:
     """Hands each vector (and frame) to every output; an output that raises is reported once
-    per failure streak and never stops the loop or the other outputs."""
+    per failure streak and never stops the loop or the other outputs. Each output may belong
+    to a configuration section (those a reload restarts) or to none (given by the caller)."""
 
     def __init__(self, outputs: list[Output] | None = None) -> None:
         self.outputs: list[Output] = list(outputs or [])
+        self.sections: dict[int, str] = {}  # id(output) -> its section
         self._failing: set[int] = set()
 
     @property
     def failing(self) -> bool:
         return bool(self._failing)
 
+    def of_section(self, section: str) -> list[Output]:
+        return [o for o in self.outputs if self.sections.get(id(o)) == section]
+
     def start(self, commands: CommandQueue) -> None:
         """Start every output; on failure stop the ones already started and re-raise."""
         started: list[Output] = []
         for out in self.outputs:
             try:
-                out.start(commands)
+                _start(out, commands)
             except OutputError:
                 _stop_all(started)
                 raise
-            except OSError as err:
-                _stop_all(started)
-                raise OutputError(f"output {_name(out)}: cannot start: {err}") from None
             started.append(out)
-            log.info("output %s started", _name(out))
 
-    def add(self, out: Output, commands: CommandQueue) -> None:
-        out.start(commands)
+    def add(self, out: Output, commands: CommandQueue, section: str | None = None) -> None:
+        """Start ``out`` and hand it vectors from now on (OutputError if it cannot start)."""
+        _start(out, commands)
         self.outputs.append(out)
+        if section is not None:
+            self.sections[id(out)] = section
 
     def remove(self, out: Output) -> None:
         if out in self.outputs:
             self.outputs.remove(out)
             self._failing.discard(id(out))
+            self.sections.pop(id(out), None)
         _stop_all([out])
 
-    def publish(self, fv: FeatureVector, frame: Frame | None) -> None:
+    def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool = False) -> None:
         for out in self.outputs:
             try:
-                if frame is not None:
-                    pf = getattr(out, "publish_frame", None)
-                    if pf is not None:
-                        pf(frame, fv)
-                out.publish(fv)
+                if heartbeat:
+                    out.publish_heartbeat(fv)
+                else:
+                    if frame is not None:
+                        out.publish_frame(frame, fv)
+                    out.publish(fv)
             except Exception as err:
                 if id(out) not in self._failing:
                     log.error("output %s failed to publish (%s: %s); going on",
@@ -167,9 +234,34 @@ class Fanout:
                     log.info("output %s publishing again", _name(out))
                     self._failing.discard(id(out))
 
+    def each(self, call: Callable[[Output], None], what: str) -> None:
+        """``call(output)`` for every output; a failure is logged, the others still get it."""
+        for out in list(self.outputs):
+            try:
+                call(out)
+            except Exception as err:
+                log.error("output %s: %s failed: %s: %s", _name(out), what,
+                          type(err).__name__, err)
+                log.debug("%s failure", what, exc_info=True)
+
+    def event(self, name: str, **fields: Any) -> None:
+        self.each(lambda o: o.event(name, fields), f"event {name}")
+
+    def set_identity(self, ident: dict[str, Any]) -> None:
+        self.each(lambda o: o.set_identity(ident), "set_identity")
+
     def stop(self) -> None:
         _stop_all(self.outputs)
         self.outputs = []
+        self.sections = {}
+
+
+def _start(out: Output, commands: CommandQueue) -> None:
+    try:
+        out.start(commands)
+    except OSError as err:
+        raise OutputError(f"output {_name(out)}: cannot start: {err}") from None
+    log.info("output %s started", _name(out))
 
 
 def _name(out: Any) -> str:

@@ -10,14 +10,15 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 from typing import IO, Any
 
 from daemon.argtypes import count, floats
-from daemon.config import Settings, load_settings
+from daemon.config import SettingsBase as Settings
+from daemon.config import load_settings
 from daemon.errors import SourceError, UsageError
 from daemon.features import FEATURE_FIELDS, TargetFeatures, TargetStatus
 from daemon.frames import Frame, FrameSource
+from daemon.sources import build_source, with_input
 from daemon.tracking import TrackingPipeline
 
 
@@ -54,17 +55,9 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def open_source(spec: str, settings: Settings) -> FrameSource:
-    """A finite, as-fast-as-possible source for a replay input."""
-    if spec.startswith("phantom:"):
-        from daemon.drivers.phantom import PhantomSource
-
-        src: FrameSource = PhantomSource(
-            spec.split(":", 1)[1], seed=settings.source.phantom.seed, loop=False, realtime=False
-        )
-    else:
-        from daemon.drivers.video import VideoSource
-
-        src = VideoSource(Path(spec), realtime=False, loop=False)
+    """A finite, as-fast-as-possible source for a replay input (``KIND:VALUE`` or a path),
+    built by the one source factory from the configuration with that input."""
+    src, _ = build_source(with_input(settings, spec), paced=False, finite=True)
     src.open()
     return src
 

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon.config import FeatureLogConfig
+from daemon.drivers.featurelog import FILE_NAME, FeatureLog, FeatureLogConfig
 from daemon.errors import OutputError
-from daemon.featurelog import FILE_NAME, FeatureLog
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
 
 

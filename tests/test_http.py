@@ -21,11 +21,10 @@ from http_support import make_frame, make_fv, truth_targets
 from prometheus_client.parser import text_string_to_metric_families
 
 from daemon import commands as cmd
-from daemon.config import HttpConfig
-from daemon.drivers.http import StatusServer
+from daemon.drivers.http import HttpConfig, StatusServer
 from daemon.errors import OutputError
 from daemon.features import StatusFlags, TargetStatus
-from daemon.metrics import RecordingStats
+from daemon.outputs import RecordingStats
 
 
 @pytest.fixture

@@ -26,8 +26,7 @@ from test_modbus_peers import (
 from daemon import commands as cmds
 from daemon import registers as rm
 from daemon.commands import CommandQueue
-from daemon.config import ModbusConfig
-from daemon.drivers.modbus import ModbusOutput
+from daemon.drivers.modbus import ModbusConfig, ModbusOutput
 from daemon.errors import OutputError
 from daemon.features import FEATURE_FIELDS, StatusFlags
 
@@ -384,7 +383,7 @@ import sys, time
 sys.path[:0] = {paths!r}
 from test_modbus_peers import IDENTITY
 from daemon.commands import CommandQueue
-from daemon.config import ModbusConfig
+from daemon.drivers.modbus import ModbusConfig
 from daemon.drivers.modbus import ModbusOutput
 out = ModbusOutput(ModbusConfig.model_validate({{"tcp": {{"port": 0}}}}), IDENTITY)
 out.start(CommandQueue())

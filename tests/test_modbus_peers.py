@@ -23,8 +23,7 @@ from typing import Any
 import pytest
 
 from daemon.commands import CommandQueue
-from daemon.config import ModbusConfig
-from daemon.drivers.modbus import ModbusOutput
+from daemon.drivers.modbus import ModbusConfig, ModbusOutput
 from daemon.features import (
     FEATURE_FIELDS,
     FeatureVector,

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from http_support import make_fv, sample_image, truth_targets
 
+from daemon.drivers.recorder import INDEX_NAME, META_NAME, Recorder
 from daemon.drivers.video import VideoSource
 from daemon.errors import OutputError
 from daemon.frames import Frame
-from daemon.recorder import INDEX_NAME, META_NAME, Recorder
 
 
 def _frames(n: int, seq0: int = 0, t0_s: float = 100.0) -> list[Frame]:

@@ -15,7 +15,7 @@ import numpy as np
 from http_support import REPO
 
 from daemon.drivers.phantom import render, sequence_length
-from daemon.recorder import INDEX_NAME, META_NAME
+from daemon.drivers.recorder import INDEX_NAME, META_NAME
 
 SEQUENCE = "distractor"
 

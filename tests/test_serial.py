@@ -12,9 +12,9 @@ import pytest
 import serial
 from test_modbus_peers import expected_values, need_socat, start_socat, stop_socat, truth_fv
 
-from daemon.config import SerialStreamConfig
 from daemon.drivers.serial import (
     SerialOutput,
+    SerialStreamConfig,
     TelegramError,
     crc16,
     decode_ascii,

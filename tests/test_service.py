@@ -22,7 +22,7 @@ from daemon.drivers.video import VideoSource
 from daemon.errors import ConfigError
 from daemon.features import ErrorCode, FeatureVector, StatusFlags, TargetStatus
 from daemon.frames import Frame
-from daemon.outputs import _load, build_outputs
+from daemon.outputs import OutputBase, _load, build_outputs
 from daemon.service import Service, build_source
 from daemon.tracking import TrackingPipeline
 
@@ -30,7 +30,7 @@ SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_samp
 PERIOD_MS = 40.0
 
 
-class Collector:
+class Collector(OutputBase):
     """An Output that keeps every vector and the frames handed with them."""
 
     name = "collector"
@@ -54,7 +54,7 @@ class Collector:
         self.stopped = True
 
 
-class Failing:
+class Failing(OutputBase):
     """An Output whose publish always raises (a driver bug)."""
 
     name = "failing"

@@ -33,8 +33,7 @@ from http_support import (
 )
 
 from daemon import commands as cmd
-from daemon.config import HttpConfig
-from daemon.drivers.http import StatusServer
+from daemon.drivers.http import HttpConfig, StatusServer
 from daemon.features import StatusFlags
 from daemon.frames import Frame
 
@@ -243,7 +242,7 @@ def test_the_stream_runs_only_while_the_page_is_open(browser, served):
 
 
 def test_page_has_no_external_assets():
-    from daemon.drivers.status_page import PAGE_HTML
+    from daemon.drivers.http.page import PAGE_HTML
 
     lowered = PAGE_HTML.lower()
     assert "http://" not in lowered and "https://" not in lowered and "//cdn" not in lowered

@@ -16,7 +16,8 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "8")
 import cv2  # noqa: E402
 import numpy as np
 
-from daemon.config import SourceConfig
+from daemon import sources
+from daemon.config import SettingsBase as Settings
 from daemon.errors import CalibrationError
 from daemon.frames import FrameSource
 
@@ -109,30 +110,14 @@ def _try_video(path: Path, max_frames: int | None) -> list[InputFrame] | None:
 
 
 # --------------------------------------------------------------------------- live source
-def build_source(source: SourceConfig) -> FrameSource:
-    """The configured frame source, imported only when needed (a calibration from files never
-    loads the capture drivers). Played as fast as read: a calibration needs no pacing."""
-    kind = source.kind
-    try:
-        if kind == "phantom":
-            from daemon.drivers.phantom import PhantomSource
-
-            c = source.phantom
-            return PhantomSource(sequence=c.sequence, seed=c.seed, loop=c.loop, realtime=False)
-        if kind == "video":
-            from daemon.drivers.video import VideoSource
-
-            return VideoSource(source.video.path, realtime=False, loop=source.video.loop)
-        if kind == "v4l2":
-            from daemon.drivers.v4l2 import V4l2Source
-
-            return V4l2Source(source.v4l2)
-    except ImportError as err:
-        raise CalibrationError(f"source kind {kind!r} is not available here: {err}") from None
-    raise CalibrationError(f"source.kind = {kind!r}: no such frame source")
+def build_source(settings: Settings) -> FrameSource:
+    """The configured frame source, from the daemon's one source factory (the registry's
+    driver of ``source.kind``). Played as fast as read: a calibration needs no pacing."""
+    source, _ = sources.build_source(settings, paced=False)
+    return source
 
 
-def grab_frames(source: SourceConfig, n: int, timeout_s: float | None = None) -> list[InputFrame]:
+def grab_frames(settings: Settings, n: int, timeout_s: float | None = None) -> list[InputFrame]:
     """``n`` frames from the configured source (fewer if a finite source ends first).
 
     Frames a driver marks bad (``meta["bad"]``) are skipped. No frame within ``timeout_s``
@@ -142,7 +127,7 @@ def grab_frames(source: SourceConfig, n: int, timeout_s: float | None = None) ->
         raise CalibrationError(f"--frames {n}: need at least 1 frame")
     if timeout_s is None:
         timeout_s = 5.0 + 2.0 * n / 25.0
-    src = build_source(source)
+    src = build_source(settings)
     frames: list[InputFrame] = []
     skipped = 0
     src.open()

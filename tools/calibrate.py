@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     if args.images:
         frames = calib_input.load_paths(args.images, args.frames)
     else:
-        frames = calib_input.grab_frames(settings.source, args.frames or DEFAULT_GRAB_FRAMES)
+        frames = calib_input.grab_frames(settings, args.frames or DEFAULT_GRAB_FRAMES)
     params = nwire.DetectionParams(area_margin_px=settings.roi.margin_px)
     analyses: list[nwire.FrameAnalysis] = []
     bad: int | None = None

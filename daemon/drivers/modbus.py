@@ -48,7 +48,6 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from daemon import commands as cmds
 from daemon import registers as rm
-from daemon.config import ModbusConfig
 from daemon.errors import OutputError
 from daemon.features import SERVO_FIELDS, FeatureVector, StatusFlags
 
@@ -996,3 +995,70 @@ def _mp_context() -> Any:
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(["daemon.drivers.modbus"])
     return ctx
+
+
+# --------------------------------------------------------------------------- the driver
+# (configuration models and registry declaration; kept at the end of the module)
+from typing import Literal  # noqa: E402
+
+from pydantic import Field, model_validator  # noqa: E402
+
+from daemon.config import Section  # noqa: E402
+from daemon.outputs import OutputBase  # noqa: E402
+from daemon.registry import OutputContext, OutputDriver  # noqa: E402
+
+
+class ModbusTcpConfig(Section):
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = Field(5020, ge=0, le=65535, description="0: any free port")
+
+
+class ModbusRtuConfig(Section):
+    enabled: bool = False
+    port: str = Field("/dev/ttyUSB0", min_length=1)
+    baudrate: int = Field(19200, gt=0)
+    parity: Literal["N", "E", "O"] = "E"
+    stopbits: Literal[1, 2] = 1
+
+
+class ModbusConfig(Section):
+    """``[modbus]``: the register server (TCP and/or RTU)."""
+
+    unit_id: int = Field(1, ge=0, le=247)
+    word_order: Literal["ABCD", "CDAB"] = "ABCD"
+    read_only: bool = False
+    allow: list[str] = Field(default_factory=list, description="client addresses; empty: any")
+    stale_after_s: float = Field(
+        0.5, gt=0, description="no feature vector for this long: published as stale"
+    )
+    server_cpus: list[int] = Field(
+        default_factory=list,
+        description="CPUs for the server process (keep it off the loop's core); empty: inherit",
+    )
+    tcp: ModbusTcpConfig = ModbusTcpConfig()
+    rtu: ModbusRtuConfig = ModbusRtuConfig()
+
+    @model_validator(mode="after")
+    def _allow_parses(self) -> ModbusConfig:
+        for i, entry in enumerate(self.allow):
+            try:
+                ipaddress.ip_network(entry.strip(), strict=False)
+            except ValueError:
+                raise ValueError(
+                    f"modbus.allow[{i}] = {entry!r}: not an IP address or network"
+                ) from None
+        return self
+
+
+class _ModbusDriverOutput(ModbusOutput, OutputBase):
+    """``ModbusOutput`` with the Output protocol's defaults for the hooks it does not use."""
+
+
+def _build(cfg: ModbusConfig, ctx: OutputContext) -> ModbusOutput | None:
+    if not (cfg.tcp.enabled or cfg.rtu.enabled):
+        return None
+    return _ModbusDriverOutput(cfg, ctx.identity)
+
+
+DRIVER = OutputDriver("modbus", ModbusConfig, _build, order=10)

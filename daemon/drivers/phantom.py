@@ -498,3 +498,40 @@ class PhantomSource:
     def close(self) -> None:
         """Stop delivering frames; idempotent."""
         self._phantom = None
+
+
+# --------------------------------------------------------------------------- the driver
+from daemon.config import Section as _Section  # noqa: E402
+from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
+
+
+class PhantomSourceConfig(_Section):
+    """``[source.phantom]``: the built-in simulator (no hardware)."""
+
+    sequence: str = "lateral"
+    seed: int = 1
+    loop: bool = True
+    realtime: bool = True
+
+
+def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[PhantomSource, dict]:
+    from daemon.errors import ConfigError
+
+    realtime = cfg.realtime and req.paced
+    try:
+        source = PhantomSource(
+            cfg.sequence, seed=cfg.seed, loop=cfg.loop and not req.finite, realtime=realtime,
+            fps=req.fps,
+        )
+    except SourceError as err:
+        raise ConfigError(f"{req.where()}source.phantom.sequence = {cfg.sequence!r}: {err}") \
+            from None
+    return source, {"lossless": not realtime}
+
+
+def _describe(cfg: PhantomSourceConfig) -> str:
+    return f"phantom {cfg.sequence!r} (seed {cfg.seed})"
+
+
+DRIVER = SourceDriver("phantom", PhantomSourceConfig, _build_source, replay_key="sequence",
+                      describe=_describe)

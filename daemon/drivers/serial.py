@@ -24,14 +24,17 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import serial  # pyserial
+from pydantic import Field
 
 from daemon.commands import CommandQueue
-from daemon.config import SerialStreamConfig
+from daemon.config import Section
 from daemon.features import FEATURE_FIELDS, SERVO_FIELDS, FeatureVector
+from daemon.outputs import OutputBase
 from daemon.registers import target_publishable
+from daemon.registry import OutputContext, OutputDriver
 
 log = logging.getLogger("sonotrack.serial")
 
@@ -219,7 +222,7 @@ def decode_ascii(line: bytes | str) -> Telegram:
         raise TelegramError(f"bad field: {err}") from None
 
 
-class SerialOutput:
+class SerialOutput(OutputBase):
     """Output driver: ``start(commands)``, ``publish(fv)`` (never blocks), ``stop()``."""
 
     name = "serial"
@@ -336,3 +339,23 @@ class SerialOutput:
             self._close()
         else:
             self.sent += 1
+
+
+# --------------------------------------------------------------------------- the driver
+class SerialStreamConfig(Section):
+    """``[serial]``: the telegram stream."""
+
+    enabled: bool = False
+    port: str = Field("/dev/ttyUSB1", min_length=1)
+    baudrate: int = Field(115200, gt=0)
+    format: Literal["binary", "ascii"] = "binary"
+    queue_size: int = Field(8, ge=1, le=1024, description="telegrams waiting; more are dropped")
+    write_timeout_s: float = Field(0.5, gt=0)
+    reopen_interval_s: float = Field(1.0, gt=0, description="retry period while the port is gone")
+
+
+def _build(cfg: SerialStreamConfig, ctx: OutputContext) -> SerialOutput | None:
+    return SerialOutput(cfg) if cfg.enabled else None
+
+
+DRIVER = OutputDriver("serial", SerialStreamConfig, _build, order=20)

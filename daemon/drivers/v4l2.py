@@ -31,10 +31,12 @@ os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")  # seconds; if r
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from pydantic import Field  # noqa: E402
 
-from daemon.config import V4l2SourceConfig  # noqa: E402
+from daemon.config import Section  # noqa: E402
 from daemon.errors import SourceError  # noqa: E402
 from daemon.frames import Frame  # noqa: E402
+from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -340,3 +342,37 @@ def _formats(fd: int) -> list[FormatInfo]:
                 break
         out.append(fmt)
     return out
+
+
+# --------------------------------------------------------------------------- the driver
+class V4l2SourceConfig(Section):
+    """``[source.v4l2]``: a USB frame grabber through V4L2."""
+
+    device: str = Field("/dev/video0", min_length=1)
+    usb_id: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
+    fourcc: str = Field("YUYV", min_length=4, max_length=4)
+    width: int = Field(640, ge=16)
+    height: int = Field(480, ge=16)
+    fps: float = Field(25.0, gt=0)
+    read_timeout_s: float = Field(0.5, gt=0)
+    reopen_backoff_min_s: float = Field(0.5, gt=0)
+    reopen_backoff_max_s: float = Field(8.0, gt=0)
+    usb_reset_after: int = Field(0, ge=0, description="failed reopens before a USB reset; 0 off")
+
+
+def _build_source(cfg: V4l2SourceConfig, req: SourceRequest) -> tuple[V4l2Source, dict]:
+    """The grabber keeps its own clock; an absent device is not an error here (the capture
+    thread reports the source lost and reopens it with backoff)."""
+    opts = {"backoff_min_s": cfg.reopen_backoff_min_s, "backoff_max_s": cfg.reopen_backoff_max_s}
+    return V4l2Source(cfg), opts
+
+
+def _describe(cfg: V4l2SourceConfig) -> str:
+    device = f"USB {cfg.usb_id}" if cfg.usb_id else cfg.device
+    present = "" if cfg.usb_id or os.path.exists(cfg.device) else " (not present now: the " \
+        "daemon reports the source lost and waits for it)"
+    return f"v4l2 {device} {cfg.width}x{cfg.height} {cfg.fourcc} at {cfg.fps:g} fps{present}"
+
+
+DRIVER = SourceDriver("v4l2", V4l2SourceConfig, _build_source, replay_key="device",
+                      describe=_describe)

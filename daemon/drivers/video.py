@@ -215,3 +215,39 @@ class VideoSource:
     def _black(self) -> np.ndarray:
         h, w = self._shape or (480, 640)
         return np.zeros((h, w), np.uint8)
+
+
+# --------------------------------------------------------------------------- the driver
+from daemon.config import Section as _Section  # noqa: E402
+from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
+
+
+class VideoSourceConfig(_Section):
+    """``[source.video]``: a video file or a folder of images."""
+
+    path: str = ""
+    realtime: bool = True
+    loop: bool = False
+
+
+def _check(cfg: VideoSourceConfig) -> None:
+    if not cfg.path:
+        raise ValueError("source.video.path: kind 'video' needs a file or folder path")
+
+
+def _build_source(cfg: VideoSourceConfig, req: SourceRequest) -> tuple[VideoSource, dict]:
+    from daemon.errors import ConfigError
+
+    if not Path(cfg.path).exists():
+        raise ConfigError(f"{req.where()}source.video.path = {cfg.path!r}: no such file or folder")
+    realtime = cfg.realtime and req.paced
+    source = VideoSource(cfg.path, realtime=realtime, loop=cfg.loop and not req.finite)
+    return source, {"lossless": not realtime}
+
+
+def _describe(cfg: VideoSourceConfig) -> str:
+    return f"video {cfg.path}"
+
+
+DRIVER = SourceDriver("video", VideoSourceConfig, _build_source, replay_key="path",
+                      takes_paths=True, check=_check, describe=_describe)

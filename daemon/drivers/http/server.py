@@ -6,7 +6,7 @@ every JPEG is drawn and encoded in a viewer's thread, only while someone watches
 ``HttpConfig.stream_fps`` times a second, once per frame however many viewers there are.
 
 Endpoints:
-    GET  /                 the page (daemon/drivers/status_page.py)
+    GET  /                 the page (daemon/drivers/http/page.py)
     GET  /stream.mjpg      multipart JPEG stream with the overlay
     GET  /frame.jpg        one JPEG of the newest frame with the overlay
     GET  /api/status       flags, rates, latency, source, targets (summary)
@@ -40,14 +40,14 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 from daemon import commands as cmd
-from daemon.config import HttpConfig
-from daemon.drivers import overlay
-from daemon.drivers.status_page import PAGE_HTML
+from daemon.drivers.http import HttpConfig, overlay
+from daemon.drivers.http.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from daemon.drivers.http.metrics import Metrics
+from daemon.drivers.http.page import PAGE_HTML
 from daemon.errors import OutputError
 from daemon.features import FeatureVector, StatusFlags
 from daemon.frames import Frame
-from daemon.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
-from daemon.metrics import Metrics, RecordingStats
+from daemon.outputs import OutputBase, RecordingStats
 
 log = logging.getLogger("sonotrack.http")
 
@@ -124,7 +124,7 @@ class _RateMeter:
         return 1.0 / self._dt if self._dt else None
 
 
-class StatusServer:
+class StatusServer(OutputBase):
     """Output: the status page and API. ``port`` is the bound port (0 in the config: any)."""
 
     name = "http"

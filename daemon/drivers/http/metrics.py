@@ -10,7 +10,6 @@ HTTP server's threads.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -26,6 +25,7 @@ from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
 from daemon.features import FeatureVector, StatusFlags, TargetStatus
+from daemon.outputs import RecordingStats
 
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 
@@ -48,18 +48,6 @@ TIME_BUCKETS_S: tuple[float, ...] = (
     0.5,
     1.0,
 )
-
-
-@dataclass(frozen=True, slots=True)
-class RecordingStats:
-    """What a recorder reports to the metrics and the status page."""
-
-    active: bool
-    directory: str
-    frames_written: int
-    frames_dropped: int
-    queued: int
-    last_error: str = ""
 
 
 class _RecordingCollector(Collector):

@@ -30,12 +30,15 @@ from typing import Any
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from daemon.commands import CommandQueue
+from daemon.config import Section
 from daemon.errors import OutputError
 from daemon.features import FeatureVector
 from daemon.frames import Frame
-from daemon.metrics import RecordingStats
+from daemon.outputs import OutputBase, RecordingStats
+from daemon.registry import OutputContext, OutputDriver
 
 log = logging.getLogger("sonotrack.recorder")
 
@@ -67,7 +70,7 @@ def session_directory(base: Path) -> Path:
     return cand
 
 
-class Recorder:
+class Recorder(OutputBase):
     """Output recording frames and features into a directory, from its own writer thread."""
 
     name = "recorder"
@@ -152,6 +155,9 @@ class Recorder:
     def frames_dropped(self) -> int:
         """Frames left out of the recording (queue full or write failed)."""
         return self.dropped_queue_full + self.dropped_write_error
+
+    def recording_stats(self) -> RecordingStats:
+        return self.stats()
 
     def stats(self) -> RecordingStats:
         return RecordingStats(
@@ -344,3 +350,23 @@ def _finite(obj: Any) -> Any:
 def _unlink(path: Path) -> None:
     with contextlib.suppress(OSError):
         path.unlink()
+
+
+# --------------------------------------------------------------------------- the driver
+#: recording folder when StartRecording names none and record.directory is empty
+DEFAULT_RECORD_DIR = "out/record"
+
+
+class RecordConfig(Section):
+    """``[record]``: where recordings go (a StartRecording command may name another place)."""
+
+    directory: str = ""
+    max_queue_frames: int = Field(50, ge=1)
+
+
+def _build(cfg: RecordConfig, ctx: OutputContext) -> Recorder:
+    return Recorder(ctx.record_dir or cfg.directory or DEFAULT_RECORD_DIR,
+                    max_queue_frames=cfg.max_queue_frames)
+
+
+DRIVER = OutputDriver("record", RecordConfig, _build, order=90, recording=True)

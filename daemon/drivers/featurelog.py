@@ -30,11 +30,15 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from daemon.config import FeatureLogConfig
+from pydantic import Field
+
+from daemon.config import Section
 from daemon.errors import OutputError
-from daemon.features import FeatureVector
+from daemon.features import FeatureVector, StatusFlags
+from daemon.outputs import OutputBase
+from daemon.registry import OutputContext, OutputDriver
 
 log = logging.getLogger(__name__)
 
@@ -182,3 +186,52 @@ class FeatureLog:
             os.replace(self.path, self.path.with_name(f"{FILE_NAME}.1"))
         self._file = open(self.path, "wb")  # noqa: SIM115
         self._size = 0
+
+
+# --------------------------------------------------------------------------- the driver
+class FeatureLogConfig(Section):
+    """``[feature_log]``: the JSON-lines audit log."""
+
+    enabled: bool = True
+    directory: str = "out/features"
+    max_bytes: int = Field(20_000_000, ge=4096)
+    backups: int = Field(10, ge=0)
+    flush: Literal["every_frame", "every_second"] = "every_second"
+    contours: bool = Field(False, description="also log contour points (about 10 kB a frame)")
+
+
+class FeatureLogOutput(OutputBase):
+    """The feature log as an output: every processed frame's vector, heartbeats only where
+    the flags changed (a frozen source is one line, not 25 a second), and service events."""
+
+    name = "feature_log"
+
+    def __init__(self, cfg: FeatureLogConfig) -> None:
+        self.log = FeatureLog(cfg)
+        self._flags: StatusFlags | None = None
+
+    def start(self, commands: Any) -> None:
+        self.log.start()
+
+    def publish(self, fv: FeatureVector) -> None:
+        self.log.append(fv)
+        self._flags = fv.flags
+
+    def publish_heartbeat(self, fv: FeatureVector) -> None:
+        if fv.flags != self._flags:
+            self.publish(fv)
+
+    def event(self, name: str, fields: dict[str, Any]) -> None:
+        self.log.append_event(name, **fields)
+
+    def stop(self) -> None:
+        self.log.close()
+
+
+def _build(cfg: FeatureLogConfig, ctx: OutputContext) -> FeatureLogOutput | None:
+    return FeatureLogOutput(cfg) if cfg.enabled else None
+
+
+#: first in the fan-out: opened before the network outputs, so its start event comes first
+DRIVER = OutputDriver("feature_log", FeatureLogConfig, _build, order=0,
+                      restore_on_failure=False)

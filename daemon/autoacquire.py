@@ -1,0 +1,83 @@
+"""Auto-acquisition (``loop.auto_acquire``) off the loop's thread of control.
+
+When no target is tracked, the (slow) search runs in a worker thread at most every
+``AUTO_ACQUIRE_INTERVAL_S`` so the loop keeps its deadline; the loop does not touch the
+tracker while it runs. With a source read as fast as possible (no clock to keep) it runs in
+the loop on the frame at hand.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from typing import Any
+
+from daemon.errors import SonotrackError
+
+log = logging.getLogger("sonotrack.service")
+
+#: seconds between two background auto-acquisition attempts
+AUTO_ACQUIRE_INTERVAL_S = 0.5
+
+
+def yield_to_the_loop() -> None:
+    """Lower the calling (worker) thread below the loop: under SCHED_RR/FIFO one step of
+    real-time priority (or normal scheduling), otherwise a higher nice value. Best effort."""
+    try:
+        policy = os.sched_getscheduler(0)  # Linux: 0 is the calling thread
+        if policy in (os.SCHED_RR, os.SCHED_FIFO):
+            prio = os.sched_getparam(0).sched_priority
+            if prio > 1:
+                os.sched_setscheduler(0, policy, os.sched_param(prio - 1))
+            else:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        else:
+            tid = threading.get_native_id()
+            os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + 5, 19))
+    except (OSError, AttributeError):
+        pass
+
+
+class AutoAcquirer:
+    """Starts a search for a target when none is tracked; ``busy`` while it runs."""
+
+    def __init__(self, pipeline: Any) -> None:
+        self.pipeline = pipeline
+        self.enabled = True
+        self._thread: threading.Thread | None = None
+        self._next_s = 0.0
+
+    def busy(self) -> bool:
+        if self._thread is not None and not self._thread.is_alive():
+            self._thread = None
+        return self._thread is not None
+
+    def maybe_start(self, image: Any, now_s: float, in_loop: bool) -> None:
+        """Search on ``image`` if due and no target is tracked (``in_loop``: right here)."""
+        if not self.enabled or now_s < self._next_s:
+            return
+        if list(getattr(self.pipeline, "targets", [])):
+            return
+        self._next_s = now_s + AUTO_ACQUIRE_INTERVAL_S
+        if in_loop:
+            self._acquire(image)
+            return
+        self._thread = threading.Thread(
+            target=self._acquire, args=(image,), name="auto-acquire", daemon=True
+        )
+        self._thread.start()
+
+    def join(self, timeout_s: float) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def _acquire(self, image: Any) -> None:
+        yield_to_the_loop()
+        try:
+            found = self.pipeline.auto_acquire(image)
+        except (SonotrackError, ValueError) as err:
+            log.warning("auto-acquisition failed: %s", err)
+            return
+        if found is not None:
+            log.info("target %d acquired automatically", found.target_id)

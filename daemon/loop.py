@@ -1,0 +1,222 @@
+"""The real-time loop: take the newest frame, track it, publish the FeatureVector.
+
+One ``tick`` per frame: take the newest frame from the feed (waiting at most a little more
+than one period), apply queued commands, track within the tracker budget, derive the status
+(``daemon.status``), hand the vector to every output (never blocking), and account for the
+deadline. When no frame comes the loop still ticks: the heartbeat keeps counting, and once the
+data is older than ``loop.stale_periods`` periods every output is told "not valid" (see
+``daemon.watchdog`` for latency, misses and staleness).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING, Any
+
+from daemon.autoacquire import AutoAcquirer
+from daemon.config import CalibrationProfile
+from daemon.control import Control
+from daemon.errors import SonotrackError
+from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
+from daemon.feed import Feed
+from daemon.frames import Frame
+from daemon.notify import Notifier
+from daemon.outputs import Fanout
+from daemon.status import LoopStatus, derive, status_text
+from daemon.watchdog import DeadlineWatchdog
+
+if TYPE_CHECKING:
+    from daemon.config import SettingsBase as Settings
+
+log = logging.getLogger("sonotrack.service")
+
+#: kept free before the deadline for building and handing over the vector
+PUBLISH_MARGIN_S = 0.003
+#: the least budget a late frame still gets (the tracker needs a few iterations)
+MIN_BUDGET_S = 0.002
+#: seconds between STATUS= updates / INFO summaries
+STATUS_INTERVAL_S = 1.0
+SUMMARY_INTERVAL_S = 60.0
+#: at most one "frame not valid" line this often (a damaged source must not flood the journal)
+BAD_FRAME_LOG_INTERVAL_S = 10.0
+
+
+def calibration_loaded(settings: Settings, profile: str) -> bool:
+    """True when the active profile is a configured one, not the built-in placeholder."""
+    prof = settings.calibration.profiles.get(profile)
+    return prof is not None and prof != CalibrationProfile()
+
+
+class RealTimeLoop:
+    """frame -> track -> publish. The parts it works with are handed to it."""
+
+    def __init__(self, settings: Settings, pipeline: Any, feed: Feed, fanout: Fanout,
+                 control: Control, watchdog: DeadlineWatchdog, notifier: Notifier) -> None:
+        self.settings = settings
+        self.pipeline = pipeline
+        self.feed = feed
+        self.fanout = fanout
+        self.control = control
+        self.watchdog = watchdog
+        self.notifier = notifier
+        self.auto = AutoAcquirer(pipeline)
+        self.auto.enabled = settings.loop.auto_acquire
+        self.reload_failed = False
+        self.heartbeat = 0
+        self.ready = False
+        self.last_fv: FeatureVector | None = None
+        self.last_frame: Frame | None = None  # last good frame (acquire commands use its image)
+        self._was_stale = True
+        now_s = time.monotonic()
+        self._next_status_s = now_s
+        self._next_summary_s = now_s + SUMMARY_INTERVAL_S
+        self._bad_quiet_until_s = 0.0
+        self._bad_unlogged = 0
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.settings.loop.fps
+
+    def reconfigure(self, settings: Settings) -> None:
+        self.settings = settings
+        self.auto.enabled = settings.loop.auto_acquire
+
+    # ------------------------------------------------------------------ one iteration
+    def tick(self, stopping: Any = None) -> FeatureVector | None:
+        """Wait for a frame (at most ~1.25 periods), process it or publish a heartbeat;
+        ``stopping()`` true after the wait: return at once."""
+        frame = self.feed.take(self.period_s * 1.25)
+        if stopping is not None and stopping():
+            return None
+        t_start_s = time.monotonic()
+        if not self.auto.busy():  # else the tracker is acquiring: commands wait a frame
+            image = self.last_frame.image if self.last_frame is not None else None
+            self.control.handle(image)
+        fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
+        self.housekeeping(time.monotonic())
+        return fv
+
+    def process(self, frame: Frame, t_start_s: float) -> FeatureVector:
+        bad = str(frame.meta.get("bad", "")) if frame.meta else ""
+        targets: tuple[TargetFeatures, ...] = ()
+        if not bad:
+            targets, bad = self._track(frame, t_start_s)
+        if not bad:
+            self.last_frame = frame
+        t_publish_s = time.monotonic()
+        timing = self.watchdog.frame_done(frame.t_capture_s, t_start_s, t_publish_s)
+        stale = timing.latency_ms > self.watchdog.stale_after_s * 1e3
+        fv = self.vector(frame.seq, frame.t_capture_s, t_publish_s, timing.proc_ms,
+                         timing.latency_ms, targets, stale, bad)
+        if bad:
+            self._log_bad_frame(frame.seq, bad, t_publish_s)
+        self.publish(fv, None if bad else frame, heartbeat=False)
+        if not self.ready and not bad:
+            self.ready = True
+            self.notifier.ready(self.status_text(t_publish_s))
+            log.info("ready: first frame processed (latency %.1f ms)", timing.latency_ms)
+        return fv
+
+    def _track(self, frame: Frame, t_start_s: float) -> tuple[tuple[TargetFeatures, ...], str]:
+        """The targets of a good frame, or why the tracker could not give them."""
+        if self.control.paused:
+            return self._idle_targets(), ""
+        if self.auto.busy():
+            return (), ""  # no target yet: the worker is searching for one
+        self.auto.maybe_start(frame.image, t_start_s, in_loop=self.feed.lossless)
+        if self.auto.busy():
+            return (), ""
+        try:
+            return tuple(self.pipeline.process(frame, self._budget_for(frame))), ""
+        except SonotrackError as err:  # the pipeline promises not to; fail safe anyway
+            return (), str(err)
+        except (ValueError, TypeError) as err:
+            log.debug("tracking failed", exc_info=True)
+            return (), f"{type(err).__name__}: {err}"
+
+    def heartbeat_tick(self) -> FeatureVector:
+        now = time.monotonic()
+        last = self.last_fv
+        stale = self.watchdog.is_stale(now)
+        targets = last.targets if last is not None else ()
+        t_capture_s = last.t_capture_s if last is not None else now
+        latency_ms = (now - t_capture_s) * 1e3 if last is not None else 0.0
+        fv = self.vector(last.seq if last is not None else 0, t_capture_s, now, 0.0,
+                         latency_ms, targets, stale, "")
+        self.publish(fv, None, heartbeat=True)
+        return fv
+
+    def vector(self, seq: int, t_capture_s: float, t_publish_s: float, proc_ms: float,
+               latency_ms: float, targets: tuple[TargetFeatures, ...], stale: bool,
+               bad: str) -> FeatureVector:
+        """The FeatureVector of this tick, with the status derived from the loop's state."""
+        d = derive(targets, LoopStatus(
+            source_state=self.feed.state, stale=stale, paused=self.control.paused, bad=bad,
+            calibration_loaded=calibration_loaded(self.settings, self.control.profile),
+            deadline_missed=self.watchdog.missed_recently(t_publish_s),
+            reload_failed=self.reload_failed, outputs_failing=self.fanout.failing,
+        ))
+        self.heartbeat += 1
+        return FeatureVector(
+            seq=seq, heartbeat=self.heartbeat, t_capture_s=t_capture_s, t_publish_s=t_publish_s,
+            wall_time_s=time.time(), flags=d.flags, error_code=d.error, proc_ms=proc_ms,
+            latency_ms=latency_ms, dropped_frames=self.feed.dropped_frames,
+            deadline_misses=self.watchdog.deadline_misses, profile=self.control.profile,
+            targets=d.targets, desired={k: dict(v) for k, v in self.control.desired.items()},
+        )
+
+    def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:
+        self.fanout.publish(fv, frame, heartbeat=heartbeat)
+        self.last_fv = fv
+        stale = bool(fv.flags & StatusFlags.DATA_STALE)
+        if stale != self._was_stale:
+            if stale:
+                log.warning("data stale: no frame for %d periods; outputs not valid (%s)",
+                            self.watchdog.stale_periods, self.feed.state)
+            else:
+                log.info("frames flowing")
+            self._was_stale = stale
+
+    # ------------------------------------------------------------------ helpers
+    def _budget_for(self, frame: Frame) -> float:
+        """The tracker budget, shortened for a frame that already waited, so that its result
+        still comes out within one period of its capture."""
+        age_s = time.monotonic() - frame.t_capture_s
+        remaining_s = self.period_s - age_s - PUBLISH_MARGIN_S
+        return max(min(self.settings.loop.budget_ms / 1000.0, remaining_s), MIN_BUDGET_S)
+
+    def _idle_targets(self) -> tuple[TargetFeatures, ...]:
+        return tuple(
+            TargetFeatures(tid, TargetStatus.IDLE, False, reason="not tracked")
+            for tid in list(getattr(self.pipeline, "targets", []))
+        )
+
+    def _log_bad_frame(self, seq: int, why: str, now_s: float) -> None:
+        """One line per ``BAD_FRAME_LOG_INTERVAL_S``; the others are counted in the next."""
+        if now_s < self._bad_quiet_until_s:
+            self._bad_unlogged += 1
+            return
+        more = (f" ({self._bad_unlogged} more bad frames since the last report)"
+                if self._bad_unlogged else "")
+        log.warning("frame %d not valid: %s%s", seq, why, more)
+        self._bad_unlogged = 0
+        self._bad_quiet_until_s = now_s + BAD_FRAME_LOG_INTERVAL_S
+
+    def housekeeping(self, now_s: float) -> None:
+        """Pet the systemd watchdog, refresh STATUS=, log a summary now and then."""
+        if self.watchdog.should_pet(now_s):
+            self.notifier.watchdog()
+        if now_s >= self._next_status_s:
+            self._next_status_s = now_s + STATUS_INTERVAL_S
+            self.notifier.status(self.status_text(now_s))
+        if now_s >= self._next_summary_s:
+            self._next_summary_s = now_s + SUMMARY_INTERVAL_S
+            log.info("running: %s; %d frames, %d deadline misses, %d dropped",
+                     self.status_text(now_s), self.watchdog.frames,
+                     self.watchdog.deadline_misses, self.feed.dropped_frames)
+
+    def status_text(self, now_s: float) -> str:
+        return status_text(self.watchdog.rate_fps(now_s), self.watchdog.recent_latency_ms(now_s),
+                           self.last_fv, self.feed.state, self.feed.error, self.control.paused,
+                           self.reload_failed)

@@ -1,0 +1,59 @@
+"""``sonotrackd run``: the real-time tracking daemon (see ``daemon.service``).
+
+Signals: SIGTERM/SIGINT stop the loop (exit 0 within a second); SIGHUP reloads the
+configuration file (a bad one is refused and the running configuration stays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+from pathlib import Path
+from typing import Any
+
+from daemon.config import REPO_DEFAULT_PATH, load_settings
+from daemon.logsetup import setup_logging
+
+log = logging.getLogger("sonotrack.service")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", metavar="FILE",
+        help=f"configuration file (TOML); default: {REPO_DEFAULT_PATH}",
+    )
+    parser.add_argument(
+        "--record", metavar="DIR", help="record the frames and features into DIR from the start"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from daemon.service import Service
+
+    path = Path(args.config) if args.config else (
+        REPO_DEFAULT_PATH if REPO_DEFAULT_PATH.exists() else None
+    )
+    settings = load_settings(path)
+    setup_logging(settings.logging.level)
+    service = Service(settings, config_path=path, record_dir=args.record)
+
+    def on_stop(signum: int, _frame: Any) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        service.request_stop()
+
+    def on_hup(_signum: int, _frame: Any) -> None:
+        service.request_reload()
+
+    previous = {
+        s: signal.signal(s, h)
+        for s, h in ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop), (signal.SIGHUP, on_hup))
+    }
+    try:
+        service.start()
+        service.run()
+    finally:
+        service.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    return 0
