@@ -40,7 +40,8 @@ def over_limits(paths: list[Path]) -> list[str]:
         for kind, name, n in spans(path):
             limit = MAX_CLASS_LINES if kind == "class" else MAX_FUNCTION_LINES
             if n > limit:
-                out.append(f"{path.relative_to(REPO)}: {kind} {name}: {n} lines (limit {limit})")
+                shown = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+                out.append(f"{shown}: {kind} {name}: {n} lines (limit {limit})")
     return out
 
 
