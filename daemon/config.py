@@ -234,7 +234,9 @@ class SettingsBase(_Section):
         return snake_design(self.snake)
 
 
-_models: dict[int, tuple[type[SettingsBase], type[SourceConfigBase]]] = {}
+#: assembled models per set of drivers (the same set gives the same classes back, so settings
+#: made before a test registered and unregistered a driver still compare equal)
+_models: dict[tuple[registry.Driver, ...], tuple[type[SettingsBase], type[SourceConfigBase]]] = {}
 
 
 def settings_model() -> type[SettingsBase]:
@@ -248,8 +250,8 @@ def source_model() -> type[SourceConfigBase]:
 
 
 def _assembled() -> tuple[type[SettingsBase], type[SourceConfigBase]]:
-    gen = registry.generation()
-    got = _models.get(gen)
+    key = tuple(registry.drivers())
+    got = _models.get(key)
     if got is not None:
         return got
     sources = registry.source_drivers()
@@ -265,8 +267,7 @@ def _assembled() -> tuple[type[SettingsBase], type[SourceConfigBase]]:
             raise RuntimeError(f"output driver section {d.section!r} clashes with a core section")
         fields[d.section] = (d.config_model, d.config_model())
     settings_cls = create_model("Settings", __base__=SettingsBase, **fields)
-    _models.clear()
-    _models[gen] = (settings_cls, source_cls)
+    _models[key] = (settings_cls, source_cls)
     return settings_cls, source_cls
 
 

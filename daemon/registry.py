@@ -18,7 +18,7 @@ import importlib
 import logging
 import pkgutil
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -112,7 +112,6 @@ Driver = SourceDriver | OutputDriver
 _lock = threading.RLock()
 _discovered: list[Driver] | None = None
 _extra: list[Driver] = []
-_generation = 0
 _discovering = False
 
 
@@ -191,30 +190,13 @@ def source_driver(kind: str) -> SourceDriver:
 def register(*new: Driver) -> None:
     """Add drivers (a test-only source, an output from outside ``daemon/drivers/``). The
     configuration model is assembled again on next use, so their sections validate."""
-    global _generation
     with _lock:
-        for d in _declared(new, "register"):
-            _extra.append(d)
-        _generation += 1
+        _extra.extend(_declared(new, "register"))
 
 
 def unregister(*old: Driver) -> None:
     """Undo ``register`` (tests clean up after themselves)."""
-    global _generation
     with _lock:
         for d in old:
             if d in _extra:
                 _extra.remove(d)
-        _generation += 1
-
-
-def generation() -> int:
-    """A number that changes whenever the set of drivers may have (cache key)."""
-    with _lock:
-        return _generation
-
-
-def names(items: Iterable[str]) -> str:
-    """``a, b and c`` (for messages listing sections)."""
-    seq = list(items)
-    return seq[0] if len(seq) == 1 else ", ".join(seq[:-1]) + " and " + seq[-1] if seq else ""

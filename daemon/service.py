@@ -261,7 +261,7 @@ class Service:
                     log.error("old %s output could not be restored either", d.section)
             new = new.model_copy(update={d.section: getattr(old, d.section) for d in restore})
             missed.append(f"outputs (they keep the old "
-                          f"{registry.names(d.section for d in restore)} settings)")
+                          f"{_listed([d.section for d in restore])} settings)")
         self.control.watch_recording()
         return new, missed
 
@@ -279,3 +279,8 @@ class Service:
                       "; restoring the old" if restoring else "")
             return False
         return True
+
+
+def _listed(items: list[str]) -> str:
+    """``a, b and c``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
