@@ -172,6 +172,55 @@ def recording_driver() -> registry.OutputDriver | None:
     return next((d for d in registry.output_drivers() if d.recording), None)
 
 
+def restart_sections(
+    fanout: Fanout, commands: CommandQueue, new: Settings, old: Settings
+) -> tuple[Settings, list[str]]:
+    """After a reload: restart the outputs of every section whose settings changed. If one
+    that restores cannot start, all such sections go back to the old settings (what the
+    configuration checksum then describes); one that does not restore stays off. Returns the
+    settings in force and what could not take the new ones (for the reload's log line)."""
+    changed = [d for d in registry.output_drivers() if not d.recording
+               and getattr(new, d.section) != getattr(old, d.section)]
+    missed: list[str] = []
+    failed = False
+    for d in changed:
+        if not _restart_section(fanout, commands, d, new, restoring=d.restore_on_failure):
+            if d.restore_on_failure:
+                failed = True
+            else:
+                missed.append(f"{d.section} output (not running)")
+    if failed:
+        restore = [d for d in registry.output_drivers() if d.restore_on_failure and not d.recording]
+        for d in changed:
+            if d.restore_on_failure and not _restart_section(fanout, commands, d, old, False):
+                log.error("old %s output could not be restored either", d.section)
+        new = new.model_copy(update={d.section: getattr(old, d.section) for d in restore})
+        missed.append(f"outputs (they keep the old {_listed([d.section for d in restore])} "
+                      "settings)")
+    return new, missed
+
+
+def _restart_section(fanout: Fanout, commands: CommandQueue, driver: registry.OutputDriver,
+                     settings: Settings, restoring: bool) -> bool:
+    """Stop the section's outputs and start it with ``settings``; False if it cannot."""
+    for out in fanout.of_section(driver.section):
+        fanout.remove(out)
+    try:
+        out = build_section(driver, settings)
+        if out is not None:
+            fanout.add(out, commands, driver.section)
+    except OutputError as err:
+        log.error("output %s not restarted with these settings (%s)%s", driver.section, err,
+                  "; restoring the old" if restoring else "")
+        return False
+    return True
+
+
+def _listed(items: list[str]) -> str:
+    """``a, b and c``."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
 class Fanout:
     """Hands each vector (and frame) to every output; an output that raises is reported once
     per failure streak and never stops the loop or the other outputs. Each output may belong

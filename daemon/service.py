@@ -17,18 +17,18 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from daemon import __version__, registry
+from daemon import __version__
 from daemon.capture import CaptureThread, LatestFrameSlot
 from daemon.config import load_settings, settings_checksum
 from daemon.control import Control
-from daemon.errors import OutputError, SonotrackError
+from daemon.errors import SonotrackError
 from daemon.features import FeatureVector
 from daemon.feed import Feed
 from daemon.frames import Frame, FrameSource
 from daemon.logsetup import set_level
 from daemon.loop import RealTimeLoop
 from daemon.notify import Notifier, watchdog_interval_s
-from daemon.outputs import Fanout, Output, build_section, build_sections, identity
+from daemon.outputs import Fanout, Output, build_sections, identity, restart_sections
 from daemon.sources import CAPTURE_READ_TIMEOUT_S, build_source
 from daemon.watchdog import DeadlineWatchdog
 
@@ -207,7 +207,8 @@ class Service:
             self.feed.replace(*new_source)
         # parts that could not take the new settings: the reload counts as failed (ERROR bit,
         # CONFIG_RELOAD_FAILED) until a good one, and the settings say what really runs
-        new, missed = self._restart_outputs(new, old)
+        new, missed = restart_sections(self.fanout, self.commands, new, old)
+        self.control.watch_recording()  # a restarted status page follows the recording too
         self._use(new)
         self.loop.reload_failed = bool(missed)
         self._log_reloaded(path, missed)
@@ -237,50 +238,3 @@ class Service:
         log.error("configuration reload refused, the running configuration stays: %s", err)
         self.fanout.event("reload_refused", error=str(err))
 
-    # ------------------------------------------------------------------ output restarts
-    def _restart_outputs(self, new: Settings, old: Settings) -> tuple[Settings, list[str]]:
-        """Restart the outputs of every section whose settings changed. If one that restores
-        cannot start, all such sections go back to the old settings (what the configuration
-        checksum then describes); one that does not restore stays off. Returns the settings in
-        force and what could not take the new ones."""
-        changed = [d for d in registry.output_drivers() if not d.recording
-                   and getattr(new, d.section) != getattr(old, d.section)]
-        missed: list[str] = []
-        failed = False
-        for d in changed:
-            if not self._restart_section(d, new, restoring=d.restore_on_failure):
-                if d.restore_on_failure:
-                    failed = True
-                else:
-                    missed.append(f"{d.section} output (not running)")
-        if failed:
-            restore = [d for d in registry.output_drivers()
-                       if d.restore_on_failure and not d.recording]
-            for d in changed:
-                if d.restore_on_failure and not self._restart_section(d, old, restoring=False):
-                    log.error("old %s output could not be restored either", d.section)
-            new = new.model_copy(update={d.section: getattr(old, d.section) for d in restore})
-            missed.append(f"outputs (they keep the old "
-                          f"{_listed([d.section for d in restore])} settings)")
-        self.control.watch_recording()
-        return new, missed
-
-    def _restart_section(self, driver: registry.OutputDriver, settings: Settings,
-                         restoring: bool) -> bool:
-        """Stop the section's outputs and start it with ``settings``; False if it cannot."""
-        for out in self.fanout.of_section(driver.section):
-            self.fanout.remove(out)
-        try:
-            out = build_section(driver, settings)
-            if out is not None:
-                self.fanout.add(out, self.commands, driver.section)
-        except OutputError as err:
-            log.error("output %s not restarted with these settings (%s)%s", driver.section, err,
-                      "; restoring the old" if restoring else "")
-            return False
-        return True
-
-
-def _listed(items: list[str]) -> str:
-    """``a, b and c``."""
-    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
