@@ -29,3 +29,9 @@ class CalibrationError(SonotrackError):
 
 class UsageError(SonotrackError):
     """A command-line option is wrong for the input (names the option and the value)."""
+
+
+class DriverError(SonotrackError, ImportError):
+    """A driver module in ``daemon/drivers/`` cannot be imported (a dependency is missing or
+    it declares something that is not a driver). An ImportError too, so a CLI command whose
+    module needs the drivers is reported as not available while the others still work."""

@@ -5,8 +5,10 @@ Every module (or package) in ``daemon/drivers/`` that is a driver declares, at m
 is (a source ``kind`` or an output ``section``), its pydantic config model and one ``build``.
 The registry imports those modules on first use (``pkgutil`` over ``daemon.drivers``), so a
 driver keeps its heavy imports (pymodbus, OpenCV) inside ``build`` or in a submodule when it
-can. ``register`` adds a driver from elsewhere (a test-only source, a plug-in); the
-configuration model (``daemon.config.Settings``) is assembled from whatever is registered.
+can. A driver module that cannot be imported is a ``DriverError`` (never silently skipped:
+its section would vanish from the configuration). ``register`` adds a driver from elsewhere
+(a test-only source, a plug-in); the configuration model (``daemon.config.Settings``) is
+assembled from whatever is registered.
 
 The core never names a driver: it asks this module for the source of ``source.kind`` and for
 the outputs of every section.
@@ -21,6 +23,8 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
+
+from daemon.errors import DriverError
 
 if TYPE_CHECKING:
     from pydantic import BaseModel
@@ -119,26 +123,23 @@ def _declared(value: Any, module: str) -> list[Driver]:
     items = list(value) if isinstance(value, tuple | list) else [value]
     for d in items:
         if not isinstance(d, SourceDriver | OutputDriver):
-            raise TypeError(f"{module}.DRIVER: {d!r} is not a SourceDriver or OutputDriver")
+            raise DriverError(f"{module}.DRIVER: {d!r} is not a SourceDriver or OutputDriver")
     return items
 
 
 def _discover() -> list[Driver]:
-    """Import every module of ``daemon.drivers`` and collect their ``DRIVER``s. A module
-    whose third-party dependency is missing is skipped with one WARNING (its section is then
-    unknown to the configuration); any other import failure is a bug and propagates."""
+    """Import every module of ``daemon.drivers`` and collect their ``DRIVER``s. A module that
+    cannot be imported is a DriverError naming it (one line in the CLI, not a traceback)."""
     package = importlib.import_module(DRIVERS_PACKAGE)
     found: list[Driver] = []
     for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
         name = f"{DRIVERS_PACKAGE}.{info.name}"
         try:
             module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name and (err.name == name or not err.name.startswith("daemon")):
-                log.warning("driver %s skipped: module %s is not available", info.name,
-                            err.name)
-                continue
-            raise
+        except ImportError as err:
+            if isinstance(err, DriverError):
+                raise
+            raise DriverError(f"driver {info.name} cannot be loaded: {err}") from err
         declared = getattr(module, "DRIVER", None)
         if declared is not None:
             found.extend(_declared(declared, name))

@@ -21,7 +21,7 @@ from daemon import registry
 from daemon.cli import main
 from daemon.commands import CommandQueue
 from daemon.config import Section, settings_from_dict
-from daemon.errors import ConfigError
+from daemon.errors import ConfigError, DriverError
 from daemon.features import FeatureVector
 from daemon.frames import Frame
 from daemon.outputs import OutputBase
@@ -207,3 +207,23 @@ def test_a_registered_output_receives_vectors_and_restarts_alone(probe_output,
     finally:
         svc.close()
     assert new.stopped and new.events[-1] == "stop"
+
+
+# --------------------------------------------------------------------------- a broken driver
+def test_a_driver_that_cannot_load_is_one_clear_line(tmp_path: Path, monkeypatch,
+                                                    capsys) -> None:
+    pkg = tmp_path / "fakedrivers"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "helper.py").write_text("X = 1\n")  # no DRIVER: not a driver, just a module
+    (pkg / "broken.py").write_text("import a_dependency_that_is_missing\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "DRIVERS_PACKAGE", "fakedrivers")
+    monkeypatch.setattr(registry, "_discovered", None)
+    with pytest.raises(DriverError, match="driver broken cannot be loaded: No module named "
+                                          "'a_dependency_that_is_missing'"):
+        registry.drivers()
+    assert main(["check-config"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["sonotrackd check-config: error: driver broken cannot be loaded: "
+                   "No module named 'a_dependency_that_is_missing'"]
