@@ -1,5 +1,11 @@
 """Configuration: pydantic models (the one home of every default), TOML loading, derived parameters.
 
+The core sections (snake, preprocess, potential, calibration, roi, target, tracking, loop,
+logging) are defined here; ``[source]`` and the output sections are assembled from the driver
+registry (``settings_model``): each driver's config model lives with the driver, under
+``[source.<kind>]`` for a source, at the top level for an output. ``Settings`` is that
+assembled class (``from daemon.config import Settings`` works as before).
+
 Unknown keys are errors, so a typo is never silently ignored; every error names the key path,
 the offending value and the rule it breaks. ``config/default.toml`` mirrors these defaults and a
 test keeps the two in agreement.
@@ -23,7 +29,7 @@ from pydantic import (
 )
 
 from daemon import registry
-from daemon.errors import ConfigError
+from daemon.errors import ConfigError, DriverError
 from daemon.tracker.dynamics import DesignError, SnakeDesign, design_snake
 
 REPO_DEFAULT_PATH = Path(__file__).resolve().parent.parent / "config" / "default.toml"
@@ -259,12 +265,14 @@ def _assembled() -> tuple[type[SettingsBase], type[SourceConfigBase]]:
     default_kind = DEFAULT_SOURCE_KIND if DEFAULT_SOURCE_KIND in kinds else kinds[0]
     source_fields: dict[str, Any] = {"kind": (Literal[kinds], default_kind)}  # type: ignore[valid-type]
     for kind, d in sources.items():
+        if kind == "kind":
+            raise DriverError("a source driver cannot be named 'kind' (source.kind selects one)")
         source_fields[kind] = (d.config_model, d.config_model())
     source_cls = create_model("SourceConfig", __base__=SourceConfigBase, **source_fields)
     fields: dict[str, Any] = {"source": (source_cls, source_cls())}
     for d in registry.output_drivers():
         if d.section in SettingsBase.model_fields or d.section == "source":
-            raise RuntimeError(f"output driver section {d.section!r} clashes with a core section")
+            raise DriverError(f"output driver section {d.section!r} clashes with a core section")
         fields[d.section] = (d.config_model, d.config_model())
     settings_cls = create_model("Settings", __base__=SettingsBase, **fields)
     _models[key] = (settings_cls, source_cls)
