@@ -197,13 +197,18 @@ def test_a_registered_output_receives_vectors_and_restarts_alone(probe_output,
         cfg.write_text(QUIET + '[probe]\nenabled = true\nlabel = "two"\n')
         assert svc.reload() is True
         old, new = ProbeOutput.instances
-        assert old.stopped and new.started and new.name == "probe-two"
+        assert old is probe and old.stopped and new.started and new.name == "probe-two"
         assert old.events == ["start"] and new.events == ["reload"]
-        n = len(new.vectors)
+        n_old, n = len(old.vectors), len(new.vectors)
         t_end = time.monotonic() + 5.0
         while time.monotonic() < t_end and len(new.vectors) < n + 3:
             svc.tick()
-        assert len(new.vectors) >= n + 3 and len(old.vectors) == len(probe.vectors)
+        assert len(new.vectors) >= n + 3 and len(old.vectors) == n_old
+        # a reload that changes another section leaves the probe running as it is
+        cfg.write_text(QUIET + '[probe]\nenabled = true\nlabel = "two"\n'
+                       '[serial]\nbaudrate = 9600\n')
+        assert svc.reload() is True
+        assert len(ProbeOutput.instances) == 2 and not new.stopped
     finally:
         svc.close()
     assert new.stopped and new.events[-1] == "stop"
