@@ -67,7 +67,9 @@ class SourceDriver:
     sequence). ``takes_paths``: ``sonotrackd replay PATH`` (no known kind before a colon)
     means this kind with ``replay_key = PATH``. ``check(config)`` raises ValueError with the
     key path when the configuration cannot work with this kind selected (it runs only then).
-    ``describe(config)`` is check-config's one line about the source."""
+    ``describe(config)`` is check-config's one line about the source. ``devices(settings)``
+    is ``sonotrackd devices``'s report on the devices of this kind found on this machine
+    (lines; the configured one marked)."""
 
     kind: str
     config_model: type[BaseModel]
@@ -76,6 +78,7 @@ class SourceDriver:
     takes_paths: bool = False
     check: Callable[[Any], None] | None = None
     describe: Callable[[Any], str] | None = None
+    devices: Callable[[Any], list[str]] | None = None
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,6 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-#: a CLI face of the V4L2 driver that still lives in the core (lists the grabbers)
-KNOWN_FACES = {"daemon/devices.py"}
 
 
 def imports(path: Path) -> set[str]:
@@ -41,8 +39,6 @@ def test_the_tracker_imports_nothing_of_the_project() -> None:
 def test_only_the_registry_finds_drivers() -> None:
     core = [p for p in (REPO / "daemon").rglob("*.py") if "drivers" not in p.parts]
     for path in [*core, *(REPO / "tools").rglob("*.py")]:
-        if rel(path) in KNOWN_FACES:
-            continue
         bad = {m for m in imports(path) if m.startswith("daemon.drivers")}
         assert not bad, f"{rel(path)} imports {sorted(bad)}"
 

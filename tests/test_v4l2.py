@@ -21,9 +21,14 @@ import pytest
 
 from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
 from daemon.config import Settings, settings_from_dict
-from daemon.devices import describe
 from daemon.drivers.usb import find_usb_device, find_video_node, list_video_nodes, parse_usb_id
-from daemon.drivers.v4l2 import V4l2Source, V4l2SourceConfig, luma_from_raw, query_device
+from daemon.drivers.v4l2 import (
+    V4l2Source,
+    V4l2SourceConfig,
+    describe,
+    luma_from_raw,
+    query_device,
+)
 from daemon.errors import SourceError
 
 REPO = Path(__file__).resolve().parents[1]

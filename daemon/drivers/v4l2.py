@@ -26,6 +26,7 @@ import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")  # seconds; if read at first use
 
@@ -34,6 +35,7 @@ import numpy as np  # noqa: E402
 from pydantic import Field  # noqa: E402
 
 from daemon.config import Section  # noqa: E402
+from daemon.drivers.usb import VideoNode, list_video_nodes  # noqa: E402
 from daemon.errors import SourceError  # noqa: E402
 from daemon.frames import Frame  # noqa: E402
 from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
@@ -374,5 +376,63 @@ def _describe(cfg: V4l2SourceConfig) -> str:
     return f"v4l2 {device} {cfg.width}x{cfg.height} {cfg.fourcc} at {cfg.fps:g} fps{present}"
 
 
+def _is_configured(node: VideoNode, settings: Any) -> bool:
+    c = settings.source.v4l2
+    if c.usb_id:
+        return node.usb_id == c.usb_id.lower() and node.index == 0
+    try:
+        return os.path.realpath(c.device) == os.path.realpath(node.device)
+    except OSError:
+        return False
+
+
+def describe(nodes: list[VideoNode], settings: Any, query=None) -> list[str]:
+    """``sonotrackd devices``: the report's lines, the configured grabber marked
+    (``query(path) -> DeviceInfo`` reads formats; default: the ioctls)."""
+    if query is None:
+        query = query_device
+    c = settings.source.v4l2
+    wanted = c.usb_id or c.device
+    in_use = settings.source.kind == "v4l2"
+    lines: list[str] = []
+    if not nodes:
+        lines.append("no V4L2 capture devices found on this machine "
+                     "(nothing under /sys/class/video4linux)")
+    found_configured = False
+    for node in nodes:
+        mark = _is_configured(node, settings)
+        found_configured |= mark
+        head = f"{'*' if mark else ' '} {node.device}  {node.name or '(no name)'}"
+        details = [d for d in (node.bus, f"USB {node.usb_id}" if node.usb_id else "") if d]
+        if details:
+            head += f"  [{', '.join(details)}]"
+        lines.append(head)
+        lines.extend(_node_lines(node, query))
+    use = "in use" if in_use else f"not in use: source.kind = {settings.source.kind!r}"
+    state = "marked *" if found_configured else "not present"
+    lines.append(f"configured grabber: {wanted} ({use}); {state}")
+    return lines
+
+
+def _node_lines(node: VideoNode, query: Any) -> list[str]:
+    try:
+        info = query(node.device)
+    except SourceError as err:
+        return [f"    cannot query: {err}"]
+    lines = [f"    driver {info.driver}, card {info.card!r}, bus {info.bus_info}"]
+    if not info.capture:
+        return [*lines, "    not a capture node (metadata or output)"]
+    if not info.formats:
+        lines.append("    offers no capture formats")
+    for fmt in info.formats:
+        sizes = ", ".join(fmt.sizes) if fmt.sizes else "sizes not listed"
+        lines.append(f"    {fmt.fourcc} ({fmt.description}): {sizes}")
+    return lines
+
+
+def _devices(settings: Any) -> list[str]:
+    return describe(list_video_nodes(), settings)
+
+
 DRIVER = SourceDriver("v4l2", V4l2SourceConfig, _build_source, replay_key="device",
-                      describe=_describe)
+                      describe=_describe, devices=_devices)
