@@ -68,3 +68,15 @@ def test_drivers_never_import_each_other() -> None:
         others = {m for m in imports(path) for d in named
                   if (m == d or m.startswith(d + ".")) and d != own}
         assert not others, f"{rel(path)} imports the drivers {sorted(others)}"
+
+
+def test_every_package_is_installed() -> None:
+    """pyproject lists the packages by name: a new driver package must be in it, or an
+    installed daemon (make install) would not find that driver."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+                 ["packages"])
+    found = {".".join(p.parent.relative_to(REPO).parts)
+             for root in ("daemon", "tools") for p in (REPO / root).rglob("__init__.py")}
+    assert found <= listed, f"pyproject.toml lacks {sorted(found - listed)}"
