@@ -128,7 +128,10 @@ def identity(settings: Settings) -> dict[str, Any]:
 
 
 def _load(module: str, attr: str) -> Any | None:
-    """``module.attr``, or None with one WARNING if that module itself does not exist."""
+    """``module.attr``, or None with one WARNING if that module itself does not exist.
+
+    The core no longer loads outputs by module name (``daemon.registry`` finds the drivers);
+    kept for code outside that still does, and the test of its rule."""
     try:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as err:
