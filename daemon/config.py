@@ -14,6 +14,7 @@ test keeps the two in agreement.
 from __future__ import annotations
 
 import hashlib
+import json
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -384,6 +385,8 @@ def load_settings(path: str | Path | None = None) -> SettingsBase:
 
 
 def settings_checksum(settings: SettingsBase) -> int:
-    """A 32-bit checksum of the effective configuration (published to PLCs)."""
-    blob = settings.model_dump_json().encode()
+    """A 32-bit checksum of the effective configuration (published to PLCs). Keys sorted: the
+    order in which the drivers' sections were assembled does not change it."""
+    blob = json.dumps(settings.model_dump(mode="json"), sort_keys=True,
+                      separators=(",", ":")).encode()
     return int.from_bytes(hashlib.sha256(blob).digest()[:4], "big")

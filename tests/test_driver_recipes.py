@@ -232,3 +232,20 @@ def test_a_driver_that_cannot_load_is_one_clear_line(tmp_path: Path, monkeypatch
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["sonotrackd check-config: error: driver broken cannot be loaded: "
                    "No module named 'a_dependency_that_is_missing'"]
+
+
+def test_the_checksum_follows_values_not_the_order_of_the_drivers(probe_output) -> None:
+    from pydantic import create_model
+
+    from daemon.config import SettingsBase, settings_checksum
+
+    a = settings_from_dict({"probe": {"label": "x"}}, "t")
+    b = settings_from_dict({"probe": {"label": "y"}}, "t")
+    assert settings_checksum(a) != settings_checksum(b)
+    # the same sections assembled in another order: the same checksum
+    extra = [n for n in type(a).model_fields if n not in SettingsBase.model_fields]
+    fields = {n: (type(a).model_fields[n].annotation, getattr(a, n)) for n in reversed(extra)}
+    reordered = create_model("Reordered", __base__=SettingsBase, **fields)
+    assert list(reordered.model_fields) != list(type(a).model_fields)
+    same = reordered.model_validate(a.model_dump())
+    assert settings_checksum(same) == settings_checksum(a)
