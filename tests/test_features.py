@@ -13,9 +13,9 @@ from pathlib import Path
 
 from daemon import registers as rm
 from daemon.drivers import serial as ser
-from daemon.drivers.http import STATUS_EXTRA_FEATURES
-from daemon.drivers.status_page import PAGE_HTML, TABLE_FEATURES
-from daemon.featurelog import vector_line
+from daemon.drivers.featurelog import vector_line
+from daemon.drivers.http.page import PAGE_HTML, TABLE_FEATURES
+from daemon.drivers.http.server import STATUS_EXTRA_FEATURES
 from daemon.features import (
     FEATURE_FIELDS,
     FEATURES,

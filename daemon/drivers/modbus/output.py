@@ -17,11 +17,12 @@ from typing import Any
 from daemon import commands as cmds
 from daemon import registers as rm
 from daemon.childproc import ChildProcess, Message
-from daemon.config import ModbusConfig
 from daemon.drivers.modbus.access import parse_allow
+from daemon.drivers.modbus.config import ModbusConfig
 from daemon.drivers.modbus.server import serve
 from daemon.errors import OutputError
 from daemon.features import FeatureVector
+from daemon.outputs import OutputBase
 
 log = logging.getLogger("sonotrack.modbus")
 
@@ -44,7 +45,7 @@ def _with_map(identity: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-class ModbusOutput:
+class ModbusOutput(OutputBase):
     """Output driver: ``start(commands)``, ``publish(fv)`` (never blocks), ``stop()``.
 
     The server runs in a child process (pymodbus's request handling would otherwise compete

@@ -41,8 +41,8 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from daemon import commands as cmds
 from daemon import registers as rm
 from daemon.childproc import Channel, ChildSide
-from daemon.config import ModbusConfig
 from daemon.drivers.modbus.access import parse_allow, peer_allowed
+from daemon.drivers.modbus.config import ModbusConfig
 from daemon.drivers.modbus.logfilter import BurstLimit, start_failure
 from daemon.drivers.modbus.pdu import Answer, refusal_pdus
 from daemon.features import FeatureVector, StatusFlags
