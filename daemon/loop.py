@@ -10,6 +10,7 @@ data is older than ``loop.stale_periods`` periods every output is told "not vali
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from typing import TYPE_CHECKING, Any
@@ -23,7 +24,7 @@ from daemon.feed import Feed
 from daemon.frames import Frame
 from daemon.notify import Notifier
 from daemon.outputs import Fanout
-from daemon.status import LoopStatus, derive, status_text
+from daemon.status import LoopStatus, derive, invalid, status_text
 from daemon.watchdog import DeadlineWatchdog
 
 if TYPE_CHECKING:
@@ -79,8 +80,13 @@ class RealTimeLoop:
         return 1.0 / self.settings.loop.fps
 
     def reconfigure(self, settings: Settings) -> None:
+        """New settings from the next tick. A heartbeat never repeats targets measured under
+        the old ones (their mm values may use another calibration): they go not valid."""
         self.settings = settings
         self.auto.enabled = settings.loop.auto_acquire
+        if self.last_fv is not None:
+            self.last_fv = dataclasses.replace(
+                self.last_fv, targets=invalid(self.last_fv.targets, "configuration reloaded"))
 
     # ------------------------------------------------------------------ one iteration
     def tick(self, stopping: Any = None) -> FeatureVector | None:
