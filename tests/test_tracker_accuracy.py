@@ -238,3 +238,53 @@ def test_acquisition_from_a_polygon() -> None:
     assert np.hypot(f.cx_px - t.cx_px, f.cy_px - t.cy_px) < 1.0
     assert abs(f.area_px - t.area_px) / t.area_px < 0.06
     assert abs(angle_diff(f.theta_deg, t.angle_deg)) < 3.0
+
+
+DIRECTIONS = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}
+STARTS = {"up": (304, 390), "down": (304, 130), "left": (430, 248), "right": (180, 248)}
+
+
+def track_moving_disc(
+    direction: str, peak_px: float, sudden: bool = False, seed: int = 1
+) -> tuple[list, list, int]:
+    """A disc of radius 40 px moving through still speckle (re-simulated each frame), seeded
+    on the first frame: (centroid errors, area errors, lost frames) after the first."""
+    from speckle_support import Disc, SpeckleScene, raised_cosine_path, step_path
+
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    d = DIRECTIONS[direction]
+    if sudden:
+        path = step_path((0, 0), d, peak_px, int(150 // peak_px))
+    else:
+        path = raised_cosine_path((0, 0), d, peak_px, 20)
+    scene = SpeckleScene(Disc(*STARTS[direction], 40.0), path, seed=seed, tissue_follows=False)
+    tracker = MultiTracker(track_params(Settings()))
+    tracker.acquire_seed(scene.frame(0), STARTS[direction])
+    dc, da, lost = [], [], 0
+    for i in range(len(scene)):
+        (r,) = tracker.step(scene.frame(i))
+        t = scene.truth(i)
+        if r.shape is None or not r.valid:
+            lost += 1
+            continue
+        if i:
+            dc.append(float(np.hypot(r.shape.cx - t.cx_px, r.shape.cy - t.cy_px)))
+            da.append(abs(r.shape.area - t.area_px) / t.area_px)
+    return dc, da, lost
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_motion_up_to_8_px_a_frame_is_followed(direction: str) -> None:
+    """Rest to rest at up to 8 px a frame: the prediction starts the contour on target."""
+    dc, da, lost = track_moving_disc(direction, 8.0)
+    assert lost == 0
+    assert np.median(dc) <= 0.5 and max(dc) <= 1.5, (np.median(dc), max(dc))
+    assert max(da) <= 0.06, max(da)
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_motion_at_12_px_a_frame_is_not_lost(direction: str) -> None:
+    dc, _, lost = track_moving_disc(direction, 12.0)
+    assert lost == 0 and max(dc) <= 3.0, (lost, max(dc))

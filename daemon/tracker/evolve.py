@@ -111,12 +111,16 @@ def evolve(
     deadline_s: float | None = None,
     clock=time.perf_counter,
     ops: Operators | None = None,
+    relevel_px: float | None = None,
 ) -> EvolveResult:
     """Iterate the discrete dynamics from q0 on a fixed force field.
 
     ``deadline_s`` is an absolute time on ``clock``: when it passes, the loop stops with
     ``stop = "budget"`` and returns the current contour (the caller's deadline wins).
-    ``ops`` are the design's operators (built here when not given).
+    ``ops`` are the design's operators (built here when not given). With ``relevel_px``,
+    the region gains are re-taken (``ForceField.relevel``) whenever the contour's points
+    have moved that far on average from where they were last taken, so the inside/outside
+    levels follow a contour that moves far within one frame (a miss of the prediction).
     """
     if ops is None:
         ops = operators(design)
@@ -140,6 +144,10 @@ def evolve(
     gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
     lo = -hi
     n2 = 2 * N
+    ref: np.ndarray | None = None
+    if relevel_px is not None and region and field.smoothed is not None:
+        ref = geo[:n2] @ q
+    relevels = 0
     stop = STOP_MAX_ITER
     it = 0
     # a diverging contour (a bad start) overflows float32 quietly: the caller judges it
@@ -156,6 +164,14 @@ def evolve(
                 if not disp < 1e6:  # diverged (or not finite): no use going on
                     break
             ring[it % wn] = v
+            if ref is not None and relevels < 8:
+                d = v[:n2] - ref
+                if float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) > relevel_px * N:
+                    field.relevel(v[:n2].reshape(N, 2), v[n2:].reshape(N, 2))
+                    gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
+                    lo = -hi
+                    ref = v[:n2]
+                    relevels += 1
             s = cv2.remap(
                 stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
                 borderMode=cv2.BORDER_REPLICATE,

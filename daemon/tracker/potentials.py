@@ -62,6 +62,22 @@ class ForceField:
     region_gain: np.ndarray
     region_offset: np.ndarray
     region_bound: np.ndarray
+    smoothed: np.ndarray | None = None  # g (float32, window), for re-taking the levels
+    params: PotentialParams | None = None
+    ring_px: int = 12
+    local: bool = True
+
+    def relevel(self, points: np.ndarray, rot: np.ndarray) -> None:
+        """Re-take the region gains on the contour where it is now (window coordinates,
+        points (N, 2) and rotated tangents (dy/du, -dx/du) (N, 2)): the levels then follow a
+        contour that moved far from where the frame began."""
+        if self.smoothed is None or self.params is None:
+            return
+        speed = np.hypot(rot[:, 0], rot[:, 1])
+        normals = rot / (speed[:, None] + 1e-12)
+        _, _, self.region_gain, self.region_offset, self.region_bound = region_terms(
+            self.smoothed, points, normals, speed, self.params, self.ring_px, self.local
+        )
 
 
 def disk(radius: int) -> np.ndarray:
@@ -168,6 +184,36 @@ def _placed_levels(g: np.ndarray, m_in: float, m_out: float) -> tuple[float, flo
     return min(m_in, c_dark), max(m_out, c_bright)
 
 
+def region_terms(
+    g: np.ndarray,
+    contour_window: np.ndarray,
+    normals: np.ndarray,
+    speed: np.ndarray,
+    p: PotentialParams,
+    ring_px: int = 12,
+    local: bool = True,
+) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """(inside level, outside level, region gain, offset and bound per point) for a contour
+    on the smoothed window ``g``: the region force at point i is
+    clip(offset_i - gain_i g, -bound_i, bound_i) along the rotated tangent (see ForceField).
+    Cheap (one sampling of the rings), so the evolution re-takes it as the contour moves."""
+    m_in, m_out, out_i, in_i = contour_levels(g, contour_window, normals, ring_px)
+    if not local:
+        m_in, m_out = _placed_levels(g, m_in, m_out)
+    delta = max((m_out - m_in) / 2.0, 1.0)
+    if p.local_levels and local:
+        rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
+        inv_delta, level = 2.0 / rise, in_i + p.region_level * rise
+    else:
+        inv_delta, level = 1.0 / delta, m_in + p.region_level * (m_out - m_in)
+    scale = p.w_region / (speed + 1e-6)
+    gain = scale * inv_delta
+    return (
+        m_in, m_out, gain.astype(np.float32), (gain * level).astype(np.float32),
+        scale.astype(np.float32),
+    )  # fmt: skip
+
+
 def force_field(
     window_u8: np.ndarray,
     roi_window: np.ndarray | None,
@@ -189,18 +235,10 @@ def force_field(
     acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
-    m_in, m_out, out_i, in_i = contour_levels(g, contour_window, normals, ring_px)
-    if not local:
-        m_in, m_out = _placed_levels(g, m_in, m_out)
+    m_in, m_out, gain, offset, scale = region_terms(
+        g, contour_window, normals, speed, p, ring_px, local
+    )
     delta = max((m_out - m_in) / 2.0, 1.0)
-    tau = m_in + p.region_level * (m_out - m_in)
-    if p.local_levels and local:
-        rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
-        inv_delta, level = 2.0 / rise, in_i + p.region_level * rise
-    else:
-        inv_delta, level = 1.0 / delta, tau
-    scale = p.w_region / (speed + 1e-6)
-    gain = scale * inv_delta
 
     # the image force f = -grad E; with an edge term, E is kept divided by its gain c (> 0)
     # and c goes into the last gradient's scale, one pass fewer over the window
@@ -238,6 +276,5 @@ def force_field(
         fx = fy = np.zeros_like(g)
     stack = cv2.merge([fx, fy, g])
     return ForceField(
-        stack, origin_px, delta, p.w_region, gain.astype(np.float32),
-        (gain * level).astype(np.float32), scale.astype(np.float32),
-    )  # fmt: skip
+        stack, origin_px, delta, p.w_region, gain, offset, scale, g, p, ring_px, local
+    )

@@ -44,6 +44,7 @@ from daemon.tracker.moments import (
     sampled_moments,
 )
 from daemon.tracker.potentials import PotentialParams, force_field
+from daemon.tracker.predict import MotionState, moved
 
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
@@ -73,6 +74,7 @@ class TrackParams:
     max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
     max_outside_fraction: float = 0.2
     min_contrast_fraction: float = 0.35  # of the contrast at acquisition
+    relevel_px: float = 1.0  # re-take the region levels once the contour moved this far
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,6 +103,7 @@ class _Target:
     fresh: bool = True  # first frame after acquisition: more iterations allowed
     last_centre: tuple[float, float] = (0.0, 0.0)
     contrast_ref: float = 0.0  # inside/outside level difference when acquired
+    motion: MotionState | None = None  # None until the first frame after acquisition
 
 
 @dataclass(slots=True)
@@ -353,6 +356,13 @@ class MultiTracker:
             return self._lost(t, "lost")
         t0 = time.perf_counter()
         q, geom = t.q, t.geom
+        if not t.fresh and t.motion is not None:
+            # start where the target will be: the contour moved by the predicted motion
+            m = t.motion
+            px, py, ratio = m.predicted()
+            if px != m.cx_px or py != m.cy_px or ratio != 1.0:
+                q = moved(q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
+                geom = geometry(q, self._ops)
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
@@ -386,6 +396,7 @@ class MultiTracker:
                 window=p.window,
                 deadline_s=deadline_s,
                 ops=self._ops,
+                relevel_px=None if t.fresh else p.relevel_px,
             )
             q = res.q
             if res.stop == STOP_BUDGET or not np.isfinite(q).all():
@@ -443,6 +454,10 @@ class MultiTracker:
                 return self._mark_lost(
                     t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
                 )
+        if t.fresh or t.motion is None:
+            t.motion = MotionState.start(f.cx, f.cy, f.area)
+        else:
+            t.motion.update(f.cx, f.cy, f.area)
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
         t.geom = geom
         t.last_centre = (f.cx, f.cy)
