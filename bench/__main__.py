@@ -15,6 +15,7 @@ import cv2  # noqa: E402
 
 BENCHES = {
     "tracker": "bench.tracker_compare",
+    "hard": "bench.hard_cases",
     "soak": "bench.soak",
     "modbus": "bench.modbus_load",
     "viewer": "bench.viewer",

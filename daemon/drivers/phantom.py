@@ -34,7 +34,7 @@ import math
 import time
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
@@ -161,6 +161,13 @@ class SequenceSpec:
     description: str
     truths: Callable[[float], list[TargetTruth]]
     tissue_follows: bool = False
+    # scatterer amplitude per truth kind, beyond TARGET_AMPLITUDE for every dark kind; a kind
+    # above 1 is a bright structure, bright only outside the dark targets
+    amplitudes: dict[str, float] = field(default_factory=dict)
+    layout: str = "linear"  # "linear" (as the pymust samples), "scanner" or "sector"
+    # complex correlation of the scatterers from one frame to the next (1: frozen speckle);
+    # below 1 the speckle decorrelates as with out-of-plane motion: S_k = r S_k-1 + sqrt(1-r^2) W_k
+    speckle_correlation: float = 1.0
 
 
 def _lateral(p: float) -> list[TargetTruth]:
@@ -225,8 +232,13 @@ def _spec(sequence: str) -> SequenceSpec:
     try:
         return SEQUENCES[sequence]
     except (KeyError, TypeError):
+        pass
+    try:
+        return HARD_CASES[sequence]
+    except (KeyError, TypeError):
         raise SourceError(
-            f"phantom: unknown sequence {sequence!r}; available: {', '.join(SEQUENCES)}"
+            f"phantom: unknown sequence {sequence!r}; available: {', '.join(SEQUENCES)}, "
+            f"or a hard case ({', '.join(HARD_CASES)})"
         ) from None
 
 
@@ -285,6 +297,66 @@ def _draw_overlays(sequence: str) -> np.ndarray:
     return img
 
 
+# fan of a curvilinear probe inscribed in the B-mode box: apex above the box, radii R0..R1
+FAN_APEX_X_PX = (BMODE_X0_PX + BMODE_X1_PX) / 2.0
+FAN_INNER_RADIUS_PX = 80.0
+FAN_APEX_Y_PX = BMODE_Y0_PX - FAN_INNER_RADIUS_PX
+FAN_OUTER_RADIUS_PX = BMODE_Y1_PX + 0.5 - FAN_APEX_Y_PX
+FAN_HALF_ANGLE_RAD = math.asin((BMODE_X1_PX + 0.5 - FAN_APEX_X_PX) / FAN_OUTER_RADIUS_PX)
+
+
+def _fan_mask() -> np.ndarray:
+    """Boolean mask over the B-mode box of a curvilinear probe's sector (black beside it)."""
+    xs = np.arange(BMODE_X0_PX, BMODE_X1_PX + 1, dtype=float)[None, :] - FAN_APEX_X_PX
+    ys = np.arange(BMODE_Y0_PX, BMODE_Y1_PX + 1, dtype=float)[:, None] - FAN_APEX_Y_PX
+    r = np.hypot(xs, ys)
+    ang = np.abs(np.arctan2(xs, ys))
+    return (r >= FAN_INNER_RADIUS_PX) & (r <= FAN_OUTER_RADIUS_PX) & (ang <= FAN_HALF_ANGLE_RAD)
+
+
+def _draw_scanner_overlays(spec: SequenceSpec) -> np.ndarray:
+    """A real scanner's layout: the depth ruler drawn on the image's right edge (its line and
+    ticks touch the image), an annotation line and the orientation mark touching its top
+    and left, a focus marker on the ruler, text elsewhere. A blurred threshold joins them all
+    to the image, and the hull of that joins the black gap beside the image (or the sector)."""
+    img = np.zeros((CANVAS_HEIGHT_PX, CANVAS_WIDTH_PX), np.uint8)
+    aa = cv2.LINE_AA
+    probe = "C5-2 3.5MHz" if spec.layout == "sector" else "L12-5 7.5MHz"
+    cv2.putText(img, f"{probe} DEPTH 4.0cm", (10, 20), _FONT, 0.5, _WHITE, 1, aa)
+    cv2.putText(img, f"HARD {spec.name.upper()}", (10, 468), _FONT, 0.4, _WHITE, 1, aa)
+    # annotation touching the image top (its glyphs end on the row above the image)
+    cv2.putText(img, "TIS0.4 MI0.9", (int(FAN_APEX_X_PX) - 50, BMODE_Y0_PX - 1), _FONT,
+                0.4, _WHITE, 1, aa)
+    cv2.circle(img, (BMODE_X0_PX - 3, BMODE_Y0_PX + 8), 3, _WHITE, -1, aa)
+    x = BMODE_X1_PX + 1  # the ruler's line lies against the image
+    cv2.line(img, (x, BMODE_Y0_PX), (x, BMODE_Y1_PX), _WHITE, 1)
+    for k in range(0, 9):
+        y = min(BMODE_Y0_PX + int(round(k * 5.0 / PIXEL_SPACING_MM)), BMODE_Y1_PX)
+        length = 10 if k % 2 == 0 else 6
+        cv2.line(img, (x, y), (x + length, y), _WHITE, 1)
+        if k % 2 == 0 and k > 0:
+            cv2.putText(img, str(k // 2), (x + 13, y + 4), _FONT, 0.35, _WHITE, 1, aa)
+    yf = BMODE_Y0_PX + int(round(FOCUS_DEPTH_MM / PIXEL_SPACING_MM))
+    tri = np.array([[x + 1, yf], [x + 9, yf - 5], [x + 9, yf + 5]], np.int32)
+    cv2.fillPoly(img, [tri], _WHITE, aa)
+    return img
+
+
+def _layout_overlays(spec: SequenceSpec) -> np.ndarray:
+    if spec.layout == "linear":
+        return _draw_overlays(spec.name)
+    return _draw_scanner_overlays(spec)
+
+
+def image_area_mask(sequence: str) -> np.ndarray:
+    """Boolean canvas mask of the scanner's image area (the B-mode box, or its sector)."""
+    spec = _spec(sequence)
+    mask = bmode_mask()
+    if spec.layout == "sector":
+        mask[BMODE_Y0_PX : BMODE_Y1_PX + 1, BMODE_X0_PX : BMODE_X1_PX + 1] = _fan_mask()
+    return mask
+
+
 # --------------------------------------------------------------------------- the renderer
 class _Phantom:
     """Everything precomputed for one (sequence, seed); ``render(index)`` makes one frame."""
@@ -335,7 +407,9 @@ class _Phantom:
             * np.float32(NOISE_SIGMA_GRAY)
             + np.float32(0.5)  # rounds on the cast to uint8
         )
-        self.overlays = _draw_overlays(spec.name)
+        self.overlays = _layout_overlays(spec)
+        self._last_field: tuple[int, np.ndarray] = (0, self.scatterers)
+        self.fan = _fan_mask() if spec.layout == "sector" else None
 
     def _envelope(self, scat: np.ndarray) -> np.ndarray:
         filt = cv2.sepFilter2D(scat, cv2.CV_32F, self.kx, self.ky, borderType=cv2.BORDER_REFLECT)
@@ -345,13 +419,37 @@ class _Phantom:
         logs = np.log10(np.maximum(env, np.float32(1e-12)))
         return logs * self.gray_per_log10 + self.gray_offset
 
+    def _field_at(self, index: int) -> np.ndarray:
+        """The scatterers of frame ``index`` when the speckle decorrelates (AR(1) from frame
+        0, each step's innovation seeded by its index; the last frame's field is kept, so
+        playing in order costs one step a frame)."""
+        r = np.float32(self.spec.speckle_correlation)
+        k, scat = self._last_field
+        if k > index:
+            k, scat = 0, self.scatterers
+        innovation = np.float32(math.sqrt(max(1.0 - float(r) ** 2, 0.0)))
+        while k < index:
+            k += 1
+            rng = np.random.default_rng([self.seed, 11, k])
+            w = rng.standard_normal(scat.shape, dtype=np.float32) * np.float32(math.sqrt(0.5))
+            scat = scat * r + w * innovation
+        self._last_field = (k, scat)
+        return scat
+
     def render(self, index: int) -> tuple[np.ndarray, list[TargetTruth]]:
         truths = self.truths[index]
         shift_x, shift_y = self.shifts[index]
         fx0 = BMODE_X0_PX + self.ox - shift_x
         fy0 = BMODE_Y0_PX + self.oy - shift_y
-        img = self.log_field[fy0 : fy0 + BMODE_HEIGHT_PX, fx0 : fx0 + BMODE_WIDTH_PX].copy()
-        self._draw_targets(img, truths, fx0, fy0)
+        if self.spec.speckle_correlation >= 1.0:
+            scat = self.scatterers
+            img = self.log_field[fy0 : fy0 + BMODE_HEIGHT_PX, fx0 : fx0 + BMODE_WIDTH_PX].copy()
+        else:
+            scat = self._field_at(index)
+            px, py = _PSF_HALF_X_PX, _PSF_HALF_Y_PX
+            crop = scat[fy0 - py : fy0 + BMODE_HEIGHT_PX + py, fx0 - px : fx0 + BMODE_WIDTH_PX + px]
+            img = self._compress(self._envelope(crop)[py:-py, px:-px])
+        self._draw_targets(img, truths, fx0, fy0, scat)
         img = cv2.GaussianBlur(
             img, (5, 3), sigmaX=GRABBER_BLUR_SIGMA_X_PX, sigmaY=GRABBER_BLUR_SIGMA_Y_PX,
             borderType=cv2.BORDER_REFLECT,
@@ -361,12 +459,15 @@ class _Phantom:
         img += self.noise[ny : ny + BMODE_HEIGHT_PX, nx : nx + BMODE_WIDTH_PX]
         img += self.gain_gray
         np.clip(img, 0.0, 255.0, out=img)
+        if self.fan is not None:
+            img[~self.fan] = 0.0
         canvas = self.overlays.copy()
         canvas[BMODE_Y0_PX : BMODE_Y1_PX + 1, BMODE_X0_PX : BMODE_X1_PX + 1] = img
         return canvas, list(truths)
 
     def _draw_targets(
-        self, img: np.ndarray, truths: list[TargetTruth], fx0: int, fy0: int
+        self, img: np.ndarray, truths: list[TargetTruth], fx0: int, fy0: int,
+        scatterers: np.ndarray,
     ) -> None:
         """Re-simulate the window around all targets with their scatterers darkened."""
         if not truths:
@@ -386,12 +487,25 @@ class _Phantom:
         xs = np.arange(x0 - px, x1 + px + 1, dtype=np.float32)[None, :]
         ys = np.arange(y0 - py, y1 + py + 1, dtype=np.float32)[:, None]
         amp = np.ones((ys.shape[0], xs.shape[1]), np.float32)
+        amplitudes = self.spec.amplitudes
+        bright = [t for t in truths if amplitudes.get(t.kind, TARGET_AMPLITUDE) > 1.0]
+        clear = np.ones_like(amp) if bright else None  # 1 off every dark target, 0 on one
         for t in truths:
-            amp *= np.float32(1.0) - _DARKENING * ellipse_coverage(t, xs, ys)
+            a = amplitudes.get(t.kind, TARGET_AMPLITUDE)
+            if a > 1.0:
+                continue
+            cov = ellipse_coverage(t, xs, ys)
+            darkening = _DARKENING if t.kind not in amplitudes else np.float32(1.0 - a)
+            amp *= np.float32(1.0) - darkening * cov
+            if clear is not None:
+                clear *= np.float32(1.0) - cov
+        for t in bright:
+            gain = np.float32(amplitudes[t.kind] - 1.0)
+            amp *= np.float32(1.0) + gain * ellipse_coverage(t, xs, ys) * clear
         # canvas (x, y) -> field (x - BMODE_X0 + fx0, y - BMODE_Y0 + fy0)
         sx0 = x0 - px - BMODE_X0_PX + fx0
         sy0 = y0 - py - BMODE_Y0_PX + fy0
-        scat = self.scatterers[sy0 : sy0 + amp.shape[0], sx0 : sx0 + amp.shape[1]] * amp[..., None]
+        scat = scatterers[sy0 : sy0 + amp.shape[0], sx0 : sx0 + amp.shape[1]] * amp[..., None]
         env = self._envelope(scat)[py:-py, px:-px]
         img[y0 - BMODE_Y0_PX : y1 - BMODE_Y0_PX + 1, x0 - BMODE_X0_PX : x1 - BMODE_X0_PX + 1] = (
             self._compress(env)
@@ -416,7 +530,7 @@ def render(sequence: str, index: int, seed: int = 1) -> tuple[np.ndarray, list[T
 
 def overlay_image(sequence: str) -> np.ndarray:
     """The canvas with only the scanner overlays (black elsewhere), as every frame shows it."""
-    return _draw_overlays(_spec(sequence).name)
+    return _layout_overlays(_spec(sequence))
 
 
 def bmode_mask() -> np.ndarray:
@@ -498,3 +612,8 @@ class PhantomSource:
     def close(self) -> None:
         """Stop delivering frames; idempotent."""
         self._phantom = None
+
+
+# the hard cases (motion, neighbours, contrast, size, scanner layouts) script themselves on
+# the classes above
+from daemon.drivers.phantom_cases import HARD_CASES  # noqa: E402

@@ -1,0 +1,240 @@
+"""Hard cases: the phantom's fast motion, neighbours, bright edges, low contrast, sizes and
+scanner layouts, plus the pymust samples, each tracked from a seed at the truth's centre.
+
+Per case: lag (mean signed centroid error along the motion, positive = trailing), centroid
+error median / max, area error max, the fraction of frames valid, the fraction valid and
+within bounds (centroid <= 3 px, area <= 15 %), the wrong-valid frames (valid but outside
+those bounds), lost frames, and the acquisition time from the seed. The tracker runs without
+a time budget, so the figures do not depend on the machine's load (``tests/test_tracker_hard``
+asserts bounds on the same figures); only the acquisition time is a timing.
+
+``python -m bench.hard_cases [CASE ...]`` runs some cases alone (``make bench`` runs all).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from daemon.config import Settings
+from daemon.drivers.phantom import HARD_CASES, render, sequence_length
+from daemon.features import TargetStatus
+from daemon.frames import Frame
+from daemon.tracking import TrackingPipeline
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLE_CASES = ("sample01_irregular", "sample02_two_targets")
+WRONG_CENTROID_PX = 3.0
+WRONG_AREA = 0.15
+MOVING_PX = 0.5  # a frame whose truth moved more than this counts for the lag
+
+Truth = tuple[float, float, float]  # cx_px, cy_px, area_px
+
+
+@dataclass
+class CaseRun:
+    """One case tracked from a seed: per-frame errors (NaN where no contour was published)."""
+
+    name: str
+    acquired: bool
+    reason: str
+    acquire_ms: float
+    centroid_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    area_rel: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    along_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # NaN when still
+    valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+    @property
+    def frames(self) -> int:
+        return int(self.valid.shape[0])
+
+    def _finite(self, a: np.ndarray) -> np.ndarray:
+        return a[np.isfinite(a)]
+
+    @property
+    def lag_px(self) -> float:
+        a = self._finite(self.along_px)
+        return float(a.mean()) if a.size else math.nan
+
+    @property
+    def centroid_median_px(self) -> float:
+        a = self._finite(self.centroid_px)
+        return float(np.median(a)) if a.size else math.inf
+
+    @property
+    def centroid_max_px(self) -> float:
+        a = self._finite(self.centroid_px)
+        return float(a.max()) if a.size else math.inf
+
+    @property
+    def area_median(self) -> float:
+        a = self._finite(self.area_rel)
+        return float(np.median(a)) if a.size else math.inf
+
+    @property
+    def area_max(self) -> float:
+        a = self._finite(self.area_rel)
+        return float(a.max()) if a.size else math.inf
+
+    @property
+    def within(self) -> np.ndarray:
+        """Frames whose published contour is within the wrong-valid bounds."""
+        with np.errstate(invalid="ignore"):
+            return (self.centroid_px <= WRONG_CENTROID_PX) & (self.area_rel <= WRONG_AREA)
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(self.valid.mean()) if self.frames else 0.0
+
+    @property
+    def ok_fraction(self) -> float:
+        """Frames valid and within bounds."""
+        return float((self.valid & self.within).mean()) if self.frames else 0.0
+
+    @property
+    def wrong_valid(self) -> int:
+        return int(np.count_nonzero(self.valid & ~self.within))
+
+    @property
+    def lost_frames(self) -> int:
+        return int(np.count_nonzero(self.lost))
+
+
+def phantom_frames(name: str, seed: int = 1) -> Iterator[tuple[np.ndarray, Truth]]:
+    for i in range(sequence_length(name)):
+        img, truths = render(name, i, seed)
+        t = next(t for t in truths if t.kind == "target")
+        yield img, (t.cx_px, t.cy_px, t.area_px)
+
+
+def sample_frames(name: str, target: int = 0) -> Iterator[tuple[np.ndarray, Truth]]:
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    try:
+        for rec in truth["frames"]:
+            ok, fr = cap.read()
+            if not ok:
+                break
+            t = rec.get("targets", [rec["target"]])[target]
+            yield np.ascontiguousarray(fr[:, :, 0]), (t["cx"], t["cy"], t["area_px2"])
+    finally:
+        cap.release()
+
+
+def track(
+    name: str, frames: Iterator[tuple[np.ndarray, Truth]], settings: Settings | None = None
+) -> CaseRun:
+    """Acquire from a seed at the first frame's true centre, then track every frame."""
+    pipe = TrackingPipeline(settings or Settings())
+    seq = list(frames)
+    img0, t0 = seq[0]
+    a0 = time.perf_counter()
+    res = pipe.acquire_seed(img0, t0[0], t0[1])
+    acquire_ms = (time.perf_counter() - a0) * 1e3
+    run = CaseRun(name, res.target_id >= 0, res.reason, acquire_ms)
+    n = len(seq)
+    run.centroid_px = np.full(n, np.nan)
+    run.area_rel = np.full(n, np.nan)
+    run.along_px = np.full(n, np.nan)
+    run.valid = np.zeros(n, bool)
+    run.lost = np.zeros(n, bool)
+    if not run.acquired:
+        run.lost[:] = True
+        return run
+    prev = t0
+    for i, (img, t) in enumerate(seq):
+        out = pipe.process(Frame(img, i, 0.0), None, with_contour=False)
+        f = next(o for o in out if o.target_id == res.target_id)
+        run.valid[i] = f.valid
+        run.lost[i] = f.status == TargetStatus.LOST
+        if f.status == TargetStatus.TRACKING:  # a contour was published (valid or not)
+            ex, ey = t[0] - f.cx_px, t[1] - f.cy_px
+            run.centroid_px[i] = math.hypot(ex, ey)
+            run.area_rel[i] = abs(f.area_px - t[2]) / t[2]
+            vx, vy = t[0] - prev[0], t[1] - prev[1]
+            speed = math.hypot(vx, vy)
+            if speed > MOVING_PX:
+                run.along_px[i] = (ex * vx + ey * vy) / speed
+        prev = t
+    return run
+
+
+def acquire_times_ms(name: str, repeats: int = 5) -> list[float]:
+    """Acquisition from the seed on the first frame, ``repeats`` times (fresh pipelines)."""
+    img, t = next(phantom_frames(name))
+    out = []
+    for _ in range(repeats):
+        pipe = TrackingPipeline(Settings())
+        a0 = time.perf_counter()
+        pipe.acquire_seed(img, t[0], t[1])
+        out.append((time.perf_counter() - a0) * 1e3)
+    return out
+
+
+def run_all(names: list[str] | None = None) -> list[CaseRun]:
+    names = names or list(HARD_CASES)
+    runs = [track(n, phantom_frames(n)) for n in names if n in HARD_CASES]
+    if SAMPLES.is_dir():
+        for n in names if names is not None else SAMPLE_CASES:
+            if n in SAMPLE_CASES:
+                runs.append(track(n, sample_frames(n)))
+    return runs
+
+
+def _f(v: float, fmt: str) -> str:
+    return "-" if not math.isfinite(v) else format(v, fmt)
+
+
+def table(runs: list[CaseRun]) -> list[str]:
+    lines = [
+        "| case | frames | acq ms | lag px | centroid med px | max px | area med % | max % | "
+        "valid % | valid+ok % | wrong-valid | lost |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        acq = f"{r.acquire_ms:.1f}" if r.acquired else f"refused: {r.reason}"
+        lines.append(
+            f"| {r.name} | {r.frames} | {acq} | {_f(r.lag_px, '+.2f')} | "
+            f"{_f(r.centroid_median_px, '.2f')} | {_f(r.centroid_max_px, '.2f')} | "
+            f"{_f(100 * r.area_median, '.1f')} | {_f(100 * r.area_max, '.1f')} | "
+            f"{100 * r.valid_fraction:.0f} | {100 * r.ok_fraction:.0f} | {r.wrong_valid} | "
+            f"{r.lost_frames} |"
+        )
+    return lines
+
+
+def run(names: list[str] | None = None) -> str:
+    cases = names or list(HARD_CASES) + list(SAMPLE_CASES)
+    runs = run_all(cases)
+    acq = [t for n in cases if n in HARD_CASES for t in acquire_times_ms(n, 3)]
+    lines = [
+        "## Hard cases: tracked from a seed at the true centre (no time budget)",
+        "",
+        "lag: mean signed centroid error along the motion (+ trails); ok: valid and within "
+        f"{WRONG_CENTROID_PX:g} px and {100 * WRONG_AREA:.0f} % of the truth; wrong-valid: "
+        "valid and outside those bounds.",
+        "",
+        *table(runs),
+    ]
+    if acq:
+        lines += [
+            "",
+            f"acquisition from a seed (3 times per case, {len(acq)} in all): median "
+            f"{np.median(acq):.1f} ms, p99 {np.percentile(acq, 99):.1f} ms, max "
+            f"{max(acq):.1f} ms",
+        ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    cv2.setNumThreads(1)
+    print(run(sys.argv[1:] or None))
