@@ -100,12 +100,14 @@ class Ours:
     def __init__(self, img: np.ndarray, truth: Truth) -> None:
         self.pipe = TrackingPipeline(Settings())
         self.pipe.acquire_seed(img, truth[0], truth[1])
-        self.split: list[tuple[float, float, float]] = []
+        self.split: list[tuple[float, float, float, float, float]] = []
 
     def step(self, img: np.ndarray, i: int) -> Step:
         (f,) = self.pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
         tm = self.pipe.timings_ms
-        self.split.append((tm["preprocess"], tm["evolve"], tm["features"]))
+        self.split.append(
+            (tm["preprocess"], tm["evolve"], tm["features"], f.iterations, float(f.valid))
+        )
         return f.area_px, f.cx_px, f.cy_px
 
     def contour(self) -> np.ndarray:
@@ -237,7 +239,9 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
     lines += [
         "",
         f"sonotrack split (median ms): pre-process {np.median(sp[:, 0]):.2f}, evolve "
-        f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; speed-up over "
+        f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; iterations a frame "
+        f"median {np.median(sp[:, 3]):.0f}, p99 {np.percentile(sp[:, 3], 99):.0f}, max "
+        f"{sp[:, 3].max():.0f}; valid {100 * sp[:, 4].mean():.0f} % of frames; speed-up over "
         f"scikit-image (medians): x{med[names[1]] / med[names[0]]:.0f}. "
         f"sonotrack alone on the same frames, back to back (warm caches): median "
         f"{np.median(alone):.2f} ms, p99 {np.percentile(alone, 99):.2f} ms.",

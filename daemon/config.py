@@ -161,6 +161,9 @@ class TrackingConfig(_Section):
     otsu_levels: int = Field(3, ge=2, le=8, description="classes of the multi-level Otsu")
     morph_radius_px: int = Field(3, ge=0, le=32)
     max_targets: int = Field(4, ge=1, le=8)
+    min_quality: float = Field(
+        0.5, ge=0, le=1, description="a converged contour is valid only at this quality (0..1)"
+    )
 
 
 # --------------------------------------------------------------------------- daemon sections

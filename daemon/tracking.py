@@ -62,6 +62,7 @@ def track_params(settings: Settings) -> TrackParams:
         reacquire=trk.reacquire,
         roi_polygon=tuple(roi.polygon) if roi.mode == "polygon" and roi.polygon else None,
         roi_margin_px=roi.margin_px,
+        min_quality=trk.min_quality,
     )
 
 

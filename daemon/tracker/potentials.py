@@ -22,6 +22,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+RISE_FLOOR = 0.5  # of the contour-wide contrast, for the per-point levels
+
 
 @dataclass(frozen=True, slots=True)
 class PotentialParams:
@@ -202,7 +204,10 @@ def region_terms(
         m_in, m_out = _placed_levels(g, m_in, m_out)
     delta = max((m_out - m_in) / 2.0, 1.0)
     if p.local_levels and local:
-        rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
+        # outside minus inside level, per point, at least a part of the contour-wide
+        # contrast: where the outside ring is dark too (a contour part that lies within the
+        # target, after a miss of the prediction) the level stays between the two classes
+        rise = np.maximum(out_i - in_i, max(RISE_FLOOR * (m_out - m_in), 2.0))
         inv_delta, level = 2.0 / rise, in_i + p.region_level * rise
     else:
         inv_delta, level = 1.0 / delta, m_in + p.region_level * (m_out - m_in)

@@ -45,6 +45,7 @@ from daemon.tracker.moments import (
 )
 from daemon.tracker.potentials import PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
+from daemon.tracker.quality import Evidence, edge_support, quality
 
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
@@ -70,6 +71,7 @@ class TrackParams:
     reacquire: bool
     roi_polygon: tuple[tuple[float, float], ...] | None
     roi_margin_px: int
+    min_quality: float  # a converged contour is valid only at this quality or above
     acquire_rounds: int = 3
     max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
     max_outside_fraction: float = 0.2
@@ -90,6 +92,8 @@ class TargetResult:
     iterations: int = 0
     stop: str = ""
     reason: str = ""
+    quality: float = 0.0  # 0..1, how far to trust the contour (see quality.py)
+    support: float = 0.0  # fraction of normals with an edge crossing near the contour
 
 
 @dataclass(slots=True)
@@ -356,6 +360,7 @@ class MultiTracker:
             return self._lost(t, "lost")
         t0 = time.perf_counter()
         q, geom = t.q, t.geom
+        px, py, ratio = t.last_centre[0], t.last_centre[1], 1.0
         if not t.fresh and t.motion is not None:
             # start where the target will be: the contour moved by the predicted motion
             m = t.motion
@@ -417,6 +422,15 @@ class MultiTracker:
         if not np.isfinite(q).all():
             return self._mark_lost(t, "contour diverged")
         geom = geometry(q, self._ops)
+        ox, oy = field.origin_px
+        supported = edge_support(
+            field.smoothed,
+            geom.points - (ox, oy),
+            geom.normals,
+            field.region_offset / field.region_gain,
+            contrast if t.fresh else t.contrast_ref,
+        )
+        support = float(np.count_nonzero(supported)) / supported.shape[0]
         speed = geom.speed
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
             # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
@@ -454,6 +468,7 @@ class MultiTracker:
                 return self._mark_lost(
                     t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
                 )
+        area_before, fresh = t.area, t.fresh
         if t.fresh or t.motion is None:
             t.motion = MotionState.start(f.cx, f.cy, f.area)
         else:
@@ -463,7 +478,28 @@ class MultiTracker:
         t.last_centre = (f.cx, f.cy)
         # a contour stopped by the budget or the iteration cap carries on to the next frame,
         # but only a converged one is published as valid (fail safe)
-        valid = res.stop == STOP_CONVERGED
+        qual = quality(
+            Evidence(
+                support=support,
+                creep_px=res.displacement_px,
+                tolerance_px=p.tolerance_px,
+                # a fresh contour (just acquired) has no prediction to miss
+                miss_px=0.0 if fresh else math.hypot(f.cx - px, f.cy - py),
+                size_px=math.sqrt(f.area),
+                area_rate=0.0
+                if fresh
+                else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
+                contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
+            )
+        )
+        converged = res.stop == STOP_CONVERGED
+        valid = converged and qual >= p.min_quality
+        if not converged:
+            why = f"not converged (stopped by {res.stop})"
+        elif not valid:
+            why = f"quality {qual:.2f} below {p.min_quality:g} (edge support {support:.0%})"
+        else:
+            why = ""
         return TargetResult(
             t.target_id,
             STATUS_TRACKING,
@@ -473,7 +509,9 @@ class MultiTracker:
             contour,
             res.iterations,
             res.stop,
-            "" if valid else f"not converged (stopped by {res.stop})",
+            why,
+            qual,
+            support,
         )
 
     def _mark_lost(
