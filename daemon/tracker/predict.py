@@ -38,6 +38,12 @@ class MotionState:
         """(cx, cy, size ratio) expected in the next frame."""
         return self.cx_px + self.vx_px, self.cy_px + self.vy_px, math.exp(self.v_log_size)
 
+    def coast(self) -> None:
+        """Advance by the prediction without a measurement (a refused frame)."""
+        self.cx_px += self.vx_px
+        self.cy_px += self.vy_px
+        self.log_size += self.v_log_size
+
     def update(
         self,
         cx_px: float,

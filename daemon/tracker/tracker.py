@@ -76,6 +76,7 @@ class TrackParams:
     max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
     max_outside_fraction: float = 0.2
     min_contrast_fraction: float = 0.35  # of the contrast at acquisition
+    reacquire_size_factor: float = 1.2  # a re-acquired region within this of the last size
     relevel_px: float = 1.0  # re-take the region levels once the contour moved this far
 
 
@@ -108,6 +109,8 @@ class _Target:
     last_centre: tuple[float, float] = (0.0, 0.0)
     contrast_ref: float = 0.0  # inside/outside level difference when acquired
     motion: MotionState | None = None  # None until the first frame after acquisition
+    size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
+    held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
 
 
 @dataclass(slots=True)
@@ -409,9 +412,11 @@ class MultiTracker:
         t1 = t0 + t_pre
         t2 = time.perf_counter()
         contrast = 2.0 * field.delta
-        if t.fresh:
+        if t.fresh and t.contrast_ref <= 0.0:
+            # the contrast of the first acquisition stays the reference through losses: a
+            # re-acquisition in plain speckle must not set a reference of its own
             t.contrast_ref = contrast
-        elif contrast < p.min_contrast_fraction * t.contrast_ref:
+        if contrast < p.min_contrast_fraction * t.contrast_ref:
             return self._mark_lost(
                 t,
                 f"target contrast faded to {contrast / t.contrast_ref:.0%} of its acquisition",
@@ -448,10 +453,18 @@ class MultiTracker:
         self.timings.features_ms += (t3 - t2) * 1e3
         # ---- loss detection
         ratio = f.area / max(t.area, 1e-9)
+        size_jump = f.area / t.size_ref if t.size_ref > 0 else 1.0
         if f.area < p.min_area_px:
             reason = f"area {f.area:.0f} px below {p.min_area_px:g}"
+        elif t.fresh and not 1 / p.reacquire_size_factor <= size_jump <= p.reacquire_size_factor:
+            # re-acquired, but not at the size the target had: most likely with a neighbour
+            # that merged with it (the usual cause of the loss)
+            reason = f"re-acquired region x{size_jump:.2f} the target's size"
         elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
-            reason = f"area changed x{ratio:.2f} in one frame"
+            # most often the contour spilling into a touching dark neighbour (or shrinking
+            # away from a bright one): hold the target where the motion predicts it instead,
+            # not valid, and give up only when it persists
+            return self._hold(t, f"area changed x{ratio:.2f} in one frame", res, support)
         else:
             outside = 1.0 - inside_fraction(contour, roi, self._roi_depth)
             if outside > p.max_outside_fraction:
@@ -460,6 +473,7 @@ class MultiTracker:
                 reason = "contour intersects itself"
         if reason:
             return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)
+        t.held = 0
         if res.stop == STOP_CONVERGED:
             t.unconverged = 0
         else:
@@ -494,6 +508,8 @@ class MultiTracker:
         )
         converged = res.stop == STOP_CONVERGED
         valid = converged and qual >= p.min_quality
+        if valid:
+            t.size_ref = f.area
         if not converged:
             why = f"not converged (stopped by {res.stop})"
         elif not valid:
@@ -513,6 +529,23 @@ class MultiTracker:
             qual,
             support,
         )
+
+    def _hold(self, t: _Target, why: str, res, support: float) -> TargetResult:
+        """Refuse this frame's contour: the state coasts on the prediction, not valid."""
+        t.held += 1
+        if t.held > self.params.max_unconverged_frames:
+            return self._mark_lost(t, f"{why}, for {t.held} frames", res.iterations, res.stop)
+        if t.motion is not None:
+            m = t.motion
+            px, py, ratio = m.predicted()
+            t.q = moved(t.q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
+            t.geom = geometry(t.q, self._ops)
+            m.coast()
+            t.last_centre = (m.cx_px, m.cy_px)
+        return TargetResult(
+            t.target_id, STATUS_TRACKING, False, None, None, None, res.iterations, res.stop,
+            f"held: {why}", 0.0, support,
+        )  # fmt: skip
 
     def _mark_lost(
         self, t: _Target, reason: str, iterations: int = 0, stop: str = ""
@@ -545,6 +578,12 @@ class MultiTracker:
         )
         if not acq.ok:
             return self._lost(t, f"re-acquisition failed: {acq.reason}")
+        # the region found must be the size the target had: a neighbour that merged with it
+        # (the usual cause of the loss) would otherwise be taken for it
+        r = features(acq.q).area / max(t.size_ref or t.area, 1e-9)
+        factor = self.params.reacquire_size_factor
+        if r > factor or r < 1.0 / factor:
+            return self._lost(t, f"re-acquisition refused: region x{r:.2f} the target's size")
         q = acq.q.copy()
         n = q.shape[0] // 2
         q[0] += x0
