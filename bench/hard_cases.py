@@ -156,7 +156,7 @@ def track(
         f = next(o for o in out if o.target_id == res.target_id)
         run.valid[i] = f.valid
         run.lost[i] = f.status == TargetStatus.LOST
-        if f.status == TargetStatus.TRACKING:  # a contour was published (valid or not)
+        if f.status == TargetStatus.TRACKING and f.area_px > 0:  # a contour was published
             ex, ey = t[0] - f.cx_px, t[1] - f.cy_px
             run.centroid_px[i] = math.hypot(ex, ey)
             run.area_rel[i] = abs(f.area_px - t[2]) / t[2]

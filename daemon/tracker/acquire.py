@@ -1,20 +1,42 @@
-"""Acquisition: the scanner's image area, and a target's first contour from a seed point.
+"""Acquisition: a target's first contour from a seed point (or, without one, the darkest
+plausible region nearest the image centre), and the scanner's image area (``imagearea``).
 
-From a seed inside the target (thesis step 2, made automatic): multi-level Otsu on the
-filtered image inside the image area, the darkest class, an opening with a disk, the connected
-region containing (or nearest to) the seed, its outer boundary, re-sampled evenly, its
-descriptors. Without a seed the darkest plausible region nearest the image centre is taken.
+From a seed (thesis step 2, made automatic), in a window around it only:
+1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
+   contrast (-8 dB, CNR about 2 in the raw speckle) stands well clear of the speckle;
+2. the surround's level and the speckle's spread (median and interquartile range of the
+   window on the image area), the seed's level (median of a small disk): a seed not clearly
+   darker than the surround is in plain speckle and is refused, saying so;
+3. the region darker than the level halfway between seed and surround that holds the seed,
+   opened (speckle bridges), its holes filled;
+4. split from a touching or overlapping dark neighbour: the union of the disks of about half
+   the target's inscribed radius that fit in the region and reach the seed's (a waist
+   narrower than such a disk parts the two); then a closing seals notches;
+5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
+   harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
+   targets get fewer) and lowered further until the contour winds once without crossing itself;
+6. the region's contrast against its own surrounding ring checked again (a region that
+   leaked into the speckle fails it).
+
 Nothing plausible gives ``Acquisition(ok=False, reason=...)``, never an exception.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from daemon.tracker.descriptors import from_points, make_positive, resample_polygon
+from daemon.tracker.descriptors import (
+    from_points,
+    make_positive,
+    resample_polygon,
+    self_intersects,
+    to_points,
+)
+from daemon.tracker.imagearea import fill_holes, image_area  # noqa: F401  (re-exported)
 from daemon.tracker.potentials import PotentialParams, disk, smooth
 
 
@@ -24,6 +46,8 @@ class Acquisition:
     q: np.ndarray | None = None
     reason: str = ""
     area_px: float = 0.0
+    harmonics: int = 0  # harmonics the first contour uses (the higher ones are zero)
+    contrast: float = 0.0  # (surround - region level) / speckle spread of the filtered image
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,29 +61,15 @@ class AcquireParams:
     min_area_px: float
     max_area_fraction: float = 0.25  # of the image area
     min_solidity: float = 0.6
-    search_radius_px: float = 80.0  # how far from the seed a region may be
+    search_radius_px: float = 80.0  # how far from the seed a region may be (no seed: any)
     min_contrast: float = 0.8  # (ring - inside level) / interquartile range of the raw area
-
-
-def image_area(frame: np.ndarray, margin_px: int = 4, threshold: int = 6) -> np.ndarray:
-    """The scanner's image area as a uint8 0/1 mask: the largest bright-ish connected region,
-    closed and made convex (B-mode sectors and rectangles are convex), eroded by a margin.
-
-    Overlays (text, scales) are separate, smaller regions and drop out.
-    """
-    mask = (cv2.blur(frame, (5, 5)) > threshold).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
-    out = np.zeros(frame.shape, np.uint8)
-    if n <= 1:
-        out[:] = 1
-        return out
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    pts = cv2.findNonZero((labels == k).astype(np.uint8))
-    hull = cv2.convexHull(pts)
-    cv2.fillPoly(out, [hull], 1)
-    if margin_px > 0:
-        out = cv2.erode(out, disk(margin_px))
-    return out
+    max_radius_px: float = 100.0  # the largest target the window around a seed holds
+    extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
+    min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
+    min_region_contrast: float = 1.8  # surround ring - region, likewise
+    split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
+    level_fraction: float = 0.6  # the mask's level from the seed's (0) to the surround's (1)
+    min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
 
 
 def polygon_area_mask(shape: tuple[int, int], polygon: np.ndarray) -> np.ndarray:
@@ -100,6 +110,177 @@ def multi_otsu_thresholds(values: np.ndarray, classes: int) -> np.ndarray:
     return np.array(sorted(cuts))
 
 
+# --------------------------------------------------------------------------- shared steps
+def harmonics_for(perimeter_px: float, params: AcquireParams) -> int:
+    """Harmonics a boundary of this length may carry: none with a wavelength below
+    ``min_wavelength_px``, at least 2, at most the design's."""
+    return int(min(params.harmonics, max(2, math.floor(perimeter_px / params.min_wavelength_px))))
+
+
+def limit_harmonics(q: np.ndarray, h_eff: int) -> np.ndarray:
+    """q with the harmonics above ``h_eff`` set to zero (same length)."""
+    n = q.shape[0] // 2
+    h = (n - 1) // 2
+    out = q.copy()
+    if h_eff < h:
+        for base in (0, n):
+            out[base + 1 + h_eff : base + 1 + h] = 0.0  # a_l / c_l
+            out[base + 1 + h + h_eff : base + n] = 0.0  # b_l / d_l
+    return out
+
+
+def contour_from_boundary(
+    boundary: np.ndarray, params: AcquireParams
+) -> tuple[np.ndarray, int] | None:
+    """Descriptors of a closed pixel boundary, with the harmonics limited by its length and
+    lowered until the contour winds once without crossing itself; None if none does."""
+    pts = boundary.reshape(-1, 2).astype(float)
+    closed = np.vstack([pts, pts[:1]])
+    perimeter = float(np.hypot(*np.diff(closed, axis=0).T).sum())
+    even = resample_polygon(pts, params.points)
+    full = make_positive(from_points(even, params.harmonics))
+    step = max(1, params.points // 64)
+    for h_eff in range(harmonics_for(perimeter, params), 0, -1):
+        q = limit_harmonics(full, h_eff)
+        if not self_intersects(to_points(q, params.points)[::step]):
+            return make_positive(q), h_eff
+    return None
+
+
+def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
+    """Climb the distance map from (x, y) to its local maximum: (radius, x, y)."""
+    h, w = dist.shape
+    for _ in range(8):
+        r = max(int(dist[y, x]), 1)
+        y0, y1, x0, x1 = max(y - r, 0), min(y + r + 1, h), max(x - r, 0), min(x + r + 1, w)
+        patch = dist[y0:y1, x0:x1]
+        k = int(np.argmax(patch))
+        ny, nx = y0 + k // patch.shape[1], x0 + k % patch.shape[1]
+        if dist[ny, nx] <= dist[y, x]:
+            break
+        x, y = nx, ny
+    return float(dist[y, x]), x, y
+
+
+def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
+    """The part of ``region`` (uint8 0/1) that disks of ``fraction`` times its inscribed
+    radius at the seed sweep out from there: parts a neighbour joined by a narrower waist."""
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, cx, cy = _inscribed_radius(dist, x, y)
+    rho = int(fraction * r_in)
+    if rho < 2:
+        return region
+    core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
+    n, labels = cv2.connectedComponents(core, connectivity=8)
+    k = labels[cy, cx]
+    if n <= 2 or k == 0:
+        return region  # one core: nothing to part
+    swept = cv2.dilate((labels == k).astype(np.uint8), disk(rho + 1))
+    return swept & region
+
+
+# --------------------------------------------------------------------------- from a seed
+def _seed_window(
+    shape: tuple[int, int], seed: tuple[float, float], params: AcquireParams
+) -> tuple[int, int, int, int]:
+    half = int(params.max_radius_px + params.search_radius_px / 2)
+    h, w = shape
+    sx, sy = int(round(seed[0])), int(round(seed[1]))
+    return max(sx - half, 0), max(sy - half, 0), min(sx + half + 1, w), min(sy + half + 1, h)
+
+
+def acquire_from_seed(
+    frame: np.ndarray,
+    roi: np.ndarray,
+    seed: tuple[float, float],
+    pot: PotentialParams,
+    params: AcquireParams,
+    exclude: np.ndarray | None = None,
+) -> Acquisition:
+    """A first contour around a seed inside the target (steps in the module docstring)."""
+    x0, y0, x1, y1 = _seed_window(frame.shape, seed, params)
+    sx, sy = int(round(seed[0])) - x0, int(round(seed[1])) - y0
+    on = roi[y0:y1, x0:x1] > 0
+    if exclude is not None:
+        on &= exclude[y0:y1, x0:x1] == 0
+    if not on[sy, sx]:
+        where = "on a target already tracked" if roi[sy + y0, sx + x0] else "off the image area"
+        return Acquisition(False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is {where}")
+    g = smooth(frame[y0:y1, x0:x1], pot)
+    if params.extra_sigma_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), params.extra_sigma_px)
+    vals = g[on]
+    q25, surround, q75 = np.percentile(vals, [25, 50, 75])
+    spread = max(float(q75 - q25), 1.0)
+    sd = disk(3)
+    r = sd.shape[0] // 2
+    patch = g[max(sy - r, 0) : sy + r + 1, max(sx - r, 0) : sx + r + 1]
+    seed_level = float(np.median(patch))
+    seed_contrast = (float(surround) - seed_level) / spread
+    if seed_contrast < params.min_seed_contrast:
+        return Acquisition(
+            False,
+            reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: its level is "
+            f"{seed_contrast:.2f} interquartile ranges below the surround "
+            f"(a target needs {params.min_seed_contrast:g})",
+            contrast=seed_contrast,
+        )
+    level = seed_level + params.level_fraction * (float(surround) - seed_level)
+    dark = ((g < level) & on).astype(np.uint8)
+    if params.morph_radius_px > 0:
+        opened = cv2.morphologyEx(dark, cv2.MORPH_OPEN, disk(params.morph_radius_px))
+        if opened[sy, sx]:  # a target smaller than the disk keeps the unopened mask
+            dark = opened
+    n, labels = cv2.connectedComponents(dark, connectivity=8)
+    k = labels[sy, sx]
+    if k == 0:
+        return Acquisition(
+            False, reason=f"no dark region at the seed ({seed[0]:.0f}, {seed[1]:.0f})"
+        )
+    region = fill_holes((labels == k).astype(np.uint8))
+    region = split_at_seed(region, sx, sy, params.split_fraction)
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on)
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    inside = [c for c in cnts if cv2.pointPolygonTest(c, (float(sx), float(sy)), False) >= 0]
+    c = max(inside or cnts, key=cv2.contourArea)
+    area = float(cv2.contourArea(c))
+    if area < params.min_area_px:
+        return Acquisition(
+            False, reason=f"dark region at the seed too small ({area:.0f} < "
+            f"{params.min_area_px:g} px)"
+        )
+    if area > params.max_area_fraction * float(np.count_nonzero(roi)):
+        return Acquisition(False, reason="dark region at the seed too large for a target")
+    bx, by, bw, bh = cv2.boundingRect(c)
+    touches = bx <= 0 or by <= 0 or bx + bw >= on.shape[1] or by + bh >= on.shape[0]
+    if touches and (x0 > 0 or y0 > 0 or x1 < frame.shape[1] or y1 < frame.shape[0]):
+        return Acquisition(
+            False, reason=f"dark region at the seed larger than {params.max_radius_px:g} px "
+            "in radius (leaks into its surroundings)"
+        )
+    contrast = _ring_contrast(g, region, on, spread)
+    if contrast < params.min_region_contrast:
+        return Acquisition(
+            False, reason=f"dark region at the seed hardly darker than its surroundings "
+            f"(contrast {contrast:.2f} interquartile ranges, need "
+            f"{params.min_region_contrast:g})", contrast=contrast,
+        )
+    fit = contour_from_boundary(c.reshape(-1, 2) + (x0, y0), params)
+    if fit is None:
+        return Acquisition(False, reason="the region's boundary gives no simple contour")
+    q, h_eff = fit
+    return Acquisition(True, q=q, area_px=area, harmonics=h_eff, contrast=contrast)
+
+
+def _ring_contrast(g: np.ndarray, region: np.ndarray, on: np.ndarray, spread: float) -> float:
+    """(median of the ring 3..9 px outside the region - median inside) / spread."""
+    ring = (cv2.dilate(region, disk(9)) > 0) & (cv2.dilate(region, disk(3)) == 0) & on
+    if not ring.any():
+        return 0.0
+    return (float(np.median(g[ring])) - float(np.median(g[region > 0]))) / spread
+
+
+# --------------------------------------------------------------------------- no seed
 def acquire(
     frame: np.ndarray,
     roi: np.ndarray,
@@ -115,33 +296,44 @@ def acquire(
     ys, xs = np.nonzero(roi)
     if xs.size == 0:
         return Acquisition(False, reason="no image area in the frame")
-    if seed_xy is None:
-        seed = (float(xs.mean()), float(ys.mean()))
-        search = float("inf")
-    else:
+    if seed_xy is not None:
         seed = (float(seed_xy[0]), float(seed_xy[1]))
-        search = params.search_radius_px
         h, w = frame.shape
-        if not (0 <= seed[0] < w and 0 <= seed[1] < h):
+        if not (math.isfinite(seed[0]) and math.isfinite(seed[1])) or not (
+            0 <= seed[0] < w and 0 <= seed[1] < h
+        ):
             return Acquisition(
                 False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) outside the frame"
             )
+        return acquire_from_seed(frame, roi, seed, pot, params, exclude)
+    return _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
+                            exclude)
+
+
+def _acquire_darkest(
+    frame: np.ndarray,
+    roi: np.ndarray,
+    centre: tuple[float, float],
+    pot: PotentialParams,
+    params: AcquireParams,
+    exclude: np.ndarray | None,
+) -> Acquisition:
+    """Multi-level Otsu on the image area, the darkest class, opened, its compact regions
+    darker than their surroundings; the one nearest ``centre``, cleaned (holes filled,
+    notches closed, outer boundary)."""
     g = smooth(frame, pot)
     g8 = np.clip(g, 0, 255).astype(np.uint8)
-    inside = g8[roi > 0]
-    cuts = multi_otsu_thresholds(inside, params.otsu_levels)
+    cuts = multi_otsu_thresholds(g8[roi > 0], params.otsu_levels)
     dark = ((g8 < cuts[0]) & (roi > 0)).astype(np.uint8)
     if exclude is not None:
         dark &= (exclude == 0).astype(np.uint8)
     if params.morph_radius_px > 0:
         dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, disk(params.morph_radius_px))
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(dark, connectivity=8)
-    roi_area = float(xs.size)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    roi_area = float(np.count_nonzero(roi))
     q25, q75 = np.percentile(frame[roi > 0], [25, 75])  # the raw speckle's spread
     spread = max(float(q75 - q25), 1.0)
     best, best_score, why = None, np.inf, "no dark region found"
-    sx, sy = int(round(seed[0])), int(round(seed[1]))
-    seed_label = labels[sy, sx] if 0 <= sy < labels.shape[0] and 0 <= sx < labels.shape[1] else 0
     for k in range(1, n):
         area = float(stats[k, cv2.CC_STAT_AREA])
         if area < params.min_area_px:
@@ -150,18 +342,18 @@ def acquire(
         if area > params.max_area_fraction * roi_area:
             why = "dark region too large for a target"
             continue
-        comp = (labels == k).astype(np.uint8)
-        cnts, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        x, y, w_, h_ = stats[k, :4]
+        pad = 10
+        sl = np.s_[max(y - pad, 0) : y + h_ + pad, max(x - pad, 0) : x + w_ + pad]
+        local = fill_holes((labels[sl] == k).astype(np.uint8))
+        local = cv2.morphologyEx(local, cv2.MORPH_CLOSE, disk(3))
+        cnts, _ = cv2.findContours(local, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         c = max(cnts, key=cv2.contourArea)
         hull_area = cv2.contourArea(cv2.convexHull(c))
         solidity = cv2.contourArea(c) / hull_area if hull_area > 0 else 0.0
         if solidity < params.min_solidity:
             why = f"dark regions not compact (solidity < {params.min_solidity:g})"
             continue
-        x, y, w_, h_ = stats[k, :4]
-        pad = 10
-        sl = np.s_[max(y - pad, 0) : y + h_ + pad, max(x - pad, 0) : x + w_ + pad]
-        local = comp[sl]
         ring = (cv2.dilate(local, disk(8)) > 0) & (cv2.dilate(local, disk(2)) == 0)
         ring &= roi[sl] > 0
         if not ring.any():
@@ -170,21 +362,15 @@ def acquire(
         if contrast < params.min_contrast:
             why = f"no region darker than its surroundings (contrast {contrast:.2f} IQR)"
             continue
-        if k == seed_label:
-            dist = 0.0
-        else:
-            d = cv2.pointPolygonTest(c, seed, True)
-            dist = max(-d, 0.0)
-        if dist > search:
-            why = f"no dark region within {search:g} px of the seed"
-            continue
-        # nearest first; among regions containing the seed, the seed's own
-        score = dist
+        c = c + (sl[1].start, sl[0].start)
+        d = cv2.pointPolygonTest(c, centre, True)
+        score = max(-d, 0.0)
         if score < best_score:
             best, best_score = c, score
     if best is None:
         return Acquisition(False, reason=why)
-    boundary = best.reshape(-1, 2).astype(float)
-    even = resample_polygon(boundary, params.points)
-    q = make_positive(from_points(even, params.harmonics))
-    return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)))
+    fit = contour_from_boundary(best.reshape(-1, 2), params)
+    if fit is None:
+        return Acquisition(False, reason="the region's boundary gives no simple contour")
+    q, h_eff = fit
+    return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)), harmonics=h_eff)
