@@ -5,8 +5,10 @@ From a seed (thesis step 2, made automatic), in a window around it only:
 1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
    contrast (-8 dB, CNR about 2 in the raw speckle) stands well clear of the speckle;
 2. the surround's level and the speckle's spread (median and interquartile range of the
-   window on the image area), the seed's level (median of a small disk): a seed not clearly
-   darker than the surround is in plain speckle and is refused, saying so;
+   window on the image area), the seed's level (median of a small square): a seed not clearly
+   darker than the surround moves to the darkest point within the search radius (a seed
+   beside a small target, a target moved off its last centre), and if that is no darker it
+   is in plain speckle and is refused, saying so;
 3. the region darker than the level halfway between seed and surround that holds the seed,
    opened (speckle bridges), its holes filled;
 4. split from a touching or overlapping dark neighbour: the union of the disks of about half
@@ -66,7 +68,7 @@ class AcquireParams:
     max_radius_px: float = 100.0  # the largest target the window around a seed holds
     extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
     min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
-    min_region_contrast: float = 1.8  # surround ring - region, likewise
+    min_region_contrast: float = 2.3  # surround ring - region, likewise
     split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
     level_fraction: float = 0.6  # the mask's level from the seed's (0) to the surround's (1)
     min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
@@ -212,19 +214,23 @@ def acquire_from_seed(
     vals = g[on]
     q25, surround, q75 = np.percentile(vals, [25, 50, 75])
     spread = max(float(q75 - q25), 1.0)
-    sd = disk(3)
-    r = sd.shape[0] // 2
-    patch = g[max(sy - r, 0) : sy + r + 1, max(sx - r, 0) : sx + r + 1]
-    seed_level = float(np.median(patch))
+    seed_level = _level_at(g, sx, sy)
     seed_contrast = (float(surround) - seed_level) / spread
     if seed_contrast < params.min_seed_contrast:
-        return Acquisition(
-            False,
-            reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: its level is "
-            f"{seed_contrast:.2f} interquartile ranges below the surround "
-            f"(a target needs {params.min_seed_contrast:g})",
-            contrast=seed_contrast,
-        )
+        # the seed beside a target (or a target moved off its last centre): the darkest
+        # point within the search radius, if that is a target's level
+        nx, ny = _darkest_near(g, on, sx, sy, params.search_radius_px)
+        level = _level_at(g, nx, ny)
+        if (float(surround) - level) / spread < params.min_seed_contrast:
+            return Acquisition(
+                False,
+                reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: its level "
+                f"is {seed_contrast:.2f} interquartile ranges below the surround (a target "
+                f"needs {params.min_seed_contrast:g}), and no darker spot within "
+                f"{params.search_radius_px:g} px",
+                contrast=seed_contrast,
+            )
+        sx, sy, seed_level = nx, ny, level
     level = seed_level + params.level_fraction * (float(surround) - seed_level)
     dark = ((g < level) & on).astype(np.uint8)
     if params.morph_radius_px > 0:
@@ -270,6 +276,26 @@ def acquire_from_seed(
         return Acquisition(False, reason="the region's boundary gives no simple contour")
     q, h_eff = fit
     return Acquisition(True, q=q, area_px=area, harmonics=h_eff, contrast=contrast)
+
+
+def _level_at(g: np.ndarray, x: int, y: int, radius_px: int = 3) -> float:
+    """Median of the image in a small square around (x, y)."""
+    r = radius_px
+    return float(np.median(g[max(y - r, 0) : y + r + 1, max(x - r, 0) : x + r + 1]))
+
+
+def _darkest_near(
+    g: np.ndarray, on: np.ndarray, x: int, y: int, radius_px: float
+) -> tuple[int, int]:
+    """The darkest pixel of ``g`` on the image area within ``radius_px`` of (x, y)."""
+    h, w = g.shape
+    r = int(radius_px)
+    y0, y1, x0, x1 = max(y - r, 0), min(y + r + 1, h), max(x - r, 0), min(x + r + 1, w)
+    yy, xx = np.ogrid[y0 - y : y1 - y, x0 - x : x1 - x]
+    near = (xx * xx + yy * yy <= r * r) & on[y0:y1, x0:x1]
+    patch = np.where(near, g[y0:y1, x0:x1], np.inf)
+    k = int(np.argmin(patch))
+    return x0 + k % patch.shape[1], y0 + k // patch.shape[1]
 
 
 def _ring_contrast(g: np.ndarray, region: np.ndarray, on: np.ndarray, spread: float) -> float:
@@ -374,3 +400,42 @@ def _acquire_darkest(
         return Acquisition(False, reason="the region's boundary gives no simple contour")
     q, h_eff = fit
     return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)), harmonics=h_eff)
+
+
+# --------------------------------------------------------------------------- re-acquisition
+def _failure_kind(reason: str) -> str:
+    """A loss reason without its figures ("area changed x1.90 in one frame" -> "area changed
+    x in one frame"), so the same failure with other numbers counts as the same."""
+    return " ".join("".join(ch for ch in reason if not (ch.isdigit() or ch in ".%")).split())
+
+
+@dataclass(slots=True)
+class ReacquireGuard:
+    """Stops a re-acquisition loop: a target re-acquired and lost again on its first frame for
+    the same reason ``limit`` times in a row is not re-acquired again (the frame's content
+    gives the same bad start each time). Any frame tracked after an acquisition resets it.
+
+    The tracker calls ``lost_fresh(reason)`` when a target just acquired (or re-acquired) is
+    lost on its first frame, ``tracked()`` after a frame it tracked, and checks ``blocked``
+    (the reason to report, or "") before re-acquiring.
+    """
+
+    limit: int = 2
+    kind: str = ""
+    count: int = 0
+    blocked: str = ""
+
+    def lost_fresh(self, reason: str) -> bool:
+        """Count a loss on the first frame after acquisition; True when it blocks."""
+        kind = _failure_kind(reason)
+        self.count = self.count + 1 if kind == self.kind else 1
+        self.kind = kind
+        if self.count >= self.limit:
+            self.blocked = (
+                f"re-acquisition stopped: lost {self.count} times in a row on the first frame "
+                f"after acquisition ({reason})"
+            )
+        return bool(self.blocked)
+
+    def tracked(self) -> None:
+        self.kind, self.count, self.blocked = "", 0, ""
