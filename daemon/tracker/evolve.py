@@ -21,6 +21,7 @@ from daemon.tracker.potentials import ForceField
 STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
+ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region force's bound
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +148,12 @@ def evolve(
     ref: np.ndarray | None = None
     if relevel_px is not None and region and field.smoothed is not None:
         ref = geo[:n2] @ q
+    # anchored points (no contrast across them) are held at their start along the normal
+    anchor = field.anchor if region else None
+    v0 = geo @ q
+    p0 = v0[:n2].reshape(N, 2)
+    rot0 = v0[n2:].reshape(N, 2)
+    n0 = rot0 / (np.hypot(rot0[:, 0], rot0[:, 1])[:, None] + np.float32(1e-12))
     relevels = 0
     stop = STOP_MAX_ITER
     it = 0
@@ -170,6 +177,7 @@ def evolve(
                     field.relevel(v[:n2].reshape(N, 2), v[n2:].reshape(N, 2))
                     gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
                     lo = -hi
+                    anchor = field.anchor
                     ref = v[:n2]
                     relevels += 1
             s = cv2.remap(
@@ -178,6 +186,10 @@ def evolve(
             )[0]  # fmt: skip  (N, 3): fx, fy, g
             if region:
                 w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
+                if anchor is not None:
+                    d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
+                    hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0) * hi
+                    w = np.where(anchor, hold, w)
                 F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
                 F += s[:, :2]
                 F = F.ravel()

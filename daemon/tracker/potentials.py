@@ -22,7 +22,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-RISE_FLOOR = 0.5  # of the contour-wide contrast, for the per-point levels
+ANCHOR_FRACTION = 0.3  # of the contour-wide contrast: below it a point has no edge across
+RISE_FLOOR = 0.5  # of the per-point contrast the contour had in its last trusted frame
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +69,11 @@ class ForceField:
     params: PotentialParams | None = None
     ring_px: int = 12
     local: bool = True
+    rise: np.ndarray | None = None  # per-point outside minus inside level (local levels)
+    rise_floor: np.ndarray | None = None
+    # points with no contrast across them (a dark neighbour touching the target there): the
+    # evolution holds them where the frame began instead of the region force
+    anchor: np.ndarray | None = None
 
     def relevel(self, points: np.ndarray, rot: np.ndarray) -> None:
         """Re-take the region gains on the contour where it is now (window coordinates,
@@ -77,9 +83,13 @@ class ForceField:
             return
         speed = np.hypot(rot[:, 0], rot[:, 1])
         normals = rot / (speed[:, None] + 1e-12)
-        _, _, self.region_gain, self.region_offset, self.region_bound = region_terms(
-            self.smoothed, points, normals, speed, self.params, self.ring_px, self.local
-        )
+        m_in, m_out, self.region_gain, self.region_offset, self.region_bound, self.rise = (
+            region_terms(
+                self.smoothed, points, normals, speed, self.params, self.ring_px, self.local,
+                self.rise_floor,
+            )
+        )  # fmt: skip
+        self.anchor = anchors(self.rise, m_in, m_out)
 
 
 def disk(radius: int) -> np.ndarray:
@@ -194,29 +204,44 @@ def region_terms(
     p: PotentialParams,
     ring_px: int = 12,
     local: bool = True,
-) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray]:
-    """(inside level, outside level, region gain, offset and bound per point) for a contour
-    on the smoothed window ``g``: the region force at point i is
-    clip(offset_i - gain_i g, -bound_i, bound_i) along the rotated tangent (see ForceField).
-    Cheap (one sampling of the rings), so the evolution re-takes it as the contour moves."""
+    rise_floor: np.ndarray | None = None,
+) -> tuple[float, float, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """(inside level, outside level, region gain, offset and bound per point, per-point
+    contrast or None) for a contour on the smoothed window ``g``: the region force at point i
+    is clip(offset_i - gain_i g, -bound_i, bound_i) along the rotated tangent (see
+    ForceField). Cheap (one sampling of the rings), so the evolution re-takes it as the
+    contour moves. ``rise_floor`` (per point, with local levels) is the least contrast a
+    point's level assumes: where the outside ring is dark, because the contour part lies in
+    the target (a sudden stop the prediction did not foresee), the level stays between the
+    classes the point saw in its last trusted frame; a dark neighbour touching the target
+    from the start has no such floor, and the contour does not flow into it."""
     m_in, m_out, out_i, in_i = contour_levels(g, contour_window, normals, ring_px)
     if not local:
         m_in, m_out = _placed_levels(g, m_in, m_out)
     delta = max((m_out - m_in) / 2.0, 1.0)
     if p.local_levels and local:
-        # outside minus inside level, per point, at least a part of the contour-wide
-        # contrast: where the outside ring is dark too (a contour part that lies within the
-        # target, after a miss of the prediction) the level stays between the two classes
-        rise = np.maximum(out_i - in_i, max(RISE_FLOOR * (m_out - m_in), 2.0))
+        rise = np.maximum(out_i - in_i, 2.0)  # outside minus inside level, per point
+        if rise_floor is not None:
+            rise = np.maximum(rise, rise_floor)
         inv_delta, level = 2.0 / rise, in_i + p.region_level * rise
     else:
+        rise = None
         inv_delta, level = 1.0 / delta, m_in + p.region_level * (m_out - m_in)
     scale = p.w_region / (speed + 1e-6)
     gain = scale * inv_delta
     return (
         m_in, m_out, gain.astype(np.float32), (gain * level).astype(np.float32),
-        scale.astype(np.float32),
+        scale.astype(np.float32), rise,
     )  # fmt: skip
+
+
+def anchors(rise: np.ndarray | None, m_in: float, m_out: float) -> np.ndarray | None:
+    """The points whose per-point contrast is below ANCHOR_FRACTION of the contour-wide one
+    (None when there are none, or without local levels)."""
+    if rise is None:
+        return None
+    low = rise < ANCHOR_FRACTION * (m_out - m_in)
+    return low if low.any() else None
 
 
 def force_field(
@@ -229,6 +254,7 @@ def force_field(
     p: PotentialParams,
     ring_px: int = 12,
     local: bool = True,
+    rise_floor: np.ndarray | None = None,
 ) -> ForceField:
     """The force field of the combined potential on one window.
 
@@ -240,8 +266,8 @@ def force_field(
     acquired may still lie well inside the target, where local levels would mislead).
     """
     g = smooth(window_u8, p)
-    m_in, m_out, gain, offset, scale = region_terms(
-        g, contour_window, normals, speed, p, ring_px, local
+    m_in, m_out, gain, offset, scale, rise = region_terms(
+        g, contour_window, normals, speed, p, ring_px, local, rise_floor
     )
     delta = max((m_out - m_in) / 2.0, 1.0)
 
@@ -281,5 +307,6 @@ def force_field(
         fx = fy = np.zeros_like(g)
     stack = cv2.merge([fx, fy, g])
     return ForceField(
-        stack, origin_px, delta, p.w_region, gain, offset, scale, g, p, ring_px, local
-    )
+        stack, origin_px, delta, p.w_region, gain, offset, scale, g, p, ring_px, local, rise,
+        rise_floor, anchors(rise, m_in, m_out),
+    )  # fmt: skip

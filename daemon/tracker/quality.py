@@ -11,7 +11,9 @@ dark neighbour, converges too). What does:
 - residual creep: the last windowed mean displacement against the tolerance;
 - the prediction's miss (px, against the target's size) and the area rate beyond the
   predicted one: a jump the motion model did not expect;
-- the region contrast against the contrast at acquisition.
+- the region contrast against the contrast at acquisition;
+- the target's size: the filter chain places an edge within about a pixel, so below a radius
+  of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says.
 
 Each gives a factor in 0..1 and the quality is their product: any one piece of evidence
 against the contour is enough to lower it (fail safe).
@@ -28,6 +30,7 @@ import numpy as np
 
 SUPPORT_FULL = 0.85  # edge support at which the support factor reaches 1
 SUPPORT_NONE = 0.45  # ... and 0
+EDGE_PRECISION_PX = 1.0  # how well the filtered image places an edge (bias included)
 MIN_STEP_FRACTION = 0.3  # a crossing needs a step of this part of the reference contrast
 
 
@@ -87,4 +90,7 @@ def quality(e: Evidence) -> float:
     f_miss = 1.0 - 0.5 * _ramp(e.miss_px, 3.0 + 0.1 * e.size_px, 3.0 + 0.4 * e.size_px)
     f_area = _ramp(e.area_rate, 0.25, 0.08)
     f_contrast = _ramp(e.contrast_ratio, 0.35, 0.6)
-    return f_support * f_creep * f_miss * f_area * f_contrast
+    # relative area precision of a ~1 px edge placement on a disc of the same area
+    radius_px = e.size_px / math.sqrt(math.pi)
+    f_size = _ramp(2.0 * EDGE_PRECISION_PX / max(radius_px, 1e-9), 0.17, 0.12)
+    return f_support * f_creep * f_miss * f_area * f_contrast * f_size

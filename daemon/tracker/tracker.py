@@ -43,7 +43,7 @@ from daemon.tracker.moments import (
     features_from_moments,
     sampled_moments,
 )
-from daemon.tracker.potentials import PotentialParams, force_field
+from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
@@ -109,6 +109,8 @@ class _Target:
     last_centre: tuple[float, float] = (0.0, 0.0)
     contrast_ref: float = 0.0  # inside/outside level difference when acquired
     motion: MotionState | None = None  # None until the first frame after acquisition
+    seeded: bool = False  # acquired from the image (its contour lies on the edges already)
+    rise_ref: np.ndarray | None = None  # per-point contrast in the last valid frame
     size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
     held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
 
@@ -270,7 +272,9 @@ class MultiTracker:
         )
         if not acq.ok:
             return None, acq
-        self._start(tid, acq.q)
+        q = acq.q
+        self._start(tid, q)
+        self._targets[tid].seeded = True
         return tid, acq
 
     def acquire_ellipse(
@@ -392,7 +396,10 @@ class MultiTracker:
                 geom.speed,
                 (x0, y0),
                 p.potential,
-                local=not t.fresh,
+                # a contour just placed from an ellipse or polygon may lie well inside or
+                # outside the target: its first round takes the window's class levels
+                local=not t.fresh or k > 0 or t.seeded,
+                rise_floor=None if t.fresh or t.rise_ref is None else RISE_FLOOR * t.rise_ref,
             )
             t_pre += time.perf_counter() - ta
             res = evolve(
@@ -437,7 +444,9 @@ class MultiTracker:
         )
         support = float(np.count_nonzero(supported)) / supported.shape[0]
         speed = geom.speed
+        resampled = False
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
+            resampled = True
             # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
             # length (thesis step 5)
             q = resample_descriptors(q, p.design.points)
@@ -510,6 +519,7 @@ class MultiTracker:
         valid = converged and qual >= p.min_quality
         if valid:
             t.size_ref = f.area
+            t.rise_ref = field.rise if not resampled else None
         if not converged:
             why = f"not converged (stopped by {res.stop})"
         elif not valid:
@@ -590,6 +600,7 @@ class MultiTracker:
         q[n] += y0
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
+        t.seeded, t.rise_ref = True, None
         t.geom = geometry(q, self._ops)
         return TargetResult(
             t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"
