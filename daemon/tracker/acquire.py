@@ -11,9 +11,10 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    is in plain speckle and is refused, saying so;
 3. the region darker than the level halfway between seed and surround that holds the seed,
    opened (speckle bridges), its holes filled;
-4. split from a touching or overlapping dark neighbour: the union of the disks of about half
-   the target's inscribed radius that fit in the region and reach the seed's (a waist
-   narrower than such a disk parts the two); then a closing seals notches;
+4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
+   inscribed radius the region falls into cores, one per blob (a waist narrower than that
+   parts them), and each pixel goes to the nearest core, which cuts across the waist; then
+   a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -165,8 +166,9 @@ def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int
 
 
 def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
-    """The part of ``region`` (uint8 0/1) that disks of ``fraction`` times its inscribed
-    radius at the seed sweep out from there: parts a neighbour joined by a narrower waist."""
+    """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
+    region eroded by ``fraction`` of the inscribed radius at the seed falls into cores, and
+    each pixel goes to the nearest core, which parts the region across the waist."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
     rho = int(fraction * r_in)
@@ -177,8 +179,15 @@ def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.nda
     k = labels[cy, cx]
     if n <= 2 or k == 0:
         return region  # one core: nothing to part
-    swept = cv2.dilate((labels == k).astype(np.uint8), disk(rho + 1))
-    return swept & region
+    # each pixel of the region goes to the nearest core: the cut runs across the waist
+    nearest = np.full(region.shape, np.inf, np.float32)
+    owner = np.zeros(region.shape, np.int32)
+    for j in range(1, n):
+        d = cv2.distanceTransform((labels != j).astype(np.uint8), cv2.DIST_L2, 3)
+        closer = d < nearest
+        nearest[closer] = d[closer]
+        owner[closer] = j
+    return ((owner == k) & (region > 0)).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------- from a seed
@@ -231,6 +240,10 @@ def acquire_from_seed(
                 contrast=seed_contrast,
             )
         sx, sy, seed_level = nx, ny, level
+        at = (f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: the darkest spot "
+              f"within {params.search_radius_px:g} px, at ({nx + x0}, {ny + y0}),")
+    else:
+        at = f"the dark region at the seed ({seed[0]:.0f}, {seed[1]:.0f})"
     level = seed_level + params.level_fraction * (float(surround) - seed_level)
     dark = ((g < level) & on).astype(np.uint8)
     if params.morph_radius_px > 0:
@@ -241,7 +254,7 @@ def acquire_from_seed(
     k = labels[sy, sx]
     if k == 0:
         return Acquisition(
-            False, reason=f"no dark region at the seed ({seed[0]:.0f}, {seed[1]:.0f})"
+            False, reason=f"{at} holds no region darker than the level"
         )
     region = fill_holes((labels == k).astype(np.uint8))
     region = split_at_seed(region, sx, sy, params.split_fraction)
@@ -252,24 +265,24 @@ def acquire_from_seed(
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
         return Acquisition(
-            False, reason=f"dark region at the seed too small ({area:.0f} < "
-            f"{params.min_area_px:g} px)"
+            False, reason=f"{at} is too small for a target ({area:.0f} < "
+            f"{params.min_area_px:g} px): plain speckle"
         )
     if area > params.max_area_fraction * float(np.count_nonzero(roi)):
-        return Acquisition(False, reason="dark region at the seed too large for a target")
+        return Acquisition(False, reason=f"{at} is too large for a target")
     bx, by, bw, bh = cv2.boundingRect(c)
     touches = bx <= 0 or by <= 0 or bx + bw >= on.shape[1] or by + bh >= on.shape[0]
     if touches and (x0 > 0 or y0 > 0 or x1 < frame.shape[1] or y1 < frame.shape[0]):
         return Acquisition(
-            False, reason=f"dark region at the seed larger than {params.max_radius_px:g} px "
-            "in radius (leaks into its surroundings)"
+            False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
+            "leaks into its surroundings)"
         )
     contrast = _ring_contrast(g, region, on, spread)
     if contrast < params.min_region_contrast:
         return Acquisition(
-            False, reason=f"dark region at the seed hardly darker than its surroundings "
-            f"(contrast {contrast:.2f} interquartile ranges, need "
-            f"{params.min_region_contrast:g})", contrast=contrast,
+            False, reason=f"{at} is only {contrast:.2f} interquartile ranges darker than its "
+            f"surroundings (a target needs {params.min_region_contrast:g}): plain speckle",
+            contrast=contrast,
         )
     fit = contour_from_boundary(c.reshape(-1, 2) + (x0, y0), params)
     if fit is None:

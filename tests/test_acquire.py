@@ -1,0 +1,267 @@
+"""Acquisition on realistic frames: the image area of a scanner layout, first contours from a
+seed at low contrast, small sizes and beside dark neighbours, plain speckle refused, the first
+contour winding once, and the re-acquisition guard."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from daemon.config import Settings
+from daemon.drivers import phantom as ph
+from daemon.tracker.acquire import (
+    AcquireParams,
+    ReacquireGuard,
+    acquire,
+    contour_from_boundary,
+    harmonics_for,
+    limit_harmonics,
+)
+from daemon.tracker.descriptors import harmonics_of, self_intersects, to_points
+from daemon.tracker.imagearea import fill_holes, image_area
+from daemon.tracker.moments import features
+from daemon.tracking import TrackingPipeline, track_params
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+PARAMS = track_params(Settings())
+
+
+def first_sample_frame(name: str) -> tuple[np.ndarray, dict]:
+    if not SAMPLES.is_dir():
+        pytest.skip(f"shared sample data not found at {SAMPLES}")
+    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    return np.ascontiguousarray(frame[:, :, 0]), truth
+
+
+def seed_acquire(image: np.ndarray, x: float, y: float, params: AcquireParams | None = None):
+    return acquire(image, image_area(image, 4), (x, y), PARAMS.potential, params or PARAMS.acquire)
+
+
+# --------------------------------------------------------------------------- image area
+@pytest.mark.parametrize("sequence", ["scanner_linear", "scanner_sector", "scanner_sector_axial",
+                                      "lateral", "distractor"])
+def test_image_area_leaves_out_ruler_annotations_and_black_gaps(sequence: str) -> None:
+    image, _ = ph.render(sequence, 0)
+    truth = ph.image_area_mask(sequence)
+    found = image_area(image, 4) > 0
+    # nothing of the ruler, the annotations or the black beside the image (a few pixels of
+    # anti-aliased glyph fringe against the image's top edge may stay)
+    assert np.count_nonzero(found & ~truth) < 100
+    assert not (found & ~truth)[:, ph.BMODE_X1_PX + 1 :].any()  # ruler, labels, gap
+    # and all of the image but the margin (and the ruler's line against the image's edge)
+    inner = cv2.erode(truth.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    assert np.count_nonzero(inner & ~found) == 0
+    # no black gap inside: hardly any black pixel (black speckle pixels are scattered)
+    assert np.mean(image[found] <= 6) < 0.03
+
+
+def test_the_old_hull_would_take_the_black_gap_beside_the_sector() -> None:
+    """The case the area finder exists for: overlays touching the sector join it under a
+    blurred threshold, and the hull of that covers the black wedge beside the sector."""
+    image, _ = ph.render("scanner_sector", 0)
+    blurred = (cv2.blur(image, (5, 5)) > 6).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(blurred, connectivity=4)
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    hull = np.zeros_like(blurred)
+    cv2.fillPoly(hull, [cv2.convexHull(cv2.findNonZero((labels == k).astype(np.uint8)))], 1)
+    truth = ph.image_area_mask("scanner_sector")
+    assert np.count_nonzero((hull > 0) & ~truth) > 20000  # the gap the hull swallows
+    assert np.count_nonzero((image_area(image, 4) > 0) & ~truth) < 100
+
+
+@pytest.mark.parametrize("name", ["sample01_irregular", "sample02_two_targets"])
+def test_image_area_of_the_pymust_samples(name: str) -> None:
+    image, truth = first_sample_frame(name)
+    found = image_area(image, 4) > 0
+    x0, y0, x1, y1 = 112, 48, 495, 447  # the README's B-mode box
+    box = np.zeros_like(found)
+    box[y0 : y1 + 1, x0 : x1 + 1] = True
+    assert not (found & ~box).any()
+    # the top rows of the simulation are black (near field): they are no image either
+    inner = np.zeros_like(found)
+    inner[y0 + 12 : y1 - 6, x0 + 7 : x1 - 6] = True
+    assert not (inner & ~found).any()
+    for tg in truth["frames"][0].get("targets", [truth["frames"][0]["target"]]):
+        assert found[int(tg["cy"]), int(tg["cx"])]
+
+
+def test_image_area_of_a_blank_frame_is_the_whole_frame() -> None:
+    blank = np.zeros((480, 640), np.uint8)
+    assert image_area(blank, 4).all()
+
+
+def test_fill_holes_fills_inside_only() -> None:
+    m = np.zeros((40, 40), np.uint8)
+    cv2.circle(m, (20, 20), 12, 1, 2)  # a ring
+    m[0:3, 0:40] = 1  # a bar on the border leaves the outside outside
+    out = fill_holes(m)
+    assert out[20, 20] == 1 and out[36, 36] == 0 and out[5, 5] == 0
+
+
+# --------------------------------------------------------------------------- from a seed
+def check_first_contour(acq, truth: ph.TargetTruth, centroid_px: float, lo: float, hi: float):
+    assert acq.ok, acq.reason
+    f = features(acq.q)
+    assert math.hypot(f.cx - truth.cx_px, f.cy - truth.cy_px) <= centroid_px
+    assert lo <= f.area / truth.area_px <= hi, f.area / truth.area_px
+    assert not self_intersects(to_points(acq.q, 128))
+
+
+@pytest.mark.parametrize("sequence", ["contrast_m12", "contrast_m10", "contrast_m8",
+                                      "contrast_m6", "contrast_m5"])
+def test_low_contrast_target_is_acquired_from_a_seed(sequence: str) -> None:
+    for index in (0, 20):
+        image, truths = ph.render(sequence, index)
+        t = truths[0]
+        check_first_contour(seed_acquire(image, t.cx_px, t.cy_px), t, 2.0, 0.85, 1.2)
+
+
+@pytest.mark.parametrize("radius", [10, 15, 20, 30, 45, 60])
+def test_small_and_large_targets_are_acquired_with_fitting_harmonics(radius: int) -> None:
+    image, truths = ph.render(f"radius_{radius}", 0)
+    t = truths[0]
+    acq = seed_acquire(image, t.cx_px, t.cy_px)
+    check_first_contour(acq, t, 1.5, 0.6, 1.15)
+    h = PARAMS.acquire.harmonics
+    assert acq.harmonics == harmonics_for(2 * math.pi * radius, PARAMS.acquire) or (
+        acq.harmonics < harmonics_for(2 * math.pi * radius, PARAMS.acquire)
+    )
+    assert harmonics_of(acq.q) == h  # the design's size, the higher harmonics zero
+    if radius <= 15:
+        assert acq.harmonics < h
+        assert np.all(limit_harmonics(acq.q, acq.harmonics) == acq.q)
+
+
+@pytest.mark.parametrize("sequence", ["neighbour_touch", "neighbour_overlap", "neighbour_below"])
+def test_a_touching_dark_neighbour_is_parted_from_the_target(sequence: str) -> None:
+    image, truths = ph.render(sequence, 0)
+    t = truths[0]
+    acq = seed_acquire(image, t.cx_px, t.cy_px)
+    check_first_contour(acq, t, 3.0, 0.85, 1.1)
+    # and no contour point well inside the neighbour
+    nb = truths[1]
+    pts = to_points(acq.q, 256)
+    # the true edge passes 16 px from its centre (8 px into the disc of radius 24)
+    inside = np.hypot(pts[:, 0] - nb.cx_px, pts[:, 1] - nb.cy_px) < 0.45 * nb.a_px
+    assert not inside.any()
+
+
+@pytest.mark.parametrize("sequence", ["scanner_sector", "scanner_linear", "lateral", "tilt"])
+def test_seed_acquisition_on_scanner_layouts(sequence: str) -> None:
+    image, truths = ph.render(sequence, 0)
+    t = truths[0]
+    check_first_contour(seed_acquire(image, t.cx_px, t.cy_px), t, 1.5, 0.85, 1.1)
+
+
+@pytest.mark.parametrize("name", ["sample01_irregular", "sample02_two_targets"])
+def test_seed_acquisition_on_the_pymust_samples(name: str) -> None:
+    image, truth = first_sample_frame(name)
+    for tg in truth["frames"][0].get("targets", [truth["frames"][0]["target"]]):
+        acq = seed_acquire(image, tg["cx"], tg["cy"])
+        assert acq.ok, acq.reason
+        f = features(acq.q)
+        assert math.hypot(f.cx - tg["cx"], f.cy - tg["cy"]) <= 2.0
+        assert 0.85 <= f.area / tg["area_px2"] <= 1.1
+
+
+def speckle_seeds(sequence: str, n: int, rng_seed: int) -> list[tuple[float, float]]:
+    """Seeds on the image area, more than the search radius beyond every dark structure."""
+    image, truths = ph.render(sequence, 0)
+    area = ph.image_area_mask(sequence)
+    rng = np.random.default_rng(rng_seed)
+    out = []
+    while len(out) < n:
+        x, y = rng.uniform(125, 485), rng.uniform(65, 435)
+        far = all(math.hypot(x - t.cx_px, y - t.cy_px) > t.a_px + 90 for t in truths)
+        if far and area[int(y), int(x)]:
+            out.append((x, y))
+    return out
+
+
+@pytest.mark.parametrize("sequence", ["lateral", "contrast_m5", "radius_10", "scanner_sector"])
+def test_a_seed_in_plain_speckle_is_refused_saying_so(sequence: str) -> None:
+    image, _ = ph.render(sequence, 0)
+    for x, y in speckle_seeds(sequence, 25, 5):
+        acq = seed_acquire(image, x, y)
+        assert not acq.ok, (x, y)
+        assert acq.reason, (x, y)
+    # the daemon's command says it in one line
+    x, y = speckle_seeds(sequence, 1, 6)[0]
+    res = TrackingPipeline(Settings()).acquire_seed(image, x, y)
+    assert res.target_id < 0 and not res.valid
+    assert res.reason.startswith("not acquired: ") and "\n" not in res.reason
+
+
+def test_a_seed_in_plain_speckle_names_the_speckle() -> None:
+    image, _ = ph.render("lateral", 0)
+    reasons = [seed_acquire(image, x, y).reason for x, y in speckle_seeds("lateral", 25, 7)]
+    assert sum("plain speckle" in r for r in reasons) >= 20, reasons
+
+
+def test_a_seed_just_beside_a_target_finds_it() -> None:
+    image, truths = ph.render("radius_15", 0)
+    t = truths[0]
+    acq = seed_acquire(image, t.cx_px + t.a_px + 20, t.cy_px)
+    check_first_contour(acq, t, 1.5, 0.6, 1.15)
+
+
+def test_seed_off_the_image_or_the_frame_is_refused() -> None:
+    image, _ = ph.render("scanner_sector", 0)
+    assert "off the image area" in seed_acquire(image, 130, 60).reason  # black corner
+    assert "outside the frame" in seed_acquire(image, 700, 60).reason
+    assert "outside the frame" in seed_acquire(image, float("nan"), 60).reason
+
+
+def test_a_speckle_notch_still_gives_a_contour_that_winds_once() -> None:
+    """A bright notch cut deep into the target: the region is closed and filled, and the
+    first contour is simple (the case that used to be flagged self-intersecting)."""
+    image, truths = ph.render("lateral", 0)
+    t = truths[0]
+    notched = image.copy()
+    x, y = int(t.cx_px), int(t.cy_px)
+    cv2.line(notched, (x - int(t.a_px) - 4, y + 3), (x - 4, y), 120, 3)  # into the centre
+    cv2.circle(notched, (x + 10, y - 8), 4, 125, -1)  # and a speckle hole
+    acq = seed_acquire(notched, t.cx_px + 8, t.cy_px + 12)
+    check_first_contour(acq, t, 2.0, 0.85, 1.1)
+
+
+def test_contour_from_a_jagged_boundary_winds_once() -> None:
+    """A boundary with deep narrow spikes (that h harmonics would turn into loops) gives
+    fewer harmonics and a simple contour."""
+    phi = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    r = 40 + 25 * (np.cos(24 * phi) > 0.95)  # thin spikes
+    pts = np.column_stack([300 + r * np.cos(phi), 240 + r * np.sin(phi)])
+    fit = contour_from_boundary(pts, PARAMS.acquire)
+    assert fit is not None
+    q, h_eff = fit
+    assert 1 <= h_eff <= PARAMS.acquire.harmonics
+    assert not self_intersects(to_points(q, 256)[::2])
+
+
+def test_harmonics_follow_the_boundary_length() -> None:
+    p = PARAMS.acquire
+    assert harmonics_for(2 * math.pi * 10, p) == 3
+    assert harmonics_for(2 * math.pi * 5, p) == 2  # never below 2
+    assert harmonics_for(2 * math.pi * 60, p) == p.harmonics
+
+
+# --------------------------------------------------------------------------- re-acquisition
+def test_reacquire_guard_blocks_the_same_first_frame_failure() -> None:
+    g = ReacquireGuard(limit=2)
+    assert not g.lost_fresh("area changed x1.90 in one frame")
+    assert g.lost_fresh("area changed x2.41 in one frame")  # same kind, other figures
+    assert "re-acquisition stopped" in g.blocked and "area changed" in g.blocked
+    g.tracked()
+    assert not g.blocked
+    assert not g.lost_fresh("contour left the image area (100% outside)")
+    assert not g.lost_fresh("contour intersects itself")  # another failure starts again
+    assert g.lost_fresh("contour intersects itself")
