@@ -417,3 +417,163 @@ def test_realtime_source_without_loop_ends() -> None:
                 count += 1
     assert 1 <= count <= n
     src.close()
+
+
+# --------------------------------------------------------------------------- the hard cases
+HARD = list(ph.HARD_CASES)
+
+
+def test_hard_cases_cover_the_issue() -> None:
+    for d in ("up", "down", "left", "right"):
+        for v in (2, 5, 8, 12, 20):
+            assert f"move_{d}_{v}" in ph.HARD_CASES
+    for name in ("neighbour_touch", "neighbour_overlap", "bright_edge", "contrast_m12",
+                 "contrast_m5", "radius_10", "radius_60", "scanner_sector"):
+        assert name in ph.HARD_CASES
+    assert not set(HARD) & set(ph.SEQUENCES)  # the base sequences stay as they were
+
+
+@pytest.mark.parametrize("sequence", HARD)
+def test_hard_case_truth_and_image(sequence: str) -> None:
+    n = sequence_length(sequence)
+    area = ph.image_area_mask(sequence)
+    for index in (0, n // 2, n - 1):
+        image, truth = render(sequence, index)
+        assert image.shape == (480, 640) and image.dtype == np.uint8
+        assert truth[0].kind == "target" and truth[0].target_id == 0
+        assert [t.target_id for t in truth] == list(range(len(truth)))
+        for t in truth:
+            assert t.a_px >= t.b_px > 0 and -90 < t.angle_deg <= 90
+            pts = np.rint(boundary_points(t)).astype(int)
+            assert area[pts[:, 1], pts[:, 0]].all(), (sequence, index, t)  # in the image
+        # the target is darker than its surround, within the contrast the case is about
+        c = contrast_db(image, truth[0])
+        assert -20.0 < c < -4.0, (sequence, index, c)
+        # black outside the image area apart from the overlays
+        overlays = ph.overlay_image(sequence)
+        assert np.array_equal(image[~area], overlays[~area])
+
+
+def test_hard_case_render_is_deterministic() -> None:
+    a, ta = render("move_up_8", 21, seed=2)
+    ph._phantom.cache_clear()
+    render("move_up_8", 5, seed=2)  # another frame first: the speckle's history is replayed
+    b, tb = render("move_up_8", 21, seed=2)
+    assert a.tobytes() == b.tobytes() and ta == tb
+
+
+@pytest.mark.parametrize("sequence", [f"move_{d}_{v}" for d in ("up", "down", "left", "right")
+                                      for v in (2, 5, 8, 12, 20)])
+def test_motion_cases_move_at_their_speed_in_their_direction(sequence: str) -> None:
+    _, direction, speed = sequence.split("_")
+    ux, uy = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}[direction]
+    tr = all_truths(sequence)
+    c = np.array([(f[0].cx_px, f[0].cy_px) for f in tr])
+    steps = np.diff(c, axis=0)
+    along = steps @ np.array([ux, uy], float)
+    across = steps @ np.array([-uy, ux], float)
+    assert np.all(np.abs(across) < 1e-9) and np.all(along >= -1e-9)
+    assert along.max() == pytest.approx(float(speed))
+    assert np.count_nonzero(np.isclose(along, float(speed))) >= 4  # a constant-speed stretch
+    assert np.all(steps[:2] == 0) and np.all(steps[-2:] == 0)  # starts and ends still
+    assert np.all(np.abs(np.diff(along)) <= 0.5 * float(speed) + 1e-9)  # smooth ramps
+    for f in tr:
+        assert (f[0].a_px, f[0].b_px) == (tr[0][0].a_px, tr[0][0].b_px)
+
+
+def test_moving_speckle_decorrelates_but_follows_the_tissue() -> None:
+    """In the motion cases the tissue's speckle moves with the target and decorrelates a
+    little each frame (out-of-plane motion), unlike the frozen base sequences."""
+    seq = "move_right_5"
+    tr = all_truths(seq)
+    k = next(i for i in range(1, len(tr)) if tr[i][0].cx_px - tr[i - 1][0].cx_px == 5.0)
+    f0, _ = render(seq, k - 1)
+    f1, _ = render(seq, k)
+    rows = slice(ph.BMODE_Y0_PX + 10, ph.BMODE_Y0_PX + 100)  # above the target
+    a = f0[rows, 150:400].astype(float)
+    b = f1[rows, 155:405].astype(float)
+    r = np.corrcoef(a.ravel(), b.ravel())[0, 1]
+    assert 0.6 < r < 0.97, r
+    g0, _ = render("lateral", 0)
+    g1, _ = render("lateral", 1)
+    t0, t1 = ph.sequence_truth("lateral", 0)[0], ph.sequence_truth("lateral", 1)[0]
+    dx = int(round(t1.cx_px - t0.cx_px))
+    frozen = np.corrcoef(g0[rows, 150:400].astype(float).ravel(),
+                         g1[rows, 150 + dx : 400 + dx].astype(float).ravel())[0, 1]
+    assert frozen > r
+
+
+@pytest.mark.parametrize("contrast", [-12, -10, -8, -6, -5])
+def test_contrast_cases_show_their_contrast(contrast: int) -> None:
+    seq = f"contrast_m{-contrast}"
+    vals = [contrast_db(*(lambda im, t: (im, t[0]))(*render(seq, i))) for i in (0, 25)]
+    assert np.mean(vals) == pytest.approx(contrast, abs=1.0), vals
+
+
+def test_low_contrast_is_hard_cnr_about_two_at_minus_8_db() -> None:
+    image, truth = render("contrast_m8", 0)
+    q = ellipse_q(truth[0])
+    inside = image[q < 0.7].astype(float)
+    ring = image[(q > 1.2) & (q < 1.6)].astype(float)
+    cnr = (ring.mean() - inside.mean()) / math.sqrt(0.5 * (inside.var() + ring.var()))
+    assert 1.5 < cnr < 3.0, cnr
+
+
+@pytest.mark.parametrize("radius", [10, 15, 20, 30, 45, 60])
+def test_radius_cases_are_circles_of_their_radius(radius: int) -> None:
+    for f in all_truths(f"radius_{radius}"):
+        assert f[0].a_px == f[0].b_px == radius
+    image, truth = render(f"radius_{radius}", 0)
+    if radius >= 15:
+        blob = dark_blob(image, truth[0])
+        assert 0.75 < blob.sum() / truth[0].area_px < 1.05
+
+
+@pytest.mark.parametrize(("sequence", "depth_px"),
+                         [("neighbour_touch", 0.0), ("neighbour_overlap", 8.0),
+                          ("neighbour_below", 8.0)])
+def test_dark_neighbour_touches_or_overlaps_the_edge(sequence: str, depth_px: float) -> None:
+    for f in all_truths(sequence):
+        t, nb = f
+        assert nb.kind == "neighbour" and nb.a_px == nb.b_px
+        inside = np.hypot(*(boundary_points(t, 1440) - (nb.cx_px, nb.cy_px)).T) - nb.a_px
+        assert inside.min() == pytest.approx(-depth_px, abs=0.5)
+    # in the image the two make one dark blob
+    image, truth = render(sequence, 0)
+    assert dark_blob(image, truth[0])[int(truth[1].cy_px), int(truth[1].cx_px)]
+
+
+def test_neighbour_approach_closes_in_and_backs_off() -> None:
+    gaps = []
+    for t, nb in all_truths("neighbour_approach"):
+        gaps.append((np.hypot(*(boundary_points(t, 1440) - (nb.cx_px, nb.cy_px)).T)
+                     - nb.a_px).min())
+    assert max(gaps) > 20 and min(gaps) == pytest.approx(-8.0, abs=0.5)
+
+
+@pytest.mark.parametrize("sequence", ["bright_edge", "bright_cross"])
+def test_bright_band_lies_over_the_edge_outside_the_target(sequence: str) -> None:
+    image, truth = render(sequence, 0)
+    t, band = truth
+    assert band.kind == "bright"
+    qb = ellipse_q(band)
+    qt = ellipse_q(t)
+    img = image.astype(float)
+    on_band = img[(qb < 0.6) & (qt > 1.15)].mean()
+    assert on_band > img[(qt > 1.3) & (qt < 1.8) & (qb > 2.0)].mean() + 30
+    # where the band crosses the target the target stays dark (the truth is the ellipse)
+    assert img[(qb < 1.0) & (qt < 0.95)].mean() < on_band - 40
+    assert (qb[qt < 1.0] < 1.0).any() and (qb[qt > 1.0] < 1.0).any()  # over the edge
+
+
+@pytest.mark.parametrize("sequence", ["scanner_linear", "scanner_sector"])
+def test_scanner_layout_overlays_touch_the_image(sequence: str) -> None:
+    image, _ = render(sequence, 0)
+    area = ph.image_area_mask(sequence)
+    overlays = ph.overlay_image(sequence) > 0
+    touching = cv2.dilate(area.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert (overlays & touching).sum() > 50  # ruler, annotation, marks against the image
+    if sequence == "scanner_sector":
+        box = ph.bmode_mask()
+        assert np.count_nonzero(box & ~area) > 40000  # black beside the sector
+        assert not image[box & ~area & ~overlays].any()

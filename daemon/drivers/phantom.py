@@ -459,10 +459,12 @@ class _Phantom:
         img += self.noise[ny : ny + BMODE_HEIGHT_PX, nx : nx + BMODE_WIDTH_PX]
         img += self.gain_gray
         np.clip(img, 0.0, 255.0, out=img)
-        if self.fan is not None:
-            img[~self.fan] = 0.0
         canvas = self.overlays.copy()
-        canvas[BMODE_Y0_PX : BMODE_Y1_PX + 1, BMODE_X0_PX : BMODE_X1_PX + 1] = img
+        if self.fan is not None:  # black beside the sector, apart from the overlays
+            box = canvas[BMODE_Y0_PX : BMODE_Y1_PX + 1, BMODE_X0_PX : BMODE_X1_PX + 1]
+            box[self.fan] = img[self.fan]
+        else:
+            canvas[BMODE_Y0_PX : BMODE_Y1_PX + 1, BMODE_X0_PX : BMODE_X1_PX + 1] = img
         return canvas, list(truths)
 
     def _draw_targets(
