@@ -151,3 +151,59 @@ def test_mm_features_equal_those_of_the_mapped_contour() -> None:
     for name in ("area", "cx", "cy", "mu20", "mu02", "mu11", "semi_major", "semi_minor"):
         assert getattr(mm, name) == pytest.approx(getattr(direct, name), rel=1e-9, abs=1e-12)
     assert mm.theta_deg == pytest.approx(direct.theta_deg, abs=1e-7)
+
+
+def test_motion_prediction_locks_on_a_constant_velocity_and_is_bounded() -> None:
+    from daemon.tracker.predict import MotionState, moved
+
+    m = MotionState.start(100.0, 50.0, 1000.0)
+    assert m.predicted() == (100.0, 50.0, 1.0)  # no velocity until measured
+    for k in range(1, 8):
+        m.update(100.0 + 6.0 * k, 50.0 - 3.0 * k, 1000.0 * 1.02**k)
+    px, py, ratio = m.predicted()
+    assert px == pytest.approx(100.0 + 6.0 * 8, abs=0.05)
+    assert py == pytest.approx(50.0 - 3.0 * 8, abs=0.05)
+    assert ratio == pytest.approx(math.sqrt(1.02), abs=1e-3)  # size is sqrt(area)
+    m.update(1000.0, 50.0, 1000.0)  # one wild result cannot throw the next start far away
+    assert math.hypot(m.vx_px, m.vy_px) <= 24.0 + 1e-9
+    # the contour moved by the prediction: translated and scaled about the centroid
+    q = D.ellipse_descriptors(20.0, 30.0, 10.0, 5.0, 0.0, 4)
+    f0, f1 = features(q), features(moved(q, 20.0, 30.0, 3.0, -2.0, 1.1))
+    assert (f1.cx, f1.cy) == pytest.approx((23.0, 28.0))
+    assert f1.area == pytest.approx(f0.area * 1.21)
+
+
+def test_edge_support_finds_the_edge_and_not_a_contour_inside_the_target() -> None:
+    from daemon.tracker.quality import edge_support
+
+    yy, xx = np.mgrid[0:200, 0:200].astype(np.float32)
+    img = np.where(np.hypot(xx - 100, yy - 100) < 40, 40.0, 120.0).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 2.0)
+    u = np.linspace(0, 2 * np.pi, 128, endpoint=False)
+    normals = np.column_stack([np.cos(u), np.sin(u)])
+    level = np.full(128, 40.0 + 0.6 * 80.0)
+    on_edge = edge_support(img, 100 + 40 * normals, normals, level, 80.0)
+    assert on_edge.mean() == 1.0
+    off = 100 + 40 * normals + (0.0, 20.0)  # moved 20 px down: most of it off the edge
+    s = edge_support(img, off, normals, level, 80.0)
+    assert 0.0 < s.mean() < 0.5
+    assert not s[(normals[:, 1] < -0.9)].any()  # the top lies 20 px inside the target
+    assert not s[(normals[:, 1] > 0.9)].any()  # the bottom 20 px outside it
+
+
+def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
+    from daemon.tracker.quality import Evidence, quality
+
+    good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
+    assert quality(good) == 1.0
+    from dataclasses import replace
+
+    for worse in (
+        replace(good, support=0.5),
+        replace(good, creep_px=0.6),
+        replace(good, area_rate=0.3),
+        replace(good, contrast_ratio=0.36),
+        replace(good, size_px=10.0 * math.sqrt(math.pi)),  # radius 10 px
+    ):
+        assert quality(worse) < 0.5, worse
+    assert 0.5 <= quality(replace(good, miss_px=40.0)) < 1.0  # a miss alone halves it

@@ -12,6 +12,9 @@ dark neighbour, converges too). What does:
 - the prediction's miss (px, against the target's size) and the area rate beyond the
   predicted one: a jump the motion model did not expect;
 - the region contrast against the contrast at acquisition;
+- the area's growth since a dark neighbour began to touch the target (part of the contour
+  without an edge across it): a contour creeping into the neighbour grows, the target
+  alone seldom does at that moment;
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
   of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says.
 
@@ -73,6 +76,9 @@ class Evidence:
     size_px: float  # sqrt(area) of the result
     area_rate: float  # |log(area / predicted area)|
     contrast_ratio: float  # region contrast now / at acquisition
+    # area now / area when a dark neighbour began to touch (points with no contrast across
+    # them appeared); 1.0 while nothing touches
+    touch_growth: float = 1.0
 
 
 def _ramp(x: float, zero: float, one: float) -> float:
@@ -93,4 +99,6 @@ def quality(e: Evidence) -> float:
     # relative area precision of a ~1 px edge placement on a disc of the same area
     radius_px = e.size_px / math.sqrt(math.pi)
     f_size = _ramp(2.0 * EDGE_PRECISION_PX / max(radius_px, 1e-9), 0.17, 0.12)
-    return f_support * f_creep * f_miss * f_area * f_contrast * f_size
+    # area rising while part of the contour has no edge across it: spilling into the neighbour
+    f_touch = _ramp(e.touch_growth, 1.08, 1.03)
+    return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch

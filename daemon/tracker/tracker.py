@@ -47,6 +47,8 @@ from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
+TOUCH_POINTS = 4  # anchored points that mean a dark neighbour touches the target
+TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as gone
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -111,6 +113,9 @@ class _Target:
     motion: MotionState | None = None  # None until the first frame after acquisition
     seeded: bool = False  # acquired from the image (its contour lies on the edges already)
     rise_ref: np.ndarray | None = None  # per-point contrast in the last valid frame
+    touch_area: float = 0.0  # area when a neighbour began to touch (anchored points); 0: none
+    untouched: int = 0  # frames since anchored points were last seen
+    low_quality: int = 0  # frames in a row below the minimum quality
     size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
     held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
 
@@ -501,6 +506,16 @@ class MultiTracker:
         t.last_centre = (f.cx, f.cy)
         # a contour stopped by the budget or the iteration cap carries on to the next frame,
         # but only a converged one is published as valid (fail safe)
+        touching = field.anchor is not None and np.count_nonzero(field.anchor) >= TOUCH_POINTS
+        # the area when a neighbour began to touch, kept until it has stopped touching for a
+        # few frames (the anchored points come and go with the speckle)
+        t.untouched = 0 if touching else t.untouched + 1
+        # ... and back at that area: a contour that swallowed the neighbour whole has no
+        # anchored points left, but stays that much larger
+        if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
+            t.touch_area = 0.0
+        elif touching and t.touch_area <= 0.0:
+            t.touch_area = min(t.size_ref, f.area) if t.size_ref > 0 and not fresh else f.area
         qual = quality(
             Evidence(
                 support=support,
@@ -513,10 +528,19 @@ class MultiTracker:
                 if fresh
                 else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
                 contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
+                touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
             )
         )
         converged = res.stop == STOP_CONVERGED
         valid = converged and qual >= p.min_quality
+        t.low_quality = 0 if qual >= p.min_quality else t.low_quality + 1
+        if t.low_quality > p.max_unconverged_frames:
+            # distrusted for long: start again from the image (re-acquisition checks the size)
+            t.low_quality = 0
+            return self._mark_lost(
+                t, f"quality below {p.min_quality:g} for {p.max_unconverged_frames + 1} frames",
+                res.iterations, res.stop,
+            )  # fmt: skip
         if valid:
             t.size_ref = f.area
             t.rise_ref = field.rise if not resampled else None
