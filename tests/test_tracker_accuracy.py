@@ -288,3 +288,39 @@ def test_motion_up_to_8_px_a_frame_is_followed(direction: str) -> None:
 def test_motion_at_12_px_a_frame_is_not_lost(direction: str) -> None:
     dc, _, lost = track_moving_disc(direction, 12.0)
     assert lost == 0 and max(dc) <= 3.0, (lost, max(dc))
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_sudden_start_and_stop_at_12_px_is_never_valid_and_wrong(direction: str) -> None:
+    """From rest to 12 px a frame in one frame, and back to rest: the prediction misses by
+    12 px twice; no frame is published valid more than 3 px or 15 % off."""
+    dc, da, lost = track_moving_disc(direction, 12.0, sudden=True)
+    assert all(c <= 3.0 and a <= 0.15 for c, a in zip(dc, da, strict=True)), (max(dc), max(da))
+    assert lost <= 2, lost
+
+
+def test_min_quality_decides_validity() -> None:
+    """A small target (radius 14 px: its area is uncertain to about 15 %) converges with a
+    middling quality; tracking.min_quality above it makes every frame not valid, saying so."""
+    from speckle_support import Disc, SpeckleScene
+
+    from daemon.config import settings_from_dict
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    scene = SpeckleScene(Disc(300, 240, 14.0), [(0, 0)] * 6, seed=2)
+    quals = {}
+    for min_q in (0.1, 0.95):
+        tracker = MultiTracker(
+            track_params(settings_from_dict({"tracking": {"min_quality": min_q}}))
+        )
+        tracker.acquire_seed(scene.frame(0), (300, 240))
+        out = [tracker.step(scene.frame(i))[0] for i in range(len(scene))]
+        assert all(r.stop == "converged" for r in out[1:])
+        quals[min_q] = [r.quality for r in out[1:]]
+        if min_q == 0.1:
+            assert all(r.valid for r in out[1:])
+        else:
+            assert not any(r.valid for r in out[1:])
+            assert all("quality" in r.reason for r in out[1:])
+    assert all(0.1 < q < 0.95 for q in quals[0.1]), quals
