@@ -31,7 +31,12 @@ from daemon.frames import Frame
 from daemon.tracking import TrackingPipeline
 
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
-SAMPLE_CASES = ("sample01_irregular", "sample02_two_targets")
+# the pymust samples, one target at a time: label -> (sample, target index)
+SAMPLE_CASES = {
+    "sample01_irregular": ("sample01_irregular", 0),
+    "sample02_two_targets[0]": ("sample02_two_targets", 0),
+    "sample02_two_targets[1]": ("sample02_two_targets", 1),
+}
 WRONG_CENTROID_PX = 3.0
 WRONG_AREA = 0.15
 MOVING_PX = 0.5  # a frame whose truth moved more than this counts for the lag
@@ -52,6 +57,19 @@ class CaseRun:
     along_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # NaN when still
     valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    statuses: list[str] = field(default_factory=list)
+
+    @property
+    def reacquisition_cycles(self) -> int:
+        """The longest run of re-acquisitions each lost again on its first frame."""
+        run = best = 0
+        for a, b in zip(self.statuses, self.statuses[1:], strict=False):
+            if a == TargetStatus.ACQUIRING and b == TargetStatus.LOST:
+                run += 1
+                best = max(best, run)
+            elif a == TargetStatus.ACQUIRING:
+                run = 0
+        return best
 
     @property
     def frames(self) -> int:
@@ -156,6 +174,7 @@ def track(
         f = next(o for o in out if o.target_id == res.target_id)
         run.valid[i] = f.valid
         run.lost[i] = f.status == TargetStatus.LOST
+        run.statuses.append(str(f.status))
         if f.status == TargetStatus.TRACKING and f.area_px > 0:  # a contour was published
             ex, ey = t[0] - f.cx_px, t[1] - f.cy_px
             run.centroid_px[i] = math.hypot(ex, ey)
@@ -184,9 +203,9 @@ def run_all(names: list[str] | None = None) -> list[CaseRun]:
     names = names or list(HARD_CASES)
     runs = [track(n, phantom_frames(n)) for n in names if n in HARD_CASES]
     if SAMPLES.is_dir():
-        for n in names if names is not None else SAMPLE_CASES:
+        for n in names:
             if n in SAMPLE_CASES:
-                runs.append(track(n, sample_frames(n)))
+                runs.append(track(n, sample_frames(*SAMPLE_CASES[n])))
     return runs
 
 
@@ -197,8 +216,8 @@ def _f(v: float, fmt: str) -> str:
 def table(runs: list[CaseRun]) -> list[str]:
     lines = [
         "| case | frames | acq ms | lag px | centroid med px | max px | area med % | max % | "
-        "valid % | valid+ok % | wrong-valid | lost |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "valid % | valid+ok % | wrong-valid | lost | re-acq loops |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         acq = f"{r.acquire_ms:.1f}" if r.acquired else f"refused: {r.reason}"
@@ -207,7 +226,7 @@ def table(runs: list[CaseRun]) -> list[str]:
             f"{_f(r.centroid_median_px, '.2f')} | {_f(r.centroid_max_px, '.2f')} | "
             f"{_f(100 * r.area_median, '.1f')} | {_f(100 * r.area_max, '.1f')} | "
             f"{100 * r.valid_fraction:.0f} | {100 * r.ok_fraction:.0f} | {r.wrong_valid} | "
-            f"{r.lost_frames} |"
+            f"{r.lost_frames} | {r.reacquisition_cycles} |"
         )
     return lines
 

@@ -220,7 +220,10 @@ def acquire_from_seed(
     g = smooth(frame[y0:y1, x0:x1], pot)
     if params.extra_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), params.extra_sigma_px)
-    vals = g[on]
+    vals = g[::2, ::2][on[::2, ::2]]  # every fourth pixel is plenty for three quantiles
+    if vals.size < 16:
+        return Acquisition(False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) has too little "
+                           "image area around it")
     q25, surround, q75 = np.percentile(vals, [25, 50, 75])
     spread = max(float(q75 - q25), 1.0)
     seed_level = _level_at(g, sx, sy)
@@ -332,8 +335,7 @@ def acquire(
 
     ``exclude`` (uint8 0/1) masks regions already tracked, so two targets never share one.
     """
-    ys, xs = np.nonzero(roi)
-    if xs.size == 0:
+    if not roi.any():
         return Acquisition(False, reason="no image area in the frame")
     if seed_xy is not None:
         seed = (float(seed_xy[0]), float(seed_xy[1]))
@@ -345,6 +347,7 @@ def acquire(
                 False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) outside the frame"
             )
         return acquire_from_seed(frame, roi, seed, pot, params, exclude)
+    ys, xs = np.nonzero(roi)
     return _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
                             exclude)
 
