@@ -249,6 +249,90 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
     return lines
 
 
+# four targets at once: sample02's two, plus a copy of each pasted elsewhere in the B-mode
+# area with its surround (the speckle is frozen, so the copies move with the originals), never
+# over the originals' surrounds
+COPY_SHIFTS = {0: (0, 140), 1: (0, -130)}  # target id -> (dx, dy) px of its copy
+COPY_MARGIN_PX = 30
+COPY_CLEAR_PX = 6  # what a copy leaves clear around another target's motion
+
+
+def four_target_frames() -> Iterator[tuple[np.ndarray, list[Truth]]]:
+    """sample02 with a copy of each target: (frame, truth of the four targets)."""
+    name = "sample02_two_targets"
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    for rec in truth["frames"]:
+        ok, fr = cap.read()
+        if not ok:
+            break
+        img = np.ascontiguousarray(fr[:, :, 0])
+        out = img.copy()
+        truths: list[Truth] = []
+        boxes, cores = {}, {}  # this frame's patch per target, and what to leave clear
+        for t in rec["targets"]:
+            poly = np.asarray(t["polygon"], float)
+            lo, hi = poly.min(axis=0).astype(int), poly.max(axis=0).astype(int) + 1
+            m, c = COPY_MARGIN_PX, COPY_CLEAR_PX
+            boxes[t["id"]] = (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)
+            cores[t["id"]] = (lo[0] - c, lo[1] - c, hi[0] + c, hi[1] + c)
+        for t in rec["targets"]:
+            poly = np.asarray(t["polygon"], float)
+            truths.append((t["cx"], t["cy"], t["area_px2"], poly))
+        for t in rec["targets"]:
+            x0, y0, x1, y1 = boxes[t["id"]]
+            dx, dy = COPY_SHIFTS[t["id"]]
+            # never over an original target, nor taking a piece of the other one along
+            keep = np.ones((y1 - y0, x1 - x0), bool)
+            for tid, (bx0, by0, bx1, by1) in cores.items():
+                for sx, sy in ((dx, dy), (0, 0)) if tid != t["id"] else ((dx, dy),):
+                    ix0, iy0 = max(bx0, x0 + sx), max(by0, y0 + sy)
+                    ix1, iy1 = min(bx1, x1 + sx), min(by1, y1 + sy)
+                    if ix0 < ix1 and iy0 < iy1:
+                        keep[iy0 - y0 - sy : iy1 - y0 - sy, ix0 - x0 - sx : ix1 - x0 - sx] = False
+            dst = out[y0 + dy : y1 + dy, x0 + dx : x1 + dx]
+            dst[keep] = img[y0:y1, x0:x1][keep]
+            poly = np.asarray(t["polygon"], float) + (dx, dy)
+            truths.append((t["cx"] + dx, t["cy"] + dy, t["area_px2"], poly))
+        yield out, truths
+    cap.release()
+
+
+def four_targets() -> list[str]:
+    """Four targets tracked at once: time per frame for all four, accuracy per target."""
+    seq = list(four_target_frames())
+    img0, truths0 = seq[0]
+    pipe = TrackingPipeline(Settings())
+    for t in truths0:
+        res = pipe.acquire_seed(img0, t[0], t[1])
+        if res.target_id < 0:
+            return [f"four targets: acquisition failed: {res.reason}"]
+    pipe.process(Frame(img0, 0, 0.0), None, with_contour=False)
+    times, errs, its, valid = [], [], [], []
+    for i, (img, truths) in enumerate(seq[1:], start=1):
+        t0 = time.perf_counter()
+        out = pipe.process(Frame(img, i, 0.0), 0.04, with_contour=False)
+        times.append((time.perf_counter() - t0) * 1e3)
+        for f, t in zip(out, truths, strict=True):
+            errs.append(
+                (float(np.hypot(f.cx_px - t[0], f.cy_px - t[1])), abs(f.area_px - t[2]) / t[2])
+            )
+            its.append(f.iterations)
+            valid.append(f.valid)
+    e = np.asarray(errs)
+    return [
+        "## Four targets at once (pymust sample02: its two targets and a copy of each)",
+        "",
+        "| frames | median ms (all four) | p99 ms | centroid err median px | max px | "
+        "area err median % | max % | iterations median | max | valid % |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| {len(times)} | {np.median(times):.2f} | {np.percentile(times, 99):.2f} | "
+        f"{np.median(e[:, 0]):.3f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
+        f"{100 * e[:, 1].max():.1f} | {np.median(its):.0f} | {max(its)} | "
+        f"{100 * np.mean(valid):.0f} |",
+    ]
+
+
 def run() -> str:
     lines = _table(
         "## Tracker: per-frame time and accuracy, built-in phantom (" + ", ".join(PHANTOM) + ")\n\n"
@@ -266,4 +350,5 @@ def run() -> str:
             "## Tracker on the pymust samples (irregular target; two targets, one at a time)",
             runs,
         )
+        lines += [""] + four_targets()
     return "\n".join(lines)
