@@ -265,3 +265,12 @@ def test_reacquire_guard_blocks_the_same_first_frame_failure() -> None:
     assert not g.lost_fresh("contour left the image area (100% outside)")
     assert not g.lost_fresh("contour intersects itself")  # another failure starts again
     assert g.lost_fresh("contour intersects itself")
+
+
+@pytest.mark.parametrize("sequence", ["neighbour_overlap", "scanner_sector", "contrast_m8"])
+def test_automatic_acquisition_takes_the_target_alone(sequence: str) -> None:
+    """Without a seed, the darkest plausible region nearest the centre, parted from a dark
+    neighbour the darkest Otsu class joins to it, and on a scanner layout."""
+    image, truths = ph.render(sequence, 0)
+    acq = acquire(image, image_area(image, 4), None, PARAMS.potential, PARAMS.acquire)
+    check_first_contour(acq, truths[0], 1.5, 0.85, 1.1)

@@ -1,6 +1,10 @@
 """Acquisition: a target's first contour from a seed point (or, without one, the darkest
 plausible region nearest the image centre), and the scanner's image area (``imagearea``).
 
+Without a seed: multi-level Otsu on the image area, the darkest class, its compact regions
+darker than their surroundings, the one nearest the image centre; then taken again as from a
+seed at its deepest inside point (below), which parts a neighbour the class joined to it.
+
 From a seed (thesis step 2, made automatic), in a window around it only:
 1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
    contrast (-8 dB, CNR about 2 in the raw speckle) stands well clear of the speckle;
@@ -348,8 +352,27 @@ def acquire(
             )
         return acquire_from_seed(frame, roi, seed, pot, params, exclude)
     ys, xs = np.nonzero(roi)
-    return _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
-                            exclude)
+    found = _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
+                             exclude)
+    if not found.ok:
+        return found
+    # the region found, taken again from its inside point as from a seed: the local level,
+    # and a neighbour that the darkest class joined to it parted
+    x, y = _inside_point(found.q)
+    again = acquire_from_seed(frame, roi, (x, y), pot, params, exclude)
+    return again if again.ok else found
+
+
+def _inside_point(q: np.ndarray) -> tuple[float, float]:
+    """The point deepest inside the contour q (its distance map's maximum), in frame px."""
+    pts = to_points(q, 128)
+    lo = np.floor(pts.min(axis=0)).astype(int) - 2
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 3
+    m = np.zeros((hi[1] - lo[1], hi[0] - lo[0]), np.uint8)
+    cv2.fillPoly(m, [np.round(pts - lo).astype(np.int32)], 1)
+    dist = cv2.distanceTransform(m, cv2.DIST_L2, 3)
+    k = int(np.argmax(dist))
+    return float(lo[0] + k % m.shape[1]), float(lo[1] + k // m.shape[1])
 
 
 def _acquire_darkest(
