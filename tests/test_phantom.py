@@ -577,3 +577,20 @@ def test_scanner_layout_overlays_touch_the_image(sequence: str) -> None:
         box = ph.bmode_mask()
         assert np.count_nonzero(box & ~area) > 40000  # black beside the sector
         assert not image[box & ~area & ~overlays].any()
+
+
+def test_source_plays_a_hard_case_with_its_truth() -> None:
+    n = sequence_length("neighbour_overlap")
+    src = PhantomSource("neighbour_overlap", realtime=False, loop=False)
+    src.open()
+    frames = []
+    while True:
+        try:
+            frames.append(src.read(1.0))
+        except EOFError:
+            break
+    src.close()
+    assert len(frames) == n
+    assert [t.kind for t in frames[7].truth] == ["target", "neighbour"]
+    image, truth = render("neighbour_overlap", 7)
+    assert frames[7].image.tobytes() == image.tobytes() and frames[7].truth == truth
