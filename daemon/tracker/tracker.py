@@ -12,12 +12,18 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from daemon.tracker.acquire import AcquireParams, Acquisition, acquire, image_area
+from daemon.tracker.acquire import (
+    AcquireParams,
+    Acquisition,
+    ReacquireGuard,
+    acquire,
+    image_area,
+)
 from daemon.tracker.descriptors import (
     ellipse_descriptors,
     from_points,
@@ -47,6 +53,8 @@ from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
+SIZE_REFUSED = "re-acquired region"
+RETRY_REASONS = (SIZE_REFUSED, "target contrast faded")  # first-frame losses worth retrying
 TOUCH_POINTS = 4  # anchored points that mean a dark neighbour touches the target
 TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as gone
 STATUS_TRACKING = "tracking"
@@ -116,6 +124,7 @@ class _Target:
     touch_area: float = 0.0  # area when a neighbour began to touch (anchored points); 0: none
     untouched: int = 0  # frames since anchored points were last seen
     low_quality: int = 0  # frames in a row below the minimum quality
+    guard: ReacquireGuard = field(default_factory=ReacquireGuard)  # no re-acquisition loop
     size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
     held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
 
@@ -367,6 +376,8 @@ class MultiTracker:
     ) -> TargetResult:
         p = self.params
         if t.status == STATUS_LOST:
+            if p.reacquire and t.guard.blocked:
+                return self._lost(t, t.guard.blocked)
             if p.reacquire:
                 return self._reacquire(t, frame, roi)
             return self._lost(t, "lost")
@@ -431,7 +442,7 @@ class MultiTracker:
         if contrast < p.min_contrast_fraction * t.contrast_ref:
             return self._mark_lost(
                 t,
-                f"target contrast faded to {contrast / t.contrast_ref:.0%} of its acquisition",
+                f"{RETRY_REASONS[1]} to {contrast / t.contrast_ref:.0%} of its acquisition",
                 res.iterations,
                 res.stop,
             )
@@ -473,7 +484,7 @@ class MultiTracker:
         elif t.fresh and not 1 / p.reacquire_size_factor <= size_jump <= p.reacquire_size_factor:
             # re-acquired, but not at the size the target had: most likely with a neighbour
             # that merged with it (the usual cause of the loss)
-            reason = f"re-acquired region x{size_jump:.2f} the target's size"
+            reason = f"{SIZE_REFUSED} x{size_jump:.2f} the target's size"
         elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
             # most often the contour spilling into a touching dark neighbour (or shrinking
             # away from a bright one): hold the target where the motion predicts it instead,
@@ -501,6 +512,8 @@ class MultiTracker:
             t.motion = MotionState.start(f.cx, f.cy, f.area)
         else:
             t.motion.update(f.cx, f.cy, f.area)
+        if t.fresh:
+            t.guard.tracked()
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
         t.geom = geom
         t.last_centre = (f.cx, f.cy)
@@ -584,6 +597,11 @@ class MultiTracker:
     def _mark_lost(
         self, t: _Target, reason: str, iterations: int = 0, stop: str = ""
     ) -> TargetResult:
+        if t.fresh and not reason.startswith(RETRY_REASONS):
+            # lost on its first frame: the same bad start again and again stops re-acquiring
+            # (not a region refused for its size or faint contrast: the neighbour moves on,
+            # the target comes back)
+            t.guard.lost_fresh(reason)
         t.status = STATUS_LOST
         return TargetResult(
             t.target_id, STATUS_LOST, False, None, None, None, iterations, stop, reason
