@@ -188,8 +188,10 @@ def track(
 
 
 def acquire_times_ms(name: str, repeats: int = 5) -> list[float]:
-    """Acquisition from the seed on the first frame, ``repeats`` times (fresh pipelines)."""
-    img, t = next(phantom_frames(name))
+    """Acquisition from the seed on the first frame, ``repeats`` times (fresh pipelines):
+    ``MultiTracker.acquire_seed`` whole, the image area and its depth map included."""
+    frames = sample_frames(*SAMPLE_CASES[name]) if name in SAMPLE_CASES else phantom_frames(name)
+    img, t = next(frames)
     out = []
     for _ in range(repeats):
         pipe = TrackingPipeline(Settings())
@@ -234,7 +236,8 @@ def table(runs: list[CaseRun]) -> list[str]:
 def run(names: list[str] | None = None) -> str:
     cases = names or list(HARD_CASES) + list(SAMPLE_CASES)
     runs = run_all(cases)
-    acq = [t for n in cases if n in HARD_CASES for t in acquire_times_ms(n, 3)]
+    ok = [n for n in cases if n in HARD_CASES or (n in SAMPLE_CASES and SAMPLES.is_dir())]
+    acq = [t for n in ok for t in acquire_times_ms(n, 3)]
     lines = [
         "## Hard cases: tracked from a seed at the true centre (no time budget)",
         "",

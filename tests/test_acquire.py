@@ -274,3 +274,17 @@ def test_automatic_acquisition_takes_the_target_alone(sequence: str) -> None:
     image, truths = ph.render(sequence, 0)
     acq = acquire(image, image_area(image, 4), None, PARAMS.potential, PARAMS.acquire)
     check_first_contour(acq, truths[0], 1.5, 0.85, 1.1)
+
+
+def test_image_area_of_an_odd_sized_frame() -> None:
+    """Found at half resolution, the area still covers an odd-sized frame exactly."""
+    image, _ = ph.render("scanner_sector", 0)
+    big = np.zeros((577, 721), np.uint8)
+    big[40:520, 33:673] = image
+    found = image_area(big, 4) > 0
+    assert found.shape == big.shape
+    truth = np.zeros(big.shape, bool)
+    truth[40:520, 33:673] = ph.image_area_mask("scanner_sector")
+    assert np.count_nonzero(found & ~truth) < 100
+    inner = cv2.erode(truth.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    assert np.count_nonzero(inner & ~found) == 0
