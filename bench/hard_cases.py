@@ -52,6 +52,7 @@ class CaseRun:
     acquired: bool
     reason: str
     acquire_ms: float
+    first_frame_ms: float = math.nan  # the first frame after acquisition (its refinement)
     centroid_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     area_rel: np.ndarray = field(default_factory=lambda: np.zeros(0))
     along_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # NaN when still
@@ -170,7 +171,10 @@ def track(
         return run
     prev = t0
     for i, (img, t) in enumerate(seq):
+        p0 = time.perf_counter()
         out = pipe.process(Frame(img, i, 0.0), None, with_contour=False)
+        if i == 0:
+            run.first_frame_ms = (time.perf_counter() - p0) * 1e3
         f = next(o for o in out if o.target_id == res.target_id)
         run.valid[i] = f.valid
         run.lost[i] = f.status == TargetStatus.LOST
@@ -248,11 +252,14 @@ def run(names: list[str] | None = None) -> str:
         *table(runs),
     ]
     if acq:
+        first = [r.first_frame_ms for r in runs if math.isfinite(r.first_frame_ms)]
         lines += [
             "",
-            f"acquisition from a seed (3 times per case, {len(acq)} in all): median "
-            f"{np.median(acq):.1f} ms, p99 {np.percentile(acq, 99):.1f} ms, max "
-            f"{max(acq):.1f} ms",
+            f"acquisition from a seed (`MultiTracker.acquire_seed`, image area included; 3 "
+            f"times per case, {len(acq)} in all): median {np.median(acq):.1f} ms, p99 "
+            f"{np.percentile(acq, 99):.1f} ms, max {max(acq):.1f} ms; the first frame after "
+            f"it (refinement rounds, no budget): median {np.median(first):.1f} ms, max "
+            f"{max(first):.1f} ms",
         ]
     return "\n".join(lines)
 
