@@ -37,6 +37,7 @@ NOT_YET: dict[str, str] = {
     "radius_10": "area error 14-23 % (6 harmonics on a 63 px boundary): 0 % valid (quality "
     "keeps it invalid: no wrong-valid frame)",
     "radius_10_still": "as radius_10: area error 13-21 %, 0 % valid",
+    "combo_radius_15_right_8": "89 % valid and within bounds, 1 frame lost (area 8-11 % small)",
 }
 NOT_YET_LOOPS: dict[str, str] = {
     "radius_10_still": "4 re-acquisitions in a row each lost on its first frame (contour left "

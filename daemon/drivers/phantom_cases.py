@@ -16,6 +16,8 @@ name like the six base sequences (``render("move_up_8", i)``, ``[source.phantom]
   level (``contrast_db``; CNR about 2 at -8 dB), drifting slowly;
 * ``radius_10`` .. ``radius_60``: circular targets of radius 10-60 px, drifting slowly
   (``radius_10_still`` does not move);
+* ``combo_sector_m8_down_8`` (a sector, -8 dB, moving down at 8 px a frame) and
+  ``combo_radius_15_right_8`` (radius 15 px moving right at 8 px a frame): hard things together;
 * ``scanner_linear``, ``scanner_sector``, ``scanner_sector_axial``: a scanner's layout, the
   depth ruler, annotations and the orientation mark touching the image (or a curvilinear
   sector with black beside it), so a blurred threshold and its hull take in the ruler and
@@ -96,25 +98,31 @@ def _by_index(n: int, make: Callable[[int], list[TargetTruth]]) -> Callable[[flo
     return truths
 
 
-def _motion_case(direction: str, speed_px: int) -> SequenceSpec:
+def _motion_case(
+    direction: str, speed_px: int, name: str | None = None, size_px: tuple[float, float] = (
+        _MOTION_A_PX, _MOTION_B_PX), contrast_db: float | None = None, layout: str = "linear",
+    travel_max_px: float = _TRAVEL_MAX_PX,
+) -> SequenceSpec:
     ux, uy = MOTION_DIRECTIONS[direction]
-    travel = min(_TRAVEL_MAX_PX, max(60.0, 30.0 * speed_px))
+    travel = min(travel_max_px, max(60.0, 30.0 * speed_px))
     path = motion_profile(float(speed_px), travel)
     span = float(path[-1])
     # start so that the travel is centred on the image
     x0 = _CENTRE_X_PX - ux * span / 2
     y0 = _CENTRE_Y_PX - uy * span / 2
+    a, b = size_px
 
     def make(i: int) -> list[TargetTruth]:
         s = float(path[i])
-        return [make_truth(0, "target", x0 + ux * s, y0 + uy * s, _MOTION_A_PX, _MOTION_B_PX,
-                           _MOTION_ANGLE_DEG)]
+        return [make_truth(0, "target", x0 + ux * s, y0 + uy * s, a, b, _MOTION_ANGLE_DEG)]
 
     n = path.shape[0]
+    amplitudes = {} if contrast_db is None else {"target": amplitude_for_contrast(contrast_db)}
     return SequenceSpec(
-        f"move_{direction}_{speed_px}", n,
+        name or f"move_{direction}_{speed_px}", n,
         f"target and tissue move {direction} at {speed_px} px a frame ({span:.0f} px)",
         _by_index(n, make), tissue_follows=True, speckle_correlation=MOVING_CORRELATION,
+        amplitudes=amplitudes, layout=layout,
     )
 
 
@@ -234,6 +242,11 @@ def _cases() -> list[SequenceSpec]:
     ]
     out += [_contrast_case(c) for c in CONTRASTS_DB]
     out += [_radius_case(r) for r in RADII_PX] + [_radius_case(10, still=True)]
+    out += [  # the hard things together, as a robot meets them
+        _motion_case("down", 8, "combo_sector_m8_down_8", contrast_db=-8, layout="sector",
+                     travel_max_px=160.0),
+        _motion_case("right", 8, "combo_radius_15_right_8", size_px=(15.0, 15.0)),
+    ]
     out += [
         _scanner_case("scanner_linear", "scanner"),
         _scanner_case("scanner_sector", "sector"),
