@@ -190,11 +190,14 @@ def evolve(
                     d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
                     hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0) * hi
                     w = np.where(anchor, hold, w)
-                F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
-                F += s[:, :2]
-                F = F.ravel()
             else:
-                F = s[:, :2].ravel()
+                w = 0.0
+            # only the image force's normal component: a tangential one slides the points
+            # along the contour (bunching them until a small contour folds), never moves it
+            rot = v[n2:].reshape(N, 2)
+            fn = np.add.reduce(s[:, :2] * rot, axis=1)
+            fn /= np.add.reduce(rot * rot, axis=1) + np.float32(1e-12)
+            F = np.multiply(rot, (fn + w)[:, None]).ravel()
             q = A32 @ q + bjt @ F
             if deadline_s is not None and clock() >= deadline_s:
                 stop = STOP_BUDGET

@@ -546,12 +546,14 @@ class MultiTracker:
         )
         converged = res.stop == STOP_CONVERGED
         valid = converged and qual >= p.min_quality
-        t.low_quality = 0 if qual >= p.min_quality else t.low_quality + 1
+        spilled = t.touch_area > 0 and f.area > 1.03 * t.touch_area
+        t.low_quality = t.low_quality + 1 if spilled and qual < p.min_quality else 0
         if t.low_quality > p.max_unconverged_frames:
-            # distrusted for long: start again from the image (re-acquisition checks the size)
+            # spilled into a touching neighbour for long: start again from the image (the
+            # acquisition parts neighbours at their waist; re-acquisition checks the size)
             t.low_quality = 0
             return self._mark_lost(
-                t, f"quality below {p.min_quality:g} for {p.max_unconverged_frames + 1} frames",
+                t, f"grown into a touching neighbour for {p.max_unconverged_frames + 1} frames",
                 res.iterations, res.stop,
             )  # fmt: skip
         if valid:
