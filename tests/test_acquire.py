@@ -288,3 +288,15 @@ def test_image_area_of_an_odd_sized_frame() -> None:
     assert np.count_nonzero(found & ~truth) < 100
     inner = cv2.erode(truth.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
     assert np.count_nonzero(inner & ~found) == 0
+
+
+def test_a_dark_region_larger_than_a_target_is_refused() -> None:
+    """A seed in a dark area wider than the largest target (a shadow, a gel gap) is refused,
+    not taken as a huge first contour."""
+    image, _ = ph.render("tilt", 0)
+    dark = image.copy()
+    dark[300:445, 115:492] = (dark[300:445, 115:492] * 0.3).astype(np.uint8)
+    for x in (160, 300, 440):
+        acq = seed_acquire(dark, x, 390)
+        assert not acq.ok, (x, features(acq.q).area)
+        assert "larger than" in acq.reason or "plain speckle" in acq.reason, acq.reason

@@ -260,9 +260,7 @@ def acquire_from_seed(
     n, labels = cv2.connectedComponents(dark, connectivity=8)
     k = labels[sy, sx]
     if k == 0:
-        return Acquisition(
-            False, reason=f"{at} holds no region darker than the level"
-        )
+        return Acquisition(False, reason=f"{at} holds no region darker than the level")
     region = fill_holes((labels == k).astype(np.uint8))
     region = split_at_seed(region, sx, sy, params.split_fraction)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on)
@@ -278,8 +276,11 @@ def acquire_from_seed(
     if area > params.max_area_fraction * float(np.count_nonzero(roi)):
         return Acquisition(False, reason=f"{at} is too large for a target")
     bx, by, bw, bh = cv2.boundingRect(c)
-    touches = bx <= 0 or by <= 0 or bx + bw >= on.shape[1] or by + bh >= on.shape[0]
-    if touches and (x0 > 0 or y0 > 0 or x1 < frame.shape[1] or y1 < frame.shape[0]):
+    fh, fw = frame.shape
+    # touching a side of the window that is not the frame's own: it goes on beyond the window
+    if (bx <= 0 < x0) or (by <= 0 < y0) or (bx + bw >= on.shape[1] and x1 < fw) or (
+        by + bh >= on.shape[0] and y1 < fh
+    ):
         return Acquisition(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
