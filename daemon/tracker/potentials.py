@@ -22,7 +22,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-ANCHOR_FRACTION = 0.3  # of the contour-wide contrast: below it a point has no edge across
+ANCHOR_FRACTION = 0.45  # of the contour-wide contrast: below it a point has no edge across
 RISE_FLOOR = 0.5  # of the per-point contrast the contour had in its last trusted frame
 
 

@@ -55,6 +55,7 @@ from daemon.tracker.quality import Evidence, edge_support, quality
 
 SIZE_REFUSED = "re-acquired region"
 RETRY_REASONS = (SIZE_REFUSED, "target contrast faded")  # first-frame losses worth retrying
+SEEDED_GROWTH = 1.15  # most a first frame may grow a region found in the image
 TOUCH_POINTS = 4  # anchored points that mean a dark neighbour touches the target
 TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as gone
 STATUS_TRACKING = "tracking"
@@ -394,6 +395,7 @@ class MultiTracker:
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
+        q_placed, area_placed = q, t.area
         iters = p.first_frame_iterations if t.fresh else p.max_iterations
         t_pre = 0.0
         for k in range(rounds):
@@ -432,6 +434,15 @@ class MultiTracker:
             q = res.q
             if res.stop == STOP_BUDGET or not np.isfinite(q).all():
                 break
+        if t.fresh and t.seeded and np.isfinite(q).all():
+            # a region found in the image lies on its edges already: a refinement that grows
+            # it much has spilled into a touching dark neighbour; keep the region as found
+            try:
+                grown = features(q).area / max(area_placed, 1e-9)
+            except ValueError:  # collapsed: judged below
+                grown = 1.0
+            if grown > SEEDED_GROWTH:
+                q = q_placed
         t1 = t0 + t_pre
         t2 = time.perf_counter()
         contrast = 2.0 * field.delta
@@ -528,7 +539,10 @@ class MultiTracker:
         if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
             t.touch_area = 0.0
         elif touching and t.touch_area <= 0.0:
-            t.touch_area = min(t.size_ref, f.area) if t.size_ref > 0 and not fresh else f.area
+            t.touch_area = (
+                min(t.size_ref, f.area) if t.size_ref > 0 and not fresh
+                else min(area_placed, f.area)
+            )  # fmt: skip
         qual = quality(
             Evidence(
                 support=support,
