@@ -7,11 +7,16 @@ hold yet the case is marked xfail (not strict) with the figure measured at the l
 
 from __future__ import annotations
 
+import sys
 from functools import cache
+from pathlib import Path
 
 import pytest
 
-from bench.hard_cases import (
+# the figures come from the bench's own code (bench/ is not an installed package)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.hard_cases import (  # noqa: E402
     SAMPLE_CASES,
     SAMPLES,
     CaseRun,
@@ -19,7 +24,7 @@ from bench.hard_cases import (
     sample_frames,
     track,
 )
-from daemon.drivers.phantom import HARD_CASES
+from daemon.drivers.phantom import HARD_CASES  # noqa: E402
 
 DIRECTIONS = ("up", "down", "left", "right")
 UP_TO_8 = [f"move_{d}_{v}" for d in DIRECTIONS for v in (2, 5, 8)]
