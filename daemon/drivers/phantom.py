@@ -2,7 +2,8 @@
 
 The frames imitate what a USB grabber captures from a scanner's S-Video output: a 640x480
 uint8 gray canvas, black outside a linear-probe B-mode rectangle, white scanner overlays (text,
-depth scale, logo box) on the black border, never touching the image area. Inside the area:
+depth scale, logo box) on the black border, never touching the image area (in the base
+sequences; the hard cases' scanner layouts draw them against it). Inside the area:
 
 * fully developed speckle: complex Gaussian scatterers (one per pixel) filtered by a separable
   Gaussian PSF (laterally wider than axially), envelope, 45 dB log compression to 8 bit;
@@ -17,6 +18,13 @@ smooth raised-cosine or sinusoidal profiles that return to the start, so looping
 Where the tissue moves (``lateral``, ``axial``), the speckle is frozen to it: one larger field is
 simulated per sequence and cropped at whole-pixel offsets. Elsewhere the tissue is still and only
 the target's shape or pose changes (the out-of-plane decorrelation of real speckle is not modelled).
+
+The hard cases (``HARD_CASES``, scripted in ``phantom_cases``) are played the same way and
+add, per case: scatterer amplitudes per truth kind (low-contrast targets, dark neighbours,
+bright bands outside the targets), speckle that decorrelates from frame to frame (an AR(1)
+scatterer field, ``speckle_correlation``), and two scanner layouts whose overlays touch the
+image: ``scanner`` (the B-mode rectangle with the ruler on its edge) and ``sector`` (a
+curvilinear probe's fan inside the rectangle, black beside it; ``image_area_mask`` gives it).
 
 Truth conventions (``TargetTruth``): canvas pixels, x right, y down, integer coordinates are pixel
 centres; ``a_px >= b_px``; ``angle_deg`` in (-90, 90] is the direction of the a-axis, positive
