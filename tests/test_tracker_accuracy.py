@@ -324,3 +324,35 @@ def test_min_quality_decides_validity() -> None:
             assert not any(r.valid for r in out[1:])
             assert all("quality" in r.reason for r in out[1:])
     assert all(0.1 < q < 0.95 for q in quals[0.1]), quals
+
+
+def test_a_dark_neighbour_sliding_into_the_edge_is_never_taken_for_the_target() -> None:
+    """A dark disc slides from 20 px away to 8 px into the still target's edge and back:
+    the contour is held to the target or goes not valid, never valid and wrong."""
+    import math
+
+    from speckle_support import Disc, SpeckleScene
+
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    r_t, r_n, n = 36.0, 22.0, 40
+
+    def neighbour(i: int) -> Disc:
+        gap = 20.0 - 28.0 * 0.5 * (1.0 - math.cos(2.0 * math.pi * i / n))  # 20 -> -8 -> 20
+        return Disc(300.0 + r_t + gap + r_n, 236.0, r_n)
+
+    scene = SpeckleScene(Disc(300, 240, r_t), [(0, 0)] * n, seed=4, neighbour=neighbour)
+    tracker = MultiTracker(track_params(Settings()))
+    tracker.acquire_seed(scene.frame(0), (300, 240))
+    valid_ok = 0
+    for i in range(n):
+        (r,) = tracker.step(scene.frame(i))
+        if not r.valid:
+            continue
+        t = scene.truth(i)
+        e = math.hypot(r.shape.cx - t.cx_px, r.shape.cy - t.cy_px)
+        a = abs(r.shape.area - t.area_px) / t.area_px
+        assert e <= 3.0 and a <= 0.15, (i, e, a, r.quality)
+        valid_ok += 1
+    assert valid_ok >= n // 2, valid_ok  # and held in most frames, not merely invalid
