@@ -239,6 +239,7 @@ def table(runs: list[CaseRun]) -> list[str]:
 
 def run(names: list[str] | None = None) -> str:
     cases = names or list(HARD_CASES) + list(SAMPLE_CASES)
+    acquire_times_ms("lateral", 2)  # one-time set-up (operators, caches) out of the figures
     runs = run_all(cases)
     ok = [n for n in cases if n in HARD_CASES or (n in SAMPLE_CASES and SAMPLES.is_dir())]
     acq = [t for n in ok for t in acquire_times_ms(n, 3)]
