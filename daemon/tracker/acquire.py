@@ -261,10 +261,17 @@ def acquire_from_seed(
     k = labels[sy, sx]
     if k == 0:
         return Acquisition(False, reason=f"{at} holds no region darker than the level")
-    region = fill_holes((labels == k).astype(np.uint8))
-    region = split_at_seed(region, sx, sy, params.split_fraction)
-    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on)
-    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    # the rest on the region's bounding box (and a margin for the closing and the ring)
+    bx, by, bw, bh = cv2.boundingRect((labels == k).astype(np.uint8))
+    pad = 12
+    cx0, cy0 = max(bx - pad, 0), max(by - pad, 0)
+    cx1, cy1 = min(bx + bw + pad, on.shape[1]), min(by + bh + pad, on.shape[0])
+    crop = np.s_[cy0:cy1, cx0:cx1]
+    region = fill_holes((labels[crop] == k).astype(np.uint8))
+    region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on[crop])
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
+                               offset=(cx0, cy0))
     inside = [c for c in cnts if cv2.pointPolygonTest(c, (float(sx), float(sy)), False) >= 0]
     c = max(inside or cnts, key=cv2.contourArea)
     area = float(cv2.contourArea(c))
@@ -285,7 +292,7 @@ def acquire_from_seed(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
         )
-    contrast = _ring_contrast(g, region, on, spread)
+    contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
     if contrast < params.min_region_contrast:
         return Acquisition(
             False, reason=f"{at} is only {contrast:.2f} interquartile ranges darker than its "
