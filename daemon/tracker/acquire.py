@@ -13,8 +13,10 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    darker than the surround moves to the darkest point within the search radius (a seed
    beside a small target, a target moved off its last centre), and if that is no darker it
    is in plain speckle and is refused, saying so;
-3. the region darker than the level halfway between seed and surround that holds the seed,
-   opened (speckle bridges), its holes filled;
+3. the region darker than the level ``level_fraction`` (0.6) of the way from the seed's level
+   to the surround's that holds the seed, opened (speckle bridges), its holes filled (the
+   displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
+   would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
    inscribed radius the region falls into cores, one per blob (a waist narrower than that
    parts them), and each pixel goes to the nearest core, which cuts across the waist; then
@@ -23,7 +25,12 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
 6. the region's contrast against its own surrounding ring checked again (a region that
-   leaked into the speckle fails it).
+   leaked into the speckle, or a speckle spot, fails it), and its size (a region touching the
+   window's inner sides is larger than any target: a shadow, a gap).
+
+A dark structure that fills more than half the window around a target (a large shadow
+beside it) darkens the surround's median: the seed is then refused as not dark enough, the
+safe way to fail.
 
 Nothing plausible gives ``Acquisition(ok=False, reason=...)``, never an exception.
 """
