@@ -100,5 +100,5 @@ def quality(e: Evidence) -> float:
     radius_px = e.size_px / math.sqrt(math.pi)
     f_size = _ramp(2.0 * EDGE_PRECISION_PX / max(radius_px, 1e-9), 0.17, 0.12)
     # area rising while part of the contour has no edge across it: spilling into the neighbour
-    f_touch = _ramp(e.touch_growth, 1.08, 1.03)
+    f_touch = _ramp(e.touch_growth, 1.07, 1.03)
     return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch

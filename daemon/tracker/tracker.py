@@ -539,10 +539,7 @@ class MultiTracker:
         if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
             t.touch_area = 0.0
         elif touching and t.touch_area <= 0.0:
-            t.touch_area = (
-                min(t.size_ref, f.area) if t.size_ref > 0 and not fresh
-                else min(area_placed, f.area)
-            )  # fmt: skip
+            t.touch_area = t.size_ref if t.size_ref > 0 and not fresh else min(area_placed, f.area)
         qual = quality(
             Evidence(
                 support=support,
