@@ -292,11 +292,17 @@ def test_image_area_of_an_odd_sized_frame() -> None:
 
 def test_a_dark_region_larger_than_a_target_is_refused() -> None:
     """A seed in a dark area wider than the largest target (a shadow, a gel gap) is refused,
-    not taken as a huge first contour."""
-    image, _ = ph.render("tilt", 0)
+    not taken as a huge first contour; a target beside it is found (the surround comes from
+    the brighter half of the window's blocks, not the window's median)."""
+    image, truths = ph.render("tilt", 0)
     dark = image.copy()
     dark[300:445, 115:492] = (dark[300:445, 115:492] * 0.3).astype(np.uint8)
     for x in (160, 300, 440):
         acq = seed_acquire(dark, x, 390)
         assert not acq.ok, (x, features(acq.q).area)
-        assert "larger than" in acq.reason or "plain speckle" in acq.reason, acq.reason
+        assert any(w in acq.reason for w in ("larger than", "too large", "plain speckle")), (
+            acq.reason
+        )
+    # and the target beside it, the dark area filling half its window, is still found
+    t = truths[0]
+    check_first_contour(seed_acquire(dark, t.cx_px, t.cy_px), t, 1.5, 0.85, 1.1)

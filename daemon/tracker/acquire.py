@@ -14,7 +14,8 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    beside a small target, a target moved off its last centre), and if that is no darker it
    is in plain speckle and is refused, saying so;
 3. the region darker than the level ``level_fraction`` (0.6) of the way from the seed's level
-   to the surround's that holds the seed, opened (speckle bridges), its holes filled (the
+   to the surround's that holds the seed, opened (speckle bridges), closed (notches), its
+   holes filled (the
    displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
    would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
@@ -80,9 +81,10 @@ class AcquireParams:
     max_radius_px: float = 100.0  # the largest target the window around a seed holds
     extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
     min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
-    min_region_contrast: float = 2.3  # surround ring - region, likewise
+    min_region_contrast: float = 2.9  # surround ring - region, likewise
     split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
-    level_fraction: float = 0.6  # the mask's level from the seed's (0) to the surround's (1)
+    block_px: int = 48  # blocks of the window whose statistics give the surround
+    level_fraction: float = 0.55  # the mask's level from the seed's (0) to the surround's (1)
     min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
 
 
@@ -231,12 +233,11 @@ def acquire_from_seed(
     g = smooth(frame[y0:y1, x0:x1], pot)
     if params.extra_sigma_px > 0:
         g = cv2.GaussianBlur(g, (0, 0), params.extra_sigma_px)
-    vals = g[::2, ::2][on[::2, ::2]]  # every fourth pixel is plenty for three quantiles
-    if vals.size < 16:
+    stats = _surround_stats(g, on, params.block_px)
+    if stats is None:
         return Acquisition(False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) has too little "
                            "image area around it")
-    q25, surround, q75 = np.percentile(vals, [25, 50, 75])
-    spread = max(float(q75 - q25), 1.0)
+    surround, spread = stats
     seed_level = _level_at(g, sx, sy)
     seed_contrast = (float(surround) - seed_level) / spread
     if seed_contrast < params.min_seed_contrast:
@@ -274,7 +275,8 @@ def acquire_from_seed(
     cx0, cy0 = max(bx - pad, 0), max(by - pad, 0)
     cx1, cy1 = min(bx + bw + pad, on.shape[1]), min(by + bh + pad, on.shape[0])
     crop = np.s_[cy0:cy1, cx0:cx1]
-    region = fill_holes((labels[crop] == k).astype(np.uint8))
+    region = (labels[crop] == k).astype(np.uint8)
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
     region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on[crop])
     cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
@@ -311,6 +313,29 @@ def acquire_from_seed(
         return Acquisition(False, reason="the region's boundary gives no simple contour")
     q, h_eff = fit
     return Acquisition(True, q=q, area_px=area, harmonics=h_eff, contrast=contrast)
+
+
+def _surround_stats(g: np.ndarray, on: np.ndarray, block_px: int) -> tuple[float, float] | None:
+    """The surround's level and the speckle's spread: the median of the block medians and
+    interquartile ranges of the brighter half of the window's blocks (mostly on the image
+    area), so neither a large dark structure nor the depth gain's trend across the window
+    sets them."""
+    meds, iqrs = [], []
+    h, w = g.shape
+    for y in range(0, h - block_px // 2, block_px):
+        for x in range(0, w - block_px // 2, block_px):
+            m = on[y : y + block_px : 2, x : x + block_px : 2]
+            if np.count_nonzero(m) < 0.5 * m.size:
+                continue
+            lo, mid, hi = np.percentile(g[y : y + block_px : 2, x : x + block_px : 2][m],
+                                        [25, 50, 75])
+            meds.append(mid)
+            iqrs.append(hi - lo)
+    if len(meds) < 2:
+        return None
+    order = np.argsort(meds)[len(meds) // 2 :]
+    return float(np.median(np.asarray(meds)[order])), max(float(np.median(
+        np.asarray(iqrs)[order])), 1.0)
 
 
 def _level_at(g: np.ndarray, x: int, y: int, radius_px: int = 3) -> float:
