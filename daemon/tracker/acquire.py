@@ -8,8 +8,10 @@ seed at its deepest inside point (below), which parts a neighbour the class join
 From a seed (thesis step 2, made automatic), in a window around it only:
 1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
    contrast (-8 dB, CNR about 2 in the raw speckle) stands well clear of the speckle;
-2. the surround's level and the speckle's spread (median and interquartile range of the
-   window on the image area), the seed's level (median of a small square): a seed not clearly
+2. the surround's level and the speckle's spread (the median of the medians and of the
+   interquartile ranges of the brighter half of the window's 48 px blocks on the image area:
+   neither a large dark structure nor the depth gain's trend across the window sets them),
+   the seed's level (median of a small square): a seed not clearly
    darker than the surround moves to the darkest point within the search radius (a seed
    beside a small target, a target moved off its last centre), and if that is no darker it
    is in plain speckle and is refused, saying so;
@@ -29,9 +31,9 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    leaked into the speckle, or a speckle spot, fails it), and its size (a region touching the
    window's inner sides is larger than any target: a shadow, a gap).
 
-A dark structure that fills more than half the window around a target (a large shadow
-beside it) darkens the surround's median: the seed is then refused as not dark enough, the
-safe way to fail.
+A dark structure that fills more than half the window's blocks around a target (a large
+shadow beside it) darkens the surround: the seed is then refused as not dark enough, the safe
+way to fail.
 
 Nothing plausible gives ``Acquisition(ok=False, reason=...)``, never an exception.
 """
