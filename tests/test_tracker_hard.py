@@ -36,22 +36,19 @@ BEYOND_REACH: dict[str, str] = {}
 
 # Bounds that do not hold yet at the last commit, with the figure measured then.
 NOT_YET: dict[str, str] = {
-    "neighbour_overlap": "the first frame's evolution takes the overlapping neighbour "
-    "(centroid 14-17 px off); 15 wrong-valid frames, 22 % valid and within bounds",
-    "neighbour_below": "as neighbour_overlap, below: 21 wrong-valid frames, 2 % within bounds",
-    "radius_10": "area error 14-23 % (6 harmonics on a 63 px boundary): 0 % valid (quality "
-    "keeps it invalid: no wrong-valid frame)",
-    "radius_10_still": "as radius_10: area error 13-21 %, 0 % valid",
-    "combo_radius_15_right_8": "89 % valid and within bounds, 1 frame lost (area 8-11 % small)",
+    "neighbour_overlap": "58 % valid and within bounds, 2 frames lost (no wrong-valid frame: "
+    "the quality keeps it not valid while the contour grows into the neighbour)",
+    "neighbour_below": "80 % valid and within bounds, 1 frame lost, centroid max 9.7 px on a "
+    "not-valid frame (no wrong-valid frame)",
+    "radius_10": "area 15 % small (median; max 23 %): 0 % valid (the quality keeps it not "
+    "valid: no wrong-valid frame); the displayed edge sits ~0.9 px inside the true one",
+    "radius_10_still": "as radius_10: area 14 % small (max 26 %), 0 % valid",
 }
-NOT_YET_LOOPS: dict[str, str] = {
-    "radius_10_still": "4 re-acquisitions in a row each lost on its first frame (contour left "
-    "the image area, intersects itself): acquire.ReacquireGuard is not wired into tracker.py "
-    "yet",
-}
+NOT_YET_WRONG: dict[str, str] = {}
+NOT_YET_LOOPS: dict[str, str] = {}
 NOT_YET_SAMPLES: dict[str, str] = {
     "sample01_irregular": "centroid median 1.17 px (lag -0.96 px), max 1.30 px",
-    "sample02_two_targets[1]": "centroid median 0.58 px, max 0.60 px",
+    "sample02_two_targets[1]": "centroid median 0.58 px, max 0.59 px",
 }
 
 
@@ -96,11 +93,19 @@ def test_motion_at_12_px_a_frame(name: str) -> None:
     assert r.lost_frames == 0 and r.centroid_max_px <= 3.0, summary(r)
 
 
-@pytest.mark.parametrize("name", xfail_for(list(HARD_CASES), NOT_YET))
-def test_never_valid_and_wrong_and_mostly_valid(name: str) -> None:
+@pytest.mark.parametrize("name", xfail_for(list(HARD_CASES), NOT_YET_WRONG))
+def test_never_valid_and_wrong(name: str) -> None:
+    """The product's promise: no frame published valid with its centroid more than 3 px or
+    its area more than 15 % off the truth, in any hard case."""
     r = run_case(name)
     assert r.acquired, r.reason
     assert r.wrong_valid == 0, summary(r)
+
+
+@pytest.mark.parametrize("name", xfail_for(list(HARD_CASES), NOT_YET))
+def test_mostly_valid_and_within_bounds(name: str) -> None:
+    r = run_case(name)
+    assert r.acquired, r.reason
     if name not in BEYOND_REACH:
         assert r.ok_fraction >= 0.9, summary(r)
 
