@@ -31,7 +31,8 @@ centres; ``a_px >= b_px``; ``angle_deg`` in (-90, 90] is the direction of the a-
 counter-clockwise as seen on screen (unit vector (cos, -sin) in pixel coordinates; pass
 ``-angle_deg`` to ``cv2.ellipse``); circles have angle 0; ``area_px = pi a b``.
 
-Per frame only a crop, the target masks in a local window, and noise are computed (about 1 ms);
+Per frame only a crop, the target masks in a local window, and noise are computed (about 1 ms;
+about 10 ms in the hard cases whose speckle decorrelates: one AR(1) step of the field);
 everything else is cached per (sequence, seed).
 """
 
