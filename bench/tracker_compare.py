@@ -100,13 +100,15 @@ class Ours:
     def __init__(self, img: np.ndarray, truth: Truth) -> None:
         self.pipe = TrackingPipeline(Settings())
         self.pipe.acquire_seed(img, truth[0], truth[1])
-        self.split: list[tuple[float, float, float, float, float]] = []
+        self.split: list[tuple[float, float, float, float, float, float]] = []
 
     def step(self, img: np.ndarray, i: int) -> Step:
+        c0 = time.thread_time()
         (f,) = self.pipe.process(Frame(img, i, 0.0), 0.025, with_contour=False)
+        cpu_ms = (time.thread_time() - c0) * 1e3  # this thread's CPU: no preemption in it
         tm = self.pipe.timings_ms
         self.split.append(
-            (tm["preprocess"], tm["evolve"], tm["features"], f.iterations, float(f.valid))
+            (tm["preprocess"], tm["evolve"], tm["features"], f.iterations, float(f.valid), cpu_ms)
         )
         return f.area_px, f.cx_px, f.cy_px
 
@@ -241,7 +243,9 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
         f"sonotrack split (median ms): pre-process {np.median(sp[:, 0]):.2f}, evolve "
         f"{np.median(sp[:, 1]):.2f}, features {np.median(sp[:, 2]):.2f}; iterations a frame "
         f"median {np.median(sp[:, 3]):.0f}, p99 {np.percentile(sp[:, 3], 99):.0f}, max "
-        f"{sp[:, 3].max():.0f}; valid {100 * sp[:, 4].mean():.0f} % of frames; speed-up over "
+        f"{sp[:, 3].max():.0f}; valid {100 * sp[:, 4].mean():.0f} % of frames; CPU time a frame "
+        f"(thread time, what a busy machine's preemption leaves out) median "
+        f"{np.median(sp[:, 5]):.2f} ms, p99 {np.percentile(sp[:, 5], 99):.2f} ms; speed-up over "
         f"scikit-image (medians): x{med[names[1]] / med[names[0]]:.0f}. "
         f"sonotrack alone on the same frames, back to back (warm caches): median "
         f"{np.median(alone):.2f} ms, p99 {np.percentile(alone, 99):.2f} ms.",
@@ -308,11 +312,12 @@ def four_targets() -> list[str]:
         if res.target_id < 0:
             return [f"four targets: acquisition failed: {res.reason}"]
     pipe.process(Frame(img0, 0, 0.0), None, with_contour=False)
-    times, errs, its, valid = [], [], [], []
+    times, cpu, errs, its, valid = [], [], [], [], []
     for i, (img, truths) in enumerate(seq[1:], start=1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         out = pipe.process(Frame(img, i, 0.0), 0.04, with_contour=False)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
         for f, t in zip(out, truths, strict=True):
             errs.append(
                 (float(np.hypot(f.cx_px - t[0], f.cy_px - t[1])), abs(f.area_px - t[2]) / t[2])
@@ -323,10 +328,12 @@ def four_targets() -> list[str]:
     return [
         "## Four targets at once (pymust sample02: its two targets and a copy of each)",
         "",
-        "| frames | median ms (all four) | p99 ms | centroid err median px | max px | "
-        "area err median % | max % | iterations median | max | valid % |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| frames | median ms (all four) | p99 ms | CPU median ms | CPU p99 ms | "
+        "centroid err median px | max px | area err median % | max % | iterations median | max | "
+        "valid % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         f"| {len(times)} | {np.median(times):.2f} | {np.percentile(times, 99):.2f} | "
+        f"{np.median(cpu):.2f} | {np.percentile(cpu, 99):.2f} | "
         f"{np.median(e[:, 0]):.3f} | {e[:, 0].max():.2f} | {100 * np.median(e[:, 1]):.1f} | "
         f"{100 * e[:, 1].max():.1f} | {np.median(its):.0f} | {max(its)} | "
         f"{100 * np.mean(valid):.0f} |",
