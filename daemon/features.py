@@ -128,6 +128,9 @@ class TargetFeatures:
         "mm", "semi-minor axis (active calibration)", label="semi-minor", frame="mm",
         shape="semi_minor")
     iterations: int = 0
+    #: how far to trust this frame's contour, 0..1 (edge support, creep, prediction, area
+    #: rate, contrast); valid needs it at ``tracking.min_quality`` or above
+    quality: float = 0.0
     stop: str = ""
     reason: str = ""
     contour_px: tuple[tuple[float, float], ...] | None = None

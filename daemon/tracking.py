@@ -86,6 +86,7 @@ def track_params(settings: Settings) -> TrackParams:
         reacquire=trk.reacquire,
         roi_polygon=tuple(roi.polygon) if roi.mode == "polygon" and roi.polygon else None,
         roi_margin_px=roi.margin_px,
+        min_quality=trk.min_quality,
     )
 
 
@@ -193,7 +194,8 @@ class TrackingPipeline:
         status = TargetStatus(r.status)
         if r.shape is None or r.q is None:
             return TargetFeatures(
-                r.target_id, status, False, iterations=r.iterations, stop=r.stop, reason=r.reason
+                r.target_id, status, False, iterations=r.iterations, quality=r.quality,
+                stop=r.stop, reason=r.reason,
             )
         prof = self.settings.calibration.profiles[self.profile]
         mm = to_mm(r.shape, prof.sx_mm_per_px, prof.sy_mm_per_px, self._image_origin)
@@ -209,6 +211,7 @@ class TrackingPipeline:
             status=status,
             valid=r.valid,
             iterations=r.iterations,
+            quality=r.quality,
             stop=r.stop,
             reason=r.reason,
             contour_px=contour,

@@ -30,7 +30,8 @@ from daemon.tracker.moments import ShapeFeatures
 
 ROOT = Path(__file__).resolve().parent.parent
 #: TargetFeatures' fields that are not features (identity, state and diagnostics)
-NOT_FEATURES = ("target_id", "status", "valid", "iterations", "stop", "reason", "contour_px")
+NOT_FEATURES = ("target_id", "status", "valid", "iterations", "quality", "stop", "reason",
+                "contour_px")
 
 
 def _target(valid: bool = True) -> TargetFeatures:
@@ -54,8 +55,8 @@ def test_the_list_is_the_dataclass_fields() -> None:
 def test_feature_log_and_api_features_keys_are_the_list() -> None:
     rec = json.loads(vector_line(_fv(_target())))
     t = rec["targets"][0]
-    assert list(t) == ["target_id", "status", "valid", *FEATURE_FIELDS, "iterations", "stop",
-                       "reason"]
+    assert list(t) == ["target_id", "status", "valid", *FEATURE_FIELDS, "iterations", "quality",
+                       "stop", "reason"]
     assert [t[n] for n in FEATURE_FIELDS] == [10.0 + i for i in range(len(FEATURES))]
 
 
@@ -87,7 +88,8 @@ def test_status_page_table_and_api_status_derive_from_the_list() -> None:
     assert [f for _key, f in TABLE_FEATURES] == mm
     rows = json.loads(re.search(r"const ROWS = (\[.*?\]);\n", PAGE_HTML, re.S).group(1))
     keys = [r[1] for r in rows]
-    assert keys == ["status", *(k for k, _f in TABLE_FEATURES), "centre_px", "iterations"]
+    assert keys == ["status", *(k for k, _f in TABLE_FEATURES), "centre_px", "iterations",
+                    "quality"]
     assert [r[0] for r in rows[1 : 1 + len(mm)]] == [f.label for f in mm]
     assert set(STATUS_EXTRA_FEATURES) <= set(FEATURE_FIELDS)
 

@@ -3,6 +3,7 @@ encoding, and the generated outputs (CLI table, --json, docs/registers.md)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -50,7 +51,7 @@ def test_map_has_what_the_issue_lists() -> None:
               "cmd_y_px", "cmd_profile"):
         assert n in names, n
     for t in range(rm.MAX_TARGETS):
-        for f in (*FEATURE_FIELDS, "iterations"):
+        for f in (*FEATURE_FIELDS, "iterations", "quality"):
             assert f"t{t}_{f}" in names
         for f in SERVO_FIELDS:
             assert f"t{t}_e_{f}" in names and f"t{t}_desired_{f}" in names
@@ -107,6 +108,7 @@ def test_invalid_frame_clears_valid_bits_and_zeroes_values_in_the_same_block() -
         assert all(d[f"t{n}_{f}"] == 0.0 for f in FEATURE_FIELDS)
         assert all(d[f"t{n}_e_{f}"] == 0.0 for f in SERVO_FIELDS)
         assert d[f"t{n}_iterations"] == 0
+        assert d[f"t{n}_quality"] == 0
     assert d["targets_valid"] == 0
 
 
@@ -203,3 +205,17 @@ def test_cli_table_shows_addresses_and_names() -> None:
     row = next(line for line in lines if " heartbeat " in line)
     assert row.split()[1] == str(rm.BY_NAME["heartbeat"].address)
     assert sum(1 for line in lines if line.startswith(("input", "holding"))) == len(rm.FIELDS)
+
+
+def test_quality_is_published_in_thousandths_and_zero_when_not_valid() -> None:
+    fv = truth_fv(12, invalid_slots=(1,))
+    fv = dataclasses.replace(fv, targets=tuple(
+        dataclasses.replace(t, quality=q)
+        for t, q in zip(fv.targets, (0.7346, 0.9, 1.7, float("nan")), strict=False)))
+    d = rm.decode_block(rm.encode_read_block(_ctx(fv)), 0)
+    assert rm.BY_NAME["t0_quality"].address == rm.BY_NAME["t0_iterations"].address + 1
+    assert d["t0_quality"] == 735  # rounded to the nearest thousandth
+    assert d["t1_quality"] == 0  # not valid: 0 like every other value of the target
+    assert d["t2_quality"] == 1000  # clipped to 0..1
+    assert d["t3_quality"] == 0  # not finite: 0
+

@@ -238,3 +238,121 @@ def test_acquisition_from_a_polygon() -> None:
     assert np.hypot(f.cx_px - t.cx_px, f.cy_px - t.cy_px) < 1.0
     assert abs(f.area_px - t.area_px) / t.area_px < 0.06
     assert abs(angle_diff(f.theta_deg, t.angle_deg)) < 3.0
+
+
+DIRECTIONS = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}
+STARTS = {"up": (304, 390), "down": (304, 130), "left": (430, 248), "right": (180, 248)}
+
+
+def track_moving_disc(
+    direction: str, peak_px: float, sudden: bool = False, seed: int = 1
+) -> tuple[list, list, int]:
+    """A disc of radius 40 px moving through still speckle (re-simulated each frame), seeded
+    on the first frame: (centroid errors, area errors, lost frames) after the first."""
+    from speckle_support import Disc, SpeckleScene, raised_cosine_path, step_path
+
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    d = DIRECTIONS[direction]
+    if sudden:
+        path = step_path((0, 0), d, peak_px, int(150 // peak_px))
+    else:
+        path = raised_cosine_path((0, 0), d, peak_px, 20)
+    scene = SpeckleScene(Disc(*STARTS[direction], 40.0), path, seed=seed, tissue_follows=False)
+    tracker = MultiTracker(track_params(Settings()))
+    tracker.acquire_seed(scene.frame(0), STARTS[direction])
+    dc, da, lost = [], [], 0
+    for i in range(len(scene)):
+        (r,) = tracker.step(scene.frame(i))
+        t = scene.truth(i)
+        if r.shape is None or not r.valid:
+            lost += 1
+            continue
+        if i:
+            dc.append(float(np.hypot(r.shape.cx - t.cx_px, r.shape.cy - t.cy_px)))
+            da.append(abs(r.shape.area - t.area_px) / t.area_px)
+    return dc, da, lost
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_motion_up_to_8_px_a_frame_is_followed(direction: str) -> None:
+    """Rest to rest at up to 8 px a frame: the prediction starts the contour on target."""
+    dc, da, lost = track_moving_disc(direction, 8.0)
+    assert lost == 0
+    assert np.median(dc) <= 0.5 and max(dc) <= 1.5, (np.median(dc), max(dc))
+    assert max(da) <= 0.06, max(da)
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_motion_at_12_px_a_frame_is_not_lost(direction: str) -> None:
+    dc, _, lost = track_moving_disc(direction, 12.0)
+    assert lost == 0 and max(dc) <= 3.0, (lost, max(dc))
+
+
+@pytest.mark.parametrize("direction", list(DIRECTIONS))
+def test_sudden_start_and_stop_at_12_px_is_never_valid_and_wrong(direction: str) -> None:
+    """From rest to 12 px a frame in one frame, and back to rest: the prediction misses by
+    12 px twice; no frame is published valid more than 3 px or 15 % off."""
+    dc, da, lost = track_moving_disc(direction, 12.0, sudden=True)
+    assert all(c <= 3.0 and a <= 0.15 for c, a in zip(dc, da, strict=True)), (max(dc), max(da))
+    assert lost <= 2, lost
+
+
+def test_min_quality_decides_validity() -> None:
+    """A small target (radius 14 px: its area is uncertain to about 15 %) converges with a
+    middling quality; tracking.min_quality above it makes every frame not valid, saying so."""
+    from speckle_support import Disc, SpeckleScene
+
+    from daemon.config import settings_from_dict
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    scene = SpeckleScene(Disc(300, 240, 14.0), [(0, 0)] * 6, seed=2)
+    quals = {}
+    for min_q in (0.1, 0.95):
+        tracker = MultiTracker(
+            track_params(settings_from_dict({"tracking": {"min_quality": min_q}}))
+        )
+        tracker.acquire_seed(scene.frame(0), (300, 240))
+        out = [tracker.step(scene.frame(i))[0] for i in range(len(scene))]
+        assert all(r.stop == "converged" for r in out[1:])
+        quals[min_q] = [r.quality for r in out[1:]]
+        if min_q == 0.1:
+            assert all(r.valid for r in out[1:])
+        else:
+            assert not any(r.valid for r in out[1:])
+            assert all("quality" in r.reason for r in out[1:])
+    assert all(0.1 < q < 0.95 for q in quals[0.1]), quals
+
+
+def test_a_dark_neighbour_sliding_into_the_edge_is_never_taken_for_the_target() -> None:
+    """A dark disc slides from 20 px away to 8 px into the still target's edge and back:
+    the contour is held to the target or goes not valid, never valid and wrong."""
+    import math
+
+    from speckle_support import Disc, SpeckleScene
+
+    from daemon.tracker.tracker import MultiTracker
+    from daemon.tracking import track_params
+
+    r_t, r_n, n = 36.0, 22.0, 40
+
+    def neighbour(i: int) -> Disc:
+        gap = 20.0 - 28.0 * 0.5 * (1.0 - math.cos(2.0 * math.pi * i / n))  # 20 -> -8 -> 20
+        return Disc(300.0 + r_t + gap + r_n, 236.0, r_n)
+
+    scene = SpeckleScene(Disc(300, 240, r_t), [(0, 0)] * n, seed=4, neighbour=neighbour)
+    tracker = MultiTracker(track_params(Settings()))
+    tracker.acquire_seed(scene.frame(0), (300, 240))
+    valid_ok = 0
+    for i in range(n):
+        (r,) = tracker.step(scene.frame(i))
+        if not r.valid:
+            continue
+        t = scene.truth(i)
+        e = math.hypot(r.shape.cx - t.cx_px, r.shape.cy - t.cy_px)
+        a = abs(r.shape.area - t.area_px) / t.area_px
+        assert e <= 3.0 and a <= 0.15, (i, e, a, r.quality)
+        valid_ok += 1
+    assert valid_ok >= n // 2, valid_ok  # and held in most frames, not merely invalid

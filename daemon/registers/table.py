@@ -290,6 +290,13 @@ def _target_iterations(ctx: Context, n: int) -> int:
     return _u16(t.iterations) if ctx.ok[n] and t is not None else 0
 
 
+def _target_quality(ctx: Context, n: int) -> int:
+    t = ctx.slots[n]
+    if not ctx.ok[n] or t is None or not math.isfinite(t.quality):
+        return 0
+    return _u16(round(1000.0 * min(max(t.quality, 0.0), 1.0)))
+
+
 def _profile_index(ctx: Context) -> int:
     profiles = list(ctx.identity.get("profiles", ()))
     if ctx.fv is None or ctx.fv.profile not in profiles:
@@ -395,6 +402,10 @@ def _build_fields() -> tuple[Field, ...]:
             get=lambda c, n=n: _target_state(c, n))
         add(f"t{n}_iterations", I, a + 4, U16, "", "contour iterations in this frame", g,
             target=n, get=lambda c, n=n: _target_iterations(c, n))
+        add(f"t{n}_quality", I, a + 5, U16, "1/1000",
+            "quality of this frame's contour, 0..1000 (edge support, creep, prediction, area "
+            "rate, contrast; VALID needs tracking.min_quality); 0 when not valid", g,
+            target=n, get=lambda c, n=n: _target_quality(c, n))
         for i, feat in enumerate(FEATURES):
             add(f"t{n}_{feat.name}", I, a + 6 + 2 * i, F32, feat.unit, feat.description, g,
                 target=n, get=lambda c, n=n, i=i: c.vals[n][i])

@@ -1,20 +1,59 @@
-"""Acquisition: the scanner's image area, and a target's first contour from a seed point.
+"""Acquisition: a target's first contour from a seed point (or, without one, the darkest
+plausible region nearest the image centre), and the scanner's image area (``imagearea``).
 
-From a seed inside the target (thesis step 2, made automatic): multi-level Otsu on the
-filtered image inside the image area, the darkest class, an opening with a disk, the connected
-region containing (or nearest to) the seed, its outer boundary, re-sampled evenly, its
-descriptors. Without a seed the darkest plausible region nearest the image centre is taken.
+Without a seed: multi-level Otsu on the image area, the darkest class, its compact regions
+darker than their surroundings, the one nearest the image centre; then taken again as from a
+seed at its deepest inside point (below), which parts a neighbour the class joined to it.
+
+From a seed (thesis step 2, made automatic), in a window around it only:
+1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
+   contrast (-8 dB, CNR about 2 in the raw speckle) stands well clear of the speckle;
+2. the surround's level and the speckle's spread (the median of the medians and of the
+   interquartile ranges of the brighter half of the window's 48 px blocks on the image area:
+   neither a large dark structure nor the depth gain's trend across the window sets them),
+   the seed's level (median of a small square): a seed not clearly
+   darker than the surround moves to the darkest point within the search radius (a seed
+   beside a small target, a target moved off its last centre), and if that is no darker it
+   is in plain speckle and is refused, saying so;
+3. the region darker than the level ``level_fraction`` (0.6) of the way from the seed's level
+   to the surround's that holds the seed, opened (speckle bridges), closed (notches), its
+   holes filled (the
+   displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
+   would take it small);
+4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
+   inscribed radius the region falls into cores, one per blob (a waist narrower than that
+   parts them), and each pixel goes to the nearest core, which cuts across the waist; then
+   a closing seals notches;
+5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
+   harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
+   targets get fewer) and lowered further until the contour winds once without crossing itself;
+6. the region's contrast against its own surrounding ring checked again (a region that
+   leaked into the speckle, or a speckle spot, fails it), and its size (a region touching the
+   window's inner sides is larger than any target: a shadow, a gap).
+
+A dark structure that fills more than half the window's blocks around a target (a large
+shadow beside it) darkens the surround: the seed is then refused as not dark enough, the safe
+way to fail.
+
 Nothing plausible gives ``Acquisition(ok=False, reason=...)``, never an exception.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from daemon.tracker.descriptors import from_points, make_positive, resample_polygon
+from daemon.tracker.descriptors import (
+    from_points,
+    make_positive,
+    resample_polygon,
+    self_intersects,
+    to_points,
+)
+from daemon.tracker.imagearea import fill_holes, image_area  # noqa: F401  (re-exported)
 from daemon.tracker.potentials import PotentialParams, disk, smooth
 
 
@@ -24,6 +63,8 @@ class Acquisition:
     q: np.ndarray | None = None
     reason: str = ""
     area_px: float = 0.0
+    harmonics: int = 0  # harmonics the first contour uses (the higher ones are zero)
+    contrast: float = 0.0  # (surround - region level) / speckle spread of the filtered image
 
 
 @dataclass(frozen=True, slots=True)
@@ -37,29 +78,16 @@ class AcquireParams:
     min_area_px: float
     max_area_fraction: float = 0.25  # of the image area
     min_solidity: float = 0.6
-    search_radius_px: float = 80.0  # how far from the seed a region may be
+    search_radius_px: float = 80.0  # how far from the seed a region may be (no seed: any)
     min_contrast: float = 0.8  # (ring - inside level) / interquartile range of the raw area
-
-
-def image_area(frame: np.ndarray, margin_px: int = 4, threshold: int = 6) -> np.ndarray:
-    """The scanner's image area as a uint8 0/1 mask: the largest bright-ish connected region,
-    closed and made convex (B-mode sectors and rectangles are convex), eroded by a margin.
-
-    Overlays (text, scales) are separate, smaller regions and drop out.
-    """
-    mask = (cv2.blur(frame, (5, 5)) > threshold).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=4)
-    out = np.zeros(frame.shape, np.uint8)
-    if n <= 1:
-        out[:] = 1
-        return out
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    pts = cv2.findNonZero((labels == k).astype(np.uint8))
-    hull = cv2.convexHull(pts)
-    cv2.fillPoly(out, [hull], 1)
-    if margin_px > 0:
-        out = cv2.erode(out, disk(margin_px))
-    return out
+    max_radius_px: float = 100.0  # the largest target the window around a seed holds
+    extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
+    min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
+    min_region_contrast: float = 2.9  # surround ring - region, likewise
+    split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
+    block_px: int = 48  # blocks of the window whose statistics give the surround
+    level_fraction: float = 0.55  # the mask's level from the seed's (0) to the surround's (1)
+    min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
 
 
 def polygon_area_mask(shape: tuple[int, int], polygon: np.ndarray) -> np.ndarray:
@@ -100,6 +128,247 @@ def multi_otsu_thresholds(values: np.ndarray, classes: int) -> np.ndarray:
     return np.array(sorted(cuts))
 
 
+# --------------------------------------------------------------------------- shared steps
+def harmonics_for(perimeter_px: float, params: AcquireParams) -> int:
+    """Harmonics a boundary of this length may carry: none with a wavelength below
+    ``min_wavelength_px``, at least 2, at most the design's."""
+    return int(min(params.harmonics, max(2, math.floor(perimeter_px / params.min_wavelength_px))))
+
+
+def limit_harmonics(q: np.ndarray, h_eff: int) -> np.ndarray:
+    """q with the harmonics above ``h_eff`` set to zero (same length)."""
+    n = q.shape[0] // 2
+    h = (n - 1) // 2
+    out = q.copy()
+    if h_eff < h:
+        for base in (0, n):
+            out[base + 1 + h_eff : base + 1 + h] = 0.0  # a_l / c_l
+            out[base + 1 + h + h_eff : base + n] = 0.0  # b_l / d_l
+    return out
+
+
+def contour_from_boundary(
+    boundary: np.ndarray, params: AcquireParams
+) -> tuple[np.ndarray, int] | None:
+    """Descriptors of a closed pixel boundary, with the harmonics limited by its length and
+    lowered until the contour winds once without crossing itself; None if none does."""
+    pts = boundary.reshape(-1, 2).astype(float)
+    closed = np.vstack([pts, pts[:1]])
+    perimeter = float(np.hypot(*np.diff(closed, axis=0).T).sum())
+    even = resample_polygon(pts, params.points)
+    full = make_positive(from_points(even, params.harmonics))
+    step = max(1, params.points // 64)
+    for h_eff in range(harmonics_for(perimeter, params), 0, -1):
+        q = limit_harmonics(full, h_eff)
+        if not self_intersects(to_points(q, params.points)[::step]):
+            return make_positive(q), h_eff
+    return None
+
+
+def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
+    """Climb the distance map from (x, y) to its local maximum: (radius, x, y)."""
+    h, w = dist.shape
+    for _ in range(8):
+        r = max(int(dist[y, x]), 1)
+        y0, y1, x0, x1 = max(y - r, 0), min(y + r + 1, h), max(x - r, 0), min(x + r + 1, w)
+        patch = dist[y0:y1, x0:x1]
+        k = int(np.argmax(patch))
+        ny, nx = y0 + k // patch.shape[1], x0 + k % patch.shape[1]
+        if dist[ny, nx] <= dist[y, x]:
+            break
+        x, y = nx, ny
+    return float(dist[y, x]), x, y
+
+
+def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
+    """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
+    region eroded by ``fraction`` of the inscribed radius at the seed falls into cores, and
+    each pixel goes to the nearest core, which parts the region across the waist."""
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, cx, cy = _inscribed_radius(dist, x, y)
+    rho = int(fraction * r_in)
+    if rho < 2:
+        return region
+    core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
+    n, labels = cv2.connectedComponents(core, connectivity=8)
+    k = labels[cy, cx]
+    if n <= 2 or k == 0:
+        return region  # one core: nothing to part
+    # each pixel of the region goes to the nearest core: the cut runs across the waist
+    nearest = np.full(region.shape, np.inf, np.float32)
+    owner = np.zeros(region.shape, np.int32)
+    for j in range(1, n):
+        d = cv2.distanceTransform((labels != j).astype(np.uint8), cv2.DIST_L2, 3)
+        closer = d < nearest
+        nearest[closer] = d[closer]
+        owner[closer] = j
+    return ((owner == k) & (region > 0)).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- from a seed
+def _seed_window(
+    shape: tuple[int, int], seed: tuple[float, float], params: AcquireParams
+) -> tuple[int, int, int, int]:
+    half = int(params.max_radius_px + params.search_radius_px / 2)
+    h, w = shape
+    sx, sy = int(round(seed[0])), int(round(seed[1]))
+    return max(sx - half, 0), max(sy - half, 0), min(sx + half + 1, w), min(sy + half + 1, h)
+
+
+def acquire_from_seed(
+    frame: np.ndarray,
+    roi: np.ndarray,
+    seed: tuple[float, float],
+    pot: PotentialParams,
+    params: AcquireParams,
+    exclude: np.ndarray | None = None,
+) -> Acquisition:
+    """A first contour around a seed inside the target (steps in the module docstring)."""
+    x0, y0, x1, y1 = _seed_window(frame.shape, seed, params)
+    sx, sy = int(round(seed[0])) - x0, int(round(seed[1])) - y0
+    on = roi[y0:y1, x0:x1] > 0
+    if exclude is not None:
+        on &= exclude[y0:y1, x0:x1] == 0
+    if not on[sy, sx]:
+        where = "on a target already tracked" if roi[sy + y0, sx + x0] else "off the image area"
+        return Acquisition(False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is {where}")
+    g = smooth(frame[y0:y1, x0:x1], pot)
+    if params.extra_sigma_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), params.extra_sigma_px)
+    stats = _surround_stats(g, on, params.block_px)
+    if stats is None:
+        return Acquisition(False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) has too little "
+                           "image area around it")
+    surround, spread = stats
+    seed_level = _level_at(g, sx, sy)
+    seed_contrast = (float(surround) - seed_level) / spread
+    if seed_contrast < params.min_seed_contrast:
+        # the seed beside a target (or a target moved off its last centre): the darkest
+        # point within the search radius, if that is a target's level
+        nx, ny = _darkest_near(g, on, sx, sy, params.search_radius_px)
+        level = _level_at(g, nx, ny)
+        if (float(surround) - level) / spread < params.min_seed_contrast:
+            return Acquisition(
+                False,
+                reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: its level "
+                f"is {seed_contrast:.2f} interquartile ranges below the surround (a target "
+                f"needs {params.min_seed_contrast:g}), and no darker spot within "
+                f"{params.search_radius_px:g} px",
+                contrast=seed_contrast,
+            )
+        sx, sy, seed_level = nx, ny, level
+        at = (f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: the darkest spot "
+              f"within {params.search_radius_px:g} px, at ({nx + x0}, {ny + y0}),")
+    else:
+        at = f"the dark region at the seed ({seed[0]:.0f}, {seed[1]:.0f})"
+    level = seed_level + params.level_fraction * (float(surround) - seed_level)
+    dark = ((g < level) & on).astype(np.uint8)
+    if params.morph_radius_px > 0:
+        opened = cv2.morphologyEx(dark, cv2.MORPH_OPEN, disk(params.morph_radius_px))
+        if opened[sy, sx]:  # a target smaller than the disk keeps the unopened mask
+            dark = opened
+    n, labels = cv2.connectedComponents(dark, connectivity=8)
+    k = labels[sy, sx]
+    if k == 0:
+        return Acquisition(False, reason=f"{at} holds no region darker than the level")
+    # the rest on the region's bounding box (and a margin for the closing and the ring)
+    bx, by, bw, bh = cv2.boundingRect((labels == k).astype(np.uint8))
+    pad = 12
+    cx0, cy0 = max(bx - pad, 0), max(by - pad, 0)
+    cx1, cy1 = min(bx + bw + pad, on.shape[1]), min(by + bh + pad, on.shape[0])
+    crop = np.s_[cy0:cy1, cx0:cx1]
+    region = (labels[crop] == k).astype(np.uint8)
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
+    region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on[crop])
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
+                               offset=(cx0, cy0))
+    inside = [c for c in cnts if cv2.pointPolygonTest(c, (float(sx), float(sy)), False) >= 0]
+    c = max(inside or cnts, key=cv2.contourArea)
+    area = float(cv2.contourArea(c))
+    if area < params.min_area_px:
+        return Acquisition(
+            False, reason=f"{at} is too small for a target ({area:.0f} < "
+            f"{params.min_area_px:g} px): plain speckle"
+        )
+    if area > params.max_area_fraction * float(np.count_nonzero(roi)):
+        return Acquisition(False, reason=f"{at} is too large for a target")
+    bx, by, bw, bh = cv2.boundingRect(c)
+    fh, fw = frame.shape
+    # touching a side of the window that is not the frame's own: it goes on beyond the window
+    if (bx <= 0 < x0) or (by <= 0 < y0) or (bx + bw >= on.shape[1] and x1 < fw) or (
+        by + bh >= on.shape[0] and y1 < fh
+    ):
+        return Acquisition(
+            False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
+            "leaks into its surroundings)"
+        )
+    contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
+    if contrast < params.min_region_contrast:
+        return Acquisition(
+            False, reason=f"{at} is only {contrast:.2f} interquartile ranges darker than its "
+            f"surroundings (a target needs {params.min_region_contrast:g}): plain speckle",
+            contrast=contrast,
+        )
+    fit = contour_from_boundary(c.reshape(-1, 2) + (x0, y0), params)
+    if fit is None:
+        return Acquisition(False, reason="the region's boundary gives no simple contour")
+    q, h_eff = fit
+    return Acquisition(True, q=q, area_px=area, harmonics=h_eff, contrast=contrast)
+
+
+def _surround_stats(g: np.ndarray, on: np.ndarray, block_px: int) -> tuple[float, float] | None:
+    """The surround's level and the speckle's spread: the median of the block medians and
+    interquartile ranges of the brighter half of the window's blocks (mostly on the image
+    area), so neither a large dark structure nor the depth gain's trend across the window
+    sets them."""
+    meds, iqrs = [], []
+    h, w = g.shape
+    for y in range(0, h - block_px // 2, block_px):
+        for x in range(0, w - block_px // 2, block_px):
+            m = on[y : y + block_px : 2, x : x + block_px : 2]
+            if np.count_nonzero(m) < 0.5 * m.size:
+                continue
+            lo, mid, hi = np.percentile(g[y : y + block_px : 2, x : x + block_px : 2][m],
+                                        [25, 50, 75])
+            meds.append(mid)
+            iqrs.append(hi - lo)
+    if len(meds) < 2:
+        return None
+    order = np.argsort(meds)[len(meds) // 2 :]
+    return float(np.median(np.asarray(meds)[order])), max(float(np.median(
+        np.asarray(iqrs)[order])), 1.0)
+
+
+def _level_at(g: np.ndarray, x: int, y: int, radius_px: int = 3) -> float:
+    """Median of the image in a small square around (x, y)."""
+    r = radius_px
+    return float(np.median(g[max(y - r, 0) : y + r + 1, max(x - r, 0) : x + r + 1]))
+
+
+def _darkest_near(
+    g: np.ndarray, on: np.ndarray, x: int, y: int, radius_px: float
+) -> tuple[int, int]:
+    """The darkest pixel of ``g`` on the image area within ``radius_px`` of (x, y)."""
+    h, w = g.shape
+    r = int(radius_px)
+    y0, y1, x0, x1 = max(y - r, 0), min(y + r + 1, h), max(x - r, 0), min(x + r + 1, w)
+    yy, xx = np.ogrid[y0 - y : y1 - y, x0 - x : x1 - x]
+    near = (xx * xx + yy * yy <= r * r) & on[y0:y1, x0:x1]
+    patch = np.where(near, g[y0:y1, x0:x1], np.inf)
+    k = int(np.argmin(patch))
+    return x0 + k % patch.shape[1], y0 + k // patch.shape[1]
+
+
+def _ring_contrast(g: np.ndarray, region: np.ndarray, on: np.ndarray, spread: float) -> float:
+    """(median of the ring 3..9 px outside the region - median inside) / spread."""
+    ring = (cv2.dilate(region, disk(9)) > 0) & (cv2.dilate(region, disk(3)) == 0) & on
+    if not ring.any():
+        return 0.0
+    return (float(np.median(g[ring])) - float(np.median(g[region > 0]))) / spread
+
+
+# --------------------------------------------------------------------------- no seed
 def acquire(
     frame: np.ndarray,
     roi: np.ndarray,
@@ -112,36 +381,66 @@ def acquire(
 
     ``exclude`` (uint8 0/1) masks regions already tracked, so two targets never share one.
     """
-    ys, xs = np.nonzero(roi)
-    if xs.size == 0:
+    if not roi.any():
         return Acquisition(False, reason="no image area in the frame")
-    if seed_xy is None:
-        seed = (float(xs.mean()), float(ys.mean()))
-        search = float("inf")
-    else:
+    if seed_xy is not None:
         seed = (float(seed_xy[0]), float(seed_xy[1]))
-        search = params.search_radius_px
         h, w = frame.shape
-        if not (0 <= seed[0] < w and 0 <= seed[1] < h):
+        if not (math.isfinite(seed[0]) and math.isfinite(seed[1])) or not (
+            0 <= seed[0] < w and 0 <= seed[1] < h
+        ):
             return Acquisition(
                 False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) outside the frame"
             )
+        return acquire_from_seed(frame, roi, seed, pot, params, exclude)
+    ys, xs = np.nonzero(roi)
+    found = _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
+                             exclude)
+    if not found.ok:
+        return found
+    # the region found, taken again from its inside point as from a seed: the local level,
+    # and a neighbour that the darkest class joined to it parted
+    x, y = _inside_point(found.q)
+    again = acquire_from_seed(frame, roi, (x, y), pot, params, exclude)
+    return again if again.ok else found
+
+
+def _inside_point(q: np.ndarray) -> tuple[float, float]:
+    """The point deepest inside the contour q (its distance map's maximum), in frame px."""
+    pts = to_points(q, 128)
+    lo = np.floor(pts.min(axis=0)).astype(int) - 2
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 3
+    m = np.zeros((hi[1] - lo[1], hi[0] - lo[0]), np.uint8)
+    cv2.fillPoly(m, [np.round(pts - lo).astype(np.int32)], 1)
+    dist = cv2.distanceTransform(m, cv2.DIST_L2, 3)
+    k = int(np.argmax(dist))
+    return float(lo[0] + k % m.shape[1]), float(lo[1] + k // m.shape[1])
+
+
+def _acquire_darkest(
+    frame: np.ndarray,
+    roi: np.ndarray,
+    centre: tuple[float, float],
+    pot: PotentialParams,
+    params: AcquireParams,
+    exclude: np.ndarray | None,
+) -> Acquisition:
+    """Multi-level Otsu on the image area, the darkest class, opened, its compact regions
+    darker than their surroundings; the one nearest ``centre``, cleaned (holes filled,
+    notches closed, outer boundary)."""
     g = smooth(frame, pot)
     g8 = np.clip(g, 0, 255).astype(np.uint8)
-    inside = g8[roi > 0]
-    cuts = multi_otsu_thresholds(inside, params.otsu_levels)
+    cuts = multi_otsu_thresholds(g8[roi > 0], params.otsu_levels)
     dark = ((g8 < cuts[0]) & (roi > 0)).astype(np.uint8)
     if exclude is not None:
         dark &= (exclude == 0).astype(np.uint8)
     if params.morph_radius_px > 0:
         dark = cv2.morphologyEx(dark, cv2.MORPH_OPEN, disk(params.morph_radius_px))
-    n, labels, stats, cents = cv2.connectedComponentsWithStats(dark, connectivity=8)
-    roi_area = float(xs.size)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    roi_area = float(np.count_nonzero(roi))
     q25, q75 = np.percentile(frame[roi > 0], [25, 75])  # the raw speckle's spread
     spread = max(float(q75 - q25), 1.0)
     best, best_score, why = None, np.inf, "no dark region found"
-    sx, sy = int(round(seed[0])), int(round(seed[1]))
-    seed_label = labels[sy, sx] if 0 <= sy < labels.shape[0] and 0 <= sx < labels.shape[1] else 0
     for k in range(1, n):
         area = float(stats[k, cv2.CC_STAT_AREA])
         if area < params.min_area_px:
@@ -150,18 +449,18 @@ def acquire(
         if area > params.max_area_fraction * roi_area:
             why = "dark region too large for a target"
             continue
-        comp = (labels == k).astype(np.uint8)
-        cnts, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        x, y, w_, h_ = stats[k, :4]
+        pad = 10
+        sl = np.s_[max(y - pad, 0) : y + h_ + pad, max(x - pad, 0) : x + w_ + pad]
+        local = fill_holes((labels[sl] == k).astype(np.uint8))
+        local = cv2.morphologyEx(local, cv2.MORPH_CLOSE, disk(3))
+        cnts, _ = cv2.findContours(local, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         c = max(cnts, key=cv2.contourArea)
         hull_area = cv2.contourArea(cv2.convexHull(c))
         solidity = cv2.contourArea(c) / hull_area if hull_area > 0 else 0.0
         if solidity < params.min_solidity:
             why = f"dark regions not compact (solidity < {params.min_solidity:g})"
             continue
-        x, y, w_, h_ = stats[k, :4]
-        pad = 10
-        sl = np.s_[max(y - pad, 0) : y + h_ + pad, max(x - pad, 0) : x + w_ + pad]
-        local = comp[sl]
         ring = (cv2.dilate(local, disk(8)) > 0) & (cv2.dilate(local, disk(2)) == 0)
         ring &= roi[sl] > 0
         if not ring.any():
@@ -170,21 +469,54 @@ def acquire(
         if contrast < params.min_contrast:
             why = f"no region darker than its surroundings (contrast {contrast:.2f} IQR)"
             continue
-        if k == seed_label:
-            dist = 0.0
-        else:
-            d = cv2.pointPolygonTest(c, seed, True)
-            dist = max(-d, 0.0)
-        if dist > search:
-            why = f"no dark region within {search:g} px of the seed"
-            continue
-        # nearest first; among regions containing the seed, the seed's own
-        score = dist
+        c = c + (sl[1].start, sl[0].start)
+        d = cv2.pointPolygonTest(c, centre, True)
+        score = max(-d, 0.0)
         if score < best_score:
             best, best_score = c, score
     if best is None:
         return Acquisition(False, reason=why)
-    boundary = best.reshape(-1, 2).astype(float)
-    even = resample_polygon(boundary, params.points)
-    q = make_positive(from_points(even, params.harmonics))
-    return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)))
+    fit = contour_from_boundary(best.reshape(-1, 2), params)
+    if fit is None:
+        return Acquisition(False, reason="the region's boundary gives no simple contour")
+    q, h_eff = fit
+    return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)), harmonics=h_eff)
+
+
+# --------------------------------------------------------------------------- re-acquisition
+def _failure_kind(reason: str) -> str:
+    """A loss reason without its figures ("area changed x1.90 in one frame" -> "area changed
+    x in one frame"), so the same failure with other numbers counts as the same."""
+    return " ".join("".join(ch for ch in reason if not (ch.isdigit() or ch in ".%")).split())
+
+
+@dataclass(slots=True)
+class ReacquireGuard:
+    """Stops a re-acquisition loop: a target re-acquired and lost again on its first frame for
+    the same reason ``limit`` times in a row is not re-acquired again (the frame's content
+    gives the same bad start each time). Any frame tracked after an acquisition resets it.
+
+    The tracker calls ``lost_fresh(reason)`` when a target just acquired (or re-acquired) is
+    lost on its first frame, ``tracked()`` after a frame it tracked, and checks ``blocked``
+    (the reason to report, or "") before re-acquiring.
+    """
+
+    limit: int = 2
+    kind: str = ""
+    count: int = 0
+    blocked: str = ""
+
+    def lost_fresh(self, reason: str) -> bool:
+        """Count a loss on the first frame after acquisition; True when it blocks."""
+        kind = _failure_kind(reason)
+        self.count = self.count + 1 if kind == self.kind else 1
+        self.kind = kind
+        if self.count >= self.limit:
+            self.blocked = (
+                f"re-acquisition stopped: lost {self.count} times in a row on the first frame "
+                f"after acquisition ({reason})"
+            )
+        return bool(self.blocked)
+
+    def tracked(self) -> None:
+        self.kind, self.count, self.blocked = "", 0, ""

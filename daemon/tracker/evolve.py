@@ -21,6 +21,7 @@ from daemon.tracker.potentials import ForceField
 STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
+ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region force's bound
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,12 +112,16 @@ def evolve(
     deadline_s: float | None = None,
     clock=time.perf_counter,
     ops: Operators | None = None,
+    relevel_px: float | None = None,
 ) -> EvolveResult:
     """Iterate the discrete dynamics from q0 on a fixed force field.
 
     ``deadline_s`` is an absolute time on ``clock``: when it passes, the loop stops with
     ``stop = "budget"`` and returns the current contour (the caller's deadline wins).
-    ``ops`` are the design's operators (built here when not given).
+    ``ops`` are the design's operators (built here when not given). With ``relevel_px``,
+    the region gains are re-taken (``ForceField.relevel``) whenever the contour's points
+    have moved that far on average from where they were last taken, so the inside/outside
+    levels follow a contour that moves far within one frame (a miss of the prediction).
     """
     if ops is None:
         ops = operators(design)
@@ -140,6 +145,16 @@ def evolve(
     gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
     lo = -hi
     n2 = 2 * N
+    ref: np.ndarray | None = None
+    if relevel_px is not None and region and field.smoothed is not None:
+        ref = geo[:n2] @ q
+    # anchored points (no contrast across them) are held at their start along the normal
+    anchor = field.anchor if region else None
+    v0 = geo @ q
+    p0 = v0[:n2].reshape(N, 2)
+    rot0 = v0[n2:].reshape(N, 2)
+    n0 = rot0 / (np.hypot(rot0[:, 0], rot0[:, 1])[:, None] + np.float32(1e-12))
+    relevels = 0
     stop = STOP_MAX_ITER
     it = 0
     # a diverging contour (a bad start) overflows float32 quietly: the caller judges it
@@ -156,17 +171,33 @@ def evolve(
                 if not disp < 1e6:  # diverged (or not finite): no use going on
                     break
             ring[it % wn] = v
+            if ref is not None and relevels < 8:
+                d = v[:n2] - ref
+                if float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) > relevel_px * N:
+                    field.relevel(v[:n2].reshape(N, 2), v[n2:].reshape(N, 2))
+                    gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
+                    lo = -hi
+                    anchor = field.anchor
+                    ref = v[:n2]
+                    relevels += 1
             s = cv2.remap(
                 stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
                 borderMode=cv2.BORDER_REPLICATE,
             )[0]  # fmt: skip  (N, 3): fx, fy, g
             if region:
                 w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
-                F = np.multiply(v[n2:].reshape(N, 2), w[:, None])
-                F += s[:, :2]
-                F = F.ravel()
+                if anchor is not None:
+                    d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
+                    hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0) * hi
+                    w = np.where(anchor, hold, w)
             else:
-                F = s[:, :2].ravel()
+                w = 0.0
+            # only the image force's normal component: a tangential one slides the points
+            # along the contour (bunching them until a small contour folds), never moves it
+            rot = v[n2:].reshape(N, 2)
+            fn = np.add.reduce(s[:, :2] * rot, axis=1)
+            fn /= np.add.reduce(rot * rot, axis=1) + np.float32(1e-12)
+            F = np.multiply(rot, (fn + w)[:, None]).ravel()
             q = A32 @ q + bjt @ F
             if deadline_s is not None and clock() >= deadline_s:
                 stop = STOP_BUDGET

@@ -12,12 +12,18 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from daemon.tracker.acquire import AcquireParams, Acquisition, acquire, image_area
+from daemon.tracker.acquire import (
+    AcquireParams,
+    Acquisition,
+    ReacquireGuard,
+    acquire,
+    image_area,
+)
 from daemon.tracker.descriptors import (
     ellipse_descriptors,
     from_points,
@@ -43,8 +49,15 @@ from daemon.tracker.moments import (
     features_from_moments,
     sampled_moments,
 )
-from daemon.tracker.potentials import PotentialParams, force_field
+from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
+from daemon.tracker.predict import MotionState, moved
+from daemon.tracker.quality import Evidence, edge_support, quality
 
+SIZE_REFUSED = "re-acquired region"
+RETRY_REASONS = (SIZE_REFUSED, "target contrast faded")  # first-frame losses worth retrying
+SEEDED_GROWTH = 1.15  # most a first frame may grow a region found in the image
+TOUCH_POINTS = 4  # anchored points that mean a dark neighbour touches the target
+TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as gone
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -69,10 +82,13 @@ class TrackParams:
     reacquire: bool
     roi_polygon: tuple[tuple[float, float], ...] | None
     roi_margin_px: int
+    min_quality: float  # a converged contour is valid only at this quality or above
     acquire_rounds: int = 3
     max_spacing_ratio: float = 1.5  # re-sample by arc length beyond this point-spacing ratio
     max_outside_fraction: float = 0.2
     min_contrast_fraction: float = 0.35  # of the contrast at acquisition
+    reacquire_size_factor: float = 1.2  # a re-acquired region within this of the last size
+    relevel_px: float = 1.0  # re-take the region levels once the contour moved this far
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +104,8 @@ class TargetResult:
     iterations: int = 0
     stop: str = ""
     reason: str = ""
+    quality: float = 0.0  # 0..1, how far to trust the contour (see quality.py)
+    support: float = 0.0  # fraction of normals with an edge crossing near the contour
 
 
 @dataclass(slots=True)
@@ -101,6 +119,15 @@ class _Target:
     fresh: bool = True  # first frame after acquisition: more iterations allowed
     last_centre: tuple[float, float] = (0.0, 0.0)
     contrast_ref: float = 0.0  # inside/outside level difference when acquired
+    motion: MotionState | None = None  # None until the first frame after acquisition
+    seeded: bool = False  # acquired from the image (its contour lies on the edges already)
+    rise_ref: np.ndarray | None = None  # per-point contrast in the last valid frame
+    touch_area: float = 0.0  # area when a neighbour began to touch (anchored points); 0: none
+    untouched: int = 0  # frames since anchored points were last seen
+    low_quality: int = 0  # frames in a row below the minimum quality
+    guard: ReacquireGuard = field(default_factory=ReacquireGuard)  # no re-acquisition loop
+    size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
+    held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
 
 
 @dataclass(slots=True)
@@ -260,7 +287,9 @@ class MultiTracker:
         )
         if not acq.ok:
             return None, acq
-        self._start(tid, acq.q)
+        q = acq.q
+        self._start(tid, q)
+        self._targets[tid].seeded = True
         return tid, acq
 
     def acquire_ellipse(
@@ -348,14 +377,25 @@ class MultiTracker:
     ) -> TargetResult:
         p = self.params
         if t.status == STATUS_LOST:
+            if p.reacquire and t.guard.blocked:
+                return self._lost(t, t.guard.blocked)
             if p.reacquire:
                 return self._reacquire(t, frame, roi)
             return self._lost(t, "lost")
         t0 = time.perf_counter()
         q, geom = t.q, t.geom
+        px, py, ratio = t.last_centre[0], t.last_centre[1], 1.0
+        if not t.fresh and t.motion is not None:
+            # start where the target will be: the contour moved by the predicted motion
+            m = t.motion
+            px, py, ratio = m.predicted()
+            if px != m.cx_px or py != m.cy_px or ratio != 1.0:
+                q = moved(q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
+                geom = geometry(q, self._ops)
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
+        q_placed, area_placed = q, t.area
         iters = p.first_frame_iterations if t.fresh else p.max_iterations
         t_pre = 0.0
         for k in range(rounds):
@@ -374,7 +414,10 @@ class MultiTracker:
                 geom.speed,
                 (x0, y0),
                 p.potential,
-                local=not t.fresh,
+                # a contour just placed from an ellipse or polygon may lie well inside or
+                # outside the target: its first round takes the window's class levels
+                local=not t.fresh or k > 0 or t.seeded,
+                rise_floor=None if t.fresh or t.rise_ref is None else RISE_FLOOR * t.rise_ref,
             )
             t_pre += time.perf_counter() - ta
             res = evolve(
@@ -386,19 +429,31 @@ class MultiTracker:
                 window=p.window,
                 deadline_s=deadline_s,
                 ops=self._ops,
+                relevel_px=None if t.fresh else p.relevel_px,
             )
             q = res.q
             if res.stop == STOP_BUDGET or not np.isfinite(q).all():
                 break
+        if t.fresh and t.seeded and np.isfinite(q).all():
+            # a region found in the image lies on its edges already: a refinement that grows
+            # it much has spilled into a touching dark neighbour; keep the region as found
+            try:
+                grown = features(q).area / max(area_placed, 1e-9)
+            except ValueError:  # collapsed: judged below
+                grown = 1.0
+            if grown > SEEDED_GROWTH:
+                q = q_placed
         t1 = t0 + t_pre
         t2 = time.perf_counter()
         contrast = 2.0 * field.delta
-        if t.fresh:
+        if t.fresh and t.contrast_ref <= 0.0:
+            # the contrast of the first acquisition stays the reference through losses: a
+            # re-acquisition in plain speckle must not set a reference of its own
             t.contrast_ref = contrast
-        elif contrast < p.min_contrast_fraction * t.contrast_ref:
+        if contrast < p.min_contrast_fraction * t.contrast_ref:
             return self._mark_lost(
                 t,
-                f"target contrast faded to {contrast / t.contrast_ref:.0%} of its acquisition",
+                f"{RETRY_REASONS[1]} to {contrast / t.contrast_ref:.0%} of its acquisition",
                 res.iterations,
                 res.stop,
             )
@@ -406,8 +461,19 @@ class MultiTracker:
         if not np.isfinite(q).all():
             return self._mark_lost(t, "contour diverged")
         geom = geometry(q, self._ops)
+        ox, oy = field.origin_px
+        supported = edge_support(
+            field.smoothed,
+            geom.points - (ox, oy),
+            geom.normals,
+            field.region_offset / field.region_gain,
+            contrast if t.fresh else t.contrast_ref,
+        )
+        support = float(np.count_nonzero(supported)) / supported.shape[0]
         speed = geom.speed
+        resampled = False
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
+            resampled = True
             # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
             # length (thesis step 5)
             q = resample_descriptors(q, p.design.points)
@@ -423,10 +489,18 @@ class MultiTracker:
         self.timings.features_ms += (t3 - t2) * 1e3
         # ---- loss detection
         ratio = f.area / max(t.area, 1e-9)
+        size_jump = f.area / t.size_ref if t.size_ref > 0 else 1.0
         if f.area < p.min_area_px:
             reason = f"area {f.area:.0f} px below {p.min_area_px:g}"
+        elif t.fresh and not 1 / p.reacquire_size_factor <= size_jump <= p.reacquire_size_factor:
+            # re-acquired, but not at the size the target had: most likely with a neighbour
+            # that merged with it (the usual cause of the loss)
+            reason = f"{SIZE_REFUSED} x{size_jump:.2f} the target's size"
         elif not t.fresh and (ratio > p.loss_area_factor or ratio < 1 / p.loss_area_factor):
-            reason = f"area changed x{ratio:.2f} in one frame"
+            # most often the contour spilling into a touching dark neighbour (or shrinking
+            # away from a bright one): hold the target where the motion predicts it instead,
+            # not valid, and give up only when it persists
+            return self._hold(t, f"area changed x{ratio:.2f} in one frame", res, support)
         else:
             outside = 1.0 - inside_fraction(contour, roi, self._roi_depth)
             if outside > p.max_outside_fraction:
@@ -435,6 +509,7 @@ class MultiTracker:
                 reason = "contour intersects itself"
         if reason:
             return self._mark_lost(t, reason, iterations=res.iterations, stop=res.stop)
+        t.held = 0
         if res.stop == STOP_CONVERGED:
             t.unconverged = 0
         else:
@@ -443,12 +518,64 @@ class MultiTracker:
                 return self._mark_lost(
                     t, f"no convergence for {t.unconverged} frames", res.iterations, res.stop
                 )
+        area_before, fresh = t.area, t.fresh
+        if t.fresh or t.motion is None:
+            t.motion = MotionState.start(f.cx, f.cy, f.area)
+        else:
+            t.motion.update(f.cx, f.cy, f.area)
+        if t.fresh:
+            t.guard.tracked()
         t.q, t.area, t.fresh, t.status = q, f.area, False, STATUS_TRACKING
         t.geom = geom
         t.last_centre = (f.cx, f.cy)
         # a contour stopped by the budget or the iteration cap carries on to the next frame,
         # but only a converged one is published as valid (fail safe)
-        valid = res.stop == STOP_CONVERGED
+        touching = field.anchor is not None and np.count_nonzero(field.anchor) >= TOUCH_POINTS
+        # the area when a neighbour began to touch, kept until it has stopped touching for a
+        # few frames (the anchored points come and go with the speckle)
+        t.untouched = 0 if touching else t.untouched + 1
+        # ... and back at that area: a contour that swallowed the neighbour whole has no
+        # anchored points left, but stays that much larger
+        if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
+            t.touch_area = 0.0
+        elif touching and t.touch_area <= 0.0:
+            t.touch_area = t.size_ref if t.size_ref > 0 and not fresh else min(area_placed, f.area)
+        qual = quality(
+            Evidence(
+                support=support,
+                creep_px=res.displacement_px,
+                tolerance_px=p.tolerance_px,
+                # a fresh contour (just acquired) has no prediction to miss
+                miss_px=0.0 if fresh else math.hypot(f.cx - px, f.cy - py),
+                size_px=math.sqrt(f.area),
+                area_rate=0.0
+                if fresh
+                else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
+                contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
+                touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
+            )
+        )
+        converged = res.stop == STOP_CONVERGED
+        valid = converged and qual >= p.min_quality
+        spilled = t.touch_area > 0 and f.area > 1.03 * t.touch_area
+        t.low_quality = t.low_quality + 1 if spilled and qual < p.min_quality else 0
+        if t.low_quality > p.max_unconverged_frames:
+            # spilled into a touching neighbour for long: start again from the image (the
+            # acquisition parts neighbours at their waist; re-acquisition checks the size)
+            t.low_quality = 0
+            return self._mark_lost(
+                t, f"grown into a touching neighbour for {p.max_unconverged_frames + 1} frames",
+                res.iterations, res.stop,
+            )  # fmt: skip
+        if valid:
+            t.size_ref = f.area
+            t.rise_ref = field.rise if not resampled else None
+        if not converged:
+            why = f"not converged (stopped by {res.stop})"
+        elif not valid:
+            why = f"quality {qual:.2f} below {p.min_quality:g} (edge support {support:.0%})"
+        else:
+            why = ""
         return TargetResult(
             t.target_id,
             STATUS_TRACKING,
@@ -458,12 +585,36 @@ class MultiTracker:
             contour,
             res.iterations,
             res.stop,
-            "" if valid else f"not converged (stopped by {res.stop})",
+            why,
+            qual,
+            support,
         )
+
+    def _hold(self, t: _Target, why: str, res, support: float) -> TargetResult:
+        """Refuse this frame's contour: the state coasts on the prediction, not valid."""
+        t.held += 1
+        if t.held > self.params.max_unconverged_frames:
+            return self._mark_lost(t, f"{why}, for {t.held} frames", res.iterations, res.stop)
+        if t.motion is not None:
+            m = t.motion
+            px, py, ratio = m.predicted()
+            t.q = moved(t.q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
+            t.geom = geometry(t.q, self._ops)
+            m.coast()
+            t.last_centre = (m.cx_px, m.cy_px)
+        return TargetResult(
+            t.target_id, STATUS_TRACKING, False, None, None, None, res.iterations, res.stop,
+            f"held: {why}", 0.0, support,
+        )  # fmt: skip
 
     def _mark_lost(
         self, t: _Target, reason: str, iterations: int = 0, stop: str = ""
     ) -> TargetResult:
+        if t.fresh and not reason.startswith(RETRY_REASONS):
+            # lost on its first frame: the same bad start again and again stops re-acquiring
+            # (not a region refused for its size or faint contrast: the neighbour moves on,
+            # the target comes back)
+            t.guard.lost_fresh(reason)
         t.status = STATUS_LOST
         return TargetResult(
             t.target_id, STATUS_LOST, False, None, None, None, iterations, stop, reason
@@ -492,12 +643,19 @@ class MultiTracker:
         )
         if not acq.ok:
             return self._lost(t, f"re-acquisition failed: {acq.reason}")
+        # the region found must be the size the target had: a neighbour that merged with it
+        # (the usual cause of the loss) would otherwise be taken for it
+        r = features(acq.q).area / max(t.size_ref or t.area, 1e-9)
+        factor = self.params.reacquire_size_factor
+        if r > factor or r < 1.0 / factor:
+            return self._lost(t, f"re-acquisition refused: region x{r:.2f} the target's size")
         q = acq.q.copy()
         n = q.shape[0] // 2
         q[0] += x0
         q[n] += y0
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
+        t.seeded, t.rise_ref = True, None
         t.geom = geometry(q, self._ops)
         return TargetResult(
             t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"

@@ -28,7 +28,8 @@ def _rows() -> str:
     rows: list[list[object]] = [["status", "status", None, ""]]
     rows += [[f.label, key, _DIGITS.get(f.unit, 2), _SHOWN_UNIT.get(f.unit, f.unit)]
              for key, f in TABLE_FEATURES]
-    rows += [["centre px", "centre_px", None, ""], ["iterations", "iterations", 0, ""]]
+    rows += [["centre px", "centre_px", None, ""], ["iterations", "iterations", 0, ""],
+             ["quality", "quality", 2, ""]]
     return json.dumps(rows)
 
 _PAGE = """<!doctype html>
@@ -169,7 +170,7 @@ function badge(s) {
 function cellText(t, key, digits) {
   if (key === "status") return t.status + (t.valid || !t.reason ? "" : " (" + t.reason + ")");
   if (key === "centre_px") return t.valid ? fmt(t.cx_px, 1) + ", " + fmt(t.cy_px, 1) : "-";
-  if (!t.valid && key !== "iterations") return "-";
+  if (!t.valid && key !== "iterations" && key !== "quality") return "-";
   return fmt(t[key], digits);
 }
 function renderTargets(targets) {

@@ -311,6 +311,7 @@ class StatusServer(OutputBase):
                         **{key: getattr(t, f.name) for key, f in TABLE_FEATURES},
                         **{name: getattr(t, name) for name in STATUS_EXTRA_FEATURES},
                         "iterations": t.iterations,
+                        "quality": t.quality,
                     }
                     for t in fv.targets
                 ],
