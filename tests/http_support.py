@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from conftest import wait_until
 
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
 from daemon.frames import Frame
@@ -192,18 +193,9 @@ def stop_browser(driver) -> None:
             shutil.rmtree(profile, ignore_errors=True)
 
 
-def wait_for(driver, predicate, timeout_s: float = 10.0, what: str = "condition"):
-    end = time.monotonic() + timeout_s
-    last = None
-    while time.monotonic() < end:
-        try:
-            last = predicate(driver)
-            if last:
-                return last
-        except Exception as err:  # element not there yet
-            last = err
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what} (last: {last!r})")
+def wait_for(driver, predicate, timeout_s: float = 20.0, what: str = "condition"):
+    """``predicate(driver)`` once truthy (an exception counts as "element not there yet")."""
+    return wait_until(lambda: predicate(driver), timeout_s, 0.05, what, ignore=(Exception,))
 
 
 def text(driver, element_id: str) -> str:

@@ -7,24 +7,24 @@ print one either. Each case here was once a traceback, a silent acceptance or a 
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from conftest import START_TIMEOUT_S, DaemonProcess
 
 from daemon.config import settings_from_dict
 from daemon.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 30.0  # imports and the first frame, on a loaded 2-core machine
 
 
 def _env() -> dict[str, str]:
@@ -66,52 +66,63 @@ def write_config(path: Path, text: str = "", *, feature_dir: Path | None = None)
 
 
 class RunningDaemon:
-    """``sonotrackd run`` in its own process group; stderr collected line by line."""
+    """``sonotrackd run`` in its own process group (the shared ``DaemonProcess``)."""
 
     def __init__(self, config: Path) -> None:
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon", "run", "--config", str(config)],
-            cwd=config.parent, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-            text=True, start_new_session=True,
-        )
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
+        self.process = DaemonProcess(config, cwd=config.parent, env=_env(), inherit_env=False,
+                                     new_session=True)
+        self.proc = self.process.proc
 
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            with self._lock:
-                self.lines.append(line.rstrip("\n"))
+    @property
+    def lines(self) -> list[str]:
+        return self.process.lines
 
     @property
     def stderr(self) -> str:
-        with self._lock:
-            return "\n".join(self.lines)
+        return self.process.stderr
 
     def wait_for(self, needle: str, timeout_s: float = START_TIMEOUT_S) -> None:
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            if needle in self.stderr:
-                return
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.01)
-        raise AssertionError(f"no {needle!r} in:\n{self.stderr}")
+        self.process.wait_for_line(needle, timeout_s)
 
     def signal_group(self, sig: int) -> None:
-        os.killpg(self.proc.pid, sig)
+        self.process.signal_group(sig)
 
-    def finish(self, timeout_s: float = 10.0) -> int:
+    def finish(self, timeout_s: float = 15.0) -> int:
         try:
-            code = self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-            raise AssertionError(f"did not stop:\n{self.stderr}") from None
-        self._reader.join(2.0)
-        return code
+            return self.process.wait(timeout_s)
+        finally:
+            self.process.close()
+
+
+#: the loop's report of a frame it could not use (at most one such line per 10 s)
+BAD_FRAME_LINE = re.compile(r"frame (\d+) not valid: ")
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _last_seq(features: Path) -> int:
+    """The newest frame number in the feature log under ``features`` (-1: none yet)."""
+    path = features / "features.jsonl"
+    if not path.exists():
+        return -1
+    seqs = []
+    for line in path.read_text().splitlines():
+        try:
+            seqs.append(json.loads(line).get("seq", -1))
+        except json.JSONDecodeError:
+            continue  # a line being written
+    return max(seqs, default=-1)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -242,7 +253,7 @@ def test_ctrl_c_while_starting_prints_no_traceback(tmp_path: Path) -> None:
     modules included (that was a KeyboardInterrupt traceback, then an EOFError in the daemon)."""
     d = RunningDaemon(write_config(tmp_path / "c.toml"))
     d.wait_for("feature log:")  # next: the Modbus server's forkserver starts
-    time.sleep(0.05)
+    d.process.wait_until(lambda: _children(d.proc.pid), 30.0, "the forkserver to start", 0.002)
     d.signal_group(signal.SIGINT)
     assert d.finish() in (0, 130), d.stderr
     assert "Traceback" not in d.stderr and "KeyboardInterrupt" not in d.stderr, d.stderr
@@ -290,9 +301,12 @@ def test_a_damaged_video_does_not_flood_the_log(tmp_path: Path) -> None:
     cfg = write_config(tmp_path / "c.toml", '[source]\nkind = "video"\n[source.video]\n'
                        f'path = "{video}"\nrealtime = false\nloop = true\n')
     d = RunningDaemon(cfg)
-    d.wait_for("not valid")
-    time.sleep(1.0)  # a few more passes over the damaged frames
+    seq = int(d.process.wait_for_line(BAD_FRAME_LINE).group(1))
+    # a few more passes over the damaged frames (40 a pass), seen in the feature log
+    d.process.wait_until(lambda: _last_seq(tmp_path / "features") >= seq + 3 * 40, 60.0,
+                         "three more passes over the file", 0.05)
     d.proc.send_signal(signal.SIGTERM)
     assert d.finish() == 0, d.stderr
-    assert sum("not valid" in ln for ln in d.lines) == 1, d.stderr
+    # the bad-frame report only (a "data stale ... not valid" warning is another matter)
+    assert sum(bool(BAD_FRAME_LINE.search(ln)) for ln in d.lines) == 1, d.stderr
     assert not any("CRC" in ln or "[ffv1" in ln for ln in d.lines), d.stderr

@@ -8,17 +8,16 @@ source ends the valid bit goes down while the heartbeat keeps counting.
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 import serial
+from conftest import START_TIMEOUT_S, DaemonProcess
 from pymodbus.client import ModbusTcpClient
 from test_modbus_peers import need_mbpoll, need_socat, start_socat, stop_socat
 
@@ -29,14 +28,13 @@ from daemon.features import StatusFlags
 
 pytestmark = [need_mbpoll, need_socat]
 
-REPO = Path(__file__).resolve().parents[1]
-START_TIMEOUT_S = 40.0  # imports, phantom set-up and the first acquisition on a loaded machine
 A = rm.BY_NAME
 VALID = StatusFlags.FEATURES_VALID
 
 
 class Daemon:
-    """``python -m daemon run --config FILE`` with Modbus TCP on a free port."""
+    """``python -m daemon run --config FILE`` with Modbus TCP on a free port, read by a
+    pymodbus client (the process itself is the shared ``DaemonProcess``)."""
 
     def __init__(self, tmp: Path, extra_toml: str = "", loop: bool = True) -> None:
         cfg = tmp / "sonotrack.toml"
@@ -46,31 +44,20 @@ class Daemon:
             "[modbus]\nstale_after_s = 0.5\n[modbus.tcp]\nport = 0\n"
             "[http]\nenabled = false\n[feature_log]\nenabled = false\n" + extra_toml
         )
-        env = dict(os.environ, PYTHONPATH=str(REPO), OPENCV_NUM_THREADS="1")
-        env.pop("JOURNAL_STREAM", None)
-        self.stderr_path = tmp / "stderr.txt"
-        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon", "run", "--config", str(cfg)],
-            cwd=tmp, env=env, stdout=subprocess.DEVNULL, stderr=self._stderr,
-        )
-        self.port = self._wait_port()
+        self.process = DaemonProcess(cfg, cwd=tmp)
+        self.proc = self.process.proc
+        try:
+            m = self.process.wait_for_line(re.compile(r"modbus: TCP on 127\.0\.0\.1:(\d+)"),
+                                           START_TIMEOUT_S)
+        except AssertionError:
+            self.process.close()
+            raise
+        self.port = int(m.group(1))
         self.client = ModbusTcpClient("127.0.0.1", port=self.port, timeout=2, retries=1)
         assert self.client.connect()
 
     def log(self) -> str:
-        return self.stderr_path.read_text()
-
-    def _wait_port(self) -> int:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            m = re.search(r"modbus: TCP on 127\.0\.0\.1:(\d+)", self.log())
-            if m:
-                return int(m.group(1))
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"daemon did not start Modbus:\n{self.log()[-3000:]}")
+        return self.process.stderr
 
     def read(self, start: int = rm.STATUS_BASE, count: int = 64) -> dict:
         r = self.client.read_input_registers(start, count=count)
@@ -78,13 +65,11 @@ class Daemon:
         return rm.decode_block(r.registers, start)
 
     def wait(self, pred, timeout_s: float, what: str) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        def matching() -> dict | None:
             d = self.read()
-            if pred(d):
-                return d
-            time.sleep(0.02)
-        raise AssertionError(f"timed out waiting for {what}; last {d}\n{self.log()[-2000:]}")
+            return d if pred(d) else None
+
+        return self.process.wait_until(matching, timeout_s, what)
 
     def mbpoll(self, *args: str) -> subprocess.CompletedProcess:
         return subprocess.run(
@@ -94,15 +79,10 @@ class Daemon:
 
     def stop(self) -> int:
         self.client.close()
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
         try:
-            rc = self.proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait()
-        self._stderr.close()
-        return rc
+            return self.process.stop(timeout_s=15)
+        finally:
+            self.process.close()
 
 
 class SerialReader(threading.Thread):
@@ -134,8 +114,8 @@ def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path
                "valid features")
         # values track the phantom's ground truth, the heartbeat counts
         checked, errors_px, offsets_mm = 0, [], []
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
+        t0 = time.monotonic()  # 2 s of reads, longer (20 s at most) until 10 were valid
+        while time.monotonic() < t0 + 2.0 or (checked < 10 and time.monotonic() < t0 + 20.0):
             x = d.read()
             if x["status_flags"] & VALID and x["t0_flags"] & 1:
                 truth = sequence_truth("lateral", x["frame_seq"] % 100)[0]
@@ -151,18 +131,18 @@ def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path
         errors_px.sort()
         assert errors_px[len(errors_px) // 2] < 3.0, errors_px  # median centre error, px
         hb0 = d.read()["heartbeat"]
-        time.sleep(0.3)
-        assert (d.read()["heartbeat"] - hb0) % 65536 >= 3
+        x = d.wait(lambda x: (x["heartbeat"] - hb0) % 65536 >= 3, 20.0, "three heartbeats")
+        assert (x["heartbeat"] - hb0) % 65536 >= 3
         # mbpoll: pause -> PAUSED, not valid, zeros; resume -> valid again
         r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", str(int(rm.Command.PAUSE)))
         assert r.returncode == 0, r.stdout + r.stderr
-        x = d.wait(lambda x: x["status_flags"] & StatusFlags.PAUSED, 3.0, "PAUSED")
-        x = d.wait(lambda x: not x["status_flags"] & VALID, 3.0, "valid down when paused")
+        x = d.wait(lambda x: x["status_flags"] & StatusFlags.PAUSED, 20.0, "PAUSED")
+        x = d.wait(lambda x: not x["status_flags"] & VALID, 20.0, "valid down when paused")
         assert x["t0_cx_px"] == 0.0 and x["commands_accepted"] == 1
         r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", str(int(rm.Command.RESUME)))
         assert r.returncode == 0, r.stdout + r.stderr
         d.wait(lambda x: x["status_flags"] & VALID and not x["status_flags"] & StatusFlags.PAUSED,
-               5.0, "valid after resume")
+               20.0, "valid after resume")
         # desired cx_mm for target 0 -> the error e = s - s* is published
         s_star = 28.0
         r = d.mbpoll("-t", "4:float", "-B", "-r", str(A["t0_desired_cx_mm"].address),
@@ -171,7 +151,7 @@ def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path
         r = d.mbpoll("-t", "4", "-r", str(A["t0_desired_mask"].address), "127.0.0.1", "2")
         assert r.returncode == 0, r.stdout + r.stderr
         x = d.wait(lambda x: x["t0_flags"] & rm.TARGET_FLAG_DESIRED_SET and x["t0_flags"] & 1,
-                   3.0, "DESIRED_SET")
+                   20.0, "DESIRED_SET")
         assert x["t0_e_cx_mm"] == pytest.approx(x["t0_cx_mm"] - s_star, abs=1e-3)
         # out of range: exception 03, nothing changes
         before = d.read()["commands_accepted"]
@@ -196,20 +176,23 @@ def test_valid_bit_goes_down_when_the_source_stops(tmp_path) -> None:
     d = Daemon(tmp_path, loop=False)  # the lateral sequence ends after 100 frames (4 s)
     try:
         d.wait(lambda x: x["status_flags"] & VALID, START_TIMEOUT_S, "valid features")
-        last_seq, t_last_new = None, time.monotonic()
+        # counted in the loop's own periods (heartbeats), not in the wall clock of a loaded
+        # machine: valid goes down within 1.5 s of frames at 25 fps (37 periods)
+        last_seq, hb_last_new = None, d.read()["heartbeat"]
+        t_give_up = time.monotonic() + 60.0  # the sequence itself lasts 4 s
         while True:
             x = d.read()
             if x["frame_seq"] != last_seq:
-                last_seq, t_last_new = x["frame_seq"], time.monotonic()
+                last_seq, hb_last_new = x["frame_seq"], x["heartbeat"]
             if not x["status_flags"] & VALID:
                 break
-            assert time.monotonic() - t_last_new < 1.5, "valid bit stayed up without frames"
+            assert (x["heartbeat"] - hb_last_new) % 65536 < 37, "valid bit stayed up without frames"
+            assert time.monotonic() < t_give_up, f"valid never went down; last {x}"
             time.sleep(0.01)
         assert last_seq == 99
         assert x["t0_flags"] & 1 == 0 and x["t0_cx_px"] == 0.0
         hb = x["heartbeat"]
-        time.sleep(0.3)
-        x = d.read()
+        x = d.wait(lambda x: (x["heartbeat"] - hb) % 65536 >= 3, 20.0, "three heartbeats")
         assert (x["heartbeat"] - hb) % 65536 >= 3, "the heartbeat stopped with the source"
         assert x["status_flags"] & StatusFlags.DATA_STALE and not x["status_flags"] & VALID
     finally:
@@ -231,7 +214,7 @@ def test_select_profile_over_modbus_changes_the_mm_scale(tmp_path) -> None:
         assert not r.isError(), r
         r = d.client.write_register(A["cmd_code"].address, int(rm.Command.SELECT_PROFILE))
         assert not r.isError(), r
-        x = d.wait(lambda x: x["profile_index"] == 0 and x["status_flags"] & VALID, 3.0, "deep")
+        x = d.wait(lambda x: x["profile_index"] == 0 and x["status_flags"] & VALID, 20.0, "deep")
         area_ratio = x["t0_area_mm2"] / x["t0_area_px"]
         assert area_ratio == pytest.approx(0.2 * 0.25, rel=1e-4)
         # an index past the list is refused with exception 03 and nothing changes
@@ -251,14 +234,10 @@ def test_reload_publishes_the_new_configuration_checksum(tmp_path) -> None:
         cfg = tmp_path / "sonotrack.toml"
         cfg.write_text(cfg.read_text() + "[calibration.profiles.default]\nsx_mm_per_px = 0.2\n")
         d.proc.send_signal(signal.SIGHUP)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            x = d.read(0, 16)
-            if x["config_checksum"] != x0["config_checksum"]:
-                break
-            time.sleep(0.05)
-        else:
-            raise AssertionError(f"checksum unchanged after reload\n{d.log()[-2000:]}")
+        d.process.wait_until(
+            lambda: d.read(0, 16)["config_checksum"] != x0["config_checksum"], 20.0,
+            "the checksum to change after reload", 0.05,
+        )
         assert "configuration reloaded" in d.log()
     finally:
         rc = d.stop()

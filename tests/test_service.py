@@ -122,7 +122,7 @@ def pymust(name: str) -> tuple[Path, dict]:
 def test_loop_on_the_phantom_tracks_the_truth_and_accounts_every_frame() -> None:
     s = settings(source={"phantom": {"sequence": "lateral"}})
     svc, col = service(s)
-    run_until(svc, lambda: len(col.frames) >= 60, 10.0)
+    run_until(svc, lambda: len(col.frames) >= 60, 30.0)
     assert col.stopped
     valid = [fv for fv in col.fvs if fv.valid and fv.heartbeat in col.frames]
     assert len(valid) >= 45, f"only {len(valid)} valid frames of {len(col.frames)}"
@@ -153,12 +153,16 @@ def test_loop_on_the_phantom_tracks_the_truth_and_accounts_every_frame() -> None
 
 
 def test_loop_on_a_replayed_video_file_matches_its_truth() -> None:
+    """Accuracy, whatever the machine's load: the file is played losslessly (every frame
+    reaches the loop, none dropped) and the tracker's budget is ample (190 ms at 5 fps), so
+    no frame is cut short by a busy CPU; speed is measured in ``make bench``."""
     path, truth = pymust("sample01_irregular")
-    s = settings(source={"kind": "video", "video": {"path": str(path)}})
+    s = settings(source={"kind": "video", "video": {"path": str(path), "realtime": False}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})
     svc, col = service(s)
     run_until(svc, lambda: svc.capture.state == "source ended" and svc.slot.delivered
-              >= truth["n_frames"] and len(col.frames) >= truth["n_frames"], 8.0)
-    assert len(col.frames) == truth["n_frames"]  # real time: the loop keeps up, none dropped
+              >= truth["n_frames"] and len(col.frames) >= truth["n_frames"], 60.0)
+    assert len(col.frames) == truth["n_frames"]  # lossless: the loop sees every frame
     assert svc.dropped_frames == 0
     valid = [fv for fv in col.fvs if fv.valid and fv.heartbeat in col.frames]
     assert len(valid) >= truth["n_frames"] - 4  # the first frames go to auto-acquisition
@@ -176,7 +180,7 @@ def test_loop_on_a_replayed_video_file_matches_its_truth() -> None:
 def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> None:
     s = settings(source={"phantom": {"sequence": "axial"}})
     svc, col = service(s, pipeline=SlowPipeline(s))
-    run_until(svc, lambda: len(col.frames) >= 30, 10.0)
+    run_until(svc, lambda: len(col.frames) >= 30, 30.0)
     frames = frame_vectors(col)
     tracked = [fv for fv in frames if fv.targets]
     assert len(tracked) >= 20

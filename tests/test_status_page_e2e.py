@@ -10,13 +10,10 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
-import threading
-import time
 import urllib.request
 
 import pytest
+from conftest import START_TIMEOUT_S, DaemonProcess
 from http_support import (
     REPO,
     browser_available,
@@ -37,49 +34,33 @@ SEQUENCE = "distractor"
 
 
 class Daemon:
-    """``python -m daemon run --config FILE`` with its stderr collected and the page's URL."""
+    """``python -m daemon run --config FILE`` (the shared ``DaemonProcess``) and its page's URL."""
 
     def __init__(self, config_path) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "daemon", "run", "--config", str(config_path)],
-            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        self.lines: list[str] = []
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-        self.url = self._wait_url()
+        self.process = DaemonProcess(config_path, cwd=REPO)
+        self.proc = self.process.proc
+        try:
+            m = self.process.wait_for_line(
+                re.compile(r"status page at (http://127\.0\.0\.1:\d+/)"), START_TIMEOUT_S
+            )
+        except AssertionError:
+            self.process.close()
+            raise
+        self.url = m.group(1)
 
-    def _read(self) -> None:
-        assert self.proc.stderr is not None
-        for line in self.proc.stderr:
-            self.lines.append(line.rstrip("\n"))
-
-    def _wait_url(self, timeout_s: float = 30.0) -> str:
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for line in list(self.lines):
-                m = re.search(r"status page at (http://127\.0\.0\.1:\d+/)", line)
-                if m:
-                    return m.group(1)
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError("daemon did not start its page:\n" + "\n".join(self.lines[-30:]))
+    @property
+    def lines(self) -> list[str]:
+        return self.process.lines
 
     def status(self) -> dict:
         with urllib.request.urlopen(self.url + "api/status", timeout=5) as r:
             return json.loads(r.read())
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        self._reader.join(5)
-        return self.proc.returncode
+        try:
+            return self.process.stop(timeout_s=15)
+        finally:
+            self.process.close()
 
 
 @pytest.fixture
@@ -111,15 +92,12 @@ def _truth_now(d: Daemon) -> dict[int, object]:
     return {t.target_id: t for t in sequence_truth(SEQUENCE, seq % sequence_length(SEQUENCE))}
 
 
-def _wait_status(d: Daemon, predicate, what: str, timeout_s: float = 15.0) -> dict:
-    end = time.monotonic() + timeout_s
-    st = d.status()
-    while time.monotonic() < end:
+def _wait_status(d: Daemon, predicate, what: str, timeout_s: float = 30.0) -> dict:
+    def matching() -> dict | None:
         st = d.status()
-        if predicate(st):
-            return st
-        time.sleep(0.1)
-    raise AssertionError(f"daemon never showed {what}; last status: {st}")
+        return st if predicate(st) else None
+
+    return d.process.wait_until(matching, timeout_s, f"the daemon to show {what}", 0.1)
 
 
 def _target(st: dict, tid: int) -> dict | None:

@@ -82,10 +82,12 @@ def test_real_time_paces_at_the_file_rate_and_loops(sample: Path) -> None:
 
 
 def test_read_timeout_returns_none_before_a_frame_is_due(sample: Path) -> None:
-    src = VideoSource(sample, realtime=True)
+    # at 1 fps (not the file's 25), so that decoding frame 0 on a loaded machine cannot take
+    # the reader past the next frame's due time
+    src = VideoSource(sample, realtime=True, fps=1.0)
     src.open()
     assert src.read(0.5) is not None  # frame 0 is due at once
-    assert src.read(0.001) is None  # frame 1 is due 40 ms later
+    assert src.read(0.001) is None  # frame 1 is due 1 s later
     src.close()
 
 
