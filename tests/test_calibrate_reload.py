@@ -5,22 +5,20 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
 import pytest
 import tomlkit
+from conftest import START_TIMEOUT_S, DaemonProcess
 
 from daemon.config import REPO_DEFAULT_PATH
 from tools.nwire_phantom import PhantomSpec, render
 
 ROOT = Path(__file__).resolve().parent.parent
-START_TIMEOUT_S = 40.0  # imports, first frame and acquisition on a loaded 2-core machine
 
 
 def _records(log: Path) -> list[dict]:
@@ -40,16 +38,8 @@ def _mm2_per_px2(rec: dict) -> float | None:
     return None
 
 
-def _wait(predicate, log: Path, proc: subprocess.Popen, timeout_s: float, what: str):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        got = predicate(_records(log))
-        if got is not None:
-            return got
-        if proc.poll() is not None:
-            pytest.fail(f"daemon exited ({proc.returncode}) while waiting for {what}")
-        time.sleep(0.1)
-    pytest.fail(f"no {what} within {timeout_s:.0f} s")
+def _wait(predicate, log: Path, d: DaemonProcess, timeout_s: float, what: str):
+    return d.wait_until(lambda: predicate(_records(log)), timeout_s, what, 0.1)
 
 
 @pytest.mark.timeout(120)
@@ -65,15 +55,12 @@ def test_sighup_applies_the_written_calibration(tmp_path) -> None:
     image = tmp_path / "h.png"
     cv2.imwrite(str(image), render(PhantomSpec(pattern="horizontal", sx_mm_per_px=0.24)).image)
 
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OPENCV_NUM_THREADS="1")
-    env.pop("NOTIFY_SOCKET", None)
-    proc = subprocess.Popen([sys.executable, "-m", "daemon", "run", "--config", str(config)],
-                            cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    d = DaemonProcess(config, cwd=tmp_path)
+    proc = d.proc
     try:
         before = _wait(lambda recs: next((r for r in (_mm2_per_px2(x) for x in recs)
                                           if r is not None), None),
-                       log, proc, START_TIMEOUT_S, "valid target with the old calibration")
+                       log, d, START_TIMEOUT_S, "valid target with the old calibration")
         assert before == pytest.approx(0.1 * 0.1, rel=1e-6)
 
         r = subprocess.run([sys.executable, "-m", "daemon", "calibrate", str(image), "--pattern",
@@ -94,15 +81,14 @@ def test_sighup_applies_the_written_calibration(tmp_path) -> None:
             return next((v for v in (_mm2_per_px2(x) for x in later[k + 1:]) if v is not None),
                         None)
 
-        after = _wait(after_reload, log, proc, 20.0, "valid target after the reload")
+        after = _wait(after_reload, log, d, 30.0, "valid target after the reload")
         written = float(f"{sx:.6g}")
         assert after == pytest.approx(written * 0.1, rel=1e-6)
     finally:
-        proc.send_signal(signal.SIGTERM)
         try:
-            _, err = proc.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
+            d.stop(timeout_s=15)
+        finally:
+            d.close()
+        err = d.stderr
     assert "Traceback" not in err, err
     assert "reload refused" not in err

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import re
-import signal
 import subprocess
 import sys
-import time
 
 import cv2
 import numpy as np
+from conftest import DaemonProcess
 from http_support import REPO
 
 from daemon.drivers.phantom import render, sequence_length
@@ -20,17 +19,31 @@ from daemon.recorder import INDEX_NAME, META_NAME
 SEQUENCE = "distractor"
 
 
-def _run_daemon(cfg, record_dir, seconds: float) -> str:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "daemon", "run", "--config", str(cfg), "--record", str(record_dir)],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+def _framed_lines(index) -> int:
+    """Index lines that name a frame file so far (a line being written is not counted)."""
+    if not index.exists():
+        return 0
+    n = 0
+    for s in index.read_text().splitlines():
+        try:
+            n += bool(json.loads(s)["file"])
+        except (json.JSONDecodeError, KeyError):
+            continue
+    return n
+
+
+def _run_daemon(cfg, record_dir, frames: int) -> str:
+    """Run until the recording holds ``frames`` frames (not for a fixed time: a loaded
+    machine records fewer per second), then SIGTERM; its stderr."""
+    d = DaemonProcess(cfg, "--record", str(record_dir), cwd=REPO)
     try:
-        time.sleep(seconds)
+        d.wait_until(lambda: _framed_lines(record_dir / INDEX_NAME) >= frames, 120.0,
+                     f"{frames} recorded frames", 0.05)
+        code = d.stop(timeout_s=30)
+        err = d.stderr
     finally:
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 0, err[-3000:]
+        d.close()
+    assert code == 0, err[-3000:]
     assert "Traceback" not in err
     return err
 
@@ -43,12 +56,12 @@ def test_run_records_losslessly_and_replay_reproduces_the_tracking(tmp_path):
         f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'
     )
     rec = tmp_path / "rec"
-    err = _run_daemon(cfg, rec, 3.0)
+    err = _run_daemon(cfg, rec, 60)
     assert re.search(r"recording .*closed: \d+ frames written, 0 dropped", err), err[-2000:]
 
     lines = [json.loads(s) for s in (rec / INDEX_NAME).read_text().splitlines()]
     framed = [ln for ln in lines if ln["file"]]
-    assert len(framed) >= 40  # about 25 fps for 3 s, less the start-up
+    assert len(framed) >= 40  # the run above lasted until 60 were recorded
     meta = json.loads((rec / META_NAME).read_text())
     assert meta["frames_written"] == len(framed) and meta["frames_dropped"] == 0
     n = sequence_length(SEQUENCE)

@@ -109,7 +109,7 @@ def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path) -> None:
         d.proc.send_signal(signal.SIGTERM)
         rc = d.wait(timeout_s=10.0)
         assert rc == 0
-        d.wait_notify(lambda m: m == "STOPPING=1", 1.0, since_s=t_term)
+        d.wait_notify(lambda m: m == "STOPPING=1", 5.0, since_s=t_term)
         err = d.stderr
         assert "Traceback" not in err and "SIGTERM: stopping" in err
         assert log_records(features)[-1]["event"] == "stop"

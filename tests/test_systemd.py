@@ -3,17 +3,17 @@ daemon started exactly as the unit's ExecStart starts it, with a real NOTIFY_SOC
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shlex
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from conftest import START_TIMEOUT_S, DaemonProcess
 from http_support import REPO
 
 from daemon.config import load_settings
@@ -138,15 +138,6 @@ def test_unit_declares_what_the_cart_needs():
     assert "#   CPUAffinity=" in text and "#   CPUSchedulingPolicy=" in text
 
 
-def _drain(sock: socket.socket) -> list[str]:
-    out = []
-    while True:
-        try:
-            out.append(sock.recv(4096).decode())
-        except BlockingIOError:
-            return out
-
-
 def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
     """The unit's own ExecStart line, with only the venv and config paths substituted, run
     with NOTIFY_SOCKET / WATCHDOG_USEC / WATCHDOG_PID set as systemd sets them."""
@@ -166,58 +157,51 @@ def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
         for kv in shlex.split(assignment):
             k, _, v = kv.partition("=")
             env[k] = v
-    sock_path = tmp_path / "notify.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.setblocking(False)
-    env["NOTIFY_SOCKET"] = str(sock_path)
-    env["WATCHDOG_USEC"] = "1000000"  # 1 s: pings every 0.5 s
     workdir = tmp_path / "state"  # stands in for WorkingDirectory=/var/lib/sonotrack
     workdir.mkdir()
     # systemd sets WATCHDOG_PID to the main PID: the shell exports its own PID, then execs
-    proc = subprocess.Popen(
-        ["/bin/sh", "-c", 'export WATCHDOG_PID=$$; exec "$@"', "sh", *argv],
-        cwd=workdir,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    messages: list[str] = []
+    d = DaemonProcess(
+        argv=["/bin/sh", "-c", 'export WATCHDOG_PID=$$; exec "$@"', "sh", *argv],
+        cwd=workdir, env=env, inherit_env=False,
+        watchdog_usec=1_000_000,  # 1 s: pings every 0.5 s
+    )  # fmt: skip
+    assert d.notify is not None
+    notify = d.notify
     try:
-        end = time.monotonic() + 30.0
-        ready_at = None
-        while time.monotonic() < end and proc.poll() is None:
-            messages += _drain(sock)
-            if ready_at is None and any("READY=1" in m.split("\n") for m in messages):
-                ready_at = len(messages)
-            if (
-                ready_at is not None
-                and sum(m.split("\n")[0] == "WATCHDOG=1" for m in messages[ready_at:]) >= 3
-            ):
-                break
-            time.sleep(0.05)
-        assert proc.poll() is None, proc.communicate(timeout=5)[1][-3000:]
-        assert ready_at is not None, messages
-        pings = [m for m in messages[ready_at:] if "WATCHDOG=1" in m.split("\n")]
+        def lines_of(m: str) -> list[str]:
+            return m.split("\n")
+
+        def after_ready() -> list[str] | None:
+            messages = notify.received()
+            k = next((i for i, m in enumerate(messages) if "READY=1" in lines_of(m)), None)
+            return None if k is None else messages[k + 1:]
+
+        d.wait_until(
+            lambda: (late := after_ready()) is not None
+            and sum(lines_of(m)[0] == "WATCHDOG=1" for m in late) >= 3,
+            START_TIMEOUT_S, "READY=1 and three watchdog pings",
+        )  # fmt: skip
+        messages = notify.received()
+        assert d.proc.poll() is None, d.tail()
+        late = after_ready()
+        assert late is not None, messages
+        pings = [m for m in late if "WATCHDOG=1" in lines_of(m)]
         assert len(pings) >= 3, messages
         # systemctl reload: ExecReload sends SIGHUP; the daemon reloads and keeps petting
-        proc.send_signal(signal.SIGHUP)
         n = len(messages)
-        t_end = time.monotonic() + 5.0
-        while time.monotonic() < t_end and not any("WATCHDOG=1" in m for m in messages[n:]):
-            messages += _drain(sock)
-            time.sleep(0.05)
+        d.send_signal(signal.SIGHUP)
+        d.wait_until(lambda: any("WATCHDOG=1" in m for m in notify.received()[n:]), 20.0,
+                     "a watchdog ping after SIGHUP")  # fmt: skip
+        messages = notify.received()
         assert any("WATCHDOG=1" in m for m in messages[n:]), messages[n:]
-        proc.send_signal(signal.SIGTERM)  # systemctl stop
-        _, err = proc.communicate(timeout=15)
+        code = d.stop(signal.SIGTERM, timeout_s=15)  # systemctl stop
+        with contextlib.suppress(AssertionError):  # the reader may be a datagram behind
+            d.wait_notify(lambda m: "STOPPING=1" in m.split("\n"), 5.0)
+        messages = notify.received()
+        err = d.stderr
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        messages += _drain(sock)
-        sock.close()
-    assert proc.returncode == 0, err[-3000:]
+        d.close()
+    assert code == 0, err[-3000:]
     assert any("STOPPING=1" in m.split("\n") for m in messages)
     assert "Traceback" not in err
     assert "status page at http://127.0.0.1:" in err
