@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
 from daemon.drivers.phantom import PhantomSource
@@ -22,15 +23,6 @@ SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sampl
 
 def frame(seq: int) -> Frame:
     return Frame(np.zeros((4, 4), np.uint8), seq, float(seq))
-
-
-def wait_for(cond, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 def need_sample() -> Path:
@@ -75,7 +67,7 @@ def test_a_slow_consumer_gets_the_newest_frames_and_drops_are_counted() -> None:
             f = slot.take(1.0)
             if f is not None:
                 taken.append(f)
-                time.sleep(0.1)  # 2.5 periods of "processing"
+                time.sleep(0.2)  # 5 periods of "processing"
     finally:
         assert cap.stop(1.0)
     seqs = [f.seq for f in taken]
@@ -110,10 +102,10 @@ def test_a_source_that_appears_later_is_opened_on_retry(tmp_path: Path, caplog) 
                         backoff_min_s=0.02, backoff_max_s=0.05)
     with caplog.at_level(logging.DEBUG, "daemon.capture"):
         cap.start()
-        assert wait_for(lambda: cap.open_failures >= 3)
+        assert wait_until(lambda: cap.open_failures >= 3, 20.0, interval_s=0.01)
         assert cap.state == SourceState.LOST and "no such file" in cap.error
         shutil.copy(need_sample(), path)
-        assert wait_for(lambda: cap.state == SourceState.OK)
+        assert wait_until(lambda: cap.state == SourceState.OK, 20.0, interval_s=0.01)
         assert slot.take(2.0) is not None
         assert cap.stop(1.0)
     errors = [r for r in caplog.records if r.levelno >= logging.ERROR]

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
+from conftest import wait_until
 
 from daemon.config import FeatureLogConfig
 from daemon.errors import OutputError
@@ -28,15 +28,6 @@ def fv(seq: int, contour: bool = True) -> FeatureVector:
 
 def lines(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
-
-
-def wait_for(cond, timeout_s: float = 5.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def test_every_vector_is_one_json_line(tmp_path: Path) -> None:
@@ -98,7 +89,7 @@ def test_lines_reach_the_file_without_closing(tmp_path: Path, flush: str) -> Non
     try:
         log.append(fv(0))
         log.append(fv(1))
-        assert wait_for(lambda: len(lines(tmp_path / FILE_NAME)) == 2, 3.0)
+        assert wait_until(lambda: len(lines(tmp_path / FILE_NAME)) == 2, 20.0)
     finally:
         log.close()
 

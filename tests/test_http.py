@@ -17,6 +17,7 @@ import urllib.request
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_until
 from http_support import make_frame, make_fv, truth_targets
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -258,17 +259,8 @@ def test_stream_is_encoded_only_for_viewers_and_each_frame_at_most_once(server):
         assert second != first
     finally:
         client.close()
-    assert _wait(lambda: json.loads(_get(srv, "/api/status")[1])["viewers"] == 0)
+    assert wait_until(lambda: json.loads(_get(srv, "/api/status")[1])["viewers"] == 0, 20.0, 0.05)
     assert _metric(srv, "sonotrack_http_stream_frames_total") == 2
-
-
-def _wait(cond, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_stream_rate_is_capped_below_the_frame_rate(server):

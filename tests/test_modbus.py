@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import wait_until
 from pymodbus.client import AsyncModbusTcpClient, ModbusTcpClient
 from test_modbus_peers import (
     IDENTITY,
@@ -300,9 +301,8 @@ def test_allow_list_refuses_other_clients() -> None:
             except ConnectionResetError:
                 data = b""
             assert data == b""  # closed without an answer
-        deadline = time.monotonic() + 3
-        while out.stats().get("refused_connections") != 1 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        wait_until(lambda: out.stats().get("refused_connections") == 1, 20.0,
+                   what="the refusal to be counted")
         assert out.stats()["refused_connections"] == 1
     with running_modbus({"allow": ["127.0.0.1"]}) as (out, _q):
         c = _client(out)
@@ -415,9 +415,7 @@ def test_a_killed_daemon_takes_its_server_with_it() -> None:
         c.close()
         proc.kill()  # SIGKILL: no clean-up code runs in the daemon
         proc.wait(5)
-        deadline = time.monotonic() + 5
-        while not _gone(pid) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: _gone(pid), 20.0, 0.05, "the server process to end")
         assert _gone(pid), "the server process outlived the daemon"
         with pytest.raises(OSError):
             socket.create_connection(("127.0.0.1", port), timeout=1).close()
@@ -431,18 +429,17 @@ def test_a_dead_server_is_reported_and_restarted() -> None:
     with running_modbus() as (out, _q):
         pid = out.server_pid
         os.kill(pid, signal.SIGKILL)
-        deadline = time.monotonic() + 5
-        raised = False
-        while time.monotonic() < deadline and not raised:
+
+        def publish_reports_down() -> bool:
             try:
                 out.publish(truth_fv(1))
             except OutputError as err:
-                raised = "down" in str(err)
-            time.sleep(0.02)
+                return "down" in str(err)
+            return False
+
+        raised = wait_until(publish_reports_down, 20.0, what="publish to report the dead server")
         assert raised, "publish did not report the dead server"
-        deadline = time.monotonic() + 10
-        while out.restarts == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: out.restarts != 0, 30.0, 0.05, "the server to be restarted")
         assert out.restarts == 1 and out.server_pid != pid
         publish_and_wait(out, truth_fv(2))
         c = _client(out)

@@ -13,6 +13,7 @@ import subprocess
 import threading
 import time
 
+from conftest import wait_until
 from test_modbus_peers import (
     expected_values,
     need_mbpoll,
@@ -127,16 +128,21 @@ def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
         pollers = [Poller(out.tcp_address, 100.0, holding=bool(i % 2)) for i in range(8)]
         for p in pollers:
             p.start()
-        time.sleep(3.0)
+        t0 = time.monotonic()  # 3 s of load at least, longer until every client had its share
+        wait_until(lambda: time.monotonic() - t0 >= 3.0
+                   and all(p.reads >= 30 and len(set(p.seqs)) >= 10 for p in pollers),
+                   60.0, 0.05, "every client to make 30 reads of 10 frames",
+                   abort=lambda: next((f"client {i} stopped: {p.failures[:3]}"
+                                       for i, p in enumerate(pollers) if not p.is_alive()), None),
+                   )  # fmt: skip
         _stop(pollers, pub)
         for i, p in enumerate(pollers):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
             assert p.reads >= 30, f"client {i} made only {p.reads} reads"
             assert len(set(p.seqs)) >= 10, f"client {i} saw too few frames: {set(p.seqs)}"
         served = sum(p.reads for p in pollers) * 2
-        deadline = time.monotonic() + 3  # the server reports its counters 4 times a second
-        while out.stats()["requests"] < served and time.monotonic() < deadline:
-            time.sleep(0.05)
+        # the server reports its counters 4 times a second
+        wait_until(lambda: out.stats()["requests"] >= served, 20.0, 0.05, "the server's counters")
         assert out.stats()["requests"] >= served
 
 
@@ -169,7 +175,7 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
         good = [Poller((host, port), 50.0, holding=False) for _ in range(2)]
         for p in good:
             p.start()
-        time.sleep(0.3)
+        wait_until(lambda: all(p.reads >= 3 for p in good), 20.0, 0.05, "the good clients")
         fds_before = _fd_count()
         reads_before = sum(p.reads for p in good)
         idle: list[socket.socket] = []
@@ -203,19 +209,21 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
                 s.sendall(_mbap(21, 1, struct.pack(">BHH", 4, 20, 2)))  # and a good one
                 a = _answer(s)
                 assert a[7] == 4 and a[8] == 4, a
-        time.sleep(0.3)
+        # while the idle half-frame connections are still open, the good clients are served
+        wait_until(lambda: sum(p.reads for p in good) - reads_before > 20, 30.0, 0.05,
+                   "reads by the good clients during the abuse")
         reads_during = sum(p.reads for p in good) - reads_before
         for s in idle:
             s.close()
-        time.sleep(0.5)
+        reads_after = [p.reads for p in good]  # and after it
+        wait_until(lambda: all(p.reads >= r + 5 for p, r in zip(good, reads_after, strict=True)),
+                   20.0, 0.05, "reads after the abuse")
         _stop(good, pub)
         for i, p in enumerate(good):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
         assert reads_during > 20, "the good clients were not served during the abuse"
         # every abusive connection was released (no descriptor leak in the server)
-        deadline = time.monotonic() + 3
-        while _fd_count() > fds_before + 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: _fd_count() <= fds_before + 2, 20.0, 0.05, "descriptors released")
         assert _fd_count() <= fds_before + 2
 
 

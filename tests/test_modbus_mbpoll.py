@@ -7,6 +7,7 @@ import re
 import subprocess
 
 import pytest
+from conftest import wait_until
 from test_modbus_peers import (
     expected_values,
     need_mbpoll,
@@ -132,12 +133,14 @@ def test_rtu_adapter_that_disappears_is_reopened(tmp_path) -> None:
             stop_socat(proc)  # the USB adapter is pulled out
             time.sleep(0.5)
             proc = start_socat(a, b)  # and plugged in again
-            deadline = time.monotonic() + 10
-            while time.monotonic() < deadline:
-                r = mbpoll(*rtu)
-                if r.returncode == 0:
-                    break
-                time.sleep(0.2)
+            tries: list = []
+
+            def served_again():
+                tries.append(mbpoll(*rtu))
+                return tries[-1].returncode == 0
+
+            wait_until(served_again, 30.0, 0.2, "an answer after the adapter came back")
+            r = tries[-1]
             assert r.returncode == 0, "not served again after the adapter came back"
             assert list(floats(r.stdout).values()) == [rm.MAP_VERSION]
     finally:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import wait_until
 
 from daemon.commands import CommandQueue
 from daemon.config import ModbusConfig
@@ -180,12 +181,9 @@ def running_modbus(
         out.stop()
 
 
-def publish_and_wait(out: ModbusOutput, fv: FeatureVector, timeout_s: float = 2.0) -> None:
+def publish_and_wait(out: ModbusOutput, fv: FeatureVector, timeout_s: float = 10.0) -> None:
     """Publish and wait until the server thread has written it (frames_written moves)."""
     before = out.frames_written
     out.publish(fv)
-    deadline = time.monotonic() + timeout_s
-    while out.frames_written == before:
-        if time.monotonic() > deadline:
-            raise AssertionError("the server did not write the published frame")
-        time.sleep(0.002)
+    wait_until(lambda: out.frames_written != before, timeout_s, 0.002,
+               "the server to write the published frame")

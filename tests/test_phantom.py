@@ -364,23 +364,35 @@ def test_source_without_loop_ends_with_eof() -> None:
 
 
 def test_realtime_source_paces_frames_at_fps() -> None:
+    """Checked against the source's own frame clock (frame k falls due k periods after
+    ``open``), bracketed by the monotonic times around ``open`` and each ``read``, not by
+    wall-clock tolerances: a loaded machine may get a frame late (and skip some), but the
+    source must never deliver one before it is due, nor fall behind the clock."""
+    period_s = 0.04
     src = PhantomSource("lateral", realtime=True, fps=25.0)
+    t_open_0 = time.monotonic()
     src.open()
-    t_end = time.monotonic() + 0.6
-    frames = []
-    while time.monotonic() < t_end:
+    t_open_1 = time.monotonic()  # the frame clock started between these two
+    reads = []  # (time read was called, the frame, time it returned)
+    t_give_up = t_open_1 + 30.0
+    while (not reads or reads[-1][1].seq < 15) and time.monotonic() < t_give_up:
+        t_call = time.monotonic()
         f = src.read(0.05)
         if f is not None:
-            frames.append(f)
+            reads.append((t_call, f, time.monotonic()))
     src.close()
-    assert 9 <= len(frames) <= 17  # ~15 expected; as fast as possible would be hundreds
+    frames = [f for _, f, _ in reads]
     seqs = [f.seq for f in frames]
     assert seqs == sorted(set(seqs)) and seqs[0] == 0
-    assert 11 <= seqs[-1] <= 17  # the frame clock follows wall time
-    span = frames[-1].t_capture_s - frames[0].t_capture_s
-    assert span / (seqs[-1] - seqs[0]) == pytest.approx(0.04, rel=0.3)
-    for f in frames:  # never delivered before it is due
-        assert f.t_capture_s - frames[0].t_capture_s >= f.seq * 0.04 - 0.002, f.seq
+    assert seqs[-1] >= 15
+    # as fast as possible would be hundreds: no more frames than periods went by
+    assert len(frames) <= (reads[-1][2] - t_open_0) / period_s + 1
+    for t_call, f, t_return in reads:
+        due_s = t_open_0 + f.seq * period_s  # at the earliest
+        assert f.t_capture_s >= due_s - 1e-6, f.seq  # never delivered before it is due
+        assert t_return >= due_s  # (so nor returned early)
+        # the frame clock follows wall time: at least the frame due when read was called
+        assert f.seq >= math.floor((t_call - t_open_1) / period_s - 1e-9), (f.seq, t_call)
 
 
 def test_realtime_source_gives_a_late_reader_the_newest_frame() -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_until
 from http_support import make_fv, sample_image, truth_targets
 
 from daemon.drivers.video import VideoSource
@@ -143,15 +144,6 @@ def _tiny_filesystem(path: Path, size: str = "1m"):
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
-def _wait(cond, timeout_s: float = 10.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
-
-
 def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="sonotrack.recorder")
     with _tiny_filesystem(tmp_path / "disk") as disk:
@@ -162,8 +154,8 @@ def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog
         frames = _frames(12)
         for fr in frames:  # paced so the queue never fills: drops come from the disk
             rec.publish_frame(fr, make_fv(fr.seq, t_capture_s=fr.t_capture_s))
-            _wait(lambda: rec.stats().queued == 0)
-        assert _wait(lambda: rec.stats().queued == 0)
+            wait_until(lambda: rec.stats().queued == 0, 20.0)
+        assert wait_until(lambda: rec.stats().queued == 0, 20.0)
         written_full = rec.frames_written
         assert rec.dropped_write_error > 0
         assert rec.dropped_queue_full == 0
@@ -176,7 +168,7 @@ def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog
         more = _frames(3, seq0=100)
         for fr in more:
             rec.publish_frame(fr, make_fv(fr.seq, t_capture_s=fr.t_capture_s))
-            _wait(lambda: rec.stats().queued == 0)
+            wait_until(lambda: rec.stats().queued == 0, 20.0)
         rec.stop()
         assert rec.join(10.0)
         assert rec.frames_written == written_full + 3
@@ -211,7 +203,7 @@ def test_enospc_on_the_index_drops_the_frames_it_would_orphan(tmp_path):
     rec.start(None)
     for fr in _frames(4):
         rec.publish_frame(fr, make_fv(fr.seq))
-        _wait(lambda: rec.stats().queued == 0)
+        wait_until(lambda: rec.stats().queued == 0, 20.0)
     rec.stop()
     assert rec.join(10.0)
     assert rec.frames_written == 0 and rec.frames_dropped == 4

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import serial
+from conftest import wait_until
 from test_modbus_peers import expected_values, need_socat, start_socat, stop_socat, truth_fv
 
 from daemon.config import SerialStreamConfig
@@ -129,6 +130,10 @@ class Reader:
             self.telegrams += good
             self.seqs += [t.seq for t in good]
 
+    def poll_until(self, done, timeout_s: float = 20.0, what: str = "telegrams") -> None:
+        """Read until ``done()`` (not for a fixed time: a loaded machine delivers later)."""
+        wait_until(lambda: (self.poll(0.02), done())[1], timeout_s, 0.0, what)
+
     def close(self) -> None:
         self.port.close()
 
@@ -149,7 +154,8 @@ def test_every_telegram_arrives_with_good_crc_and_no_gap(tmp_path, fmt) -> None:
         for seq in range(1, 201):  # 200 frames at 100 Hz (4x the loop rate)
             out.publish(truth_fv(seq))
             reader.poll(0.01)
-        reader.poll(0.5)
+        reader.poll_until(lambda: len(reader.seqs) >= 200 or out.stats()["dropped"], 30.0)
+        reader.poll(0.05)  # and nothing more after the last one
     finally:
         out.stop()
         reader.close()
@@ -174,7 +180,8 @@ def test_a_port_that_cannot_keep_up_drops_and_counts(tmp_path) -> None:
         for seq in range(1, n + 1):
             out.publish(truth_fv(seq))
         publish_s = time.monotonic() - t0
-        time.sleep(0.5)
+        # the writer settles: every telegram sent, dropped or still queued
+        wait_until(lambda: (s := out.stats())["sent"] + s["dropped"] + s["queued"] == n, 20.0)
         st = out.stats()
         assert st["dropped"] > 0
         assert st["sent"] + st["dropped"] + st["queued"] == n  # every telegram accounted for
@@ -186,7 +193,7 @@ def test_a_port_that_cannot_keep_up_drops_and_counts(tmp_path) -> None:
             for seq in range(n + 1, n + 21):
                 out.publish(truth_fv(seq))
                 reader.poll(0.02)
-            reader.poll(0.5)
+            reader.poll_until(lambda: n + 20 in reader.seqs, 30.0, f"telegram {n + 20}")
         finally:
             reader.close()
         assert n + 20 in reader.seqs
@@ -194,6 +201,18 @@ def test_a_port_that_cannot_keep_up_drops_and_counts(tmp_path) -> None:
     finally:
         out.stop()
         stop_socat(proc)
+
+
+def _publish_until(out, seq: list[int], pause, done, what: str, timeout_s: float = 20.0) -> None:
+    """Publish frames ``seq[0] + 1``, ... (``pause()`` after each) until ``done()``."""
+
+    def step():
+        seq[0] += 1
+        out.publish(truth_fv(seq[0]))
+        pause()
+        return done()
+
+    wait_until(step, timeout_s, 0.0, what)
 
 
 @need_socat
@@ -208,31 +227,22 @@ def test_adapter_that_disappears_is_reopened_when_it_returns(tmp_path) -> None:
         assert not out.stats()["connected"]
         proc = start_socat(a, b)  # plugged in
         reader = Reader(str(b), "binary")
-        seq = 100
-        deadline = time.monotonic() + 5
-        while not reader.seqs and time.monotonic() < deadline:
-            seq += 1
-            out.publish(truth_fv(seq))
-            reader.poll(0.05)
+        seq = [100]  # the last published
+        _publish_until(out, seq, lambda: reader.poll(0.05), lambda: reader.seqs,
+                       "telegrams after the adapter appeared")
         assert reader.seqs, "never reopened after the adapter appeared"
         assert out.stats()["opens"] == 1
         reader.close()
         stop_socat(proc)  # pulled out
-        deadline = time.monotonic() + 5
-        while out.stats()["connected"] and time.monotonic() < deadline:
-            seq += 1
-            out.publish(truth_fv(seq))
-            time.sleep(0.02)
+        _publish_until(out, seq, lambda: time.sleep(0.02), lambda: not out.stats()["connected"],
+                       "the lost port to be noticed")
         assert not out.stats()["connected"], "the lost port was not noticed"
         dropped = out.stats()["dropped"]
         proc = start_socat(a, b)  # plugged in again
         reader = Reader(str(b), "binary")
-        first_after = seq + 1
-        deadline = time.monotonic() + 5
-        while not reader.seqs and time.monotonic() < deadline:
-            seq += 1
-            out.publish(truth_fv(seq))
-            reader.poll(0.05)
+        first_after = seq[0] + 1
+        _publish_until(out, seq, lambda: reader.poll(0.05), lambda: reader.seqs,
+                       "telegrams after the adapter came back")
         reader.close()
         stop_socat(proc)
         assert reader.seqs and min(reader.seqs) >= first_after

@@ -17,6 +17,7 @@ import urllib.request
 
 import cv2
 import pytest
+from conftest import wait_until
 from http_support import (
     browser_available,
     cell,
@@ -100,13 +101,9 @@ def served():
         srv.stop()
 
 
-def wait_command(q: cmd.CommandQueue, timeout_s: float = 5.0) -> list:
-    end = time.monotonic() + timeout_s
-    got: list = []
-    while time.monotonic() < end and not got:
-        got = q.drain()
-        time.sleep(0.05)
-    return got
+def wait_command(q: cmd.CommandQueue, timeout_s: float = 20.0) -> list:
+    """The commands of the first non-empty drain of ``q``."""
+    return wait_until(q.drain, timeout_s, 0.05, "a command from the page")
 
 
 def _status(srv) -> dict:
@@ -236,9 +233,7 @@ def test_the_stream_runs_only_while_the_page_is_open(browser, served):
     open_page(browser, srv)
     assert _status(srv)["viewers"] == 1
     browser.get("about:blank")
-    end = time.monotonic() + 5
-    while time.monotonic() < end and _status(srv)["viewers"] != 0:
-        time.sleep(0.05)
+    wait_until(lambda: _status(srv)["viewers"] == 0, 20.0, 0.05, "no viewers")
     assert _status(srv)["viewers"] == 0
 
 

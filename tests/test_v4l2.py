@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
 from daemon.config import Settings, V4l2SourceConfig, settings_from_dict
@@ -60,8 +61,7 @@ def test_missing_device_goes_through_retry_with_back_off(caplog) -> None:
     with caplog.at_level(logging.DEBUG):
         t0 = time.monotonic()
         cap.start()
-        while cap.open_failures < 5 and time.monotonic() - t0 < 5:
-            time.sleep(0.01)
+        wait_until(lambda: cap.open_failures >= 5, 20.0, 0.01, "five failed opens")
         elapsed_s = time.monotonic() - t0
         assert cap.stop(1.0)
     assert cap.open_failures >= 5 and cap.state == SourceState.LOST
