@@ -78,8 +78,9 @@ def test_sighup_applies_the_written_calibration(tmp_path) -> None:
             k = next((i for i, x in enumerate(later) if x.get("event") == "reload"), None)
             if k is None:
                 return None
-            return next((v for v in (_mm2_per_px2(x) for x in later[k + 1:]) if v is not None),
-                        None)
+            # frames processed after it (a heartbeat record repeats the frame before the reload)
+            frames = [x for x in later[k + 1:] if x.get("proc_ms", 0) > 0]
+            return next((v for v in (_mm2_per_px2(x) for x in frames) if v is not None), None)
 
         after = _wait(after_reload, log, d, 30.0, "valid target after the reload")
         written = float(f"{sx:.6g}")

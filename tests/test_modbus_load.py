@@ -123,6 +123,8 @@ def _stop(pollers: list[Poller], pub: Publisher) -> None:
 
 def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
     with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        # the first frame is in before any client reads (the block before it is all zeros)
+        publish_and_wait(out, truth_fv(1))
         pub = Publisher(out)
         pub.start()
         pollers = [Poller(out.tcp_address, 100.0, holding=bool(i % 2)) for i in range(8)]

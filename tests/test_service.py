@@ -180,7 +180,8 @@ def test_loop_on_a_replayed_video_file_matches_its_truth() -> None:
 def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> None:
     s = settings(source={"phantom": {"sequence": "axial"}})
     svc, col = service(s, pipeline=SlowPipeline(s))
-    run_until(svc, lambda: len(col.frames) >= 30, 30.0)
+    run_until(svc, lambda: len(col.frames) >= 30
+              and sum(bool(fv.targets) for fv in frame_vectors(col)) >= 20, 60.0)
     frames = frame_vectors(col)
     tracked = [fv for fv in frames if fv.targets]
     assert len(tracked) >= 20
@@ -190,11 +191,13 @@ def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> N
     # already include newer frames replaced while this one was processed)
     unseen = last.seq + 1 - len(frames)
     assert unseen <= last.dropped_frames <= unseen + 3
-    # newest frame wins: latency is one slow processing plus at most one period, never a queue
-    lat = [fv.latency_ms for fv in tracked]
-    bound_ms = SlowPipeline.delay_s * 1e3 + 2 * PERIOD_MS + 60.0
-    assert max(lat[len(lat) // 2:]) < bound_ms, lat
-    assert np.mean(lat[-8:]) < np.mean(lat[:8]) + 40.0, lat
+    # newest frame wins: latency is one slow processing plus at most one period, never a queue.
+    # Measured by the loop's own times, not against a wall-clock bound (a loaded machine slows
+    # every processing down): a frame waits for the loop at most while the frame before it was
+    # processed (plus a period of slack); behind a queue it would wait for several.
+    for prev, fv in zip(frames[len(frames) // 2:], frames[len(frames) // 2 + 1:], strict=False):
+        waited_ms = fv.latency_ms - fv.proc_ms
+        assert waited_ms < prev.proc_ms + PERIOD_MS + 60.0, (fv.seq, waited_ms, prev.proc_ms)
     assert StatusFlags.DEADLINE_MISSED in last.flags
 
 
@@ -314,9 +317,14 @@ def test_a_bad_frame_is_reported_not_valid_and_the_loop_goes_on(tmp_path: Path) 
         cv2.imwrite(str(folder / f"frame_{i:04d}.png"), img[:, :, 0])
     cap.release()
     (folder / "frame_0008.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not a picture")
-    s = settings(source={"kind": "video", "video": {"path": str(folder)}})
+    # however loaded the machine: every frame reaches the loop (lossless), with an ample
+    # budget, and the folder loops so that the last frame is not the one the source ends on
+    # (that one is not valid: "source ended"); the run stops at the last frame of the 1st pass
+    s = settings(source={"kind": "video", "video": {"path": str(folder), "realtime": False,
+                                                    "loop": True}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})
     svc, col = service(s, outputs=[Failing()])
-    run_until(svc, lambda: svc.capture.state == "source ended" and len(col.frames) >= 11, 8.0)
+    run_until(svc, lambda: len(col.frames) >= 11, 60.0)
     frames = frame_vectors(col)
     bad = [fv for fv in frames if fv.error_code == ErrorCode.BAD_FRAME]
     assert [fv.seq for fv in bad] == [8]

@@ -95,10 +95,13 @@ def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path) -> None:
         t_hup = time.monotonic()
         d.proc.send_signal(signal.SIGHUP)
         d.wait_notify(lambda m: m.startswith("READY=1"), 20.0, since_s=t_hup)
-        recs = wait_records(
-            features, lambda r: r.get("profile") == "deep" and r.get("flags", 0) & 8, 20.0
-        )
-        deep = [r for r in recs if r.get("profile") == "deep" and r.get("flags", 0) & 8][-1]
+        # a processed frame (a heartbeat record may repeat the frame before the reload)
+        def deep_frame(r: dict) -> bool:
+            valid = bool(r.get("flags", 0) & 8)
+            return r.get("profile") == "deep" and valid and r.get("proc_ms", 0) > 0
+
+        recs = wait_records(features, deep_frame, 20.0)
+        deep = [r for r in recs if deep_frame(r)][-1]
         t = deep["targets"][0]
         assert t["semi_major_mm"] == pytest.approx(0.25 * t["semi_major_px"], rel=1e-6)
         assert deep["error_code"] == 0 and "ERROR" not in deep["flag_names"]

@@ -122,7 +122,9 @@ def test_page_shows_the_live_image_the_overlay_and_moving_numbers(browser, serve
     assert float(cell(browser, 1, "area_mm2")) == pytest.approx(truth_area[1], abs=0.06)
     assert cell(browser, 1, "theta_deg") == "30.0"
     # the balloons move left through the clip: x and the sequence number change on screen
-    x_before, seq_before = cell(browser, 0, "cx_mm"), int(text(browser, "seq"))
+    # the number first: the x read after it is from the same update or a newer one
+    seq_before = int(text(browser, "seq"))
+    x_before = cell(browser, 0, "cx_mm")
     wait_for(browser, lambda d: cell(d, 0, "cx_mm") != x_before, what="x to change")
     assert int(text(browser, "seq")) > seq_before
 
