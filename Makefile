@@ -27,6 +27,7 @@ venv: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/sonotrackd run
 
+# unit and integration tests (tests/conftest.py marks each); `pytest -m unit` runs the quick half
 test: $(TESTSTAMP)
 	$(PY) -m pytest -q
 

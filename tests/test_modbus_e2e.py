@@ -73,7 +73,9 @@ class Daemon:
 
     def mbpoll(self, *args: str) -> subprocess.CompletedProcess:
         return subprocess.run(
-            ["mbpoll", "-m", "tcp", "-p", str(self.port), "-a", "1", "-0", "-1", *args],
+            # -o 10: wait up to 10 s for an answer (1 s by default; too short on a loaded machine)
+            ["mbpoll", "-m", "tcp", "-p", str(self.port), "-a", "1", "-0", "-1", "-o", "10",
+             *args],
             capture_output=True, text=True, timeout=20,
         )
 

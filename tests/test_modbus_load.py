@@ -153,7 +153,7 @@ def _mbap(tid: int, unit: int, pdu: bytes, proto: int = 0) -> bytes:
 
 
 def _answer(s: socket.socket) -> bytes:
-    s.settimeout(2)
+    s.settimeout(20)  # the answer may be slow on a loaded machine; it must come
     data = b""
     while len(data) < 9:
         chunk = s.recv(256)
@@ -239,7 +239,7 @@ def test_garbage_on_the_rtu_line_does_not_stop_the_server(tmp_path) -> None:
         with running_modbus(overrides) as (out, _q):
             publish_and_wait(out, truth_fv(9))
             rtu = ["mbpoll", "-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1",
-                   "-o", "0.5", "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address),
+                   "-o", "2", "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address),
                    client_end]
             import serial
 

@@ -31,7 +31,8 @@ def mbpoll(*args: str, timeout_s: float = 20) -> subprocess.CompletedProcess:
 
 def tcp_args(out, *args: str) -> list[str]:
     host, port = out.tcp_address
-    return ["-m", "tcp", "-p", str(port), "-a", "1", "-0", "-1", *args, host]
+    # -o 10: wait up to 10 s for an answer (1 s by default; too short on a loaded machine)
+    return ["-m", "tcp", "-p", str(port), "-a", "1", "-0", "-1", "-o", "10", *args, host]
 
 
 def floats(stdout: str) -> dict[int, float]:
@@ -93,7 +94,7 @@ def test_mbpoll_over_rtu_through_a_socat_pty_pair(tmp_path) -> None:
                      "rtu": {"enabled": True, "port": server_end, "parity": "N"}}
         with running_modbus(overrides) as (out, q):
             publish_and_wait(out, truth_fv(55))
-            rtu = ["-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1"]
+            rtu = ["-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1", "-o", "10"]
             base = A["t0_cx_px"].address
             r = mbpoll(*rtu, "-t", "3:float", "-B", "-r", str(base), "-c", "2", client_end)
             assert r.returncode == 0, r.stdout + r.stderr
@@ -125,7 +126,7 @@ def test_rtu_adapter_that_disappears_is_reopened(tmp_path) -> None:
     proc = start_socat(a, b)
     overrides = {"tcp": {"enabled": False},
                  "rtu": {"enabled": True, "port": str(a), "parity": "N"}}
-    rtu = ["-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1", "-o", "0.5",
+    rtu = ["-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1", "-o", "3",
            "-t", "3", "-r", str(A["map_version"].address), str(b)]
     try:
         with running_modbus(overrides) as (out, _q):

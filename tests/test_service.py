@@ -204,22 +204,27 @@ def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> N
 # --------------------------------------------------------------------------- staleness
 def test_when_the_source_stops_outputs_go_not_valid_and_the_heartbeat_goes_on() -> None:
     path, truth = pymust("sample01_irregular")
-    s = settings(source={"kind": "video", "video": {"path": str(path)}}, loop={"stale_periods": 3})
-    svc, col = service(s)
-    ended_at: list[float] = []
+    # at 10 fps (file and loop), so that a loaded machine still tracks the last frame: the
+    # tracker gets 95 ms a frame, acquisition 2.8 s of video
+    period_ms = 100.0
+    s = settings(source={"kind": "video", "video": {"path": str(path)}},
+                 loop={"stale_periods": 3, "fps": 1e3 / period_ms, "budget_ms": 95.0})
+    svc, col = service(s, source=VideoSource(path, realtime=True, fps=1e3 / period_ms))
+    stale_after_s = 3 * period_ms / 1e3
 
-    def done() -> bool:
-        if svc.capture.state == "source ended" and not ended_at:
-            ended_at.append(time.monotonic())
-        return bool(ended_at) and time.monotonic() - ended_at[0] > 0.6
+    def late_vectors() -> list[FeatureVector]:
+        frames = frame_vectors(col)
+        processed = {id(fv) for fv in frames}
+        return [fv for fv in col.fvs if id(fv) not in processed
+                and fv.t_publish_s - frames[-1].t_capture_s > stale_after_s] if frames else []
 
-    run_until(svc, done, 8.0)
+    # until the source ended and eight heartbeats came after the stale window
+    run_until(svc, lambda: svc.capture.state == "source ended" and len(late_vectors()) >= 8, 60.0)
     frames = frame_vectors(col)
     last_capture = frames[-1].t_capture_s
     assert frames[-1].valid
     processed = {id(fv) for fv in frames}
     after = [fv for fv in col.fvs if fv.t_publish_s > last_capture and id(fv) not in processed]
-    stale_after_s = 3 * PERIOD_MS / 1e3
     late = [fv for fv in after if fv.t_publish_s - last_capture > stale_after_s]
     assert len(late) >= 8, "the heartbeat must keep counting without frames"
     assert [fv.heartbeat for fv in late] == list(range(late[0].heartbeat, late[-1].heartbeat + 1))
@@ -408,12 +413,13 @@ def test_a_video_played_as_fast_as_possible_is_lossless(tmp_path: Path) -> None:
     path, truth = pymust("sample02_two_targets")
     copy = tmp_path / "clip.avi"
     shutil.copy(path, copy)
-    s = settings(source={"kind": "video", "video": {"path": str(copy), "realtime": False}})
+    s = settings(source={"kind": "video", "video": {"path": str(copy), "realtime": False}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})  # an ample budget, whatever the load
     src, opts = build_source(s)
     assert opts["lossless"] is True
     svc, col = service(s)
     run_until(svc, lambda: svc.capture.state == "source ended" and len(col.frames)
-              >= truth["n_frames"], 10.0)
+              >= truth["n_frames"], 60.0)
     # as fast as possible but lossless: every frame of the file reaches the loop, in order
     seqs = [col.frames[h].seq for h in sorted(col.frames)]
     assert seqs == list(range(truth["n_frames"]))

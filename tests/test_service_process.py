@@ -54,11 +54,11 @@ def workdir(tmp_path: Path) -> Path:
     return tmp_path
 
 
-def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path) -> None:
+def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path, daemon_process) -> None:
     features = workdir / "features"
     cfg = workdir / "sonotrack.toml"
     cfg.write_text(config_text(features))
-    d = DaemonProcess(cfg, watchdog_usec=300_000)  # WATCHDOG=1 every 0.15 s
+    d: DaemonProcess = daemon_process(cfg, watchdog_usec=300_000)  # WATCHDOG=1 every 0.15 s
     try:
         ready = d.wait_notify(lambda m: "READY=1" in m, START_TIMEOUT_S)
         assert "STATUS=" in ready
@@ -120,14 +120,16 @@ def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path) -> None:
         d.close()
 
 
-def test_watchdog_stops_when_frames_stop_and_status_goes_on(workdir: Path) -> None:
+def test_watchdog_stops_when_frames_stop_and_status_goes_on(
+    workdir: Path, daemon_process
+) -> None:
     if not SAMPLE.is_file():
         pytest.skip(f"shared sample data not found at {SAMPLE}")
     features = workdir / "features"
     cfg = workdir / "video.toml"
     source = f'[source]\nkind = "video"\n[source.video]\npath = "{SAMPLE}"\nloop = false\n'
     cfg.write_text(config_text(features, source=source))
-    d = DaemonProcess(cfg, watchdog_usec=200_000)
+    d: DaemonProcess = daemon_process(cfg, watchdog_usec=200_000)
     try:
         d.wait_notify(lambda m: "READY=1" in m, START_TIMEOUT_S)
         d.wait_notify(lambda m: m == "WATCHDOG=1", 20.0)
