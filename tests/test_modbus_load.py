@@ -13,6 +13,7 @@ import subprocess
 import threading
 import time
 
+from conftest import wait_until
 from test_modbus_peers import (
     expected_values,
     need_mbpoll,
@@ -122,21 +123,28 @@ def _stop(pollers: list[Poller], pub: Publisher) -> None:
 
 def test_eight_clients_at_100_hz_every_read_is_one_frame() -> None:
     with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        # the first frame is in before any client reads (the block before it is all zeros)
+        publish_and_wait(out, truth_fv(1))
         pub = Publisher(out)
         pub.start()
         pollers = [Poller(out.tcp_address, 100.0, holding=bool(i % 2)) for i in range(8)]
         for p in pollers:
             p.start()
-        time.sleep(3.0)
+        t0 = time.monotonic()  # 3 s of load at least, longer until every client had its share
+        wait_until(lambda: time.monotonic() - t0 >= 3.0
+                   and all(p.reads >= 30 and len(set(p.seqs)) >= 10 for p in pollers),
+                   60.0, 0.05, "every client to make 30 reads of 10 frames",
+                   abort=lambda: next((f"client {i} stopped: {p.failures[:3]}"
+                                       for i, p in enumerate(pollers) if not p.is_alive()), None),
+                   )  # fmt: skip
         _stop(pollers, pub)
         for i, p in enumerate(pollers):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
             assert p.reads >= 30, f"client {i} made only {p.reads} reads"
             assert len(set(p.seqs)) >= 10, f"client {i} saw too few frames: {set(p.seqs)}"
         served = sum(p.reads for p in pollers) * 2
-        deadline = time.monotonic() + 3  # the server reports its counters 4 times a second
-        while out.stats()["requests"] < served and time.monotonic() < deadline:
-            time.sleep(0.05)
+        # the server reports its counters 4 times a second
+        wait_until(lambda: out.stats()["requests"] >= served, 20.0, 0.05, "the server's counters")
         assert out.stats()["requests"] >= served
 
 
@@ -145,7 +153,7 @@ def _mbap(tid: int, unit: int, pdu: bytes, proto: int = 0) -> bytes:
 
 
 def _answer(s: socket.socket) -> bytes:
-    s.settimeout(2)
+    s.settimeout(20)  # the answer may be slow on a loaded machine; it must come
     data = b""
     while len(data) < 9:
         chunk = s.recv(256)
@@ -169,7 +177,7 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
         good = [Poller((host, port), 50.0, holding=False) for _ in range(2)]
         for p in good:
             p.start()
-        time.sleep(0.3)
+        wait_until(lambda: all(p.reads >= 3 for p in good), 20.0, 0.05, "the good clients")
         fds_before = _fd_count()
         reads_before = sum(p.reads for p in good)
         idle: list[socket.socket] = []
@@ -203,19 +211,21 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
                 s.sendall(_mbap(21, 1, struct.pack(">BHH", 4, 20, 2)))  # and a good one
                 a = _answer(s)
                 assert a[7] == 4 and a[8] == 4, a
-        time.sleep(0.3)
+        # while the idle half-frame connections are still open, the good clients are served
+        wait_until(lambda: sum(p.reads for p in good) - reads_before > 20, 30.0, 0.05,
+                   "reads by the good clients during the abuse")
         reads_during = sum(p.reads for p in good) - reads_before
         for s in idle:
             s.close()
-        time.sleep(0.5)
+        reads_after = [p.reads for p in good]  # and after it
+        wait_until(lambda: all(p.reads >= r + 5 for p, r in zip(good, reads_after, strict=True)),
+                   20.0, 0.05, "reads after the abuse")
         _stop(good, pub)
         for i, p in enumerate(good):
             assert p.failures == [], f"client {i}: {p.failures[:3]}"
         assert reads_during > 20, "the good clients were not served during the abuse"
         # every abusive connection was released (no descriptor leak in the server)
-        deadline = time.monotonic() + 3
-        while _fd_count() > fds_before + 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_until(lambda: _fd_count() <= fds_before + 2, 20.0, 0.05, "descriptors released")
         assert _fd_count() <= fds_before + 2
 
 
@@ -229,7 +239,7 @@ def test_garbage_on_the_rtu_line_does_not_stop_the_server(tmp_path) -> None:
         with running_modbus(overrides) as (out, _q):
             publish_and_wait(out, truth_fv(9))
             rtu = ["mbpoll", "-m", "rtu", "-b", "19200", "-P", "none", "-a", "1", "-0", "-1",
-                   "-o", "0.5", "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address),
+                   "-o", "2", "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address),
                    client_end]
             import serial
 

@@ -122,7 +122,7 @@ def pymust(name: str) -> tuple[Path, dict]:
 def test_loop_on_the_phantom_tracks_the_truth_and_accounts_every_frame() -> None:
     s = settings(source={"phantom": {"sequence": "lateral"}})
     svc, col = service(s)
-    run_until(svc, lambda: len(col.frames) >= 60, 10.0)
+    run_until(svc, lambda: len(col.frames) >= 60, 30.0)
     assert col.stopped
     valid = [fv for fv in col.fvs if fv.valid and fv.heartbeat in col.frames]
     assert len(valid) >= 45, f"only {len(valid)} valid frames of {len(col.frames)}"
@@ -153,12 +153,16 @@ def test_loop_on_the_phantom_tracks_the_truth_and_accounts_every_frame() -> None
 
 
 def test_loop_on_a_replayed_video_file_matches_its_truth() -> None:
+    """Accuracy, whatever the machine's load: the file is played losslessly (every frame
+    reaches the loop, none dropped) and the tracker's budget is ample (190 ms at 5 fps), so
+    no frame is cut short by a busy CPU; speed is measured in ``make bench``."""
     path, truth = pymust("sample01_irregular")
-    s = settings(source={"kind": "video", "video": {"path": str(path)}})
+    s = settings(source={"kind": "video", "video": {"path": str(path), "realtime": False}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})
     svc, col = service(s)
     run_until(svc, lambda: svc.capture.state == "source ended" and svc.slot.delivered
-              >= truth["n_frames"] and len(col.frames) >= truth["n_frames"], 8.0)
-    assert len(col.frames) == truth["n_frames"]  # real time: the loop keeps up, none dropped
+              >= truth["n_frames"] and len(col.frames) >= truth["n_frames"], 60.0)
+    assert len(col.frames) == truth["n_frames"]  # lossless: the loop sees every frame
     assert svc.dropped_frames == 0
     valid = [fv for fv in col.fvs if fv.valid and fv.heartbeat in col.frames]
     assert len(valid) >= truth["n_frames"] - 4  # the first frames go to auto-acquisition
@@ -176,7 +180,8 @@ def test_loop_on_a_replayed_video_file_matches_its_truth() -> None:
 def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> None:
     s = settings(source={"phantom": {"sequence": "axial"}})
     svc, col = service(s, pipeline=SlowPipeline(s))
-    run_until(svc, lambda: len(col.frames) >= 30, 10.0)
+    run_until(svc, lambda: len(col.frames) >= 30
+              and sum(bool(fv.targets) for fv in frame_vectors(col)) >= 20, 60.0)
     frames = frame_vectors(col)
     tracked = [fv for fv in frames if fv.targets]
     assert len(tracked) >= 20
@@ -186,33 +191,40 @@ def test_slow_tracker_drops_and_counts_frames_while_latency_stays_bounded() -> N
     # already include newer frames replaced while this one was processed)
     unseen = last.seq + 1 - len(frames)
     assert unseen <= last.dropped_frames <= unseen + 3
-    # newest frame wins: latency is one slow processing plus at most one period, never a queue
-    lat = [fv.latency_ms for fv in tracked]
-    bound_ms = SlowPipeline.delay_s * 1e3 + 2 * PERIOD_MS + 60.0
-    assert max(lat[len(lat) // 2:]) < bound_ms, lat
-    assert np.mean(lat[-8:]) < np.mean(lat[:8]) + 40.0, lat
+    # newest frame wins: latency is one slow processing plus at most one period, never a queue.
+    # Measured by the loop's own times, not against a wall-clock bound (a loaded machine slows
+    # every processing down): a frame waits for the loop at most while the frame before it was
+    # processed (plus a period of slack); behind a queue it would wait for several.
+    for prev, fv in zip(frames[len(frames) // 2:], frames[len(frames) // 2 + 1:], strict=False):
+        waited_ms = fv.latency_ms - fv.proc_ms
+        assert waited_ms < prev.proc_ms + PERIOD_MS + 60.0, (fv.seq, waited_ms, prev.proc_ms)
     assert StatusFlags.DEADLINE_MISSED in last.flags
 
 
 # --------------------------------------------------------------------------- staleness
 def test_when_the_source_stops_outputs_go_not_valid_and_the_heartbeat_goes_on() -> None:
     path, truth = pymust("sample01_irregular")
-    s = settings(source={"kind": "video", "video": {"path": str(path)}}, loop={"stale_periods": 3})
-    svc, col = service(s)
-    ended_at: list[float] = []
+    # at 10 fps (file and loop), so that a loaded machine still tracks the last frame: the
+    # tracker gets 95 ms a frame, acquisition 2.8 s of video
+    period_ms = 100.0
+    s = settings(source={"kind": "video", "video": {"path": str(path)}},
+                 loop={"stale_periods": 3, "fps": 1e3 / period_ms, "budget_ms": 95.0})
+    svc, col = service(s, source=VideoSource(path, realtime=True, fps=1e3 / period_ms))
+    stale_after_s = 3 * period_ms / 1e3
 
-    def done() -> bool:
-        if svc.capture.state == "source ended" and not ended_at:
-            ended_at.append(time.monotonic())
-        return bool(ended_at) and time.monotonic() - ended_at[0] > 0.6
+    def late_vectors() -> list[FeatureVector]:
+        frames = frame_vectors(col)
+        processed = {id(fv) for fv in frames}
+        return [fv for fv in col.fvs if id(fv) not in processed
+                and fv.t_publish_s - frames[-1].t_capture_s > stale_after_s] if frames else []
 
-    run_until(svc, done, 8.0)
+    # until the source ended and eight heartbeats came after the stale window
+    run_until(svc, lambda: svc.capture.state == "source ended" and len(late_vectors()) >= 8, 60.0)
     frames = frame_vectors(col)
     last_capture = frames[-1].t_capture_s
     assert frames[-1].valid
     processed = {id(fv) for fv in frames}
     after = [fv for fv in col.fvs if fv.t_publish_s > last_capture and id(fv) not in processed]
-    stale_after_s = 3 * PERIOD_MS / 1e3
     late = [fv for fv in after if fv.t_publish_s - last_capture > stale_after_s]
     assert len(late) >= 8, "the heartbeat must keep counting without frames"
     assert [fv.heartbeat for fv in late] == list(range(late[0].heartbeat, late[-1].heartbeat + 1))
@@ -310,9 +322,14 @@ def test_a_bad_frame_is_reported_not_valid_and_the_loop_goes_on(tmp_path: Path) 
         cv2.imwrite(str(folder / f"frame_{i:04d}.png"), img[:, :, 0])
     cap.release()
     (folder / "frame_0008.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not a picture")
-    s = settings(source={"kind": "video", "video": {"path": str(folder)}})
+    # however loaded the machine: every frame reaches the loop (lossless), with an ample
+    # budget, and the folder loops so that the last frame is not the one the source ends on
+    # (that one is not valid: "source ended"); the run stops at the last frame of the 1st pass
+    s = settings(source={"kind": "video", "video": {"path": str(folder), "realtime": False,
+                                                    "loop": True}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})
     svc, col = service(s, outputs=[Failing()])
-    run_until(svc, lambda: svc.capture.state == "source ended" and len(col.frames) >= 11, 8.0)
+    run_until(svc, lambda: len(col.frames) >= 11, 60.0)
     frames = frame_vectors(col)
     bad = [fv for fv in frames if fv.error_code == ErrorCode.BAD_FRAME]
     assert [fv.seq for fv in bad] == [8]
@@ -396,12 +413,13 @@ def test_a_video_played_as_fast_as_possible_is_lossless(tmp_path: Path) -> None:
     path, truth = pymust("sample02_two_targets")
     copy = tmp_path / "clip.avi"
     shutil.copy(path, copy)
-    s = settings(source={"kind": "video", "video": {"path": str(copy), "realtime": False}})
+    s = settings(source={"kind": "video", "video": {"path": str(copy), "realtime": False}},
+                 loop={"fps": 5.0, "budget_ms": 190.0})  # an ample budget, whatever the load
     src, opts = build_source(s)
     assert opts["lossless"] is True
     svc, col = service(s)
     run_until(svc, lambda: svc.capture.state == "source ended" and len(col.frames)
-              >= truth["n_frames"], 10.0)
+              >= truth["n_frames"], 60.0)
     # as fast as possible but lossless: every frame of the file reaches the loop, in order
     seqs = [col.frames[h].seq for h in sorted(col.frames)]
     assert seqs == list(range(truth["n_frames"]))

@@ -17,6 +17,7 @@ import urllib.request
 
 import cv2
 import pytest
+from conftest import wait_until
 from http_support import (
     browser_available,
     cell,
@@ -99,13 +100,9 @@ def served():
         srv.stop()
 
 
-def wait_command(q: cmd.CommandQueue, timeout_s: float = 5.0) -> list:
-    end = time.monotonic() + timeout_s
-    got: list = []
-    while time.monotonic() < end and not got:
-        got = q.drain()
-        time.sleep(0.05)
-    return got
+def wait_command(q: cmd.CommandQueue, timeout_s: float = 20.0) -> list:
+    """The commands of the first non-empty drain of ``q``."""
+    return wait_until(q.drain, timeout_s, 0.05, "a command from the page")
 
 
 def _status(srv) -> dict:
@@ -124,7 +121,9 @@ def test_page_shows_the_live_image_the_overlay_and_moving_numbers(browser, serve
     assert float(cell(browser, 1, "area_mm2")) == pytest.approx(truth_area[1], abs=0.06)
     assert cell(browser, 1, "theta_deg") == "30.0"
     # the balloons move left through the clip: x and the sequence number change on screen
-    x_before, seq_before = cell(browser, 0, "cx_mm"), int(text(browser, "seq"))
+    # the number first: the x read after it is from the same update or a newer one
+    seq_before = int(text(browser, "seq"))
+    x_before = cell(browser, 0, "cx_mm")
     wait_for(browser, lambda d: cell(d, 0, "cx_mm") != x_before, what="x to change")
     assert int(text(browser, "seq")) > seq_before
 
@@ -235,9 +234,7 @@ def test_the_stream_runs_only_while_the_page_is_open(browser, served):
     open_page(browser, srv)
     assert _status(srv)["viewers"] == 1
     browser.get("about:blank")
-    end = time.monotonic() + 5
-    while time.monotonic() < end and _status(srv)["viewers"] != 0:
-        time.sleep(0.05)
+    wait_until(lambda: _status(srv)["viewers"] == 0, 20.0, 0.05, "no viewers")
     assert _status(srv)["viewers"] == 0
 
 
