@@ -21,6 +21,9 @@ import pytest
 from daemon.childproc import ChildProcess, ChildSide, Message
 from daemon.errors import OutputError
 
+# real child processes (forkserver): integration
+pytestmark = pytest.mark.integration
+
 HERE = Path(__file__).resolve().parent
 
 

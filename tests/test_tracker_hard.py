@@ -26,6 +26,9 @@ from bench.hard_cases import (  # noqa: E402
 )
 from daemon.drivers.phantom import HARD_CASES  # noqa: E402
 
+# whole simulated sequences through the tracker (tens of seconds of CPU): integration
+pytestmark = pytest.mark.integration
+
 DIRECTIONS = ("up", "down", "left", "right")
 UP_TO_8 = [f"move_{d}_{v}" for d in DIRECTIONS for v in (2, 5, 8)]
 AT_12 = [f"move_{d}_12" for d in DIRECTIONS]
