@@ -13,7 +13,7 @@ import argparse
 import numpy as np
 
 from daemon.config import load_settings, settings_checksum
-from daemon.sources import build_source, describe_source
+from daemon.sources import build_source, describe_source, simulated
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -54,6 +54,11 @@ def run(args: argparse.Namespace) -> int:
         f"calibration: profile {settings.calibration.active!r}: "
         f"{prof.sx_mm_per_px:g} x {prof.sy_mm_per_px:g} mm/px"
     )
-    print(f"source: {describe_source(settings)}")
+    note = ""
+    if simulated(settings):
+        note = (" (simulated: every output says SIMULATED; the installed service runs on it "
+                "only with source.allow_simulated = true)"
+                if not settings.source.allow_simulated else " (simulated: allowed)")
+    print(f"source: {describe_source(settings)}{note}")
     return 0
 

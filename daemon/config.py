@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import stat
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -212,6 +214,9 @@ class SourceConfigBase(_Section):
     (the fields are added by ``settings_model`` from the registry)."""
 
     kind: str = DEFAULT_SOURCE_KIND
+    allow_simulated: bool = Field(
+        False, description="let the installed service (SONOTRACK_INSTALLED=1) run on a "
+        "simulated source such as the phantom")
 
     @model_validator(mode="after")
     def _selected_source_checks(self) -> SourceConfigBase:
@@ -357,19 +362,76 @@ def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> Settin
 
 
 def load_settings(path: str | Path | None = None) -> SettingsBase:
-    """Load and validate a TOML file; with no path, the built-in defaults."""
+    """Load and validate a TOML file; with no path, the built-in defaults.
+
+    Refused with one line (a ConfigError), like any invalid file: a file that is not a regular
+    file, is not UTF-8, changed or vanished while being read, or holds no setting at all (empty or
+    comments only: taken as all-defaults, it would move every port and path)."""
     if path is None:
         return settings_from_dict({}, "<built-in default>")
     p = Path(path)
+    raw = read_config_bytes(p)
     try:
-        raw = p.read_bytes()
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{p}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); "
+            "save the file as UTF-8") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: not valid TOML: {err}") from None
+    if not data:
+        raise ConfigError(
+            f"{p}: empty configuration (no settings, only comments or blank lines); refused, "
+            "not taken as all-defaults")
+    return settings_from_dict(data, str(p))
+
+
+def read_config_bytes(p: Path) -> bytes:
+    """The bytes of the configuration file, refused if it is not a regular file or if it
+    changed (vanished, replaced, rewritten) while it was read: half a file is never applied."""
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as err:
         raise ConfigError(f"{p}: cannot read configuration: {err.strerror or err}") from None
     try:
-        data = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: not valid TOML: {err}") from None
-    return settings_from_dict(data, str(p))
+        before = os.fstat(fd)
+        if not stat.S_ISREG(before.st_mode):
+            raise ConfigError(f"{p}: not a regular file; cannot read configuration from it")
+        chunks = []
+        while chunk := os.read(fd, 1 << 16):
+            chunks.append(chunk)
+        raw = b"".join(chunks)
+        after_fd = os.fstat(fd)
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read configuration: {err.strerror or err}") from None
+    finally:
+        os.close(fd)
+    try:
+        after_path: os.stat_result | None = os.stat(p)
+    except FileNotFoundError:
+        after_path = None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read configuration: {err.strerror or err}") from None
+    why = changed_while_read(before, after_fd, after_path, len(raw))
+    if why:
+        raise ConfigError(f"{p}: {why} while being read; not applied (try again)")
+    return raw
+
+
+def changed_while_read(before: os.stat_result, after_fd: os.stat_result,
+                       after_path: os.stat_result | None, n_read: int) -> str:
+    """Why a read of one file cannot be trusted ("" when it can): the path gone or pointing to
+    another file, or the file's size or modification time moved during the read."""
+    if after_path is None:
+        return "vanished"
+    if (after_path.st_dev, after_path.st_ino) != (before.st_dev, before.st_ino):
+        return "replaced"
+    if n_read != before.st_size or after_fd.st_size != before.st_size \
+            or after_fd.st_mtime_ns != before.st_mtime_ns:
+        return "changed"
+    return ""
 
 
 def settings_checksum(settings: SettingsBase) -> int:

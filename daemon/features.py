@@ -39,6 +39,10 @@ class StatusFlags(IntFlag):
     CALIBRATION_LOADED = 1 << 7
     ERROR = 1 << 8
     PAUSED = 1 << 9
+    #: the frames come from a simulator (the phantom), not from a scanner
+    SIMULATED = 1 << 10
+    #: the feature log lost a line in the last few seconds, or cannot write now
+    LOG_FAILED = 1 << 11
 
 
 class ErrorCode:
@@ -50,6 +54,7 @@ class ErrorCode:
     DEADLINE = 3
     OUTPUT_FAILED = 4
     BAD_FRAME = 5
+    LOG_FAILED = 6
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,6 +200,8 @@ class FeatureVector:
     latency_ms: float = 0.0
     dropped_frames: int = 0
     deadline_misses: int = 0
+    #: lines the feature log could not write since the daemon started (disk full, read-only)
+    feature_log_lost_lines: int = 0
     profile: str = ""
     targets: tuple[TargetFeatures, ...] = ()
     desired: dict[int, dict[str, float]] = field(default_factory=dict)

@@ -24,6 +24,7 @@ from daemon.feed import Feed
 from daemon.frames import Frame
 from daemon.notify import Notifier
 from daemon.outputs import Fanout
+from daemon.sources import simulated
 from daemon.status import LoopStatus, derive, invalid, status_text
 from daemon.watchdog import DeadlineWatchdog
 
@@ -63,6 +64,7 @@ class RealTimeLoop:
         self.notifier = notifier
         self.auto = AutoAcquirer(pipeline)
         self.auto.enabled = settings.loop.auto_acquire
+        self.simulated = simulated(settings)  # the source driver's own declaration
         self.reload_failed = False
         self.heartbeat = 0
         self.ready = False
@@ -84,6 +86,7 @@ class RealTimeLoop:
         the old ones (their mm values may use another calibration): they go not valid."""
         self.settings = settings
         self.auto.enabled = settings.loop.auto_acquire
+        self.simulated = simulated(settings)
         if self.last_fv is not None:
             self.last_fv = dataclasses.replace(
                 self.last_fv, targets=invalid(self.last_fv.targets, "configuration reloaded"))
@@ -157,18 +160,21 @@ class RealTimeLoop:
                latency_ms: float, targets: tuple[TargetFeatures, ...], stale: bool,
                bad: str) -> FeatureVector:
         """The FeatureVector of this tick, with the status derived from the loop's state."""
+        log_health = self.fanout.log_health()
         d = derive(targets, LoopStatus(
             source_state=self.feed.state, stale=stale, paused=self.control.paused, bad=bad,
             calibration_loaded=calibration_loaded(self.settings, self.control.profile),
             deadline_missed=self.watchdog.missed_recently(t_publish_s),
             reload_failed=self.reload_failed, outputs_failing=self.fanout.failing,
+            simulated=self.simulated, log_failed=log_health.failing,
         ))
         self.heartbeat += 1
         return FeatureVector(
             seq=seq, heartbeat=self.heartbeat, t_capture_s=t_capture_s, t_publish_s=t_publish_s,
             wall_time_s=time.time(), flags=d.flags, error_code=d.error, proc_ms=proc_ms,
             latency_ms=latency_ms, dropped_frames=self.feed.dropped_frames,
-            deadline_misses=self.watchdog.deadline_misses, profile=self.control.profile,
+            deadline_misses=self.watchdog.deadline_misses,
+            feature_log_lost_lines=log_health.lost_lines, profile=self.control.profile,
             targets=d.targets, desired={k: dict(v) for k, v in self.control.desired.items()},
         )
 

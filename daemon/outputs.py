@@ -14,7 +14,8 @@ Every method of the protocol is called on every output; ``OutputBase`` gives the
 - ``set_identity(identity)``: after a reload that did not restart this output (new checksum);
 - ``event(name, fields)``: a service event (start, reload, reload_refused, stop) to record;
 - ``watch_recording(provider)``: a recording started; ``provider()`` gives its stats;
-- ``recording_stats()``: a recording output's stats (the others: None).
+- ``recording_stats()``: a recording output's stats (the others: None);
+- ``log_health()``: a logging output's health (``LogHealth``; the others: None).
 """
 
 from __future__ import annotations
@@ -52,6 +53,17 @@ class RecordingStats:
 RecordingProvider = Callable[[], "RecordingStats | None"]
 
 
+@dataclass(frozen=True, slots=True)
+class LogHealth:
+    """What a logging output (the feature log) reports to the status derivation and the
+    metrics: ``failing`` (cannot write now, or lost lines recently: LOG_FAILED), the lines it
+    lost in all, and whether its file is open (a reload swaps it in only then)."""
+
+    failing: bool = False
+    lost_lines: int = 0
+    open: bool = True
+
+
 @runtime_checkable
 class Output(Protocol):
     """What the loop hands FeatureVectors to (see the module docstring)."""
@@ -81,6 +93,9 @@ class Output(Protocol):
 
     def recording_stats(self) -> RecordingStats | None:
         """This output's recording stats, if it records."""
+
+    def log_health(self) -> LogHealth | None:
+        """This output's logging health, if it logs (read on the loop's thread every tick)."""
 
     def stop(self) -> None:
         """Close everything; idempotent."""
@@ -113,6 +128,9 @@ class OutputBase:
         pass
 
     def recording_stats(self) -> RecordingStats | None:
+        return None
+
+    def log_health(self) -> LogHealth | None:
         return None
 
     def stop(self) -> None:
@@ -188,7 +206,10 @@ def restart_sections(
     failed = False
     for d in changed:
         if not _restart_section(fanout, commands, d, new, restoring=d.restore_on_failure):
-            if d.restore_on_failure:
+            if d.keep_old_until_open:  # the old output still runs: its settings are in force
+                new = new.model_copy(update={d.section: getattr(old, d.section)})
+                missed.append(f"{d.section} output (it keeps the old settings)")
+            elif d.restore_on_failure:
                 failed = True
             else:
                 missed.append(f"{d.section} output (not running)")
@@ -206,6 +227,8 @@ def restart_sections(
 def _restart_section(fanout: Fanout, commands: CommandQueue, driver: registry.OutputDriver,
                      settings: Settings, restoring: bool) -> bool:
     """Stop the section's outputs and start it with ``settings``; False if it cannot."""
+    if driver.keep_old_until_open:
+        return _swap_section(fanout, commands, driver, settings)
     for out in fanout.of_section(driver.section):
         fanout.remove(out)
     try:
@@ -216,6 +239,32 @@ def _restart_section(fanout: Fanout, commands: CommandQueue, driver: registry.Ou
         log.error("output %s not restarted with these settings (%s)%s", driver.section, err,
                   "; restoring the old" if restoring else "")
         return False
+    return True
+
+
+def _swap_section(fanout: Fanout, commands: CommandQueue, driver: registry.OutputDriver,
+                  settings: Settings) -> bool:
+    """Start the new output beside the old one; swap only if it opened (its ``log_health``),
+    else stop it and keep the old one running (False)."""
+    try:
+        out = build_section(driver, settings)
+        if out is not None:
+            _start(out, commands)
+    except OutputError as err:
+        log.error("output %s not restarted with these settings (%s); the old one goes on",
+                  driver.section, err)
+        return False
+    health = out.log_health() if out is not None else None
+    if out is not None and health is not None and not health.open:
+        _stop_all([out])
+        log.error("output %s not restarted with these settings (cannot open); the old one "
+                  "goes on", driver.section)
+        return False
+    for old in fanout.of_section(driver.section):
+        fanout.remove(old)
+    if out is not None:
+        fanout.outputs.append(out)
+        fanout.sections[id(out)] = driver.section
     return True
 
 
@@ -233,6 +282,7 @@ class Fanout:
         self.outputs: list[Output] = list(outputs or [])
         self.sections: dict[int, str] = {}  # id(output) -> its section
         self._failing: set[int] = set()
+        self._lost_before = 0  # lines lost by logging outputs removed since (a reload)
 
     @property
     def failing(self) -> bool:
@@ -259,12 +309,26 @@ class Fanout:
         if section is not None:
             self.sections[id(out)] = section
 
+    def log_health(self) -> LogHealth:
+        """The logging outputs' health together: failing if one is, their lost lines summed
+        over the daemon's life (outputs a reload replaced included)."""
+        failing, lost = False, self._lost_before
+        for out in self.outputs:
+            h = out.log_health()
+            if h is not None:
+                failing = failing or h.failing or not h.open
+                lost += h.lost_lines
+        return LogHealth(failing, lost)
+
     def remove(self, out: Output) -> None:
         if out in self.outputs:
             self.outputs.remove(out)
             self._failing.discard(id(out))
             self.sections.pop(id(out), None)
         _stop_all([out])
+        h = out.log_health()
+        if h is not None:
+            self._lost_before += h.lost_lines
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool = False) -> None:
         for out in self.outputs:

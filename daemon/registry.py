@@ -69,7 +69,9 @@ class SourceDriver:
     key path when the configuration cannot work with this kind selected (it runs only then).
     ``describe(config)`` is check-config's one line about the source. ``devices(settings)``
     is ``sonotrackd devices``'s report on the devices of this kind found on this machine
-    (lines; the configured one marked)."""
+    (lines; the configured one marked). ``simulated``: its frames come from a simulator, not
+    a scanner (the phantom): the SIMULATED status bit is up while it is the source, and the
+    installed service refuses it unless ``source.allow_simulated = true``."""
 
     kind: str
     config_model: type[BaseModel]
@@ -79,6 +81,7 @@ class SourceDriver:
     check: Callable[[Any], None] | None = None
     describe: Callable[[Any], str] | None = None
     devices: Callable[[Any], list[str]] | None = None
+    simulated: bool = False
 
 
 @dataclass(frozen=True)
@@ -103,8 +106,8 @@ class OutputDriver:
     ``order``: outputs start (and receive each vector) in increasing order. ``recording``:
     built only while a recording runs (StartRecording, ``run --record``), never at start.
     ``restore_on_failure``: when a reload's outputs cannot start, all outputs of such
-    sections go back to their old settings together; a section without it (the feature log)
-    stays off until a good reload."""
+    sections go back to their old settings together; a section without it stays off until a
+    good reload. ``keep_old_until_open``: see the field."""
 
     section: str
     config_model: type[BaseModel]
@@ -112,6 +115,9 @@ class OutputDriver:
     order: int = 50
     recording: bool = False
     restore_on_failure: bool = True
+    #: on a reload, start the new output beside the old one and swap only once it reports
+    #: itself healthy (``Output.log_health``); else the old one keeps running (the feature log)
+    keep_old_until_open: bool = False
 
 
 Driver = SourceDriver | OutputDriver

@@ -7,6 +7,7 @@ also asks for a finite one and names its input on the command line (``with_input
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +22,20 @@ if TYPE_CHECKING:
 
 #: capture read timeout: bounds how long stopping the capture thread can take
 CAPTURE_READ_TIMEOUT_S = 0.1
+#: set to 1 by the installed systemd unit (``Environment=``): the daemon then runs on a
+#: simulated source only with ``source.allow_simulated = true``
+INSTALLED_ENV = "SONOTRACK_INSTALLED"
+
+
+def installed() -> bool:
+    """Whether this process is the installed service (the unit sets SONOTRACK_INSTALLED=1)."""
+    return os.environ.get(INSTALLED_ENV, "") == "1"
+
+
+def simulated(settings: Settings) -> bool:
+    """Whether the configured source's driver declares its frames simulated (the phantom)."""
+    driver = registry.source_drivers().get(settings.source.kind)
+    return driver is not None and driver.simulated
 
 
 def build_source(
@@ -40,6 +55,11 @@ def build_source(
     except KeyError:
         raise ConfigError(f"{origin or '<config>'}: source.kind = {kind!r}: no such frame "
                           f"source (have {', '.join(registry.source_drivers())})") from None
+    if driver.simulated and paced and installed() and not settings.source.allow_simulated:
+        raise ConfigError(
+            f"{origin or '<config>'}: source.kind = {kind!r} is a simulator, not a scanner: "
+            f"the installed service ({INSTALLED_ENV}=1) runs on it only with "
+            "[source] allow_simulated = true")
     request = registry.SourceRequest(
         fps=settings.loop.fps, paced=paced, finite=finite,
         origin=str(origin) if origin is not None else "",

@@ -26,6 +26,8 @@ class LoopStatus:
     deadline_missed: bool  # a deadline was missed recently
     reload_failed: bool
     outputs_failing: bool
+    simulated: bool = False  # the source driver declares its frames simulated (the phantom)
+    log_failed: bool = False  # the feature log cannot write or lost lines recently
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,10 @@ def derive(targets: tuple[TargetFeatures, ...], s: LoopStatus) -> Derived:
         flags |= StatusFlags.CALIBRATION_LOADED
     if s.deadline_missed:
         flags |= StatusFlags.DEADLINE_MISSED
+    if s.simulated:
+        flags |= StatusFlags.SIMULATED
+    if s.log_failed:
+        flags |= StatusFlags.LOG_FAILED
     if not source_ok or s.paused or s.bad:
         why = "paused" if s.paused else ("bad frame" if s.bad else
                                          "stale" if s.stale else str(s.source_state))
@@ -75,6 +81,8 @@ def derive(targets: tuple[TargetFeatures, ...], s: LoopStatus) -> Derived:
         error = ErrorCode.CONFIG_RELOAD_FAILED
     elif s.outputs_failing:
         error = ErrorCode.OUTPUT_FAILED
+    elif s.log_failed:
+        error = ErrorCode.LOG_FAILED
     if error != ErrorCode.NONE:
         flags |= StatusFlags.ERROR
     return Derived(flags, error, targets)

@@ -15,8 +15,18 @@ Flush policy (``feature_log.flush``):
   of the daemon loses at most the last second (fewer system calls on slow media).
 
 Neither calls fsync: a power cut can lose what the OS had not written yet. On a clean stop
-(SIGTERM) everything queued is written. If the disk fails, one ERROR line is logged, the lines
-that could not be written are counted in ``lost_lines`` and the loop goes on.
+(SIGTERM) everything queued is written; the ``stop`` record carries the log's own counts
+(``log_lines_written``, ``log_lines_lost``, ``log_frame_lines_lost``).
+
+No line is lost silently. A disk full, a read-only or vanished directory (at start too: the
+daemon runs, flagged), a queue overflowing behind a slow disk: the loop goes on, the lines are
+counted (``lost_lines``; ``FeatureVector.feature_log_lost_lines``, the metric
+``sonotrack_feature_log_lost_lines_total``), LOG_FAILED is up while it fails and for
+``FAILED_HOLD_S`` after the last loss, one ERROR line says so and one INFO line says when
+writing resumes, with the count. A file whose path vanished is started again (the chunk
+written again: nothing lost if the directory can be made again). A rotation that fails keeps
+the file growing past ``max_bytes`` (flagged), losing nothing. A reload keeps the old log
+until the new one is open.
 """
 
 from __future__ import annotations
@@ -25,10 +35,12 @@ import contextlib
 import dataclasses
 import json
 import logging
+import math
 import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,7 +49,7 @@ from pydantic import Field
 from daemon.config import Section
 from daemon.errors import OutputError
 from daemon.features import FeatureVector, StatusFlags
-from daemon.outputs import OutputBase
+from daemon.outputs import LogHealth, OutputBase
 from daemon.registry import OutputContext, OutputDriver
 
 log = logging.getLogger(__name__)
@@ -45,6 +57,8 @@ log = logging.getLogger(__name__)
 FILE_NAME = "features.jsonl"
 #: lines queued before the oldest are given up (about 4 minutes at 25 fps)
 MAX_QUEUED_LINES = 6000
+#: LOG_FAILED stays up this long after the last lost line (a short outage is seen by a poll)
+FAILED_HOLD_S = 5.0
 
 
 def vector_line(fv: FeatureVector, contours: bool = False) -> bytes:
@@ -61,8 +75,34 @@ def vector_line(fv: FeatureVector, contours: bool = False) -> bytes:
     return (json.dumps(d, separators=(",", ":"), allow_nan=False) + "\n").encode()
 
 
+#: what the writer is handed: a ready line, a processed frame's vector, a heartbeat's
+#: vector (in a 1-tuple), or a line made when it is written (a record with the log's counts)
+_Item = bytes | FeatureVector | tuple[FeatureVector] | Callable[[], bytes]
+
+
+class _WriteFailedError(Exception):
+    """A chunk could not be written completely: ``written`` whole lines of it made it."""
+
+    def __init__(self, err: OSError, written: int) -> None:
+        super().__init__(str(err))
+        self.err = err
+        self.written = written
+
+
+def _why(err: OSError) -> str:
+    return err.strerror or str(err)
+
+
 class FeatureLog:
-    """Appends JSON lines to a size-rotated file through a writer thread."""
+    """Appends JSON lines to a size-rotated file through a writer thread.
+
+    Never loses a line silently: a line that cannot be written (disk full, read-only or
+    vanished directory, a queue overflowing behind a slow disk) is counted in ``lost_lines``;
+    the first loss of an outage is one ERROR line, the first line written again one INFO line
+    with the count. A file whose path vanished is noticed after each write (the chunk is
+    written again to a new file, so nothing is lost when the directory can be made again).
+    Whole lines only: a line cut by a full disk is truncated away.
+    """
 
     def __init__(self, cfg: FeatureLogConfig) -> None:
         self.cfg = cfg
@@ -70,29 +110,40 @@ class FeatureLog:
         self.path = self.directory / FILE_NAME
         self.lost_lines = 0
         self.written_lines = 0
-        self._queue: deque[bytes | FeatureVector] = deque()
+        self.lost_frame_lines = 0  # of lost_lines: vectors of processed frames
+        self._queue: deque[_Item] = deque()
         self._cond = threading.Condition()
         self._closing = False
-        self._file: Any = None
+        self._fd: int | None = None
+        self._ident: tuple[int, int] | None = None  # (st_dev, st_ino) of the open file
         self._size = 0
-        self._failed = False
+        self._overflow = 0  # lines the queue gave up (counted by the writer)
+        self._overflow_frames = 0
+        self._failing = False
+        self._lost_at_failure = 0
+        self._last_loss_s = -math.inf
+        self._rotation_failing = False
+        self._cut = False  # a cut line could not be truncated away: start the next on its own
         self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ life
-    def start(self) -> None:
-        """Create the directory and open the file; OutputError with the path if impossible."""
+    def start(self, must_open: bool = True) -> None:
+        """Create the directory, open the file, start the writer. ``must_open``: raise
+        OutputError with the path if impossible; else log one ERROR line, count every line as
+        lost until the file can be opened (retried with each batch) and go on."""
         try:
-            self.directory.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "ab")  # noqa: SIM115 (kept open by the writer)
-            self._size = self._file.tell()
+            self._open()
         except OSError as err:
-            raise OutputError(
-                f"feature_log.directory = {str(self.directory)!r}: cannot write "
-                f"{self.path}: {err.strerror or err}"
-            ) from None
+            if must_open:
+                raise OutputError(
+                    f"feature_log.directory = {str(self.directory)!r}: cannot write "
+                    f"{self.path}: {_why(err)}"
+                ) from None
+            self._fail(0, f"cannot open it: {_why(err)}")
         self._thread = threading.Thread(target=self._run, name="feature-log", daemon=True)
         self._thread.start()
-        log.info("feature log: %s (flush %s)", self.path, self.cfg.flush)
+        if self._fd is not None:
+            log.info("feature log: %s (flush %s)", self.path, self.cfg.flush)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Write everything queued, then close the file."""
@@ -102,26 +153,44 @@ class FeatureLog:
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
-        if self._file is not None:
-            with contextlib.suppress(OSError):
-                self._file.close()
-            self._file = None
+        self._close_fd()
+
+    def health(self) -> LogHealth:
+        """Failing (cannot write now, or lost a line in the last ``FAILED_HOLD_S``), the lines
+        lost so far, and whether the file is open. Cheap: read every loop tick."""
+        failing = (self._failing or self._rotation_failing
+                   or time.monotonic() - self._last_loss_s < FAILED_HOLD_S)
+        return LogHealth(failing, self.lost_lines, self._fd is not None)
 
     # ------------------------------------------------------------------ producers (loop)
-    def append(self, fv: FeatureVector) -> None:
-        """Queue the (immutable) vector; the writer thread serialises it, not the loop."""
-        self._put(fv)
+    def append(self, fv: FeatureVector, frame: bool = True) -> None:
+        """Queue the (immutable) vector; the writer thread serialises it, not the loop.
+        ``frame``: the vector of a processed frame (False: a heartbeat), counted apart."""
+        self._put(fv if frame else (fv,))
 
-    def append_event(self, event: str, **data: Any) -> None:
-        """A non-frame record (reload, source lost/back, start, stop) in the same file."""
+    def append_event(self, event: str, counts: bool = False, **data: Any) -> None:
+        """A non-frame record (reload, source lost/back, start, stop) in the same file.
+        ``counts``: with the log's own counts of the lines before it (written, lost, lost
+        frames), taken when it is written (the stop record: an audit can check the file)."""
         rec = {"event": event, "wall_time_s": time.time(), **data}
-        self._put((json.dumps(rec, separators=(",", ":"), default=str) + "\n").encode())
+        if not counts:
+            self._put((json.dumps(rec, separators=(",", ":"), default=str) + "\n").encode())
+            return
 
-    def _put(self, line: bytes | FeatureVector) -> None:
+        def late() -> bytes:
+            full = {**rec, "log_lines_written": self.written_lines,
+                    "log_lines_lost": self.lost_lines,
+                    "log_frame_lines_lost": self.lost_frame_lines}
+            return (json.dumps(full, separators=(",", ":"), default=str) + "\n").encode()
+
+        self._put(late)
+
+    def _put(self, line: _Item) -> None:
         with self._cond:
             if len(self._queue) >= MAX_QUEUED_LINES:
-                self._queue.popleft()
-                self.lost_lines += 1
+                gone = self._queue.popleft()
+                self._overflow += 1
+                self._overflow_frames += isinstance(gone, FeatureVector)
             self._queue.append(line)
             if self.cfg.flush == "every_frame":
                 self._cond.notify()
@@ -141,51 +210,181 @@ class FeatureLog:
                     next_flush_s = time.monotonic() + 1.0
                 batch = list(self._queue)
                 self._queue.clear()
+                overflow, overflow_frames = self._overflow, self._overflow_frames
+                self._overflow = self._overflow_frames = 0
                 closing = self._closing
+            if overflow:
+                self._fail(overflow, "the queue overflowed (the disk is too slow)",
+                           frames=overflow_frames)
             if batch:
                 self._write(batch)
             if closing:
                 return
 
-    def _write(self, items: list[bytes | FeatureVector]) -> None:
-        if self._file is None:
-            self.lost_lines += len(items)
-            return
+    def _serialise(self, items: list[_Item]
+                   ) -> list[tuple[bytes, bool]]:
+        """(line, is a processed frame's vector) for each item; unserialisable ones counted."""
         lines = []
         for item in items:
             if isinstance(item, bytes):
-                lines.append(item)
+                lines.append((item, False))
                 continue
+            if callable(item):
+                lines.append((item(), False))
+                continue
+            fv = item[0] if isinstance(item, tuple) else item
             try:
-                lines.append(vector_line(item, self.cfg.contours))
+                lines.append((vector_line(fv, self.cfg.contours), not isinstance(item, tuple)))
             except (TypeError, ValueError) as err:  # a value JSON cannot hold: count, go on
-                self.lost_lines += 1
-                log.warning("feature log: frame %s not logged: %s", item.seq, err)
+                self._count_lost(1, frames=int(not isinstance(item, tuple)))
+                log.warning("feature log: frame %s not logged: %s", fv.seq, err)
+        return lines
+
+    def _write(self, items: list[_Item]) -> None:
+        lines = self._serialise(items)
+        while lines:
+            if self._fd is None:
+                try:
+                    self._open()
+                except OSError as err:
+                    self._fail_lines(lines, f"cannot open it: {_why(err)}")
+                    return
+            chunk = self._chunk(lines)
+            try:
+                self._write_chunk(chunk)
+            except _WriteFailedError as err:
+                self._wrote(chunk[:err.written])
+                self._fail_lines(chunk[err.written:], _why(err.err))
+                lines = lines[len(chunk):]
+                continue
+            if self._vanished():  # written into a file no longer reachable: write it again
+                log.warning("feature log: %s vanished (deleted, or its directory removed); "
+                            "starting it again", self.path)
+                self._close_fd()
+                continue
+            self._wrote(chunk)
+            lines = lines[len(chunk):]
+
+    def _chunk(self, lines: list[tuple[bytes, bool]]) -> list[tuple[bytes, bool]]:
+        """The lines that fit before the next rotation (rotating first if due)."""
+        if self._size > 0 and self._size + len(lines[0][0]) > self.cfg.max_bytes:
+            self._rotate()
+        room = self.cfg.max_bytes - self._size
+        n, used = 0, 0
+        for line, _ in lines:
+            if n and used + len(line) > room and not self._rotation_failing:
+                break
+            n, used = n + 1, used + len(line)
+        return lines[:n]
+
+    def _write_chunk(self, chunk: list[tuple[bytes, bool]]) -> None:
+        """Write whole lines; on failure truncate a cut line away and raise _WriteFailedError."""
+        assert self._fd is not None
+        data = b"".join(line for line, _ in chunk)
+        if self._cut:
+            data = b"\n" + data
+        start, done = self._size, 0
         try:
-            for line in lines:
-                if self._size > 0 and self._size + len(line) > self.cfg.max_bytes:
-                    self._rotate()
-                self._file.write(line)
-                self._size += len(line)
-                self.written_lines += 1
-            self._file.flush()
-            self._failed = False
+            while done < len(data):
+                done += os.write(self._fd, memoryview(data)[done:])
         except OSError as err:
-            self.lost_lines += len(lines)
-            if not self._failed:
-                log.error("feature log: cannot write %s: %s", self.path, err.strerror or err)
-            self._failed = True
+            keep, whole = (1 if self._cut and done else 0), 0
+            for line, _ in chunk:
+                if keep + len(line) > done:
+                    break
+                keep, whole = keep + len(line), whole + 1
+            if keep < done:
+                try:
+                    os.ftruncate(self._fd, start + keep)
+                    self._cut = False
+                except OSError:
+                    self._cut = True
+                    keep = done
+            elif self._cut and keep:
+                self._cut = False
+            self._size = start + keep
+            raise _WriteFailedError(err, whole) from None
+        self._cut = False
+        self._size = start + len(data)
+
+    def _wrote(self, chunk: list[tuple[bytes, bool]]) -> None:
+        if not chunk:
+            return
+        with self._cond:
+            self.written_lines += len(chunk)
+        if self._failing:
+            self._failing = False
+            log.info("feature log: writing to %s again; %d lines lost meanwhile", self.path,
+                     self.lost_lines - self._lost_at_failure)
+
+    def _fail_lines(self, lines: list[tuple[bytes, bool]], why: str) -> None:
+        self._fail(len(lines), why, frames=sum(f for _, f in lines))
+
+    def _count_lost(self, n: int, frames: int) -> None:
+        with self._cond:
+            self.lost_lines += n
+            self.lost_frame_lines += frames
+        self._last_loss_s = time.monotonic()
+
+    def _fail(self, n: int, why: str, frames: int = 0) -> None:
+        """Count ``n`` lost lines; the first of an outage is one ERROR line."""
+        if not self._failing:
+            self._failing = True
+            self._lost_at_failure = self.lost_lines
+            log.error("feature log: cannot write %s: %s; tracking goes on, lines are counted "
+                      "as lost (LOG_FAILED) until it can", self.path, why)
+        self._count_lost(n, frames)
+
+    # ------------------------------------------------------------------ the file
+    def _open(self) -> None:
+        """Open (create) the file for appending; the directory's parents must exist once the
+        daemon runs (a vanished mount is not made again on the disk beneath)."""
+        if self._thread is None:
+            self.directory.mkdir(parents=True, exist_ok=True)
+        else:
+            self.directory.mkdir(exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        st = os.fstat(fd)
+        self._fd, self._ident, self._size = fd, (st.st_dev, st.st_ino), st.st_size
+
+    def _close_fd(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+    def _vanished(self) -> bool:
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return True
+        return (st.st_dev, st.st_ino) != self._ident
 
     def _rotate(self) -> None:
-        self._file.close()
-        if self.cfg.backups > 0:
-            for i in range(self.cfg.backups - 1, 0, -1):
-                src = self.path.with_name(f"{FILE_NAME}.{i}")
-                if src.exists():
-                    os.replace(src, self.path.with_name(f"{FILE_NAME}.{i + 1}"))
-            os.replace(self.path, self.path.with_name(f"{FILE_NAME}.1"))
-        self._file = open(self.path, "wb")  # noqa: SIM115
-        self._size = 0
+        """Rename the full file away and open a new one. A rename that fails (one ERROR line,
+        LOG_FAILED up, tried again at the next line) keeps the current file growing: nothing
+        is lost, the size bound is exceeded until it works again."""
+        try:
+            if self.cfg.backups > 0:
+                for i in range(self.cfg.backups - 1, 0, -1):
+                    src = self.path.with_name(f"{FILE_NAME}.{i}")
+                    if src.exists():
+                        os.replace(src, self.path.with_name(f"{FILE_NAME}.{i + 1}"))
+                os.replace(self.path, self.path.with_name(f"{FILE_NAME}.1"))
+            else:
+                os.unlink(self.path)
+        except OSError as err:
+            if not self._rotation_failing:
+                self._rotation_failing = True
+                log.error("feature log: cannot rotate %s: %s; it grows past max_bytes "
+                          "(LOG_FAILED) until it can", self.path, _why(err))
+            return
+        if self._rotation_failing:
+            self._rotation_failing = False
+            log.info("feature log: rotating %s again", self.path)
+        self._close_fd()
+        with contextlib.suppress(OSError):  # else the next chunk finds no file: counted there
+            self._open()
 
 
 # --------------------------------------------------------------------------- the driver
@@ -211,7 +410,9 @@ class FeatureLogOutput(OutputBase):
         self._flags: StatusFlags | None = None
 
     def start(self, commands: Any) -> None:
-        self.log.start()
+        """Never refuses the daemon's start: an unwritable directory is one ERROR line, the
+        LOG_FAILED bit and lines counted as lost until it can be written."""
+        self.log.start(must_open=False)
 
     def publish(self, fv: FeatureVector) -> None:
         self.log.append(fv)
@@ -219,10 +420,14 @@ class FeatureLogOutput(OutputBase):
 
     def publish_heartbeat(self, fv: FeatureVector) -> None:
         if fv.flags != self._flags:
-            self.publish(fv)
+            self.log.append(fv, frame=False)
+            self._flags = fv.flags
 
     def event(self, name: str, fields: dict[str, Any]) -> None:
-        self.log.append_event(name, **fields)
+        self.log.append_event(name, counts=name == "stop", **fields)
+
+    def log_health(self) -> LogHealth:
+        return self.log.health()
 
     def stop(self) -> None:
         self.log.close()
@@ -233,5 +438,6 @@ def _build(cfg: FeatureLogConfig, ctx: OutputContext) -> FeatureLogOutput | None
 
 
 #: first in the fan-out: opened before the network outputs, so its start event comes first
+#: a reload starts the new log beside the old one and swaps only once the new file is open
 DRIVER = OutputDriver("feature_log", FeatureLogConfig, _build, order=0,
-                      restore_on_failure=False)
+                      restore_on_failure=False, keep_old_until_open=True)

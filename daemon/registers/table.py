@@ -125,6 +125,9 @@ _STATUS_BIT_HELP: dict[StatusFlags, str] = {
     StatusFlags.CALIBRATION_LOADED: "a pixel-spacing calibration is loaded (mm values meaningful)",
     StatusFlags.ERROR: "an error is active; see error_code",
     StatusFlags.PAUSED: "tracking is paused by command",
+    StatusFlags.SIMULATED: "the frames come from the built-in simulator (phantom), not a scanner",
+    StatusFlags.LOG_FAILED: "the feature log cannot write, or lost lines in the last 5 s "
+    "(lines are counted; tracking goes on)",
 }
 
 _ERROR_CODE_HELP: dict[int, str] = {
@@ -134,6 +137,7 @@ _ERROR_CODE_HELP: dict[int, str] = {
     ErrorCode.DEADLINE: "frame deadlines are being missed",
     ErrorCode.OUTPUT_FAILED: "an output failed",
     ErrorCode.BAD_FRAME: "a frame had the wrong type or shape",
+    ErrorCode.LOG_FAILED: "the feature log cannot write (lines are counted as lost)",
 }
 
 #: accepted range of each desired feature s*

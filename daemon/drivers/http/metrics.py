@@ -93,6 +93,11 @@ class Metrics:
         self.deadline_misses = Counter(
             "sonotrack_deadline_misses", "frames that missed the loop deadline", registry=r
         )
+        self.log_lost = Counter(
+            "sonotrack_feature_log_lost_lines",
+            "feature-log lines that could not be written (disk full, read-only, vanished)",
+            registry=r,
+        )
         self.processing = Histogram(
             "sonotrack_processing_seconds",
             "tracker time per frame",
@@ -142,6 +147,7 @@ class Metrics:
         self._last_seq: int | None = None
         self._last_dropped = 0
         self._last_misses = 0
+        self._last_log_lost = 0
         self._targets_seen: set[int] = set()
         self._recording: Callable[[], RecordingStats | None] | None = None
         self._info: Info | None = None
@@ -160,6 +166,8 @@ class Metrics:
         self._last_seq = fv.seq
         self._last_dropped = self._count(self.dropped, fv.dropped_frames, self._last_dropped)
         self._last_misses = self._count(self.deadline_misses, fv.deadline_misses, self._last_misses)
+        self._last_log_lost = self._count(self.log_lost, fv.feature_log_lost_lines,
+                                          self._last_log_lost)
         flags = fv.flags
         self.source_ok.set(1.0 if flags & StatusFlags.SOURCE_OK else 0.0)
         self.data_stale.set(1.0 if flags & StatusFlags.DATA_STALE else 0.0)

@@ -51,6 +51,10 @@ _PAGE = """<!doctype html>
            background:#333; color:#000; min-width:110px; text-align:center; }
   #badge.ok { background:var(--ok); } #badge.warn { background:var(--warn); }
   #badge.bad { background:var(--bad); color:#fff; }
+  .side-badge { padding:3px 10px; border-radius:4px; font-weight:700; letter-spacing:1px;
+                background:var(--warn); color:#000; display:none; }
+  .side-badge.on { display:inline-block; }
+  #logfail { background:var(--bad); color:#fff; }
   .hdr-val { color:var(--dim); }
   .hdr-val b { color:var(--text); font-variant-numeric:tabular-nums; }
   main { display:flex; gap:14px; padding:14px; align-items:flex-start; flex-wrap:wrap; }
@@ -88,6 +92,10 @@ _PAGE = """<!doctype html>
 <header>
   <h1>sonotrack</h1>
   <span id="badge" class="bad">NO DATA</span>
+  <span id="simulated" class="side-badge"
+        title="the frames come from the built-in simulator, not a scanner">SIMULATED</span>
+  <span id="logfail" class="side-badge"
+        title="the feature log cannot write: lines are being lost">LOG FAILED</span>
   <span class="hdr-val">rate <b id="fps">-</b> fps</span>
   <span class="hdr-val">latency <b id="latency">-</b> ms</span>
   <span class="hdr-val">tracker <b id="proc">-</b> ms</span>
@@ -136,6 +144,7 @@ _PAGE = """<!doctype html>
         <tr><td>error code</td><td id="error">-</td></tr>
         <tr><td>flags</td><td id="flags" style="white-space:normal;font-size:12px">-</td></tr>
         <tr><td>recording</td><td id="recording">off</td></tr>
+        <tr><td>feature log</td><td id="featurelog">-</td></tr>
         <tr><td>viewers</td><td id="viewers">-</td></tr>
       </table>
     </section>
@@ -221,6 +230,11 @@ function render(s) {
   last = s;
   const [text, cls] = badge(s);
   const b = $("badge"); b.textContent = text; b.className = cls;
+  const fl = s.feature_log || { failed: false, lost_lines: 0 };
+  $("simulated").className = "side-badge" + (s.have_data && s.simulated ? " on" : "");
+  $("logfail").className = "side-badge" + (s.have_data && fl.failed ? " on" : "");
+  $("featurelog").textContent = !s.have_data ? "-" : (fl.failed ? "FAILING, " : "ok, ") +
+      fl.lost_lines + " lines lost";
   $("fps").textContent = fmt(s.fps, 1);
   $("latency").textContent = fmt(s.latency_ms, 1);
   $("proc").textContent = fmt(s.proc_ms, 1);

@@ -290,6 +290,11 @@ class StatusServer(OutputBase):
                 "flag_names": [f.name for f in StatusFlags if f in flags],
                 "running": bool(flags & StatusFlags.RUNNING),
                 "paused": bool(flags & StatusFlags.PAUSED),
+                "simulated": bool(flags & StatusFlags.SIMULATED),
+                "feature_log": {
+                    "failed": bool(flags & StatusFlags.LOG_FAILED),
+                    "lost_lines": fv.feature_log_lost_lines,
+                },
                 "valid": fv.valid,
                 "error_code": fv.error_code,
                 "fps": self._rate.fps,

@@ -56,5 +56,7 @@ def _describe(cfg: PhantomSourceConfig) -> str:
     return f"phantom {cfg.sequence!r} (seed {cfg.seed})"
 
 
+#: simulated: every vector says SIMULATED, and the installed service needs
+#: ``source.allow_simulated = true`` to run on it
 DRIVER = SourceDriver("phantom", PhantomSourceConfig, _build_source, replay_key="sequence",
-                      describe=_describe)
+                      describe=_describe, simulated=True)
