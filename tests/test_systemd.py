@@ -153,8 +153,8 @@ def test_execstart_runs_the_daemon_with_ready_and_watchdog(tmp_path):
     venv, extra_env = venv_for_unit(tmp_path)
     s = unit_settings()
     config = tmp_path / "sonotrack.toml"
-    config.write_text(
-        '[source.phantom]\nsequence = "lateral"\n'
+    config.write_text(  # the phantom under the unit: allowed explicitly (SONOTRACK_INSTALLED)
+        '[source]\nallow_simulated = true\n[source.phantom]\nsequence = "lateral"\n'
         "[http]\nport = 0\n"
         "[modbus.tcp]\nenabled = false\n"
         f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'

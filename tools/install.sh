@@ -4,7 +4,8 @@
 #
 #   /opt/sonotrack/venv                     virtual environment with sonotrackd (from this tree)
 #   /opt/sonotrack/README.md, default.toml  documentation and the reference configuration
-#   /etc/sonotrack/sonotrack.toml           the configuration (kept if it exists)
+#   /etc/sonotrack/sonotrack.toml           the configuration (kept if it exists): the V4L2
+#                                           grabber /dev/sonotrack/grabber as the source
 #   /etc/systemd/system/sonotrackd.service  the unit
 #   /etc/udev/rules.d/99-sonotrack.rules    stable names /dev/sonotrack/grabber, .../serial
 #   user and group "sonotrack" (groups video, dialout)
@@ -133,6 +134,8 @@ while lines and lines[0].startswith("#"):  # the repository's header does not ap
 doc = tomlkit.parse("".join(lines))
 doc["feature_log"]["directory"] = f"{log_dir}/features"
 doc["record"]["directory"] = f"{state_dir}/recordings"
+doc["source"]["kind"] = "v4l2"  # the cart's grabber, never the phantom by default
+doc["source"]["allow_simulated"] = False
 doc["source"]["v4l2"]["device"] = "/dev/sonotrack/grabber"
 doc["modbus"]["rtu"]["port"] = "/dev/sonotrack/serial"
 head = (
@@ -148,7 +151,8 @@ EOF
   say "wrote the configuration $conf"
 fi
 if [ "$build_venv" = 1 ]; then
-  "$(dest "$venv")/bin/sonotrackd" check-config "$conf" >/dev/null \
+  # as the service checks it (SONOTRACK_INSTALLED=1: a kept phantom configuration is refused)
+  SONOTRACK_INSTALLED=1 "$(dest "$venv")/bin/sonotrackd" check-config "$conf" >/dev/null \
     || die "the configuration $conf is not valid (see above); fix it and run again"
 fi
 if [ "$live" = 1 ]; then
