@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import logging
+import os
+import shutil
+import subprocess
 import time
 from pathlib import Path
 
@@ -108,3 +112,177 @@ def test_unwritable_directory_is_one_clear_error(tmp_path: Path) -> None:
     log = FeatureLog(FeatureLogConfig(directory=str(blocker / "sub")))
     with pytest.raises(OutputError, match=r"feature_log\.directory = '.*file/sub': cannot write"):
         log.start()
+
+
+# --------------------------------------------------------------------------- never silently
+# Real failures: a small tmpfs that fills, one mounted read-only, a directory removed, a
+# rotation whose rename cannot happen. Every line is either in the file or counted as lost.
+def _mount_tmpfs(where: Path, options: str) -> None:
+    where.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
+                       capture_output=True, text=True, timeout=30)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
+
+
+def _remount(where: Path, options: str) -> None:
+    subprocess.run(["mount", "-o", f"remount,{options}", str(where)], check=True, timeout=30)
+
+
+@pytest.fixture
+def tmpfs(tmp_path: Path):
+    """A function mounting a tmpfs at a path under tmp_path; all unmounted afterwards."""
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root and mount(8) for a real small filesystem")
+    mounted: list[Path] = []
+
+    def mount(name: str, options: str) -> Path:
+        where = tmp_path / name
+        _mount_tmpfs(where, options)
+        mounted.append(where)
+        return where
+
+    yield mount
+    for where in reversed(mounted):
+        subprocess.run(["umount", "-l", str(where)], capture_output=True, timeout=30)
+
+
+def _settled(log: FeatureLog, n: int) -> bool:
+    return wait_for(lambda: log.written_lines + log.lost_lines >= n, 10.0)
+
+
+def _check_file(path: Path, written: int) -> list[int]:
+    """Every line whole JSON; as many as counted written; the seqs they hold, in order."""
+    recs = lines(path)
+    assert len(recs) == written
+    seqs = [r["seq"] for r in recs if "seq" in r]
+    assert seqs == sorted(seqs)
+    return seqs
+
+
+def test_a_full_disk_loses_lines_counted_and_says_so_once(tmpfs, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="daemon.drivers.featurelog")
+    mnt = tmpfs("full", "size=128k")
+    filler = mnt / "filler"
+    filler.write_bytes(b"x" * (112 * 1024))  # about 16 kB left: some 25 lines of 600 B
+    log = FeatureLog(FeatureLogConfig(directory=str(mnt / "features"), flush="every_frame"))
+    log.start()
+    try:
+        for i in range(200):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 200)
+        assert log.lost_lines > 0 and log.written_lines > 0
+        h = log.health()
+        assert h.failing and h.lost_lines == log.lost_lines
+        filler.unlink()  # room again
+        for i in range(200, 300):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 300)
+    finally:
+        log.close()
+    assert log.written_lines + log.lost_lines == 300
+    assert log.lost_frame_lines == log.lost_lines
+    seqs = _check_file(mnt / "features" / FILE_NAME, log.written_lines)
+    assert seqs[-100:] == list(range(200, 300))  # every line after the room came back
+    errors = [r for r in caplog.records if r.levelno == logging.ERROR]
+    infos = [r.getMessage() for r in caplog.records if "again" in r.getMessage()]
+    assert len(errors) == 1 and "No space left" in errors[0].getMessage()
+    assert len(infos) == 1 and f"{log.lost_lines} lines lost" in infos[0]
+
+
+def test_a_read_only_directory_at_start_runs_flagged_and_resumes(tmpfs, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="daemon.drivers.featurelog")
+    mnt = tmpfs("ro", "size=1m")
+    (mnt / "features").mkdir()
+    _remount(mnt, "ro")
+    log = FeatureLog(FeatureLogConfig(directory=str(mnt / "features"), flush="every_frame"))
+    log.start(must_open=False)  # what the output does: the daemon runs, flagged
+    try:
+        assert log.health().failing and not log.health().open
+        for i in range(40):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 40)
+        assert log.lost_lines == 40 and log.written_lines == 0
+        _remount(mnt, "rw")
+        for i in range(40, 60):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 60)
+        assert log.health().open
+    finally:
+        log.close()
+    assert _check_file(mnt / "features" / FILE_NAME, 20) == list(range(40, 60))
+    errors = [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR]
+    assert len(errors) == 1 and "Read-only file system" in errors[0]
+    assert any("40 lines lost" in r.getMessage() for r in caplog.records)
+
+
+def test_a_vanished_directory_is_made_again_or_its_lines_counted(tmp_path: Path) -> None:
+    top = tmp_path / "a"
+    log = FeatureLog(FeatureLogConfig(directory=str(top / "b"), flush="every_frame"))
+    log.start()
+    try:
+        for i in range(10):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 10)
+        shutil.rmtree(top / "b")  # the log's own directory: made again, nothing lost
+        for i in range(10, 20):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 20)
+        assert log.lost_lines == 0
+        assert [r["seq"] for r in lines(top / "b" / FILE_NAME)][-1] == 19
+        shutil.rmtree(top)  # its parent too: cannot be made again, lines counted
+        for i in range(20, 30):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 30)
+        assert log.lost_lines == 10 and log.health().failing
+        top.mkdir()
+        for i in range(30, 40):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 40)
+    finally:
+        log.close()
+    assert log.written_lines + log.lost_lines == 40
+    assert [r["seq"] for r in lines(top / "b" / FILE_NAME)] == list(range(30, 40))
+
+
+def test_a_failed_rotation_keeps_every_line_and_flags(tmp_path: Path, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="daemon.drivers.featurelog")
+    blocker = tmp_path / f"{FILE_NAME}.1"
+    blocker.mkdir()
+    (blocker / "x").write_text("keeps the rename from replacing it")
+    log = FeatureLog(FeatureLogConfig(directory=str(tmp_path), max_bytes=4096, backups=1,
+                                      flush="every_frame"))
+    log.start()
+    try:
+        for i in range(40):
+            log.append(fv(i, contour=False))
+        assert _settled(log, 40)
+        assert log.health().failing and log.lost_lines == 0
+        assert (tmp_path / FILE_NAME).stat().st_size > 4096
+        shutil.rmtree(blocker)
+        for i in range(40, 44):  # rotates at the first: fewer than fill the new file
+            log.append(fv(i, contour=False))
+        assert _settled(log, 44)
+        assert not log.health().failing
+    finally:
+        log.close()
+    assert len(lines(tmp_path / f"{FILE_NAME}.1")) == 40  # the overgrown file, whole
+    seqs = [r["seq"] for name in (f"{FILE_NAME}.1", FILE_NAME) for r in lines(tmp_path / name)]
+    assert seqs == list(range(44)) and log.lost_lines == 0
+    msgs = [r.getMessage() for r in caplog.records]
+    assert sum("cannot rotate" in m for m in msgs) == 1
+    assert sum("rotating" in m and "again" in m for m in msgs) == 1
+
+
+def test_the_stop_record_carries_the_logs_own_counts(tmp_path: Path) -> None:
+    log = FeatureLog(FeatureLogConfig(directory=str(tmp_path)))
+    log.start()
+    for i in range(7):
+        log.append(fv(i, contour=False))
+    log.append(fv(6, contour=False), frame=False)  # a heartbeat
+    log.append_event("stop", counts=True, frames=7)
+    log.close()
+    recs = lines(tmp_path / FILE_NAME)
+    stop = recs[-1]
+    assert stop["event"] == "stop" and stop["log_lines_written"] == 8
+    assert stop["log_lines_lost"] == 0 and stop["log_frame_lines_lost"] == 0

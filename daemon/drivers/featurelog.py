@@ -229,7 +229,7 @@ class FeatureLog:
             if isinstance(item, bytes):
                 lines.append((item, False))
                 continue
-            if callable(item):
+            if callable(item):  # not reached: _write makes these lines itself
                 lines.append((item(), False))
                 continue
             fv = item[0] if isinstance(item, tuple) else item
@@ -241,7 +241,17 @@ class FeatureLog:
         return lines
 
     def _write(self, items: list[_Item]) -> None:
-        lines = self._serialise(items)
+        """Write a batch; a line made at write time sees the counts of every line before it."""
+        pending: list[_Item] = []
+        for item in items:
+            if callable(item):
+                self._write_lines(self._serialise(pending))
+                pending = [item()]
+            else:
+                pending.append(item)
+        self._write_lines(self._serialise(pending))
+
+    def _write_lines(self, lines: list[tuple[bytes, bool]]) -> None:
         while lines:
             if self._fd is None:
                 try:
