@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import tomllib
 
 import pytest
 
-from daemon.config import REPO_DEFAULT_PATH, Settings, load_settings, settings_from_dict
+from daemon.config import (
+    REPO_DEFAULT_PATH,
+    Settings,
+    changed_while_read,
+    load_settings,
+    settings_from_dict,
+)
 from daemon.errors import ConfigError
 
 
@@ -86,3 +93,53 @@ def test_unstable_designs_are_rejected_with_their_bound() -> None:
 def test_design_with_non_finite_gains_is_rejected() -> None:
     with pytest.raises(ConfigError, match=r"derived gamma = inf"):
         settings_from_dict({"snake": {"force_norm": 1e308}})
+
+
+# --------------------------------------------------------------------------- suspicious files
+@pytest.mark.parametrize("text", ["", "\n\n  \n", "# only a comment\n# and another\n"])
+def test_an_empty_or_comment_only_file_is_refused(tmp_path, text: str) -> None:
+    p = tmp_path / "empty.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=r"empty\.toml: empty configuration .*not taken as "
+                                          r"all-defaults") as info:
+        load_settings(p)
+    assert "\n" not in str(info.value)
+
+
+def test_a_file_with_one_setting_is_not_empty(tmp_path) -> None:
+    p = tmp_path / "one.toml"
+    p.write_text("# the rest as default\n[loop]\nfps = 20.0\n")
+    assert load_settings(p).loop.fps == 20.0
+
+
+def test_a_file_that_is_not_utf8_is_refused_naming_the_byte(tmp_path) -> None:
+    p = tmp_path / "latin1.toml"
+    p.write_bytes('[calibration]\nactive = "tiefe"  # Tiefenprofil für 8 cm\n'.encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"latin1\.toml: not UTF-8 text \(byte 0xfc at offset "
+                                          r"\d+\)"):
+        load_settings(p)
+
+
+def test_a_path_that_is_not_a_regular_file_is_refused_without_blocking(tmp_path) -> None:
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)  # opening it to read would wait for a writer: never, in a reload
+    with pytest.raises(ConfigError, match=r"fifo\.toml: not a regular file"):
+        load_settings(fifo)
+    with pytest.raises(ConfigError, match=r"cannot read configuration: Is a directory|"
+                                          r"not a regular file"):
+        load_settings(tmp_path)
+
+
+def test_a_read_that_races_a_change_is_named(tmp_path) -> None:
+    """The judgement on real stat results: the path gone, another file, a size moved."""
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text("[loop]\nfps = 20.0\n")
+    b.write_text("[loop]\nfps = 20.0\n")
+    sa, sb = os.stat(a), os.stat(b)
+    n = sa.st_size
+    assert changed_while_read(sa, sa, sa, n) == ""
+    assert changed_while_read(sa, sa, None, n) == "vanished"
+    assert changed_while_read(sa, sa, sb, n) == "replaced"
+    assert changed_while_read(sa, sa, sa, n - 3) == "changed"
+    a.write_text("[loop]\nfps = 20.0\nbudget_ms = 10.0\n")
+    assert changed_while_read(sa, os.stat(a), os.stat(a), n) == "changed"
