@@ -61,14 +61,18 @@ MAX_QUEUED_LINES = 6000
 FAILED_HOLD_S = 5.0
 
 
-def vector_line(fv: FeatureVector, contours: bool = False) -> bytes:
-    """One JSON line for ``fv`` (contour points only when asked: they are most of the size)."""
+def vector_line(fv: FeatureVector, contours: bool = False, heartbeat: bool = False) -> bytes:
+    """One JSON line for ``fv`` (contour points only when asked: they are most of the size).
+    ``heartbeat``: a tick without a frame (``"heartbeat_only": true``), so that an audit can
+    count the processed frames' lines apart."""
     if not contours and any(t.contour_px is not None for t in fv.targets):
         # drop the points before serialising: copying them is most of the cost
         fv = dataclasses.replace(
             fv, targets=tuple(dataclasses.replace(t, contour_px=None) for t in fv.targets)
         )
     d = fv.to_json_dict()
+    if heartbeat:
+        d["heartbeat_only"] = True
     if not contours:
         for t in d["targets"]:
             t.pop("contour_px", None)
@@ -234,7 +238,8 @@ class FeatureLog:
                 continue
             fv = item[0] if isinstance(item, tuple) else item
             try:
-                lines.append((vector_line(fv, self.cfg.contours), not isinstance(item, tuple)))
+                beat = isinstance(item, tuple)
+                lines.append((vector_line(fv, self.cfg.contours, heartbeat=beat), not beat))
             except (TypeError, ValueError) as err:  # a value JSON cannot hold: count, go on
                 self._count_lost(1, frames=int(not isinstance(item, tuple)))
                 log.warning("feature log: frame %s not logged: %s", fv.seq, err)
