@@ -114,4 +114,8 @@ def status_text(
         parts.append("paused")
     if reload_failed:
         parts.append("config reload refused")
+    if last is not None and last.flags & StatusFlags.SIMULATED:
+        parts.append("simulated source")
+    if last is not None and last.flags & StatusFlags.LOG_FAILED:
+        parts.append(f"feature log failing ({last.feature_log_lost_lines} lines lost)")
     return "; ".join(parts)

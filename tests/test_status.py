@@ -93,3 +93,31 @@ def test_status_text_names_what_is_wrong() -> None:
     assert text == ("0.0 fps; no frames; target 1 lost (not valid); "
                     "source lost: /dev/video0 gone; paused; config reload refused")
     assert "no target" in status_text(1.0, None, None, SourceState.STARTING, "", False, False)
+
+
+def test_simulated_and_a_failing_log_are_flagged_without_touching_validity() -> None:
+    d = derive((TRACKED,), dataclasses.replace(ALL_WELL, simulated=True))
+    assert d.flags & StatusFlags.SIMULATED and d.flags & StatusFlags.FEATURES_VALID
+    assert d.error == ErrorCode.NONE and not d.flags & StatusFlags.ERROR
+    d = derive((TRACKED,), dataclasses.replace(ALL_WELL, log_failed=True))
+    assert d.flags & StatusFlags.LOG_FAILED and d.flags & StatusFlags.FEATURES_VALID
+    assert d.error == ErrorCode.LOG_FAILED and d.flags & StatusFlags.ERROR
+    # the other errors say more about the data: they come first
+    d = derive((TRACKED,), dataclasses.replace(ALL_WELL, log_failed=True, reload_failed=True))
+    assert d.error == ErrorCode.CONFIG_RELOAD_FAILED and d.flags & StatusFlags.LOG_FAILED
+    assert not derive((TRACKED,), ALL_WELL).flags & (StatusFlags.SIMULATED
+                                                     | StatusFlags.LOG_FAILED)
+
+
+def test_new_bits_come_after_the_old_ones() -> None:
+    """Bit numbers are the register map's contract: new ones are added, never renumbered."""
+    assert StatusFlags.PAUSED == 1 << 9
+    assert (StatusFlags.SIMULATED, StatusFlags.LOG_FAILED) == (1 << 10, 1 << 11)
+
+
+def test_status_text_says_simulated_and_a_failing_log() -> None:
+    fv = dataclasses.replace(_fv((TRACKED,)), feature_log_lost_lines=42,
+                             flags=StatusFlags.RUNNING | StatusFlags.SIMULATED
+                             | StatusFlags.LOG_FAILED)
+    text = status_text(25.0, 12.0, fv, SourceState.OK, "", False, False)
+    assert text.endswith("; simulated source; feature log failing (42 lines lost)")
