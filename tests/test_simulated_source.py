@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -170,3 +171,21 @@ def test_allowed_phantom_under_the_unit_says_simulated_everywhere(tmp_path: Path
             .splitlines()]
     vectors = [r for r in recs if "flag_names" in r]
     assert vectors and all("SIMULATED" in r["flag_names"] for r in vectors)
+
+
+def test_a_reload_under_the_unit_that_drops_the_allowance_is_refused(tmp_path: Path) -> None:
+    cfg = _config(tmp_path, True)
+    d = unit_proc(tmp_path, cfg)
+    try:
+        http = d.http_port()
+        wait_until(lambda: get_json(http, "/api/status").get("have_data"), START_S, "a status")
+        _config(tmp_path, False)
+        d.proc.send_signal(signal.SIGHUP)
+        line = d.wait_for("configuration reload refused", START_S)
+        assert "is a simulator, not a scanner" in line
+        st = wait_until(lambda: (s := get_json(http, "/api/status"))["error_code"] == 2 and s,
+                        START_S, "the reload's error code")
+        assert "SIMULATED" in st["flag_names"] and "ERROR" in st["flag_names"]
+    finally:
+        code = d.stop()
+    assert code == 0 and "Traceback" not in d.stderr, d.stderr
