@@ -286,3 +286,40 @@ def test_the_stop_record_carries_the_logs_own_counts(tmp_path: Path) -> None:
     stop = recs[-1]
     assert stop["event"] == "stop" and stop["log_lines_written"] == 8
     assert stop["log_lines_lost"] == 0 and stop["log_frame_lines_lost"] == 0
+
+
+def test_a_reload_swaps_the_log_only_once_the_new_one_is_open(tmp_path: Path) -> None:
+    """restart_sections with the real feature-log driver: an unwritable new directory keeps
+    the old output (and its settings); a good one replaces it, the lost count carried over."""
+    from daemon.commands import CommandQueue
+    from daemon.config import settings_from_dict
+    from daemon.outputs import Fanout, build_sections, restart_sections
+
+    def settings(directory: Path):
+        return settings_from_dict({"feature_log": {"directory": str(directory)},
+                                   "modbus": {"tcp": {"enabled": False}},
+                                   "http": {"enabled": False}}, "test")
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    old = settings(tmp_path / "old")
+    fanout = Fanout()
+    for section, out in build_sections(old):
+        if section == "feature_log":
+            fanout.outputs.append(out)
+            fanout.sections[id(out)] = section
+    commands = CommandQueue()
+    fanout.start(commands)
+    (first,) = fanout.of_section("feature_log")
+    try:
+        first.log._count_lost(3, frames=3)  # as if a full disk had cost three lines
+        in_force, missed = restart_sections(fanout, commands, settings(blocker / "x"), old)
+        assert fanout.of_section("feature_log") == [first]
+        assert missed == ["feature_log output (it keeps the old settings)"]
+        assert in_force.feature_log == old.feature_log
+        in_force, missed = restart_sections(fanout, commands, settings(tmp_path / "new"), old)
+        (second,) = fanout.of_section("feature_log")
+        assert second is not first and missed == [] and second.log_health().open
+        assert fanout.log_health().lost_lines == 3  # the old output's losses still count
+    finally:
+        fanout.stop()
