@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 TESTSTAMP := $(VENV)/.installed-test
 BENCHSTAMP := $(VENV)/.installed-bench
 
-.PHONY: run test bench lint venv clean install uninstall
+.PHONY: run test bench soak lint venv clean install uninstall
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,13 @@ lint: $(TESTSTAMP)
 
 bench: $(BENCHSTAMP)
 	OPENCV_NUM_THREADS=1 $(PY) -m bench
+
+# the fault-injected soak (bench/soak.py): SOAK_S seconds, SOAK_SEED the schedule's seed,
+# SOAK_KEEP=1 keeps the working folder; exit 1 when a correctness target is missed
+SOAK_S ?= 1800
+SOAK_SEED ?= 11
+soak: $(TESTSTAMP)
+	SOAK_S=$(SOAK_S) SOAK_SEED=$(SOAK_SEED) OPENCV_NUM_THREADS=1 $(PY) -m bench.soak
 
 # as root: venv under /opt/sonotrack, config under /etc/sonotrack, unit + udev rule (README)
 install:

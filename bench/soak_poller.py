@@ -1,0 +1,101 @@
+"""The soak's PLC: ``python -m bench.soak_poller PORT OUT`` polls the status block every 5 ms.
+
+A process of its own (a PLC is another machine: nothing the daemon does may slow it), one
+pymodbus TCP client reading the input registers from ``config_checksum`` to ``t0_flags`` (and the
+age register where the map has one) in one request, until SIGTERM. Each poll is one binary
+record in OUT (``SAMPLE`` below): the client's monotonic time before the request and after the
+answer, whether it succeeded, and the fields needed to tell the age of what was served. The
+monotonic clock is the machine's (CLOCK_MONOTONIC), the same one the daemon stamps
+``capture_time_ms`` with, so ``age = now - capture_time_ms`` holds across the two processes.
+"""
+
+from __future__ import annotations
+
+import signal
+import struct
+import sys
+import time
+from pathlib import Path
+
+#: t_req_s, t_resp_s, ok, status_flags, capture_time_ms, frame_seq, t0_flags, checksum, age_ms
+SAMPLE = struct.Struct("<ddBHIIHIi")
+PERIOD_S = 0.005
+#: names that could be an age register (the map of a later version); -1 when none
+AGE_NAMES = ("age_ms", "data_age_ms", "value_age_ms", "frame_age_ms")
+
+
+def age_field() -> object | None:
+    """The age register's field, if this version of the register map has one."""
+    from daemon import registers as rm
+
+    for name in AGE_NAMES:
+        f = rm.BY_NAME.get(name)
+        if f is not None and getattr(f.table, "name", "") == "INPUT":
+            return f
+    return None
+
+
+def poll(port: int, out: Path, period_s: float = PERIOD_S) -> None:
+    import logging
+
+    from pymodbus.client import ModbusTcpClient
+
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # failed polls are samples
+
+    from daemon import registers as rm
+
+    f = rm.BY_NAME
+    wanted = [f["config_checksum"], f["status_flags"], f["capture_time_ms"], f["frame_seq"],
+              f["t0_flags"]]
+    age = age_field()
+    if age is not None and abs(age.address - f["config_checksum"].address) < 100:
+        wanted.append(age)
+    else:
+        age = None
+    start = min(w.address for w in wanted)
+    count = max(w.end for w in wanted) - start
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("now", True))
+    client = ModbusTcpClient("127.0.0.1", port=port, timeout=0.5, retries=0)
+    nxt = time.monotonic()
+    with open(out, "wb", buffering=1 << 16) as fh:
+        while not stop["now"]:
+            t_req = time.monotonic()
+            rec = (t_req, t_req, 0, 0, 0, 0, 0, 0, -1)
+            try:
+                if not client.connected:
+                    client.connect()
+                r = client.read_input_registers(start, count=count)
+                t_resp = time.monotonic()
+                if not r.isError():
+                    regs = r.registers
+                    rec = (t_req, t_resp, 1,
+                           rm.decode_field(f["status_flags"], regs, start),
+                           rm.decode_field(f["capture_time_ms"], regs, start),
+                           rm.decode_field(f["frame_seq"], regs, start),
+                           rm.decode_field(f["t0_flags"], regs, start),
+                           rm.decode_field(f["config_checksum"], regs, start),
+                           int(rm.decode_field(age, regs, start)) if age is not None else -1)
+                else:
+                    rec = (t_req, t_resp, 0, 0, 0, 0, 0, 0, -1)
+            except Exception:  # noqa: BLE001 - a refused or dropped connection is a sample too
+                client.close()
+                rec = (t_req, time.monotonic(), 0, 0, 0, 0, 0, 0, -1)
+            fh.write(SAMPLE.pack(*rec))
+            nxt += period_s
+            wait_s = nxt - time.monotonic()
+            if wait_s > 0:
+                time.sleep(wait_s)
+            else:
+                nxt = time.monotonic()
+    client.close()
+
+
+def read_samples(path: Path) -> list[tuple]:
+    data = path.read_bytes()
+    n = len(data) // SAMPLE.size
+    return [SAMPLE.unpack_from(data, i * SAMPLE.size) for i in range(n)]
+
+
+if __name__ == "__main__":
+    poll(int(sys.argv[1]), Path(sys.argv[2]))
