@@ -7,8 +7,9 @@ poller and the feature log show inside an episode's window is that fault's doing
 - ``hang``   one read of the phantom blocks for 0.1-3 s (the capture thread stuck in ``read``);
 - ``freeze`` SIGSTOP bursts of the daemon's main process, 0.05-1.5 s each (the Modbus child,
   a process of its own, runs on);
-- ``acquire`` seeds and releases of target 0 every ~1.2 s over the Modbus command registers and
-  the page's ``POST /api/acquire`` / ``/api/release`` (the seed is the phantom's truth);
+- ``acquire`` releases and seeds of target 0 every ~1.2 s (the last a seed) over the Modbus
+  command registers and the page's ``POST /api/acquire`` / ``/api/release`` (the seed is the
+  phantom's truth);
 - ``reload_good`` a valid file that changes one section (Modbus, page, feature log or
   tracking) then SIGHUP; ``reload_bad`` a broken file (syntax, an invalid value, an empty
   file) then SIGHUP, the good file written back afterwards (without a signal);
@@ -69,8 +70,9 @@ def _params(kind: str, rng: random.Random) -> tuple[float, dict]:
         bursts = [round(rng.uniform(0.05, 1.5), 3) for _ in range(rng.randint(1, 3))]
         return sum(bursts) + 0.5 * (len(bursts) - 1), {"bursts": bursts}
     if kind == "acquire":
+        # ends with an acquisition: the faults after it find a target tracked
         steps = [rng.choice(("modbus", "page")) + ":" + what
-                 for what in ("acquire", "release", "acquire", "release")]
+                 for what in ("release", "acquire", "release", "acquire")]
         return 1.2 * len(steps), {"steps": steps}
     if kind == "reload_good":
         return 2.0, {"section": rng.choice(GOOD_RELOADS)}

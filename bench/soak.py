@@ -40,7 +40,14 @@ from pathlib import Path
 
 from bench import faults
 from bench.faults import Episode
-from bench.soak_analysis import Figures, analyse, frame_records, kinds_in_order, processed_frames
+from bench.soak_analysis import (
+    FEATURES_VALID,
+    Figures,
+    analyse,
+    frame_records,
+    kinds_in_order,
+    processed_frames,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 25.0
@@ -48,6 +55,8 @@ PERIOD_S = 1.0 / FPS
 STALE_PERIODS = 3
 EXPIRY_MS = STALE_PERIODS * PERIOD_S * 1e3
 LOST_METRIC = "sonotrack_feature_log_lost_lines_total"
+#: below this share of VALID polls outside the faults the soak measured nothing (no target)
+MIN_VALID_SHARE = 0.2
 
 
 def _free_port() -> int:
@@ -255,6 +264,7 @@ class Soak:
         self.gate = str(self.workdir / "gate")
         self.failures: list[str] = []
         self.notes: list[str] = []
+        self.reseeds: list[Episode] = []
         self.reloads = {"good": 0, "good_applied": 0, "bad": 0, "bad_refused": 0}
         self.lost_counter: float | None = None
         self.frames_metric: float | None = None
@@ -354,6 +364,9 @@ class Soak:
                 self.failures.append(f"the daemon exited ({self.proc.returncode}) during the "
                                      f"soak, before the {e.kind} at {e.at_s:.1f} s")
                 return
+            self._keep_tracking()
+            if time.monotonic() - t0 + e.duration_s > self.duration_s - faults.TAIL_S:
+                break  # re-seeds made the schedule late: the quiet tail stays quiet
             e.t_start = time.monotonic()
             try:
                 self.episode(e)
@@ -367,9 +380,36 @@ class Soak:
         if wait_s > 0:
             time.sleep(wait_s)
         m = _metrics(self.setup.http_port)  # the quiet tail: nothing is being lost now
-        self.lost_counter = m.get(LOST_METRIC)
+        self.lost_counter = m.get(LOST_METRIC, m.get(LOST_METRIC.removesuffix("_total")))
         self.frames_metric = m.get("sonotrack_frames_total")
         time.sleep(max(t0 + self.duration_s - time.monotonic(), 0.0))
+
+    def _valid_now(self) -> bool:
+        try:
+            r = self.commands._call(lambda c: c.read_input_registers(16, count=1))
+        except Exception:  # noqa: BLE001 - a restarting server is not a valid answer
+            return False
+        return not r.isError() and bool(r.registers[0] & FEATURES_VALID)
+
+    def _keep_tracking(self) -> None:
+        """A fault may leave no target tracked (lost after a freeze, released): then the
+        operator seeds it again, as an ``acquire`` episode of its own (so that what it costs
+        is put down to acquisitions), before the next fault."""
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            if self._valid_now():
+                return
+            time.sleep(0.1)
+        e = Episode("acquire", -1.0, 0.0, {"steps": ["modbus:acquire"], "reseed": True})
+        e.t_start = time.monotonic()
+        e.actions.append((e.t_start, "modbus:acquire", self._step("modbus:acquire")))
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not self._valid_now():
+            time.sleep(0.1)
+        e.t_end = time.monotonic()
+        e.duration_s = round(e.t_end - e.t_start, 2)
+        self.reseeds.append(e)
+        time.sleep(faults.RECOVERY_S + 0.2)
 
     def episode(self, e: Episode) -> None:
         k = e.kind
@@ -504,6 +544,8 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
     from bench.soak_poller import age_field
 
     recs = s.tailer.records
+    planned = schedule
+    schedule = schedule + s.reseeds
     figs = analyse(samples, recs, schedule, PERIOD_S, EXPIRY_MS)
     frames = frame_records(recs)
     processed, how = processed_frames(recs, frames)
@@ -532,7 +574,9 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         "",
         f"Setup: {'daemon on core 0, a busy loop, this harness and the poller on core 1' if s.daemon_cpu is not None else 'one core shared by all'}; "  # noqa: E501
         f"feature log on {'its own 8 MB tmpfs' if s.disk_ok else 'a plain folder (disk-full not available: ' + s.disk.why_not + ')'}; "  # noqa: E501
-        f"expiry {STALE_PERIODS} periods = {EXPIRY_MS:.0f} ms; {len(schedule)} episodes. "
+        f"expiry {STALE_PERIODS} periods = {EXPIRY_MS:.0f} ms; "
+        f"{sum(1 for e in planned if e.t_start > 0)} of {len(planned)} planned episodes run, "
+        f"and {len(s.reseeds)} re-seeds. "
         "Stalls and hangs: a hook on the phantom's reads (bench.soak_daemon).",
         "",
         "| measure | value | target |",
@@ -542,7 +586,8 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         f"{freeze_misses} / {figs.deadline_misses - freeze_misses} | rest 0 |",
         f"| dropped frames: all / inside stalls, hangs, freezes | {figs.dropped_frames} / "
         f"{stall_drops} | |",
-        f"| client polls (failed) / VALID | {polls} ({failed_polls}) / {valid} | |",
+        f"| client polls (failed) / VALID; rate | {polls} ({failed_polls}) / {valid}; "
+        f"{polls / max(s.duration_s, 1e-9):.0f} Hz | 200 Hz |",
         f"| worst age of a VALID value read (ms) | {_fmt(worst_age)} | <= {EXPIRY_MS:.0f} |",
         f"| VALID polls past expiry | {past} | 0 |",
         f"| age register (worst while VALID, ms) | "
@@ -552,7 +597,8 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         f"< {PERIOD_S * 1e3:.0f} |",
         f"| reloads: good applied / bad refused | {s.reloads['good_applied']}/"
         f"{s.reloads['good']} / {s.reloads['bad_refused']}/{s.reloads['bad']} | all |",
-        f"| commands answered / sent (Modbus, page) | {cmd_ok} / {cmd_all} | all |",
+        f"| commands answered / sent (Modbus, page); of them re-seeds after a fault lost "
+        f"the target | {cmd_ok} / {cmd_all}; {len(s.reseeds)} | all |",
         f"| feature log: processed - logged = missing ({how}) | {processed} - "
         f"{figs.frames_logged} = {missing} | |",
         f"| feature log: lost lines counted ({LOST_METRIC}) | "
@@ -589,6 +635,15 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
                         f"{'not available' if lost is None else int(lost)})")
     if figs.frames_logged == 0:
         failures.append("no frame was logged")
+    calm = figs.kinds.get("none")
+    calm_ok = calm.polls - calm.polls_failed if calm is not None else 0
+    if calm is None or calm.valid_polls < MIN_VALID_SHARE * calm_ok:
+        failures.append(f"no target tracked: {calm.valid_polls if calm else 0} of {calm_ok} "
+                        "polls outside the faults were VALID (the soak measured nothing)")
+    idle = [n for n, k in figs.kinds.items() if k.episodes and not k.valid_polls]
+    if idle:
+        lines += ["", "No VALID value was served during: " + ", ".join(idle)
+                  + " (no age measured there)."]
     lines += ["", "Correctness: " + ("all targets met" if not failures else "FAILED")]
     lines += [f"- {f}" for f in failures]
     return SoakResult("\n".join(lines), failures, figs)

@@ -20,17 +20,18 @@ from pathlib import Path
 #: t_req_s, t_resp_s, ok, status_flags, capture_time_ms, frame_seq, t0_flags, checksum, age_ms
 SAMPLE = struct.Struct("<ddBHIIHIi")
 PERIOD_S = 0.005
-#: names that could be an age register (the map of a later version); -1 when none
-AGE_NAMES = ("age_ms", "data_age_ms", "value_age_ms", "frame_age_ms")
 
 
 def age_field() -> object | None:
-    """The age register's field, if this version of the register map has one."""
+    """The age register's field (an input register named ``..._age_ms`` or ``age_ms``,
+    computed by the server at the read), if this version of the register map has one."""
+    import re
+
     from daemon import registers as rm
 
-    for name in AGE_NAMES:
-        f = rm.BY_NAME.get(name)
-        if f is not None and getattr(f.table, "name", "") == "INPUT":
+    for f in rm.FIELDS:
+        if (str(f.table) == "input" and f.unit == "ms" and not re.match(r"t\d+_", f.name)
+                and re.search(r"(^|_)age(_|$)", f.name)):
             return f
     return None
 

@@ -31,10 +31,11 @@ def test_schedule_runs_every_fault_kind_and_is_reproducible() -> None:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "before the issue-11 fixes: on this branch (15:50 UTC run, 45-60 s) 33 of 4,923 VALID polls "
-    "were older than 120 ms when asked (worst 452 ms, in freezes, stalls and hung reads: the "
-    "Modbus child expires only after modbus.stale_after_s = 0.5 s), 71 frames lost on the full "
-    "disk with no counter, and an empty file on SIGHUP applied (ports moved)"))
+    "before the issue-11 fixes; measured on this branch (seed 6, 60 s, 15:44 UTC): 26 of "
+    "5,822 VALID polls older than 120 ms when asked (worst 423 ms; stalls 9, hung reads 14, "
+    "freezes 3: the Modbus child expires only after modbus.stale_after_s = 0.5 s), 103 "
+    "processed frames lost on the full disk with no counter, an empty file on SIGHUP applied "
+    "(ports moved)"))
 def test_short_soak_meets_the_correctness_targets() -> None:
     lines: list[str] = []
     result = soak(DURATION_S, SEED, say=lines.append)
