@@ -14,13 +14,12 @@ import pytest
 from bench import faults
 from bench.soak import soak
 
-pytestmark = pytest.mark.integration
-
 #: a seed whose 60 s schedule runs every fault kind at least once
 SEED = 6
 DURATION_S = 60.0
 
 
+@pytest.mark.unit
 def test_schedule_runs_every_fault_kind_and_is_reproducible() -> None:
     a = faults.make_schedule(DURATION_S, SEED)
     b = faults.make_schedule(DURATION_S, SEED)
@@ -30,6 +29,7 @@ def test_schedule_runs_every_fault_kind_and_is_reproducible() -> None:
         assert e.at_s + e.duration_s + faults.RECOVERY_S <= nxt.at_s
 
 
+@pytest.mark.integration
 @pytest.mark.xfail(strict=False, reason=(
     "before the issue-11 fixes; measured on this branch (seed 6, 60 s, 15:44 UTC): 26 of "
     "5,822 VALID polls older than 120 ms when asked (worst 423 ms; stalls 9, hung reads 14, "
@@ -43,3 +43,66 @@ def test_short_soak_meets_the_correctness_targets() -> None:
     print(result.table)
     assert result.figures.frames_logged > 0, result.table
     assert result.failures == [], result.table
+
+
+# ------------------------------------------------------------------ the figures, on made data
+def _episode(kind: str, t_start: float, t_end: float) -> faults.Episode:
+    e = faults.Episode(kind, 0.0, t_end - t_start)
+    e.t_start, e.t_end = t_start, t_end
+    return e
+
+
+@pytest.mark.unit
+def test_valid_past_expiry_is_judged_at_the_request_and_the_age_at_the_answer() -> None:
+    from bench.soak_analysis import Attributor, Figures, age_ms, poll_figures
+
+    assert age_ms(10.0, 9880) == 120.0
+    assert age_ms(1.0, (1 << 32) - 50) == 1050.0  # capture_time_ms wrapped since
+    attr = Attributor([_episode("freeze", 100.0, 101.0)])
+    valid, stale = 1 << 3, 1 << 5
+    cap_ms = 100_000  # captured at t = 100.0 s
+    samples = [  # (t_req, t_resp, ok, flags, capture_ms, seq, t0_flags, checksum, age)
+        (100.119, 100.130, 1, valid, cap_ms, 1, 1, 0, -1),  # asked in time: not past expiry
+        (100.200, 100.201, 1, valid, cap_ms, 1, 1, 0, -1),  # asked at 200 ms: past expiry
+        (100.300, 100.301, 1, stale, cap_ms, 1, 0, 0, -1),  # not VALID: no age counted
+        (100.400, 100.401, 0, 0, 0, 0, 0, 0, -1),  # failed poll
+        (200.000, 200.010, 1, valid, 199_990, 2, 1, 0, -1),  # outside every episode
+    ]
+    figs = Figures()
+    poll_figures(samples, attr, 120.0, figs)
+    k = figs.kinds["freeze"]
+    assert (k.polls, k.polls_failed, k.valid_polls, k.past_expiry) == (4, 1, 2, 1)
+    assert k.worst_valid_age_ms == 201.0 and k.worst_past_expiry_ms == 200.0
+    assert figs.kinds["none"].worst_valid_age_ms == 20.0 and not figs.kinds["none"].past_expiry
+
+
+@pytest.mark.unit
+def test_loop_stall_ignores_gaps_left_by_lost_log_lines_and_misses_go_to_their_fault() -> None:
+    from bench.soak_analysis import Attributor, Figures, frame_records, loop_figures
+
+    def rec(seq: int, t: float, misses: int = 0, dropped: int = 0) -> dict:
+        return {"seq": seq, "t_capture_s": t - 0.01, "t_publish_s": t, "proc_ms": 5.0,
+                "deadline_misses": misses, "dropped_frames": dropped}
+
+    records = [rec(0, 10.00), rec(1, 10.04), rec(1, 10.04) | {"proc_ms": 0.0},  # a heartbeat
+               rec(2, 10.20, misses=1),  # the loop stalled 120 ms inside the reload
+               rec(6, 10.36, misses=1, dropped=1),  # seq 3..5: one dropped, two lines lost
+               rec(7, 10.40, misses=1, dropped=1)]
+    frames = frame_records(records + [records[1]])  # a line written twice counts once
+    assert [r["seq"] for r in frames] == [0, 1, 2, 6, 7]
+    figs = Figures()
+    loop_figures(frames, Attributor([_episode("reload_good", 10.1, 10.2)]), 0.04, figs)
+    k = figs.kinds["reload_good"]
+    assert abs(k.worst_stall_ms - 120.0) < 1e-6  # the gap 2 -> 6 is the log's, not the loop's
+    assert (k.deadline_misses, k.dropped_frames) == (1, 1)
+    assert (figs.deadline_misses, figs.dropped_frames, figs.frames_logged) == (1, 1, 5)
+
+
+@pytest.mark.unit
+def test_processed_frames_from_the_stop_record_else_from_seq_and_drops() -> None:
+    from bench.soak_analysis import processed_frames
+
+    frames = [{"seq": s, "t_capture_s": float(s), "dropped_frames": d}
+              for s, d in ((10, 0), (11, 0), (15, 2))]
+    assert processed_frames(frames, frames) == (4, "estimated from seq and drops (no stop record)")
+    assert processed_frames([*frames, {"event": "stop", "frames": 9}], frames)[0] == 9
