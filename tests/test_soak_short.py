@@ -9,10 +9,16 @@ with a CPU-bound process on each core).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 
-from bench import faults
-from bench.soak import soak
+# the soak is the bench's own code (bench/ is not an installed package)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench import faults  # noqa: E402
+from bench.soak import soak  # noqa: E402
 
 #: a seed whose 60 s schedule runs every fault kind at least once
 SEED = 6
