@@ -540,6 +540,29 @@ def _rss_line(series: list, name: str, skip_s: float = 10.0) -> str:
             f"{last[-1] / 1024:.1f} ({grow_mb:+.1f}{rate}){extra} | |")
 
 
+def flag_lines(samples: list[tuple], schedule: list[Episode]) -> list[str]:
+    """Whether the status bits of a later version show: SIMULATED on the phantom (every poll),
+    LOG_FAILED while the feature log's disk is full ("not available" where the map has none)."""
+    from daemon.features import StatusFlags
+
+    out = []
+    ok = [x for x in samples if x[2]]
+    sim = getattr(StatusFlags, "SIMULATED", None)
+    out.append("SIMULATED bit on the phantom: " + (
+        "not available" if sim is None else
+        f"{sum(1 for x in ok if x[3] & int(sim))} of {len(ok)} answered polls"))
+    failed = getattr(StatusFlags, "LOG_FAILED", None)
+    full = [(e.t_start, e.t_end + faults.RECOVERY_S) for e in schedule
+            if e.kind == "disk_full" and e.t_start > 0]
+    if failed is None:
+        out.append("LOG_FAILED bit while the disk is full: not available")
+    else:
+        seen = sum(1 for a, b in full if any(a <= x[1] <= b and x[3] & int(failed) for x in ok))
+        out.append(f"LOG_FAILED bit while the disk is full: seen in {seen} of {len(full)} "
+                   "disk-full episodes")
+    return out
+
+
 def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | None) -> SoakResult:
     from bench.soak_poller import age_field
 
@@ -621,6 +644,7 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         lines.append(f"| {kind} | {k.episodes} | {k.polls} ({k.polls_failed}) | "
                      f"{k.valid_polls} | {_fmt(k.worst_valid_age_ms)} | {k.past_expiry} | "
                      f"{k.deadline_misses} | {k.dropped_frames} | {_fmt(k.worst_stall_ms)} |")
+    lines += ["", *flag_lines(samples, schedule)]
     failures = list(s.failures)
     if rc not in (0, None):
         failures.append(f"the daemon's exit status was {rc}")
