@@ -150,8 +150,17 @@ def test_inside_fraction_fast_path_agrees_with_counting() -> None:
 
 
 def test_depth_counts_the_frame_edge_as_off_the_area() -> None:
+    """A lower bound on the Euclidean distance, within 2 % of it, the frame's edge off."""
     depth = area_depth(np.ones((50, 60), np.uint8))
-    assert depth[0, 30] == pytest.approx(1.0) and depth[25, 30] == pytest.approx(25.0)
+    assert 0.98 <= depth[0, 30] <= 1.0 and 0.98 * 25.0 <= depth[25, 30] <= 25.0
+    roi = np.zeros((200, 300), np.uint8)
+    cv2.circle(roi, (150, 100), 90, 1, -1)
+    exact = cv2.distanceTransform(
+        cv2.copyMakeBorder(roi, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0),
+        cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+    )[1:-1, 1:-1]  # fmt: skip
+    depth = area_depth(roi)
+    assert np.all(depth <= exact + 1e-4) and np.all(depth >= 0.96 * exact - 1e-4)
 
 
 def test_reload_with_other_harmonics_and_points_keeps_tracking() -> None:

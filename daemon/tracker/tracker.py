@@ -182,11 +182,13 @@ def simple_star(geom: Geometry, cx: float, cy: float) -> bool:
 
 
 def area_depth(roi: np.ndarray) -> np.ndarray:
-    """Distance (px) of every pixel to the nearest pixel off the image area, with everything
-    beyond the frame counted as off it."""
+    """A lower bound (px) on the distance of every pixel to the nearest pixel off the image
+    area, with everything beyond the frame counted as off it. The 5x5 chamfer distance is
+    within 2 % of the Euclidean one at about 0.4 of its cost; scaled by 0.98 it never
+    exceeds it, so a contour judged well inside the area is."""
     padded = cv2.copyMakeBorder(roi, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist[1:-1, 1:-1]
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_5)
+    return cv2.multiply(dist[1:-1, 1:-1], 0.98)
 
 
 def check_frame(frame: np.ndarray) -> None:
@@ -247,10 +249,13 @@ class MultiTracker:
             if p.roi_polygon is not None:
                 m = np.zeros(frame.shape, np.uint8)
                 cv2.fillPoly(m, [np.round(np.asarray(p.roi_polygon)).astype(np.int32)], 1)
-                self._roi = m
+                roi = m
             else:
-                self._roi = image_area(frame, p.roi_margin_px)
-            self._roi_depth = area_depth(self._roi)
+                roi = image_area(frame, p.roi_margin_px)
+            # the depth map depends only on the area: kept while a refresh finds the same one
+            if self._roi_depth is None or self._roi is None or not np.array_equal(roi, self._roi):
+                self._roi_depth = area_depth(roi)
+            self._roi = roi
             self._roi_shape = frame.shape
         return self._roi
 
