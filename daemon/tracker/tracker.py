@@ -35,6 +35,7 @@ from daemon.tracker.descriptors import (
     to_points,
 )
 from daemon.tracker.dynamics import SnakeDesign
+from daemon.tracker.edgebias import corrected_contour, edge_sigma_px
 from daemon.tracker.evolve import (
     STOP_BUDGET,
     STOP_CONVERGED,
@@ -49,7 +50,7 @@ from daemon.tracker.moments import (
     features_from_moments,
     sampled_moments,
 )
-from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
+from daemon.tracker.potentials import RISE_FLOOR, ForceField, PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
@@ -581,6 +582,7 @@ class MultiTracker:
             why = f"quality {qual:.2f} below {p.min_quality:g} (edge support {support:.0%})"
         else:
             why = ""
+        f, contour = self._published(f, geom, field)
         return TargetResult(
             t.target_id,
             STATUS_TRACKING,
@@ -594,6 +596,23 @@ class MultiTracker:
             qual,
             support,
         )
+
+    def _published(
+        self, f: ShapeFeatures, geom: Geometry, field: ForceField
+    ) -> tuple[ShapeFeatures, np.ndarray]:
+        """The features and contour published: the contour moved out by the blur's inset of
+        a curved edge (``edgebias``), sigma measured on this frame. The state keeps the
+        contour as evolved (the next frame starts where the intensity put it)."""
+        if field.smoothed is None or self.params.design.points <= 4 * self.params.design.harmonics:
+            return f, geom.points
+        sigma = edge_sigma_px(field.smoothed, geom.points - field.origin_px, geom.normals)
+        if not math.isfinite(sigma):
+            return f, geom.points
+        pts, dy_du = corrected_contour(geom.points, sigma)
+        try:
+            return features_from_moments(*sampled_moments(pts[:, 0], pts[:, 1], dy_du)), pts
+        except ValueError:
+            return f, geom.points
 
     def _hold(self, t: _Target, why: str, res, support: float) -> TargetResult:
         """Refuse this frame's contour: the state coasts on the prediction, not valid."""

@@ -1,0 +1,75 @@
+"""The blur's inset of a curved edge, measured and corrected for the published shape.
+
+A dark region blurred by the scanner's PSF and the tracker's own filters (an effective
+Gaussian of width sigma along the normal) crosses a level half-way between inside and
+outside not at its geometric edge but about sigma^2 kappa / 2 inside it, where kappa is the
+edge's curvature (convex parts move in, concave ones out). Summed along a closed contour
+(the integral of kappa is 2 pi) the area falls short by about pi sigma^2, whatever the size:
+2 % of a 40 px radius, 15 % of a 10 px one. The evolution is left to settle where the
+intensity says; its contour is then moved out along each normal by sigma^2 kappa / 2, with
+sigma measured on this frame's filtered image from the contour's mean edge profile (a
+blurred step of height c has a greatest slope c / (sqrt(2 pi) sigma)), so no PSF is assumed.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+PROFILE_HALF_PX = 8  # the profile is sampled from -8 to +8 px along each normal
+SIGMA_RANGE_PX = (0.5, 6.0)  # a measured sigma outside this is clipped
+MAX_SHIFT_PX = 2.0  # no point moves further than this
+
+
+@lru_cache(maxsize=2)
+def _offsets() -> np.ndarray:
+    return np.arange(-PROFILE_HALF_PX, PROFILE_HALF_PX + 0.5, 1.0, dtype=np.float32)[:, None, None]
+
+
+def edge_sigma_px(g: np.ndarray, points: np.ndarray, normals: np.ndarray) -> float:
+    """The effective blur (px) across the contour ``points`` (window coordinates of the
+    filtered image ``g``, outward unit ``normals``): from the mean profile's step height
+    (medians of its 4 outer samples each side) and its greatest slope. NaN when the profile
+    has no step."""
+    pts = _offsets() * normals.astype(np.float32) + points.astype(np.float32)
+    prof = cv2.remap(g, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mean = np.add.reduce(prof, axis=1, dtype=np.float64) / prof.shape[1]
+    step = float(np.median(mean[-4:]) - np.median(mean[:4]))
+    slope = float(np.max(mean[2:] - mean[:-2])) / 2.0
+    if step <= 0 or slope <= 0:
+        return math.nan
+    s = step / (math.sqrt(2 * math.pi) * slope)
+    return min(max(s, SIGMA_RANGE_PX[0]), SIGMA_RANGE_PX[1])
+
+
+def _derivatives(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and second derivatives in u (0..2 pi) of a periodic sampled function."""
+    n = a.shape[0]
+    k = np.fft.rfftfreq(n, 1.0 / n)
+    f = np.fft.rfft(a)
+    if n % 2 == 0:
+        f1 = f * (1j * k)
+        f1[-1] = 0.0  # the Nyquist term has no odd derivative
+    else:
+        f1 = f * (1j * k)
+    return np.fft.irfft(f1, n), np.fft.irfft(f * -(k * k), n)
+
+
+def corrected_contour(points: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The contour (N, 2, positively oriented, evenly sampled in u) moved out along each
+    normal by sigma^2 kappa / 2 (at most MAX_SHIFT_PX), and its dy/du (for the moments)."""
+    x, y = points[:, 0], points[:, 1]
+    dx, ddx = _derivatives(x)
+    dy, ddy = _derivatives(y)
+    speed = np.hypot(dx, dy) + 1e-12
+    # positively oriented in image coordinates (y down): the outward normal is (dy, -dx)
+    nx, ny = dy / speed, -dx / speed
+    kappa = (dx * ddy - dy * ddx) / speed**3  # > 0 where convex, for this orientation
+    if float(np.add.reduce(kappa * speed)) < 0:  # the other orientation: flip both
+        nx, ny, kappa = -nx, -ny, -kappa
+    shift = np.clip(0.5 * sigma_px * sigma_px * kappa, -MAX_SHIFT_PX, MAX_SHIFT_PX)
+    out = np.stack([x + shift * nx, y + shift * ny], axis=1)
+    return out, _derivatives(out[:, 1])[0]
