@@ -191,18 +191,25 @@ def track(
     return run
 
 
-def acquire_times_ms(name: str, repeats: int = 5) -> list[float]:
-    """Acquisition from the seed on the first frame, ``repeats`` times (fresh pipelines):
-    ``MultiTracker.acquire_seed`` whole, the image area and its depth map included."""
+def acquire_times_ms(name: str, repeats: int = 5) -> list[tuple[float, float, bool]]:
+    """Acquisition from the seed on the first frame, ``repeats`` times: ``MultiTracker.
+    acquire_seed`` whole, the image area and its depth map included, as (wall ms, this
+    thread's CPU ms, again): the first on a fresh pipeline, the others again on the same one
+    (a re-acquisition or a new target, where the image area's depth map is kept)."""
     frames = sample_frames(*SAMPLE_CASES[name]) if name in SAMPLE_CASES else phantom_frames(name)
     img, t = next(frames)
     out = []
-    for _ in range(repeats):
-        pipe = TrackingPipeline(Settings())
-        a0 = time.perf_counter()
+    pipe = TrackingPipeline(Settings())
+    for k in range(repeats):
+        pipe.tracker.release()
+        a0, c0 = time.perf_counter(), time.thread_time()
         pipe.acquire_seed(img, t[0], t[1])
-        out.append((time.perf_counter() - a0) * 1e3)
+        out.append(((time.perf_counter() - a0) * 1e3, (time.thread_time() - c0) * 1e3, k > 0))
     return out
+
+
+def _stats(a: list[float]) -> str:
+    return f"median {np.median(a):.1f} / p99 {np.percentile(a, 99):.1f} ms"
 
 
 def run_all(names: list[str] | None = None) -> list[CaseRun]:
@@ -254,13 +261,16 @@ def run(names: list[str] | None = None) -> str:
     ]
     if acq:
         first = [r.first_frame_ms for r in runs if math.isfinite(r.first_frame_ms)]
+        fresh = [a for a in acq if not a[2]]
+        again = [a for a in acq if a[2]]
         lines += [
             "",
             f"acquisition from a seed (`MultiTracker.acquire_seed`, image area included; 3 "
-            f"times per case, {len(acq)} in all): median {np.median(acq):.1f} ms, p99 "
-            f"{np.percentile(acq, 99):.1f} ms, max {max(acq):.1f} ms; the first frame after "
-            f"it (refinement rounds, no budget): median {np.median(first):.1f} ms, max "
-            f"{max(first):.1f} ms",
+            f"times per case, {len(acq)} in all): fresh pipeline CPU "
+            f"{_stats([a[1] for a in fresh])}, wall {_stats([a[0] for a in fresh])}; again on "
+            f"the same pipeline CPU {_stats([a[1] for a in again])}, wall "
+            f"{_stats([a[0] for a in again])}; the first frame after it (refinement rounds, no "
+            f"budget): median {np.median(first):.1f} ms, max {max(first):.1f} ms",
         ]
     return "\n".join(lines)
 

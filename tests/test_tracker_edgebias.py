@@ -42,7 +42,8 @@ def test_sigma_measured_and_inset_corrected(radius_px: float) -> None:
     normals = np.stack([np.cos(u), np.sin(u)], 1)
     measured = edge_sigma_px(img, pts, normals)
     assert measured == pytest.approx(sigma, rel=0.2)
-    out, dy_du = corrected_contour(pts, measured)
+    speed = np.full(256, r_level)
+    out, dy_du = corrected_contour(pts, normals, speed, r_level * np.cos(u), measured)
     r_out = float(np.hypot(out[:, 0] - c, out[:, 1] - c).mean())
     assert abs(r_out - radius_px) < 0.5 * abs(r_level - radius_px)
     # dy/du is the corrected contour's own: the area from it matches pi r^2

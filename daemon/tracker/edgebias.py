@@ -36,40 +36,33 @@ def edge_sigma_px(g: np.ndarray, points: np.ndarray, normals: np.ndarray) -> flo
     has no step."""
     pts = _offsets() * normals.astype(np.float32) + points.astype(np.float32)
     prof = cv2.remap(g, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    mean = np.add.reduce(prof, axis=1, dtype=np.float64) / prof.shape[1]
-    step = float(np.median(mean[-4:]) - np.median(mean[:4]))
-    slope = float(np.max(mean[2:] - mean[:-2])) / 2.0
+    mean = (np.add.reduce(prof, axis=1, dtype=np.float64) / prof.shape[1]).tolist()
+    lo, hi = sorted(mean[:4]), sorted(mean[-4:])
+    step = (hi[1] + hi[2] - lo[1] - lo[2]) / 2.0  # medians of four
+    slope = max(b - a for a, b in zip(mean[:-2], mean[2:], strict=True)) / 2.0
     if step <= 0 or slope <= 0:
         return math.nan
     s = step / (math.sqrt(2 * math.pi) * slope)
     return min(max(s, SIGMA_RANGE_PX[0]), SIGMA_RANGE_PX[1])
 
 
-def _derivatives(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First and second derivatives in u (0..2 pi) of a periodic sampled function."""
-    n = a.shape[0]
-    k = np.fft.rfftfreq(n, 1.0 / n)
-    f = np.fft.rfft(a)
-    if n % 2 == 0:
-        f1 = f * (1j * k)
-        f1[-1] = 0.0  # the Nyquist term has no odd derivative
-    else:
-        f1 = f * (1j * k)
-    return np.fft.irfft(f1, n), np.fft.irfft(f * -(k * k), n)
-
-
-def corrected_contour(points: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """The contour (N, 2, positively oriented, evenly sampled in u) moved out along each
-    normal by sigma^2 kappa / 2 (at most MAX_SHIFT_PX), and its dy/du (for the moments)."""
-    x, y = points[:, 0], points[:, 1]
-    dx, ddx = _derivatives(x)
-    dy, ddy = _derivatives(y)
-    speed = np.hypot(dx, dy) + 1e-12
-    # positively oriented in image coordinates (y down): the outward normal is (dy, -dx)
-    nx, ny = dy / speed, -dx / speed
-    kappa = (dx * ddy - dy * ddx) / speed**3  # > 0 where convex, for this orientation
-    if float(np.add.reduce(kappa * speed)) < 0:  # the other orientation: flip both
-        nx, ny, kappa = -nx, -ny, -kappa
+def corrected_contour(
+    points: np.ndarray,
+    normals: np.ndarray,
+    speed: np.ndarray,
+    dy_du: np.ndarray,
+    sigma_px: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The contour (N points evenly spaced in u over 0..2 pi, outward unit ``normals``,
+    ``speed`` |dC/du|, ``dy_du``) moved out along each normal by sigma^2 kappa / 2 (at most
+    MAX_SHIFT_PX), and its dy/du (for the moments). The curvature and the shift's own
+    derivative come from central differences (the contour is smooth: h << N)."""
+    n = points.shape[0]
+    du = 2.0 * math.pi / n
+    dd = (np.roll(points, -1, axis=0) - 2.0 * points + np.roll(points, 1, axis=0)) / (du * du)
+    # the outward normal is (dy/du, -dx/du) / speed, so dx/du = -n_y speed, dy/du = n_x speed
+    kappa = (-normals[:, 1] * dd[:, 1] - normals[:, 0] * dd[:, 0]) / (speed * speed)
     shift = np.clip(0.5 * sigma_px * sigma_px * kappa, -MAX_SHIFT_PX, MAX_SHIFT_PX)
-    out = np.stack([x + shift * nx, y + shift * ny], axis=1)
-    return out, _derivatives(out[:, 1])[0]
+    move = normals * shift[:, None]
+    my = move[:, 1]
+    return points + move, dy_du + (np.roll(my, -1) - np.roll(my, 1)) / (2.0 * du)

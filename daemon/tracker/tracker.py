@@ -608,7 +608,7 @@ class MultiTracker:
         sigma = edge_sigma_px(field.smoothed, geom.points - field.origin_px, geom.normals)
         if not math.isfinite(sigma):
             return f, geom.points
-        pts, dy_du = corrected_contour(geom.points, sigma)
+        pts, dy_du = corrected_contour(geom.points, geom.normals, geom.speed, geom.dy_du, sigma)
         try:
             return features_from_moments(*sampled_moments(pts[:, 0], pts[:, 1], dy_du)), pts
         except ValueError:
