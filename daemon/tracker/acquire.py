@@ -324,13 +324,18 @@ def _surround_stats(g: np.ndarray, on: np.ndarray, block_px: int) -> tuple[float
     sets them."""
     meds, iqrs = [], []
     h, w = g.shape
+    full = _full_block_stats(g, on, block_px)  # the blocks wholly on the area, in one call
     for y in range(0, h - block_px // 2, block_px):
         for x in range(0, w - block_px // 2, block_px):
-            m = on[y : y + block_px : 2, x : x + block_px : 2]
-            if np.count_nonzero(m) < 0.5 * m.size:
-                continue
-            lo, mid, hi = np.percentile(g[y : y + block_px : 2, x : x + block_px : 2][m],
-                                        [25, 50, 75])
+            if (y, x) in full:
+                lo, mid, hi = full[(y, x)]
+            else:
+                m = on[y : y + block_px : 2, x : x + block_px : 2]
+                if np.count_nonzero(m) < 0.5 * m.size:
+                    continue
+                lo, mid, hi = np.percentile(
+                    g[y : y + block_px : 2, x : x + block_px : 2][m], [25, 50, 75]
+                )
             meds.append(mid)
             iqrs.append(hi - lo)
     if len(meds) < 2:
@@ -338,6 +343,31 @@ def _surround_stats(g: np.ndarray, on: np.ndarray, block_px: int) -> tuple[float
     order = np.argsort(meds)[len(meds) // 2 :]
     return float(np.median(np.asarray(meds)[order])), max(float(np.median(
         np.asarray(iqrs)[order])), 1.0)
+
+
+def _full_block_stats(
+    g: np.ndarray, on: np.ndarray, block_px: int
+) -> dict[tuple[int, int], tuple[float, float, float]]:
+    """(25th, 50th, 75th percentile) of every whole block (every other pixel) lying wholly
+    on the area, keyed by its top-left (y, x): one percentile call for them all, the same
+    values as block by block."""
+    if block_px % 2:
+        return {}
+    b, ny, nx = block_px // 2, g.shape[0] // block_px, g.shape[1] // block_px
+    if ny == 0 or nx == 0:
+        return {}
+    g2 = g[: ny * block_px : 2, : nx * block_px : 2]
+    on2 = on[: ny * block_px : 2, : nx * block_px : 2]
+    vals = g2.reshape(ny, b, nx, b).transpose(0, 2, 1, 3).reshape(ny * nx, b * b)
+    whole = on2.reshape(ny, b, nx, b).all(axis=(1, 3)).ravel()
+    idx = np.flatnonzero(whole)
+    if idx.size == 0:
+        return {}
+    pct = np.percentile(vals[idx], [25, 50, 75], axis=1)
+    return {
+        (int(k // nx) * block_px, int(k % nx) * block_px): (pct[0, j], pct[1, j], pct[2, j])
+        for j, k in enumerate(idx)
+    }
 
 
 def _level_at(g: np.ndarray, x: int, y: int, radius_px: int = 3) -> float:
