@@ -42,10 +42,11 @@ BEYOND_REACH: dict[str, tuple[float, str]] = {
 
 # Bounds that do not hold yet at the last commit, with the figure measured then.
 NOT_YET: dict[str, str] = {
-    "radius_10": "area 8.9 % small (median; max 17.1 %) with the blur-inset correction "
-    "(edgebias; 14.9 / 23.2 % without): 0 % valid, the quality's size factor refuses a radius "
-    "under ~12 px (a 1 px edge error is 20 % of the area), no wrong-valid frame",
-    "radius_10_still": "as radius_10: area 7.8 % small (max 19.8 %), 0 % valid",
+    "radius_10": "area 8.9 % small (median; per frame -17 .. +5 %) with the blur-inset "
+    "correction (edgebias; 14.9 % median, 23.2 % max without): 0 % valid, the quality's size "
+    "factor refuses a radius under ~12 px (a 1 px edge error is 20 % of the area; the "
+    "speckle's scatter alone spans +-8 %), no wrong-valid frame",
+    "radius_10_still": "as radius_10: area 7.8 % small (per frame -19 .. +20 %), 0 % valid",
 }
 NOT_YET_WRONG: dict[str, str] = {}
 NOT_YET_LOOPS: dict[str, str] = {}
