@@ -35,6 +35,7 @@ from daemon.tracker.descriptors import (
     to_points,
 )
 from daemon.tracker.dynamics import SnakeDesign
+from daemon.tracker.edgebias import corrected_contour, edge_sigma_px
 from daemon.tracker.evolve import (
     STOP_BUDGET,
     STOP_CONVERGED,
@@ -49,7 +50,7 @@ from daemon.tracker.moments import (
     features_from_moments,
     sampled_moments,
 )
-from daemon.tracker.potentials import RISE_FLOOR, PotentialParams, force_field
+from daemon.tracker.potentials import RISE_FLOOR, ForceField, PotentialParams, force_field
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
@@ -182,11 +183,13 @@ def simple_star(geom: Geometry, cx: float, cy: float) -> bool:
 
 
 def area_depth(roi: np.ndarray) -> np.ndarray:
-    """Distance (px) of every pixel to the nearest pixel off the image area, with everything
-    beyond the frame counted as off it."""
+    """A lower bound (px) on the distance of every pixel to the nearest pixel off the image
+    area, with everything beyond the frame counted as off it. The 5x5 chamfer distance is
+    within 2 % of the Euclidean one at about 0.4 of its cost; scaled by 0.98 it never
+    exceeds it, so a contour judged well inside the area is."""
     padded = cv2.copyMakeBorder(roi, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return dist[1:-1, 1:-1]
+    dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_5)
+    return cv2.multiply(dist[1:-1, 1:-1], 0.98)
 
 
 def check_frame(frame: np.ndarray) -> None:
@@ -247,10 +250,13 @@ class MultiTracker:
             if p.roi_polygon is not None:
                 m = np.zeros(frame.shape, np.uint8)
                 cv2.fillPoly(m, [np.round(np.asarray(p.roi_polygon)).astype(np.int32)], 1)
-                self._roi = m
+                roi = m
             else:
-                self._roi = image_area(frame, p.roi_margin_px)
-            self._roi_depth = area_depth(self._roi)
+                roi = image_area(frame, p.roi_margin_px)
+            # the depth map depends only on the area: kept while a refresh finds the same one
+            if self._roi_depth is None or self._roi is None or not np.array_equal(roi, self._roi):
+                self._roi_depth = area_depth(roi)
+            self._roi = roi
             self._roi_shape = frame.shape
         return self._roi
 
@@ -576,6 +582,7 @@ class MultiTracker:
             why = f"quality {qual:.2f} below {p.min_quality:g} (edge support {support:.0%})"
         else:
             why = ""
+        f, contour = self._published(f, geom, field)
         return TargetResult(
             t.target_id,
             STATUS_TRACKING,
@@ -589,6 +596,23 @@ class MultiTracker:
             qual,
             support,
         )
+
+    def _published(
+        self, f: ShapeFeatures, geom: Geometry, field: ForceField
+    ) -> tuple[ShapeFeatures, np.ndarray]:
+        """The features and contour published: the contour moved out by the blur's inset of
+        a curved edge (``edgebias``), sigma measured on this frame. The state keeps the
+        contour as evolved (the next frame starts where the intensity put it)."""
+        if field.smoothed is None or self.params.design.points <= 4 * self.params.design.harmonics:
+            return f, geom.points
+        sigma = edge_sigma_px(field.smoothed, geom.points - field.origin_px, geom.normals)
+        if not math.isfinite(sigma):
+            return f, geom.points
+        pts, dy_du = corrected_contour(geom.points, geom.normals, geom.speed, geom.dy_du, sigma)
+        try:
+            return features_from_moments(*sampled_moments(pts[:, 0], pts[:, 1], dy_du)), pts
+        except ValueError:
+            return f, geom.points
 
     def _hold(self, t: _Target, why: str, res, support: float) -> TargetResult:
         """Refuse this frame's contour: the state coasts on the prediction, not valid."""
