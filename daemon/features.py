@@ -190,6 +190,11 @@ class FeatureVector:
     t_publish_s: float  # time.monotonic() when handed to outputs
     wall_time_s: float  # time.time() at publish, for logs
     flags: StatusFlags
+    #: time.monotonic() from which these values are no longer valid: capture time +
+    #: ``loop.stale_periods`` periods (set by the loop). Every output enforces it on its own
+    #: clock (the monotonic clock is one clock for every process of the machine); infinity:
+    #: no expiry given (vectors built outside the loop, in tests)
+    t_expiry_s: float = math.inf
     error_code: int = ErrorCode.NONE
     proc_ms: float = 0.0
     latency_ms: float = 0.0
@@ -203,10 +208,31 @@ class FeatureVector:
     def valid(self) -> bool:
         return bool(self.flags & StatusFlags.FEATURES_VALID)
 
+    def expired(self, now_s: float) -> bool:
+        """Whether the values are past their expiry at ``now_s`` (time.monotonic())."""
+        return now_s >= self.t_expiry_s
+
+    def as_expired(self) -> FeatureVector:
+        """This vector as an output publishes it past its expiry: FEATURES_VALID and
+        SOURCE_OK cleared (nobody vouches for the source any more), DATA_STALE set, every
+        target not valid (its values then go out as zeros). RUNNING and the rest stay as the
+        loop said them."""
+        flags = (self.flags & ~(StatusFlags.FEATURES_VALID | StatusFlags.SOURCE_OK)) | (
+            StatusFlags.DATA_STALE)
+        targets = tuple(dataclasses.replace(t, valid=False, reason="expired") if t.valid else t
+                        for t in self.targets)
+        return dataclasses.replace(self, flags=StatusFlags(flags), targets=targets)
+
+    def live(self, now_s: float) -> FeatureVector:
+        """This vector as valid at ``now_s``: itself before its expiry, ``as_expired`` after."""
+        return self.as_expired() if self.expired(now_s) else self
+
     def to_json_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (finite floats only; flags as int and names)."""
         d = asdict(self)
         d["flags"] = int(self.flags)
+        if not math.isfinite(d["t_expiry_s"]):
+            d["t_expiry_s"] = None
         d["flag_names"] = [f.name for f in StatusFlags if f in self.flags]
         for t in d["targets"]:
             t["status"] = str(t["status"])

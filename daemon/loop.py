@@ -170,6 +170,7 @@ class RealTimeLoop:
             latency_ms=latency_ms, dropped_frames=self.feed.dropped_frames,
             deadline_misses=self.watchdog.deadline_misses, profile=self.control.profile,
             targets=d.targets, desired={k: dict(v) for k, v in self.control.desired.items()},
+            t_expiry_s=t_capture_s + self.watchdog.stale_after_s,  # outputs enforce it
         )
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:

@@ -140,10 +140,20 @@ def as_markdown() -> str:
         "`t<n>_flags` bit 0 (VALID). When the frame is not valid, or a target is not valid "
         "(not tracking, not converged, a value not finite), that target's VALID bit is clear "
         "and all its feature values, errors and iterations are 0 *in the same write*.",
+        "- **Expiry**: every frame's values expire `loop.stale_periods` frame periods after "
+        "their capture (default 3, 120 ms at 25 fps; `expiry_ms` says how long). The server "
+        "enforces it on its own clock, in its own process, whatever the daemon's loop does "
+        "(frozen, starved, busy): from the expiry on, until a fresh frame comes, every read "
+        "gets FEATURES_VALID, SOURCE_OK and every target's VALID clear, DATA_STALE set and "
+        "all values 0. No read ever returns VALID with values older than their expiry.",
+        f"- **Age**: `data_age_ms` (input {bf['data_age_ms'].address}) is computed by the "
+        "server at each read: the age of the values served at that moment, from their "
+        f"capture, in ms, saturating at {rm.AGE_SATURATED_MS} (also before any data). A PLC "
+        "can hold its own limit against it.",
         "- **Stale**: when the daemon publishes nothing for `modbus.stale_after_s` (default "
-        "0.5 s), the block is rewritten with RUNNING and FEATURES_VALID clear, DATA_STALE set "
-        "and every target's values 0. A PLC should also watch `heartbeat`: it increments on "
-        "every published loop tick (25 Hz) and wraps from 65535 to 0.",
+        "0.5 s), the block is rewritten with RUNNING cleared too (expired as above). A PLC "
+        "should also watch `heartbeat`: it increments on every published loop tick (25 Hz) "
+        "and wraps from 65535 to 0.",
         "- `frame_seq` (uint32) is the source's frame number and wraps at 2^32; gaps mean "
         "frames dropped by the source or the loop.",
         "- Targets are published in slot `target_id` (0.."

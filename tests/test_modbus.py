@@ -75,8 +75,10 @@ def test_values_track_the_published_truth_and_heartbeat_increments() -> None:
                 if last_hb is not None:
                     assert d["heartbeat"] == (last_hb + 1) & 0xFFFF
                 last_hb = d["heartbeat"]
-            # FC03 sees the same block (the mirror)
-            assert _read(c, 0, 120, holding=True) == _read(c, 0, 120)
+            # FC03 sees the same block (the mirror); the age is the age at each read
+            held, inputs = _read(c, 0, 120, holding=True), _read(c, 0, 120)
+            assert abs(held.pop("data_age_ms") - inputs.pop("data_age_ms")) < 1000
+            assert held == inputs
             ident = _read(c, 0, 16)
             assert ident["product"] == "sonotrack" and ident["map_version"] == rm.MAP_VERSION
             assert ident["config_checksum"] == IDENTITY["config_checksum"]

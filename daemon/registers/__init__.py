@@ -20,6 +20,7 @@ from daemon.registers.codec import (
     encode_value,
 )
 from daemon.registers.table import (
+    AGE_SATURATED_MS,
     ANY_TARGET,
     BY_NAME,
     COMMAND_BASE,
@@ -52,6 +53,7 @@ from daemon.registers.table import (
     Getter,
     RegType,
     Table,
+    data_age_ms,
     fields_overlapping,
     holding_ranges,
     identity_from_settings,
@@ -67,13 +69,15 @@ from daemon.registers.writes import (
 )
 
 __all__ = [
-    "ANY_TARGET", "BY_NAME", "COMMAND_BASE", "COMMAND_HELP", "DESIRED_BASE", "DESIRED_RANGES",
+    "AGE_SATURATED_MS", "ANY_TARGET", "BY_NAME", "COMMAND_BASE", "COMMAND_HELP", "DESIRED_BASE",
+    "DESIRED_RANGES",
     "DESIRED_STRIDE", "FIELDS", "FLOAT_CHECK_VALUE", "IDENTITY_BASE", "MAP_VERSION",
     "MAX_IMAGE_PX", "MAX_READ_COUNT", "MAX_TARGETS", "NO_PROFILE", "PRODUCT", "READ_BLOCK_COUNT",
     "READ_FIELDS", "STATUS_BASE", "SUPPORTED_FUNCTION_CODES", "TARGET_BASE",
     "TARGET_FLAG_DESIRED_SET", "TARGET_FLAG_VALID", "TARGET_STATE_CODES", "TARGET_STRIDE",
     "WRITE_FIELDS", "WRITE_FUNCTION_CODES", "Command", "Context", "Field", "Getter", "RegType",
-    "Refusal", "Table", "WriteDecision", "check_read", "decide_write", "decode_block",
+    "Refusal", "Table", "WriteDecision", "check_read", "data_age_ms", "decide_write",
+    "decode_block",
     "decode_command", "decode_field", "decode_value", "encode_read_block", "encode_value",
     "fields_overlapping", "holding_ranges", "identity_from_settings", "target_publishable",
     "value_in_range",

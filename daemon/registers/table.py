@@ -8,7 +8,8 @@ zero-based protocol addresses. The per-target feature fields follow ``features.F
 Layout (MAP_VERSION 1):
 
 - input registers 0..199 (FC04), mirrored read-only in holding registers 0..199 (FC03):
-  identity 0..15, status 16..39, target n (0..3) at 40 + 40 n .. 79 + 40 n;
+  identity 0..15, status 16..39 (``data_age_ms`` at 37 is computed at each read), target n
+  (0..3) at 40 + 40 n .. 79 + 40 n;
 - holding registers 1000..1012: the command word and its arguments (FC06/FC16);
 - holding registers 1100 + 10 n .. 1108 + 10 n: the desired features s* of target n.
 
@@ -58,6 +59,7 @@ SUPPORTED_FUNCTION_CODES: tuple[int, ...] = (3, 4, 6, 16)
 FLOAT_CHECK_VALUE = 1234.5  #: a known float32 a PLC reads to verify its word order
 ANY_TARGET = 0xFFFF  #: cmd_target value: the next free slot (acquire) or all targets (release)
 NO_PROFILE = 0xFFFF  #: profile_index when the active profile is not in the identity's list
+AGE_SATURATED_MS = 0xFFFF  #: data_age_ms at or beyond 65.535 s, and before any data
 
 #: seed / ellipse coordinates accepted in commands (no image is larger than this)
 MAX_IMAGE_PX = 8192.0
@@ -154,6 +156,7 @@ class Context:
     word_order: str
     commands_accepted: int = 0
     last_command: int = 0
+    now_s: float = 0.0  #: time.monotonic() of the write (data_age_ms)
     slots: list[TargetFeatures | None] = field(init=False)
     ok: list[bool] = field(init=False)
     vals: list[tuple[float, ...]] = field(init=False)
@@ -315,6 +318,25 @@ def _ms_u32(x: float) -> int:
     return _u32(int(x * 1000.0)) if math.isfinite(x) else 0
 
 
+def _ms_u16_saturated(x_s: float, rounding: Callable[[float], int] = int) -> int:
+    """Seconds as whole ms in a uint16, 0..AGE_SATURATED_MS (saturating, never wrapping)."""
+    if not math.isfinite(x_s) or x_s * 1000.0 >= AGE_SATURATED_MS:
+        return AGE_SATURATED_MS
+    return max(rounding(x_s * 1000.0), 0)
+
+
+def data_age_ms(fv: FeatureVector | None, now_s: float) -> int:
+    """``data_age_ms`` at ``now_s`` (time.monotonic()): whole ms since the capture of the
+    values served, saturating at AGE_SATURATED_MS, which also means "no data yet". The server
+    computes it at every read that covers it."""
+    return AGE_SATURATED_MS if fv is None else _ms_u16_saturated(now_s - fv.t_capture_s)
+
+
+def _expiry_ms(ctx: Context) -> int:
+    fv = ctx.fv
+    return 0 if fv is None else _ms_u16_saturated(fv.t_expiry_s - fv.t_capture_s, round)
+
+
 # --------------------------------------------------------------------------- the table
 def _build_fields() -> tuple[Field, ...]:
     fs: list[Field] = []
@@ -385,6 +407,14 @@ def _build_fields() -> tuple[Field, ...]:
         get=lambda c: _u16(c.commands_accepted))
     add("last_command", I, a + 20, U16, "", "code of the last accepted command", "status",
         values={int(k): k.name for k in Command}, get=lambda c: _u16(c.last_command))
+    add("data_age_ms", I, a + 21, U16, "ms",
+        "age of the values served at the moment of this read (now minus capture time, "
+        f"computed by the server at the read), saturating at {AGE_SATURATED_MS} "
+        "(also before any data)", "status", get=lambda c: data_age_ms(c.fv, c.now_s))
+    add("expiry_ms", I, a + 22, U16, "ms",
+        "age at which these values expire (loop.stale_periods frame periods): past it "
+        f"FEATURES_VALID and every VALID bit are clear and the values 0; {AGE_SATURATED_MS}: "
+        "no expiry", "status", get=_expiry_ms)
 
     # targets
     for n in range(MAX_TARGETS):

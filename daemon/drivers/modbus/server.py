@@ -13,10 +13,14 @@ pymodbus's action hook before anything is stored; function codes outside
 command queue -> 06. Accepted commands go to the daemon, which submits them to its
 CommandQueue (the answer, taken or full, comes back before the client is answered).
 
-When no FeatureVector arrives for ``stale_after_s`` the block is rewritten with RUNNING and
-FEATURES_VALID cleared, DATA_STALE set and every target's values 0 (fail safe), so a PLC never
-reads valid-looking values from a daemon that hangs; a daemon that dies takes the server with it
-(the pipe closes).
+Every vector carries its expiry (``FeatureVector.t_expiry_s``, on the monotonic clock, which
+is one clock for every process of the machine), and this process enforces it on its own clock,
+whatever the daemon does (frozen, starved, busy): a timer rewrites the block at the expiry with
+FEATURES_VALID, SOURCE_OK and every target's VALID bit cleared, DATA_STALE set and the values 0,
+and every read checks the expiry first (a late timer cannot let one VALID read through). Every
+read that covers ``data_age_ms`` gets the age of the data at that read. When no FeatureVector
+arrives for ``stale_after_s`` the block is rewritten once more with RUNNING cleared too (the
+publisher stopped); a daemon that dies takes the server with it (the pipe closes).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import math
 import os
 import threading
 import time
@@ -54,7 +59,15 @@ _STATS_PERIOD_S = 0.25
 _PYMODBUS_LOG_BURST = 5
 _PYMODBUS_LOG_WINDOW_S = 10.0
 _WATCH_PERIOD_S = 0.05
+_AGE_ADDRESS = rm.BY_NAME["data_age_ms"].address
 _RTU_REOPEN_S = 2.0
+
+
+def _takes_back(fv: FeatureVector) -> bool:
+    """Whether the expiry changes what the block says of ``fv`` (it vouches for the values or
+    the source, or does not say stale yet)."""
+    vouching = StatusFlags.FEATURES_VALID | StatusFlags.SOURCE_OK
+    return bool(fv.flags & vouching) or not fv.flags & StatusFlags.DATA_STALE
 
 
 # --------------------------------------------------------------------------- connections
@@ -115,6 +128,8 @@ class ModbusServer:
         self._pending: FeatureVector | None = None
         self._scheduled = False
         self._last_fv: FeatureVector | None = None
+        self._shown: FeatureVector | None = None  # what the block says now
+        self._expires_s = math.inf  # when the block must be rewritten as expired
         self._last_publish_s = 0.0
         self._stale_written = True
         self._internal = False
@@ -128,6 +143,7 @@ class ModbusServer:
         self.requests = 0
         self.writes_refused = 0
         self.frames_written = 0
+        self.expired_blocks = 0
 
     # ------------------------------------------------------------------ from the daemon
 
@@ -188,6 +204,7 @@ class ModbusServer:
             "frames_written": self.frames_written,
             "commands_accepted": self.commands_accepted,
             "writes_refused": self.writes_refused,
+            "expired_blocks": self.expired_blocks,
             "refused_connections": self._tcp.refused_connections if self._tcp else 0,
         }
 
@@ -301,11 +318,14 @@ class ModbusServer:
         next_rtu_try = time.monotonic() + _RTU_REOPEN_S
         next_stats = 0.0
         while not (self._stop_event.is_set() or self._stop_requested.is_set()):
+            timeout_s = min(_WATCH_PERIOD_S, max(self._expires_s - time.monotonic(), 0.0))
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), timeout=_WATCH_PERIOD_S)
+                await asyncio.wait_for(self._wake.wait(), timeout=timeout_s)
             if self._stop_event.is_set() or self._stop_requested.is_set():
                 return
             now = time.monotonic()
+            if now >= self._expires_s:
+                await self._expire()
             if self._wake.is_set():
                 self._wake.clear()
                 with self._lock:
@@ -329,23 +349,38 @@ class ModbusServer:
 
     @staticmethod
     def _stale(fv: FeatureVector | None) -> FeatureVector | None:
+        """The vector as published when the daemon stopped publishing: expired, and RUNNING
+        cleared too."""
         if fv is None:
             return None
-        flags = (fv.flags & ~(StatusFlags.FEATURES_VALID | StatusFlags.RUNNING)) | (
-            StatusFlags.DATA_STALE
-        )
-        return dataclasses.replace(fv, flags=StatusFlags(flags))
+        fv = fv.as_expired()
+        return dataclasses.replace(fv, flags=fv.flags & ~StatusFlags.RUNNING)
 
     def _context(self, fv: FeatureVector | None) -> rm.Context:
         return rm.Context(fv, self.identity, self.cfg.word_order, self.commands_accepted,
-                         self.last_command)
+                          self.last_command, time.monotonic())
 
     async def _write_frame(self, fv: FeatureVector | None) -> None:
-        """One frame's block into input registers and the holding mirror, no await between."""
+        """One frame's block into input registers and the holding mirror, no await between
+        (a vector already past its expiry goes in as expired)."""
+        if fv is not None and _takes_back(fv) and fv.expired(time.monotonic()):
+            fv = fv.as_expired()
+            self.expired_blocks += 1
+        self._shown = fv
+        self._expires_s = fv.t_expiry_s if fv is not None and _takes_back(fv) else math.inf
         regs = rm.encode_read_block(self._context(fv))
         await self._internal_write(0, regs)
         self.frames_written += 1
         self._send_stats()
+
+    async def _expire(self) -> None:
+        """The expiry of the values shown has come: rewrite the block as expired (once)."""
+        fv = self._shown
+        self._expires_s = math.inf
+        if fv is not None:
+            log.debug("modbus: frame %d expired (%.0f ms after capture): published not valid",
+                      fv.seq, 1e3 * (time.monotonic() - fv.t_capture_s))
+            await self._write_frame(fv)
 
     async def _write_initial_holding(self) -> None:
         self._internal = True
@@ -380,7 +415,10 @@ class ModbusServer:
         """pymodbus's hook before every read and write of the data store."""
         if set_values is None:
             refusal = rm.check_read(count)
-            return None if refusal is None else ExcCodes(refusal)
+            if refusal is not None:
+                return ExcCodes(refusal)
+            await self._before_read(start_address, address, count, registers)
+            return None
         if self._internal:
             return None
         rc = await self._client_write(function_code, start_address, address, registers,
@@ -388,6 +426,17 @@ class ModbusServer:
         if rc is not None:
             self.writes_refused += 1
         return rc
+
+    async def _before_read(self, start_address: int, address: int, count: int,
+                           registers: list[int]) -> None:
+        """At every read, on this process's clock: values past their expiry are rewritten as
+        expired before they are read, and ``data_age_ms`` is the age at this read. Nothing
+        here suspends, so the read that follows sees exactly this block."""
+        now = time.monotonic()
+        if now >= self._expires_s:
+            await self._expire()
+        if address <= _AGE_ADDRESS < address + count:
+            registers[_AGE_ADDRESS - start_address] = rm.data_age_ms(self._shown, now)
 
     async def _client_write(self, function_code: int, start_address: int, address: int,
                             registers: list[int], values: list[int]) -> ExcCodes | None:

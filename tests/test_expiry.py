@@ -1,0 +1,146 @@
+"""Every published value carries its expiry, and each output enforces it on its own clock.
+
+The rule (``FeatureVector.t_expiry_s``, ``as_expired``), then the Modbus server in its real
+child process read by pymodbus's client: VALID up to the expiry and never after it (at a read,
+and on the server's own timer with no read at all), SOURCE_OK cleared, DATA_STALE set, zeros;
+``data_age_ms`` is the age at the read, between the client's own bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import pytest
+from expiry_support import Poller
+from test_modbus_peers import publish_and_wait, running_modbus, truth_fv
+
+from daemon import registers as rm
+from daemon.features import FEATURE_FIELDS, FeatureVector, StatusFlags
+
+VALID = StatusFlags.FEATURES_VALID
+
+
+def expiring_fv(seq: int, life_s: float, age_s: float = 0.0) -> FeatureVector:
+    """A valid vector captured ``age_s`` ago that expires ``life_s`` after its capture."""
+    fv = truth_fv(seq)
+    t_capture_s = time.monotonic() - age_s
+    return dataclasses.replace(fv, t_capture_s=t_capture_s, t_expiry_s=t_capture_s + life_s)
+
+
+# --------------------------------------------------------------------------- the rule
+def test_as_expired_takes_back_every_promise_and_keeps_the_rest() -> None:
+    fv = expiring_fv(7, 0.12)
+    assert fv.valid and fv.flags & StatusFlags.SOURCE_OK
+    assert not fv.expired(fv.t_capture_s + 0.119) and fv.expired(fv.t_capture_s + 0.12)
+    assert fv.live(fv.t_capture_s + 0.05) is fv
+    e = fv.live(fv.t_capture_s + 0.2)
+    assert not e.valid and not e.flags & StatusFlags.SOURCE_OK
+    assert e.flags & StatusFlags.DATA_STALE and e.flags & StatusFlags.RUNNING
+    assert not any(t.valid for t in e.targets) and {t.reason for t in e.targets} == {"expired"}
+    assert (e.seq, e.heartbeat, e.t_capture_s) == (fv.seq, fv.heartbeat, fv.t_capture_s)
+    # a vector without an expiry (built outside the loop) never expires; its JSON says null
+    assert not truth_fv(1).expired(1e12) and truth_fv(1).to_json_dict()["t_expiry_s"] is None
+    assert fv.to_json_dict()["t_expiry_s"] == fv.t_expiry_s
+
+
+def test_data_age_register_saturates_and_says_no_data() -> None:
+    fv = expiring_fv(1, 0.12)
+    assert rm.data_age_ms(fv, fv.t_capture_s + 0.0421) == 42
+    assert rm.data_age_ms(fv, fv.t_capture_s + 70.0) == rm.AGE_SATURATED_MS
+    assert rm.data_age_ms(fv, fv.t_capture_s - 1.0) == 0  # clocks never run back; clamp anyway
+    assert rm.data_age_ms(None, 5.0) == rm.AGE_SATURATED_MS
+    f = rm.BY_NAME["data_age_ms"]
+    assert f.table == rm.Table.INPUT and rm.STATUS_BASE <= f.address < rm.TARGET_BASE
+
+
+# --------------------------------------------------------------------------- Modbus server
+def test_modbus_serves_valid_until_the_expiry_and_never_after() -> None:
+    life_s = 0.15
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        poller = Poller(out.tcp_address[1])
+        poller.start()
+        try:
+            fv = expiring_fv(3, life_s)
+            publish_and_wait(out, fv)
+            first = poller.wait_for(lambda r: r.valid, 5.0, "a VALID read")
+            gone = poller.wait_for(lambda r: not r.valid, 5.0, "VALID to go down")
+        finally:
+            poller.stop()
+    reads = poller.reads
+    valid = [r for r in reads if r.valid]
+    assert first.t_sent_s < fv.t_expiry_s
+    # no read sent at or after the expiry returned VALID
+    assert all(r.t_sent_s < fv.t_expiry_s for r in valid), "VALID served past the expiry"
+    # ... and VALID went down within a few polls of it (not at the 5 s publisher timeout)
+    assert gone.t_sent_s < fv.t_expiry_s + 1.0
+    assert gone.flags & StatusFlags.DATA_STALE and gone.flags & StatusFlags.RUNNING
+    assert not gone.flags & StatusFlags.SOURCE_OK
+    assert gone.t0_flags & rm.TARGET_FLAG_VALID == 0 and gone.t0_cx_px == 0.0
+    # the age register is the age at the read: between the client's own two bounds
+    for r in reads:
+        assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r
+    assert max(r.age_reg_ms for r in valid) < life_s * 1e3
+
+
+def test_modbus_expires_on_its_own_timer_without_any_read() -> None:
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        fv = expiring_fv(4, 0.1)
+        publish_and_wait(out, fv)
+        deadline = time.monotonic() + 5.0
+        while out.stats().get("expired_blocks", 0) < 1:  # the server's stats, sent by itself
+            assert time.monotonic() < deadline, "the server never expired the block by itself"
+            time.sleep(0.005)
+        assert time.monotonic() >= fv.t_expiry_s
+        poller = Poller(out.tcp_address[1])
+        poller.start()
+        try:
+            r = poller.wait_for(lambda r: True, 5.0, "a read")
+        finally:
+            poller.stop()
+    assert not r.valid and r.flags & StatusFlags.DATA_STALE and r.t0_cx_px == 0.0
+    assert out.stats()["expired_blocks"] == 1  # once, not at every read
+
+
+def test_modbus_writes_a_vector_that_arrives_expired_as_not_valid() -> None:
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        poller = Poller(out.tcp_address[1])
+        poller.start()
+        try:
+            publish_and_wait(out, expiring_fv(5, 0.12, age_s=0.2))
+            r = poller.wait_for(lambda r: r.capture_ms != 0, 5.0, "the frame")
+            # a fresh one is valid again at once
+            publish_and_wait(out, expiring_fv(6, 5.0))
+            back = poller.wait_for(lambda r: r.valid, 5.0, "VALID again")
+        finally:
+            poller.stop()
+    assert not r.valid and r.flags & StatusFlags.DATA_STALE and r.t0_cx_px == 0.0
+    assert r.age_reg_ms >= 200
+    assert back.t0_cx_px != 0.0 and back.flags & StatusFlags.SOURCE_OK
+
+
+@pytest.mark.parametrize("holding", [False, True])
+def test_the_holding_mirror_expires_and_ages_alike(holding: bool) -> None:
+    with running_modbus({"stale_after_s": 5.0}) as (out, _q):
+        from pymodbus.client import ModbusTcpClient
+
+        c = ModbusTcpClient("127.0.0.1", port=out.tcp_address[1], timeout=2, retries=0)
+        assert c.connect()
+        read = c.read_holding_registers if holding else c.read_input_registers
+        try:
+            fv = expiring_fv(8, 0.1)
+            publish_and_wait(out, fv)
+            deadline = time.monotonic() + 5.0
+            while True:
+                t_sent = time.monotonic()
+                r = read(rm.STATUS_BASE, count=64)
+                d = rm.decode_block(r.registers, rm.STATUS_BASE)
+                if t_sent >= fv.t_expiry_s:
+                    break
+                assert time.monotonic() < deadline
+                time.sleep(0.005)
+        finally:
+            c.close()
+    assert not d["status_flags"] & VALID and d["t0_flags"] & 1 == 0
+    assert all(d[f"t0_{f}"] == 0.0 for f in FEATURE_FIELDS)
+    assert d["data_age_ms"] >= 100 and d["expiry_ms"] == 100
