@@ -223,9 +223,16 @@ class FeatureVector:
                         for t in self.targets)
         return dataclasses.replace(self, flags=StatusFlags(flags), targets=targets)
 
+    @property
+    def vouches(self) -> bool:
+        """Whether an output must take something back at the expiry (``as_expired`` would
+        change what this vector says): it says valid, or source OK, or not yet stale."""
+        return bool(self.flags & (StatusFlags.FEATURES_VALID | StatusFlags.SOURCE_OK)) or not (
+            self.flags & StatusFlags.DATA_STALE)
+
     def live(self, now_s: float) -> FeatureVector:
         """This vector as valid at ``now_s``: itself before its expiry, ``as_expired`` after."""
-        return self.as_expired() if self.expired(now_s) else self
+        return self.as_expired() if self.vouches and self.expired(now_s) else self
 
     def to_json_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (finite floats only; flags as int and names)."""

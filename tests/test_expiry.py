@@ -3,7 +3,9 @@
 The rule (``FeatureVector.t_expiry_s``, ``as_expired``), then the Modbus server in its real
 child process read by pymodbus's client: VALID up to the expiry and never after it (at a read,
 and on the server's own timer with no read at all), SOURCE_OK cleared, DATA_STALE set, zeros;
-``data_age_ms`` is the age at the read, between the client's own bounds.
+``data_age_ms`` is the age at the read, between the client's own bounds. The serial stream
+through a socat pty pair: a not-valid telegram at the expiry when no successor comes, never a
+valid one past it.
 """
 
 from __future__ import annotations
@@ -12,10 +14,12 @@ import dataclasses
 import time
 
 import pytest
+import serial
 from expiry_support import Poller
-from test_modbus_peers import publish_and_wait, running_modbus, truth_fv
+from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
 
 from daemon import registers as rm
+from daemon.drivers.serial import SerialOutput, SerialStreamConfig, Telegram, read_binary
 from daemon.features import FEATURE_FIELDS, FeatureVector, StatusFlags
 
 VALID = StatusFlags.FEATURES_VALID
@@ -144,3 +148,83 @@ def test_the_holding_mirror_expires_and_ages_alike(holding: bool) -> None:
     assert not d["status_flags"] & VALID and d["t0_flags"] & 1 == 0
     assert all(d[f"t0_{f}"] == 0.0 for f in FEATURE_FIELDS)
     assert d["data_age_ms"] >= 100 and d["expiry_ms"] == 100
+
+
+# --------------------------------------------------------------------------- serial stream
+class _Telegrams:
+    """The far end of a socat pty pair: every binary telegram with the time it was read."""
+
+    def __init__(self, path: str) -> None:
+        self.port = serial.Serial(path, 115200, timeout=0.002)
+        self.buf = bytearray()
+        self.got: list[tuple[float, Telegram]] = []
+
+    def until(self, pred, timeout_s: float, what: str) -> tuple[float, Telegram]:
+        deadline = time.monotonic() + timeout_s
+        seen = len(self.got)
+        while True:
+            for item in self.got[seen:]:
+                if pred(item[1]):
+                    return item
+            seen = len(self.got)
+            assert time.monotonic() < deadline, f"timed out waiting for {what}: {self.got[-3:]}"
+            self.buf += self.port.read(4096)
+            good, bad = read_binary(self.buf)
+            assert bad == 0
+            t_s = time.monotonic()
+            self.got += [(t_s, tg) for tg in good]
+
+    def close(self) -> None:
+        self.port.close()
+
+
+def _valid_telegram(tg: Telegram) -> bool:
+    return bool(tg.flags & VALID) or any(r.flags & 1 for r in tg.targets)
+
+
+@need_socat
+def test_serial_sends_a_not_valid_telegram_when_the_newest_expires(tmp_path) -> None:
+    """The loop publishes one vector and then nothing (stalled): the writer thread, on its own
+    clock, sends it once more at its expiry, not valid; nothing valid after the expiry."""
+    with pty_pair(tmp_path) as (a, b, _socat):
+        far = _Telegrams(b)
+        out = SerialOutput(SerialStreamConfig(enabled=True, port=a, reopen_interval_s=0.1))
+        try:
+            out.start()
+            fv = expiring_fv(11, 0.15)
+            out.publish(fv)
+            _t, first = far.until(lambda tg: True, 5.0, "the telegram")
+            t_expired, again = far.until(lambda tg: True, 5.0, "the expiry telegram")
+            stats = out.stats()
+        finally:
+            out.stop()
+            far.close()
+    assert _valid_telegram(first) and first.seq == 11
+    assert t_expired >= fv.t_expiry_s, "the expiry telegram came before the expiry"
+    assert (again.seq, again.heartbeat) == (first.seq, first.heartbeat)  # nothing new
+    assert not _valid_telegram(again)
+    assert again.flags & StatusFlags.DATA_STALE and not again.flags & StatusFlags.SOURCE_OK
+    assert again.flags & StatusFlags.RUNNING  # the loop said running; only the data expired
+    assert all(v == 0.0 for r in again.targets for v in (*r.values, *r.errors))
+    assert stats["expired"] == 1 and stats["sent"] == 2  # once, not again and again
+
+
+@need_socat
+def test_serial_never_sends_valid_past_the_expiry(tmp_path) -> None:
+    """A vector already expired when the writer takes it goes out not valid; a fresh one right
+    after is valid again, with no extra expiry telegram in between."""
+    with pty_pair(tmp_path) as (a, b, _socat):
+        far = _Telegrams(b)
+        out = SerialOutput(SerialStreamConfig(enabled=True, port=a, reopen_interval_s=0.1))
+        try:
+            out.start()
+            out.publish(expiring_fv(21, 0.12, age_s=0.3))
+            _t, late = far.until(lambda tg: tg.seq == 21, 5.0, "the late telegram")
+            out.publish(expiring_fv(22, 10.0))
+            _t, fresh = far.until(lambda tg: tg.seq == 22, 5.0, "the fresh telegram")
+        finally:
+            out.stop()
+            far.close()
+    assert not _valid_telegram(late) and late.flags & StatusFlags.DATA_STALE
+    assert _valid_telegram(fresh) and fresh.targets[0].values[1] != 0.0
+    assert [tg.seq for _t, tg in far.got] == [21, 22]

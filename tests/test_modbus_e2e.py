@@ -186,7 +186,9 @@ def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path
         stop_socat(socat)
     assert rc == 0, d.log()[-2000:]
     # the serial stream: every telegram intact, no heartbeat missing while the port kept up
-    hbs = [t.heartbeat for t in reader.telegrams]
+    # (a telegram sent again at its expiry, not valid, repeats its heartbeat: nothing new)
+    tgs = reader.telegrams
+    hbs = [t.heartbeat for i, t in enumerate(tgs) if i == 0 or t.heartbeat != tgs[i - 1].heartbeat]
     assert len(hbs) > 50 and reader.bad == 0
     assert all((b2 - b1) % 65536 == 1 for b1, b2 in zip(hbs, hbs[1:], strict=False)), hbs[:20]
     assert any(t.targets and t.targets[0].flags & 1 for t in reader.telegrams)

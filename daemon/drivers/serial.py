@@ -13,12 +13,20 @@ out drops that telegram, a port that fails (a USB adapter pulled out) is closed 
 ``reopen_interval_s`` until it returns; telegrams published meanwhile are dropped and counted.
 Values follow the same fail-safe rule as the registers: a target's values and errors are 0 and its
 valid bit clear unless the frame and the target are valid.
+
+Expiry, on the writer thread's own clock: a vector past its ``t_expiry_s`` when its telegram is
+encoded goes out expired (FEATURES_VALID, SOURCE_OK and every VALID bit clear, DATA_STALE set,
+values 0), and when the newest telegram sent vouched for something and its expiry comes with no
+successor queued, the writer sends it once more, expired: the same seq and heartbeat (nothing
+new was published), the not-valid status. So a reader never gets a valid telegram past the
+expiry, and learns of the expiry even while the daemon's loop is stalled.
 """
 
 from __future__ import annotations
 
 import binascii
 import logging
+import math
 import struct
 import threading
 import time
@@ -236,6 +244,8 @@ class SerialOutput(OutputBase):
         self._port: serial.Serial | None = None
         self.sent = 0
         self.dropped = 0
+        self.expired = 0  # telegrams sent expired (encoded past their vector's expiry)
+        self._vouching: FeatureVector | None = None  # newest sent, while its expiry is to come
         self.opens = 0
         self.connected = False
         self._warned = False
@@ -269,7 +279,8 @@ class SerialOutput(OutputBase):
 
     def stats(self) -> dict[str, Any]:
         return {"sent": self.sent, "dropped": self.dropped, "opens": self.opens,
-                "connected": self.connected, "queued": len(self._queue)}
+                "connected": self.connected, "queued": len(self._queue),
+                "expired": self.expired}
 
     # ------------------------------------------------------------------ writer thread
     def _open(self) -> bool:
@@ -317,13 +328,33 @@ class SerialOutput(OutputBase):
                             return
                         self._cond.wait(timeout=max(0.01, next_open - time.monotonic()))
                     continue
-            with self._cond:
-                while not self._queue and not self._stopping:
-                    self._cond.wait(timeout=0.5)
-                if self._stopping:
-                    return
-                fv = self._queue.popleft()
-            self._write(self._encode(telegram_from(fv)))
+            fv = self._next()
+            if fv is None:
+                return
+            self._send(fv)
+
+    def _next(self) -> FeatureVector | None:
+        """The next vector to send: the oldest queued, or the newest sent once more when its
+        expiry comes first; None when stopping."""
+        with self._cond:
+            while not self._queue and not self._stopping:
+                due_s = self._vouching.t_expiry_s if self._vouching is not None else math.inf
+                left_s = due_s - time.monotonic()
+                if left_s <= 0:
+                    fv, self._vouching = self._vouching, None
+                    return fv
+                self._cond.wait(timeout=min(left_s, 0.5))
+            if self._stopping:
+                return None
+            return self._queue.popleft()
+
+    def _send(self, fv: FeatureVector) -> None:
+        """Encode at the last moment, on this thread's clock: past its expiry, expired."""
+        out = fv.live(time.monotonic())
+        if out is not fv:
+            self.expired += 1
+        self._vouching = out if out.vouches else None
+        self._write(self._encode(telegram_from(out)))
 
     def _write(self, data: bytes) -> None:
         port = self._port

@@ -63,13 +63,6 @@ _AGE_ADDRESS = rm.BY_NAME["data_age_ms"].address
 _RTU_REOPEN_S = 2.0
 
 
-def _takes_back(fv: FeatureVector) -> bool:
-    """Whether the expiry changes what the block says of ``fv`` (it vouches for the values or
-    the source, or does not say stale yet)."""
-    vouching = StatusFlags.FEATURES_VALID | StatusFlags.SOURCE_OK
-    return bool(fv.flags & vouching) or not fv.flags & StatusFlags.DATA_STALE
-
-
 # --------------------------------------------------------------------------- connections
 class _Handler(ServerRequestHandler):
     """A connection; refused at once when the peer is not on the allow-list."""
@@ -363,11 +356,11 @@ class ModbusServer:
     async def _write_frame(self, fv: FeatureVector | None) -> None:
         """One frame's block into input registers and the holding mirror, no await between
         (a vector already past its expiry goes in as expired)."""
-        if fv is not None and _takes_back(fv) and fv.expired(time.monotonic()):
+        if fv is not None and fv.vouches and fv.expired(time.monotonic()):
             fv = fv.as_expired()
             self.expired_blocks += 1
         self._shown = fv
-        self._expires_s = fv.t_expiry_s if fv is not None and _takes_back(fv) else math.inf
+        self._expires_s = fv.t_expiry_s if fv is not None and fv.vouches else math.inf
         regs = rm.encode_read_block(self._context(fv))
         await self._internal_write(0, regs)
         self.frames_written += 1
