@@ -11,14 +11,19 @@ valid one past it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+import urllib.request
 
 import pytest
 import serial
 from expiry_support import Poller
+from http_support import make_frame, make_fv, truth_targets
 from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
 
 from daemon import registers as rm
+from daemon.commands import CommandQueue
+from daemon.drivers.http import HttpConfig, StatusServer
 from daemon.drivers.serial import SerialOutput, SerialStreamConfig, Telegram, read_binary
 from daemon.features import FEATURE_FIELDS, FeatureVector, StatusFlags
 
@@ -228,3 +233,46 @@ def test_serial_never_sends_valid_past_the_expiry(tmp_path) -> None:
     assert not _valid_telegram(late) and late.flags & StatusFlags.DATA_STALE
     assert _valid_telegram(fresh) and fresh.targets[0].values[1] != 0.0
     assert [tg.seq for _t, tg in far.got] == [21, 22]
+
+
+# --------------------------------------------------------------------------- status page, API
+def _get_json(url: str) -> tuple[float, dict]:
+    """(time the request went out, the JSON answer)."""
+    t_sent = time.monotonic()
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return t_sent, json.loads(r.read())
+
+
+def test_api_and_page_say_stale_past_the_expiry_computed_at_the_request() -> None:
+    srv = StatusServer(HttpConfig(port=0))
+    srv.start(CommandQueue())
+    try:
+        fv = dataclasses.replace(make_fv(40, truth_targets(0)), t_capture_s=time.monotonic())
+        fv = dataclasses.replace(fv, t_expiry_s=fv.t_capture_s + 0.2)
+        srv.publish_frame(make_frame(40), fv)
+        srv.publish(fv)  # then nothing more: the loop is stalled
+        jpeg_valid = urllib.request.urlopen(srv.url + "frame.jpg", timeout=5).read()
+        answers: list[tuple[float, dict, dict]] = []
+        deadline = time.monotonic() + 10.0
+        while True:
+            t_f, feats = _get_json(srv.url + "api/features")
+            _t, status = _get_json(srv.url + "api/status")
+            answers.append((t_f, feats, status))
+            if "DATA_STALE" in feats["flag_names"] and status["expired"]:
+                break
+            assert time.monotonic() < deadline, "the API never said stale"
+            time.sleep(0.01)
+        jpeg_expired = urllib.request.urlopen(srv.url + "frame.jpg", timeout=5).read()
+    finally:
+        srv.stop()
+    valid = [(t, f) for t, f, _s in answers if "FEATURES_VALID" in f["flag_names"]]
+    assert valid, "valid before the expiry"
+    assert all(t < fv.t_expiry_s for t, _f in valid), "/api/features VALID past the expiry"
+    _t, feats, status = answers[-1]
+    assert not any(t["valid"] for t in feats["targets"])
+    assert {t["reason"] for t in feats["targets"]} == {"expired"}
+    assert "SOURCE_OK" not in feats["flag_names"] and feats["seq"] == 40
+    assert not status["valid"] and status["source"] == {"ok": False, "stale": True}
+    assert status["data_age_ms"] >= 200 and status["age_s"] < 10.0
+    assert not any(t["valid"] for t in status["targets"])
+    assert jpeg_expired != jpeg_valid  # the overlay is drawn again, under the expired status

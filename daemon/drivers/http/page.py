@@ -161,7 +161,7 @@ function say(text, isError) {
 }
 function badge(s) {
   if (!s.have_data) return ["NO DATA", "bad"];
-  if (s.age_s > 1.0) return ["STALE", "bad"];
+  if (s.age_s > 1.0 || s.expired || s.source.stale) return ["STALE", "bad"];
   if (!s.source.ok) return ["SOURCE LOST", "bad"];
   if (s.paused) return ["PAUSED", "warn"];
   if (s.valid) return ["VALID", "ok"];
@@ -224,8 +224,8 @@ function render(s) {
   $("fps").textContent = fmt(s.fps, 1);
   $("latency").textContent = fmt(s.latency_ms, 1);
   $("proc").textContent = fmt(s.proc_ms, 1);
-  $("source").textContent = !s.have_data ? "-" : (s.source.ok ? (s.source.stale ? "stale" : "ok")
-                                                                : "lost");
+  $("source").textContent = !s.have_data ? "-" : (s.source.stale ? "stale"
+                                                                : (s.source.ok ? "ok" : "lost"));
   $("seq").textContent = s.have_data ? s.seq : "-";
   $("heartbeat").textContent = s.have_data ? s.heartbeat : "-";
   $("dropped").textContent = s.have_data ? s.dropped_frames : "-";

@@ -20,6 +20,11 @@ Writes are JSON only (``Content-Type: application/json``; a cross-site form cann
 without a CORS preflight, which is never granted), refused with 403 when
 ``http.allow_writes`` is false, and turned into ``daemon.commands`` objects on the loop's
 command queue. On a loopback address only loopback host names are answered (DNS rebinding).
+
+Expiry is enforced here too, at each request on the server's own clock: past the newest vector's
+``t_expiry_s`` (its capture + ``loop.stale_periods`` periods), /api/features, /api/status, the
+page and the overlay show it expired (``FeatureVector.as_expired``: not valid, source not OK,
+DATA_STALE), even while the loop publishes nothing.
 """
 
 from __future__ import annotations
@@ -230,10 +235,22 @@ class StatusServer(OutputBase):
         return self._viewers
 
     # ------------------------------------------------------------------ views (HTTP threads)
+    def live(self) -> tuple[FeatureVector | None, float]:
+        """The newest vector as valid now (expired past its expiry), and now."""
+        fv, now_s = self._fv, time.monotonic()
+        return (fv.live(now_s) if fv is not None else None), now_s
+
     def current(self) -> _Snapshot | None:
         """What a viewer should see now: the newest frame, under the newest status once no
-        frame has come for STALE_REDRAW_S (redrawn at most once a second)."""
+        frame has come for STALE_REDRAW_S (redrawn at most once a second), or at once when
+        the newest vector has expired."""
         snap, fv = self._snap, self._fv
+        if snap is not None and fv is not None and fv.vouches and fv.expired(time.monotonic()):
+            old = self._stale
+            if old is not None and old.frame is snap.frame and old.fv.heartbeat == fv.heartbeat:
+                return old
+            self._stale = _Snapshot(snap.frame, fv.as_expired())
+            return self._stale
         if snap is None or fv is None or fv is snap.fv:
             return snap
         if fv.t_publish_s - snap.fv.t_publish_s < STALE_REDRAW_S:
@@ -254,7 +271,7 @@ class StatusServer(OutputBase):
         return snap.jpeg
 
     def status_dict(self) -> dict[str, Any]:
-        fv, snap = self._fv, self._snap
+        (fv, now_s), snap = self.live(), self._snap
         rec = self._recording() if self._recording is not None else None
         out: dict[str, Any] = {
             "have_data": fv is not None,
@@ -284,7 +301,9 @@ class StatusServer(OutputBase):
             {
                 "seq": fv.seq,
                 "heartbeat": fv.heartbeat,
-                "age_s": max(time.monotonic() - fv.t_publish_s, 0.0),
+                "age_s": max(now_s - fv.t_publish_s, 0.0),
+                "data_age_ms": max(now_s - fv.t_capture_s, 0.0) * 1e3,
+                "expired": fv.expired(now_s),
                 "wall_time_s": fv.wall_time_s,
                 "flags": int(flags),
                 "flag_names": [f.name for f in StatusFlags if f in flags],
@@ -320,7 +339,7 @@ class StatusServer(OutputBase):
         return out
 
     def features_dict(self) -> dict[str, Any] | None:
-        fv = self._fv
+        fv, _now_s = self.live()
         return fv.to_json_dict() if fv is not None else None
 
     # ------------------------------------------------------------------ commands
