@@ -69,7 +69,7 @@ class Poller(threading.Thread):
         self._new = threading.Condition()
 
     def run(self) -> None:
-        assert self.client.connect()
+        self.client.connect()  # else the first request connects (a starved server is slow)
         next_s = time.monotonic()
         while not self._halt.is_set():
             t_sent = time.monotonic()
@@ -112,7 +112,8 @@ class Poller(threading.Thread):
 
     def stop(self) -> None:
         self._halt.set()
-        self.join(timeout=5.0)
+        if self.is_alive():
+            self.join(timeout=5.0)
 
 
 def worst_valid_age_ms(reads: list[Read], t_from_s: float, t_to_s: float) -> tuple[float, float]:

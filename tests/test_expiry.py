@@ -88,6 +88,9 @@ def test_modbus_serves_valid_until_the_expiry_and_never_after() -> None:
     assert gone.t0_flags & rm.TARGET_FLAG_VALID == 0 and gone.t0_cx_px == 0.0
     # the age register is the age at the read: between the client's own two bounds
     for r in reads:
+        if r.age_reg_ms == rm.AGE_SATURATED_MS:  # no data yet
+            assert r.capture_ms == 0 and not r.valid
+            continue
         assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r
     assert max(r.age_reg_ms for r in valid) < life_s * 1e3
 

@@ -15,8 +15,9 @@ import signal
 import time
 
 from expiry_support import Poller, worst_valid_age_ms
-from test_modbus_e2e import START_TIMEOUT_S, VALID, Daemon
+from test_modbus_e2e import START_TIMEOUT_S, Daemon
 
+from daemon import registers as rm
 from daemon.features import StatusFlags
 
 log = logging.getLogger(__name__)
@@ -29,19 +30,18 @@ def test_a_frozen_daemon_never_has_valid_values_served_past_their_expiry(tmp_pat
     d = Daemon(tmp_path)
     poller = Poller(d.port, period_s=0.005)
     try:
-        d.wait(lambda x: x["status_flags"] & VALID, START_TIMEOUT_S, "valid features")
         poller.start()
-        poller.wait_for(lambda r: r.valid, 10.0, "a VALID poll")
+        poller.wait_for(lambda r: r.valid, START_TIMEOUT_S, "valid features")
         t_stop = time.monotonic()
         os.kill(d.proc.pid, signal.SIGSTOP)
+        t_stopped = time.monotonic()  # every frame the server holds was captured before this
         try:
-            stale = poller.wait_for(lambda r: not r.valid, 10.0, "VALID down while frozen")
             poller.wait_for(lambda r: r.t_sent_s >= t_stop + FREEZE_S, 10.0 + FREEZE_S,
                             "polls through the freeze")
         finally:
             os.kill(d.proc.pid, signal.SIGCONT)
         t_cont = time.monotonic()
-        back = poller.wait_for(lambda r: r.valid, 20.0, "VALID again after SIGCONT")
+        back = poller.wait_for(lambda r: r.valid, START_TIMEOUT_S, "VALID again after SIGCONT")
     finally:
         poller.stop()
         rc = d.stop()
@@ -54,13 +54,18 @@ def test_a_frozen_daemon_never_has_valid_values_served_past_their_expiry(tmp_pat
     assert not late, f"{len(late)} VALID reads past the expiry, first {late[0]}"
     lo, hi = worst_valid_age_ms(reads, t_stop, t_cont)
     log.info("worst age of a VALID read during the freeze: %.0f..%.0f ms", lo, hi)
-    # during the freeze the server said stale on its own: SOURCE_OK cleared, values zero
-    assert t_stop < stale.t_sent_s < t_cont
-    assert stale.flags & StatusFlags.DATA_STALE and not stale.flags & StatusFlags.SOURCE_OK
-    assert stale.t0_flags & 1 == 0 and stale.t0_cx_px == 0.0
-    frozen = [r for r in reads if stale.t_sent_s <= r.t_sent_s <= t_cont]
-    assert frozen and not any(r.valid for r in frozen)
+    # once every frame the server can hold has expired, it says so on its own, at every read:
+    # not valid, DATA_STALE, SOURCE_OK cleared, values zero
+    t_all_expired = t_stopped + (EXPIRY_MS + 1) / 1e3
+    frozen = [r for r in reads if t_all_expired <= r.t_sent_s and r.t_answered_s <= t_cont]
+    assert frozen, "no poll answered during the freeze"  # the one waited for, at least
+    for r in frozen:
+        assert not r.valid and r.t0_cx_px == 0.0, r
+        assert r.flags & StatusFlags.DATA_STALE and not r.flags & StatusFlags.SOURCE_OK, r
     assert back.t_sent_s > t_cont and back.t0_cx_px != 0.0
     # the age register is the server's age at the read: between the client's own bounds
     for r in reads:
+        if r.age_reg_ms == rm.AGE_SATURATED_MS:  # no data yet
+            assert r.capture_ms == 0 and not r.valid
+            continue
         assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r
