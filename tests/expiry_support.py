@@ -124,3 +124,13 @@ def worst_valid_age_ms(reads: list[Read], t_from_s: float, t_to_s: float) -> tup
             lo = max(lo, r.age_at_sent_ms())
             hi = max(hi, r.age_at_answer_ms())
     return lo, hi
+
+
+def assert_age_register_is_the_age_at_the_read(reads: list[Read]) -> None:
+    """``data_age_ms`` lies between the client's own bounds of the age when served (and says
+    AGE_SATURATED_MS before any data)."""
+    for r in reads:
+        if r.age_reg_ms == rm.AGE_SATURATED_MS:  # no data yet
+            assert r.capture_ms == 0 and not r.valid, r
+            continue
+        assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r

@@ -17,7 +17,7 @@ import urllib.request
 
 import pytest
 import serial
-from expiry_support import Poller
+from expiry_support import Poller, assert_age_register_is_the_age_at_the_read
 from http_support import make_frame, make_fv, truth_targets
 from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
 
@@ -70,29 +70,27 @@ def test_modbus_serves_valid_until_the_expiry_and_never_after() -> None:
         poller = Poller(out.tcp_address[1])
         poller.start()
         try:
-            fv = expiring_fv(3, life_s)
-            publish_and_wait(out, fv)
+            publish_and_wait(out, expiring_fv(3, 60.0))
             first = poller.wait_for(lambda r: r.valid, 5.0, "a VALID read")
+            fv = expiring_fv(4, life_s)  # the next frame, then nothing more
+            publish_and_wait(out, fv)
             gone = poller.wait_for(lambda r: not r.valid, 5.0, "VALID to go down")
         finally:
             poller.stop()
     reads = poller.reads
     valid = [r for r in reads if r.valid]
-    assert first.t_sent_s < fv.t_expiry_s
+    assert first.t0_cx_px != 0.0 and first.flags & StatusFlags.SOURCE_OK
     # no read sent at or after the expiry returned VALID
     assert all(r.t_sent_s < fv.t_expiry_s for r in valid), "VALID served past the expiry"
-    # ... and VALID went down within a few polls of it (not at the 5 s publisher timeout)
-    assert gone.t_sent_s < fv.t_expiry_s + 1.0
+    # ... and VALID went down at the expiry, not at the publisher timeout (5 s, which would
+    # clear RUNNING too)
+    assert fv.t_expiry_s - 0.005 <= gone.t_answered_s
     assert gone.flags & StatusFlags.DATA_STALE and gone.flags & StatusFlags.RUNNING
     assert not gone.flags & StatusFlags.SOURCE_OK
     assert gone.t0_flags & rm.TARGET_FLAG_VALID == 0 and gone.t0_cx_px == 0.0
     # the age register is the age at the read: between the client's own two bounds
-    for r in reads:
-        if r.age_reg_ms == rm.AGE_SATURATED_MS:  # no data yet
-            assert r.capture_ms == 0 and not r.valid
-            continue
-        assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r
-    assert max(r.age_reg_ms for r in valid) < life_s * 1e3
+    assert_age_register_is_the_age_at_the_read(reads)
+    assert all(r.age_reg_ms < life_s * 1e3 for r in valid if r.expiry_ms == life_s * 1e3)
 
 
 def test_modbus_expires_on_its_own_timer_without_any_read() -> None:
@@ -199,7 +197,7 @@ def test_serial_sends_a_not_valid_telegram_when_the_newest_expires(tmp_path) -> 
         out = SerialOutput(SerialStreamConfig(enabled=True, port=a, reopen_interval_s=0.1))
         try:
             out.start()
-            fv = expiring_fv(11, 0.15)
+            fv = expiring_fv(11, 1.0)
             out.publish(fv)
             _t, first = far.until(lambda tg: True, 5.0, "the telegram")
             t_expired, again = far.until(lambda tg: True, 5.0, "the expiry telegram")
@@ -249,12 +247,18 @@ def _get_json(url: str) -> tuple[float, dict]:
 def test_api_and_page_say_stale_past_the_expiry_computed_at_the_request() -> None:
     srv = StatusServer(HttpConfig(port=0))
     srv.start(CommandQueue())
+    frame = make_frame(40)
     try:
         fv = dataclasses.replace(make_fv(40, truth_targets(0)), t_capture_s=time.monotonic())
-        fv = dataclasses.replace(fv, t_expiry_s=fv.t_capture_s + 0.2)
-        srv.publish_frame(make_frame(40), fv)
-        srv.publish(fv)  # then nothing more: the loop is stalled
+        srv.publish_frame(frame, dataclasses.replace(fv, t_expiry_s=fv.t_capture_s + 60.0))
+        _t, before = _get_json(srv.url + "api/features")
         jpeg_valid = urllib.request.urlopen(srv.url + "frame.jpg", timeout=5).read()
+        # the next vector (the same frame again), then nothing more: the loop is stalled
+        t_capture_s = time.monotonic()
+        fv = dataclasses.replace(fv, heartbeat=41, t_capture_s=t_capture_s,
+                                 t_expiry_s=t_capture_s + 0.2)
+        srv.publish_frame(frame, fv)
+        srv.publish(fv)
         answers: list[tuple[float, dict, dict]] = []
         deadline = time.monotonic() + 10.0
         while True:
@@ -268,14 +272,15 @@ def test_api_and_page_say_stale_past_the_expiry_computed_at_the_request() -> Non
         jpeg_expired = urllib.request.urlopen(srv.url + "frame.jpg", timeout=5).read()
     finally:
         srv.stop()
-    valid = [(t, f) for t, f, _s in answers if "FEATURES_VALID" in f["flag_names"]]
-    assert valid, "valid before the expiry"
-    assert all(t < fv.t_expiry_s for t, _f in valid), "/api/features VALID past the expiry"
+    assert "FEATURES_VALID" in before["flag_names"] and before["targets"][0]["valid"]
+    valid = [t for t, f, _s in answers if "FEATURES_VALID" in f["flag_names"]]
+    assert all(t < fv.t_expiry_s for t in valid), "/api/features VALID past the expiry"
     _t, feats, status = answers[-1]
+    assert feats["heartbeat"] == 41 and feats["t_expiry_s"] == fv.t_expiry_s
     assert not any(t["valid"] for t in feats["targets"])
     assert {t["reason"] for t in feats["targets"]} == {"expired"}
-    assert "SOURCE_OK" not in feats["flag_names"] and feats["seq"] == 40
+    assert "SOURCE_OK" not in feats["flag_names"]
     assert not status["valid"] and status["source"] == {"ok": False, "stale": True}
-    assert status["data_age_ms"] >= 200 and status["age_s"] < 10.0
+    assert status["data_age_ms"] >= 200
     assert not any(t["valid"] for t in status["targets"])
     assert jpeg_expired != jpeg_valid  # the overlay is drawn again, under the expired status

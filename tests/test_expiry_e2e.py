@@ -14,10 +14,9 @@ import os
 import signal
 import time
 
-from expiry_support import Poller, worst_valid_age_ms
+from expiry_support import Poller, assert_age_register_is_the_age_at_the_read, worst_valid_age_ms
 from test_modbus_e2e import START_TIMEOUT_S, Daemon
 
-from daemon import registers as rm
 from daemon.features import StatusFlags
 
 log = logging.getLogger(__name__)
@@ -64,8 +63,4 @@ def test_a_frozen_daemon_never_has_valid_values_served_past_their_expiry(tmp_pat
         assert r.flags & StatusFlags.DATA_STALE and not r.flags & StatusFlags.SOURCE_OK, r
     assert back.t_sent_s > t_cont and back.t0_cx_px != 0.0
     # the age register is the server's age at the read: between the client's own bounds
-    for r in reads:
-        if r.age_reg_ms == rm.AGE_SATURATED_MS:  # no data yet
-            assert r.capture_ms == 0 and not r.valid
-            continue
-        assert max(r.age_at_sent_ms(), 0) - 1 <= r.age_reg_ms <= r.age_at_answer_ms(), r
+    assert_age_register_is_the_age_at_the_read(reads)
