@@ -176,6 +176,7 @@ class RealTimeLoop:
             deadline_misses=self.watchdog.deadline_misses,
             feature_log_lost_lines=log_health.lost_lines, profile=self.control.profile,
             targets=d.targets, desired={k: dict(v) for k, v in self.control.desired.items()},
+            t_expiry_s=t_capture_s + self.watchdog.stale_after_s,  # outputs enforce it
         )
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:
