@@ -182,7 +182,8 @@ def daemon_env(extra: Mapping[str, str | None] | None = None) -> dict[str, str]:
     journal or notify socket inherited from whatever runs the tests; ``extra`` on top (None
     removes a variable)."""
     env = dict(os.environ)
-    for name in ("JOURNAL_STREAM", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
+    for name in ("JOURNAL_STREAM", "NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID",
+                 "SONOTRACK_INSTALLED", "INVOCATION_ID"):
         env.pop(name, None)
     env["PYTHONPATH"] = str(REPO)
     env["OPENCV_NUM_THREADS"] = "1"
@@ -330,6 +331,22 @@ class DaemonProcess:
                 f"{err}\nnotify messages: {notify.received(since_s)[-5:]!r}; "
                 f"exit {self.proc.poll()}"
             ) from None
+
+    def count(self, needle: str) -> int:
+        """How many stderr lines so far hold ``needle``."""
+        return sum(needle in ln for ln in self.lines)
+
+    def port(self, needle: str, timeout_s: float = START_TIMEOUT_S) -> int:
+        """The port number logged right after ``needle`` (e.g. ``"modbus: TCP on
+        127.0.0.1:"``), waiting for that line."""
+        return int(self.wait_for_line(re.compile(re.escape(needle) + r"(\d+)"),
+                                      timeout_s).group(1))
+
+    def http_port(self) -> int:
+        return self.port("status page at http://127.0.0.1:")
+
+    def modbus_port(self) -> int:
+        return self.port("modbus: TCP on 127.0.0.1:")
 
     # ------------------------------------------------------------------ stopping
     def send_signal(self, sig: int) -> None:
