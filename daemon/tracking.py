@@ -20,7 +20,14 @@ from daemon.tracker.acquire import AcquireParams
 from daemon.tracker.dynamics import SnakeDesign, design_snake
 from daemon.tracker.moments import to_mm
 from daemon.tracker.potentials import PotentialParams
-from daemon.tracker.tracker import FrameShapeError, MultiTracker, TargetResult, TrackParams
+from daemon.tracker.tracker import (
+    AcquireJob,
+    AcquireOutcome,
+    FrameShapeError,
+    MultiTracker,
+    TargetResult,
+    TrackParams,
+)
 
 log = logging.getLogger(__name__)
 
@@ -116,10 +123,20 @@ class TrackingPipeline:
 
     def reconfigure(self, settings: Settings) -> None:
         """New parameters, same targets (their contours carry over)."""
+        self.use_prepared(settings, self.prepare(settings))
+
+    def prepare(self, settings: Settings) -> MultiTracker:
+        """A tracker with the new parameters (the slow part of a reconfiguration, which may
+        run off the loop; raises DesignError); ``use_prepared`` then takes it in."""
+        return MultiTracker(track_params(settings))
+
+    def use_prepared(self, settings: Settings, tracker: MultiTracker) -> None:
+        """Take a prepared tracker in (cheap, on the loop): same targets, new parameters."""
         old = self.tracker
         self.settings = settings
-        self.tracker = MultiTracker(track_params(settings))
-        self.tracker.adopt_targets(old)
+        tracker.defer_reacquire = old.defer_reacquire
+        tracker.adopt_targets(old)
+        self.tracker = tracker
         if self.profile not in settings.calibration.profiles:
             self.profile = settings.calibration.active
 
@@ -160,6 +177,41 @@ class TrackingPipeline:
 
     def release(self, target_id: int | None = None) -> None:
         self.tracker.release(target_id)
+
+    # ---------------------------------------------------------------- acquisitions off the loop
+    @property
+    def defer_reacquire(self) -> bool:
+        return self.tracker.defer_reacquire
+
+    @defer_reacquire.setter
+    def defer_reacquire(self, on: bool) -> None:
+        self.tracker.defer_reacquire = on
+
+    def seed_job(self, image: np.ndarray, seed_xy: tuple[float, float] | None,
+                 target_id: int | None = None) -> AcquireJob:
+        """An acquisition (at a seed, or None: automatic) as a job for a worker."""
+        return self.tracker.seed_job(image, seed_xy, target_id)
+
+    def reacquire_job(self, target_id: int, image: np.ndarray) -> AcquireJob | None:
+        return self.tracker.reacquire_job(target_id, image)
+
+    def take_reacquire_wanted(self) -> list[int]:
+        """The lost targets the last frame wanted re-acquired (and forget them)."""
+        wanted = sorted(self.tracker.reacquire_wanted)
+        self.tracker.reacquire_wanted.clear()
+        return wanted
+
+    def adopt(self, job: AcquireJob, outcome: AcquireOutcome) -> TargetFeatures:
+        """Apply a job's outcome computed elsewhere; what it gave, as ``acquire_seed`` says."""
+        tid, acq = self.tracker.adopt(job, outcome)
+        if tid is None:
+            return TargetFeatures(
+                target_id=-1 if job.target_id is None else job.target_id,
+                status=TargetStatus.IDLE,
+                valid=False,
+                reason=f"not acquired: {acq.reason}",
+            )
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
 
     # ---------------------------------------------------------------- frames
     def process(

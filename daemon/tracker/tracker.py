@@ -61,6 +61,7 @@ TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as 
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
+MAX_ADOPT_OVERLAP = 0.05  # most of a new region that may lie on another target when adopted
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +202,99 @@ def check_frame(frame: np.ndarray) -> None:
         raise FrameShapeError(f"frame {frame.shape[1]}x{frame.shape[0]} is too small")
 
 
+@dataclass(frozen=True, slots=True)
+class AcquireJob:
+    """What one acquisition needs, taken from the tracker when it was asked for: plain data,
+    so the pure step (``compute_acquisition``) can run in a worker thread or process while the
+    tracker goes on with the other targets. ``window`` set: a re-acquisition of
+    ``target_id`` around its last centre, on the known image area ``roi``."""
+
+    params: TrackParams
+    frame: np.ndarray
+    seed_xy: tuple[float, float] | None
+    target_id: int | None
+    others: tuple[np.ndarray, ...]  # the other targets' descriptors when the job was made
+    window: tuple[int, int, int, int] | None = None
+    roi: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class AcquireOutcome:
+    """The pure step's answer: the acquisition (frame px) and, for a whole-frame one, the image
+    area it found (the tracker takes it over)."""
+
+    acq: Acquisition
+    roi: np.ndarray | None = None
+    roi_depth: np.ndarray | None = None
+
+
+def exclusion_mask(
+    frame_shape: tuple[int, int], others: tuple[np.ndarray, ...]
+) -> np.ndarray | None:
+    """The regions of ``others`` (descriptors), dilated: where a new target may not lie."""
+    if not others:
+        return None
+    m = np.zeros(frame_shape, np.uint8)
+    for q in others:
+        cv2.fillPoly(m, [np.round(to_points(q, 128)).astype(np.int32)], 1)
+    return cv2.dilate(m, np.ones((7, 7), np.uint8))
+
+
+def compute_acquisition(job: AcquireJob) -> AcquireOutcome:
+    """The expensive, pure part of an acquisition (no tracker state is read or written)."""
+    p = job.params
+    exclude = exclusion_mask(job.frame.shape, job.others)
+    if job.window is None:
+        roi = _area_of(job.frame, p)
+        acq = acquire(job.frame, roi, job.seed_xy, p.potential, p.acquire, exclude=exclude)
+        return AcquireOutcome(acq, roi, area_depth(roi))
+    assert job.roi is not None and job.seed_xy is not None
+    x0, y0, x1, y1 = job.window
+    cx, cy = job.seed_xy
+    acq = acquire(
+        job.frame[y0:y1, x0:x1],
+        job.roi[y0:y1, x0:x1],
+        (cx - x0, cy - y0),
+        p.potential,
+        p.acquire,
+        exclude=None if exclude is None else exclude[y0:y1, x0:x1],
+    )
+    if acq.ok and acq.q is not None:
+        q = acq.q.copy()
+        n = q.shape[0] // 2
+        q[0] += x0
+        q[n] += y0
+        acq = Acquisition(True, q, acq.reason, acq.area_px, acq.harmonics, acq.contrast)
+    return AcquireOutcome(acq)
+
+
+def _area_of(frame: np.ndarray, p: TrackParams) -> np.ndarray:
+    """The image area of a frame: from the configured polygon, or found in the frame."""
+    if p.roi_polygon is not None:
+        m = np.zeros(frame.shape, np.uint8)
+        cv2.fillPoly(m, [np.round(np.asarray(p.roi_polygon)).astype(np.int32)], 1)
+        return m
+    return image_area(frame, p.roi_margin_px)
+
+
+def overlap_fraction(q: np.ndarray, others: list[np.ndarray]) -> float:
+    """The fraction of the region of ``q`` that lies inside any of ``others`` (descriptors),
+    counted on the bounding box of ``q`` only (cheap: the adopt step runs on the loop)."""
+    if not others:
+        return 0.0
+    pts = to_points(q, 128)
+    lo = np.floor(pts.min(axis=0)).astype(int) - 1
+    hi = np.ceil(pts.max(axis=0)).astype(int) + 2
+    size = (int(hi[1] - lo[1]), int(hi[0] - lo[0]))
+    mine = np.zeros(size, np.uint8)
+    cv2.fillPoly(mine, [np.round(pts - lo).astype(np.int32)], 1)
+    theirs = np.zeros(size, np.uint8)
+    for o in others:
+        cv2.fillPoly(theirs, [np.round(to_points(o, 128) - lo).astype(np.int32)], 1)
+    n = np.count_nonzero(mine)
+    return float(np.count_nonzero(mine & theirs)) / n if n else 1.0
+
+
 class MultiTracker:
     """Several targets, one state each; ``step`` returns one TargetResult per target."""
 
@@ -212,6 +306,10 @@ class MultiTracker:
         self._roi_shape: tuple[int, int] | None = None
         self._ops = operators(params.design)
         self.timings = Timings()
+        # True: a lost target is not re-acquired inside ``step``; its id goes into
+        # ``reacquire_wanted`` and the caller runs ``reacquire_job`` elsewhere, then ``adopt``
+        self.defer_reacquire = False
+        self.reacquire_wanted: set[int] = set()
 
     # ------------------------------------------------------------------ state
     @property
@@ -260,36 +358,89 @@ class MultiTracker:
             i += 1
         return i
 
-    def _exclusion(self, frame_shape: tuple[int, int], skip: int | None) -> np.ndarray | None:
-        others = [t for tid, t in self._targets.items() if tid != skip]
-        if not others:
-            return None
-        m = np.zeros(frame_shape, np.uint8)
-        for t in others:
-            pts = to_points(t.q, 128)
-            cv2.fillPoly(m, [np.round(pts).astype(np.int32)], 1)
-        return cv2.dilate(m, np.ones((7, 7), np.uint8))
+    def _others(self, skip: int | None) -> tuple[np.ndarray, ...]:
+        return tuple(t.q for tid, t in sorted(self._targets.items()) if tid != skip)
 
     # ------------------------------------------------------------------ acquisition
     def acquire_seed(
         self, frame: np.ndarray, seed_xy: tuple[float, float] | None, target_id: int | None = None
     ) -> tuple[int | None, Acquisition]:
         """Find a target at a seed (None: nearest the image centre) and start tracking it."""
+        job = self.seed_job(frame, seed_xy, target_id)
+        return self.adopt(job, compute_acquisition(job))
+
+    def seed_job(
+        self, frame: np.ndarray, seed_xy: tuple[float, float] | None, target_id: int | None = None
+    ) -> AcquireJob:
+        """The acquisition at a seed as a job for ``compute_acquisition`` (then ``adopt``)."""
         check_frame(frame)
         tid = self._free_id() if target_id is None else target_id
-        acq = acquire(
-            frame,
-            self.roi(frame, refresh=True),
-            seed_xy,
-            self.params.potential,
-            self.params.acquire,
-            exclude=self._exclusion(frame.shape, tid),
-        )
-        if not acq.ok:
+        return AcquireJob(self.params, frame, seed_xy, target_id, self._others(tid))
+
+    def reacquire_job(self, target_id: int, frame: np.ndarray) -> AcquireJob | None:
+        """The re-acquisition of a lost target as a job: the search radius plus the target's
+        size around its last centre, so a lost target costs a window, not a whole frame."""
+        t = self._targets.get(target_id)
+        if t is None or t.status != STATUS_LOST:
+            return None
+        check_frame(frame)
+        half = int(self.params.acquire.search_radius_px + 2.0 * math.sqrt(max(t.area, 1.0)))
+        cx, cy = t.last_centre
+        h, w = frame.shape
+        x0, y0 = max(int(cx) - half, 0), max(int(cy) - half, 0)
+        x1, y1 = min(int(cx) + half + 1, w), min(int(cy) + half + 1, h)
+        return AcquireJob(self.params, frame, (cx, cy), target_id, self._others(target_id),
+                          (x0, y0, x1, y1), self.roi(frame))
+
+    def adopt(self, job: AcquireJob, out: AcquireOutcome) -> tuple[int | None, Acquisition]:
+        """Apply a computed acquisition (cheap). The other targets may have moved or been
+        added since the job was made: a region overlapping one of them is refused."""
+        acq = out.acq
+        if job.window is not None:
+            return self._adopt_reacquired(job, acq)
+        if out.roi is not None and out.roi.shape == job.frame.shape:
+            self._roi, self._roi_depth, self._roi_shape = out.roi, out.roi_depth, out.roi.shape
+        if not acq.ok or acq.q is None:
             return None, acq
-        q = acq.q
-        self._start(tid, q)
+        tid = self._free_id() if job.target_id is None else job.target_id
+        others = self._others(tid)
+        if not _same(others, job.others):
+            share = overlap_fraction(acq.q, list(others))
+            if share > MAX_ADOPT_OVERLAP:
+                return None, Acquisition(
+                    False, reason=f"region taken meanwhile by another target ({share:.0%})"
+                )
+        self._start(tid, acq.q)
         self._targets[tid].seeded = True
+        return tid, acq
+
+    def _adopt_reacquired(
+        self, job: AcquireJob, acq: Acquisition
+    ) -> tuple[int | None, Acquisition]:
+        tid = job.target_id
+        t = self._targets.get(tid) if tid is not None else None
+        if t is None or t.status != STATUS_LOST:
+            return None, Acquisition(False, reason="target released or tracked meanwhile")
+        if not acq.ok or acq.q is None:
+            return None, Acquisition(False, reason=f"re-acquisition failed: {acq.reason}")
+        # the region found must be the size the target had: a neighbour that merged with it
+        # (the usual cause of the loss) would otherwise be taken for it
+        r = features(acq.q).area / max(t.size_ref or t.area, 1e-9)
+        factor = self.params.reacquire_size_factor
+        if r > factor or r < 1.0 / factor:
+            return None, Acquisition(
+                False, reason=f"re-acquisition refused: region x{r:.2f} the target's size"
+            )
+        others = self._others(tid)
+        if not _same(others, job.others) and overlap_fraction(acq.q, list(others)) > (
+            MAX_ADOPT_OVERLAP
+        ):
+            return None, Acquisition(False, reason="re-acquisition refused: region taken meanwhile")
+        q = acq.q
+        f = features(q)
+        t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
+        t.seeded, t.rise_ref = True, None
+        t.geom = geometry(q, self._ops)
         return tid, acq
 
     def acquire_ellipse(
@@ -379,6 +530,9 @@ class MultiTracker:
         if t.status == STATUS_LOST:
             if p.reacquire and t.guard.blocked:
                 return self._lost(t, t.guard.blocked)
+            if p.reacquire and self.defer_reacquire:
+                self.reacquire_wanted.add(t.target_id)
+                return self._lost(t, "lost: re-acquisition under way")
             if p.reacquire:
                 return self._reacquire(t, frame, roi)
             return self._lost(t, "lost")
@@ -624,39 +778,17 @@ class MultiTracker:
         return TargetResult(t.target_id, STATUS_LOST, False, None, None, None, 0, "", reason)
 
     def _reacquire(self, t: _Target, frame: np.ndarray, roi: np.ndarray) -> TargetResult:
-        """Search around the last centre only: a window of the search radius plus the target's
-        size, so a lost target costs a few ms a frame, not a whole-frame acquisition."""
-        a = self.params.acquire
-        half = int(a.search_radius_px + 2.0 * math.sqrt(max(t.area, 1.0)))
-        cx, cy = t.last_centre
-        h, w = frame.shape
-        x0, y0 = max(int(cx) - half, 0), max(int(cy) - half, 0)
-        x1, y1 = min(int(cx) + half + 1, w), min(int(cy) + half + 1, h)
-        exclude = self._exclusion(frame.shape, t.target_id)
-        acq = acquire(
-            frame[y0:y1, x0:x1],
-            roi[y0:y1, x0:x1],
-            (cx - x0, cy - y0),
-            self.params.potential,
-            a,
-            exclude=None if exclude is None else exclude[y0:y1, x0:x1],
-        )
-        if not acq.ok:
-            return self._lost(t, f"re-acquisition failed: {acq.reason}")
-        # the region found must be the size the target had: a neighbour that merged with it
-        # (the usual cause of the loss) would otherwise be taken for it
-        r = features(acq.q).area / max(t.size_ref or t.area, 1e-9)
-        factor = self.params.reacquire_size_factor
-        if r > factor or r < 1.0 / factor:
-            return self._lost(t, f"re-acquisition refused: region x{r:.2f} the target's size")
-        q = acq.q.copy()
-        n = q.shape[0] // 2
-        q[0] += x0
-        q[n] += y0
-        f = features(q)
-        t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
-        t.seeded, t.rise_ref = True, None
-        t.geom = geometry(q, self._ops)
+        """Re-acquire a lost target here, in the step (see ``reacquire_job`` for the window)."""
+        job = self.reacquire_job(t.target_id, frame)
+        assert job is not None
+        tid, acq = self.adopt(job, compute_acquisition(job))
+        if tid is None:
+            return self._lost(t, acq.reason)
         return TargetResult(
-            t.target_id, STATUS_ACQUIRING, False, None, q, None, 0, "", "re-acquired"
+            t.target_id, STATUS_ACQUIRING, False, None, t.q, None, 0, "", "re-acquired"
         )
+
+
+def _same(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
+    """The same contours (the same objects: a target's q is replaced, never changed in place)."""
+    return len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))

@@ -1,0 +1,175 @@
+"""Acquisitions off the loop's thread: seeds (Modbus, page), auto-acquisition, re-acquisition.
+
+The tracker splits an acquisition in two (``daemon.tracker.tracker``): a pure ``compute`` on a
+job (the frame, the seed, the other targets' contours when it was asked for) that runs in one
+worker here, and a cheap ``adopt`` the loop applies between frames (it re-checks that the new
+region does not lie on a target acquired or moved meanwhile). The loop goes on tracking the
+other targets at its rate while a job runs. Each job has its own budget
+(``ACQUIRE_BUDGET_S``): a result that comes later is dropped with one WARNING.
+
+The worker is a thread by default (``WORKER_KIND``); ``"process"`` runs the same jobs in a
+process of its own. ``bench/acquire_stall.py`` measures both: see the figures there.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import time
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+from daemon.errors import SonotrackError
+from daemon.tracker.tracker import AcquireJob, AcquireOutcome, compute_acquisition
+
+log = logging.getLogger("sonotrack.service")
+
+#: "thread" or "process" (measured in bench/acquire_stall.py)
+WORKER_KIND = "thread"
+#: seconds a job may take, from its submission to its adoption; later results are dropped
+ACQUIRE_BUDGET_S = 1.0
+#: jobs waiting or running at most (more seeds are refused: the operator clicks again)
+MAX_PENDING = 4
+
+
+def _worker_init() -> None:
+    """Run in the worker (thread or process): below the loop's priority, OpenCV on one thread."""
+    from daemon.autoacquire import yield_to_the_loop
+
+    yield_to_the_loop()
+    if multiprocessing.parent_process() is not None:
+        import cv2
+
+        cv2.setNumThreads(1)
+
+
+def _warm() -> bool:
+    return True
+
+
+@dataclass(slots=True)
+class _Pending:
+    future: Future[AcquireOutcome]
+    job: AcquireJob
+    what: str  # "seed", "auto" or "reacquire"
+    t_submit_s: float
+
+
+class Acquisitions:
+    """One worker, its pending jobs, and their adoption into ``pipeline`` on the loop."""
+
+    def __init__(self, pipeline: Any, kind: str = WORKER_KIND,
+                 budget_s: float = ACQUIRE_BUDGET_S) -> None:
+        self.pipeline = pipeline
+        self.kind = kind
+        self.budget_s = budget_s
+        self.adopted = 0
+        self.dropped = 0
+        self._executor: Executor | None = None
+        self._pending: list[_Pending] = []
+
+    # ------------------------------------------------------------------ the worker
+    def _pool(self) -> Executor:
+        if self._executor is None:
+            if self.kind == "process":
+                ctx = multiprocessing.get_context("forkserver")
+                self._executor = ProcessPoolExecutor(1, mp_context=ctx, initializer=_worker_init)
+            else:
+                self._executor = ThreadPoolExecutor(1, "acquire", initializer=_worker_init)
+        return self._executor
+
+    def start(self) -> None:
+        """Start the worker now (a process takes a while to import numpy and OpenCV)."""
+        self._pool().submit(_warm)
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Drop the pending jobs and stop the worker (a running job is not waited for)."""
+        for p in self._pending:
+            p.future.cancel()
+        self._pending = []
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    # ------------------------------------------------------------------ jobs
+    def busy(self, what: str | None = None) -> bool:
+        return any(what is None or p.what == what for p in self._pending)
+
+    def in_flight(self, target_id: int) -> bool:
+        return any(p.job.target_id == target_id for p in self._pending)
+
+    def submit(self, job: AcquireJob, what: str, now_s: float | None = None) -> bool:
+        """Hand ``job`` to the worker; False when too many are waiting."""
+        if len(self._pending) >= MAX_PENDING:
+            log.warning("acquisition refused: %d already under way", len(self._pending))
+            return False
+        fut = self._pool().submit(compute_acquisition, job)
+        self._pending.append(_Pending(fut, job, what, time.monotonic() if now_s is None
+                                      else now_s))
+        return True
+
+    def cancel(self, target_id: int | None) -> None:
+        """Forget the jobs for ``target_id`` (None: all): it was released meanwhile."""
+        keep = []
+        for p in self._pending:
+            if target_id is None or p.job.target_id == target_id:
+                p.future.cancel()
+            else:
+                keep.append(p)
+        self._pending = keep
+
+    def reacquire(self, frame: Any) -> None:
+        """Start a re-acquisition for every lost target the tracker asked for (one each)."""
+        for tid in self.pipeline.take_reacquire_wanted():
+            if self.in_flight(tid):
+                continue
+            job = self.pipeline.reacquire_job(tid, frame)
+            if job is not None:
+                self.submit(job, "reacquire")
+
+    def adopt_ready(self, now_s: float) -> int:
+        """Adopt every finished job (between frames, on the loop); drop those over budget."""
+        if not self._pending:
+            return 0
+        done, keep = [], []
+        for p in self._pending:
+            (done if p.future.done() else keep).append(p)
+            if not p.future.done() and now_s - p.t_submit_s > self.budget_s:
+                keep.pop()
+                p.future.cancel()
+                self.dropped += 1
+                log.warning("%s acquisition dropped: not done within its %.0f ms budget",
+                            p.what, self.budget_s * 1e3)
+        self._pending = keep
+        for p in done:
+            self._adopt(p)
+        return len(done)
+
+    def _adopt(self, p: _Pending) -> None:
+        try:
+            out = p.future.result()
+        except Exception as err:  # a worker that died, or a bug in the pure step: fail safe
+            log.error("%s acquisition failed in the worker: %s: %s", p.what,
+                      type(err).__name__, err)
+            return
+        if p.what == "auto" and list(self.pipeline.targets):
+            return  # a target was acquired meanwhile (a seed): the search is moot
+        try:
+            r = self.pipeline.adopt(p.job, out)
+        except (SonotrackError, ValueError) as err:
+            log.warning("%s acquisition not adopted: %s", p.what, err)
+            return
+        self.adopted += 1
+        _log_adopted(p, r)
+
+
+def _log_adopted(p: _Pending, r: Any) -> None:
+    if p.what == "seed" and p.job.seed_xy is not None:
+        x, y = p.job.seed_xy
+        log.info("acquire at (%.1f, %.1f) px: target %d %s", x, y, r.target_id,
+                 r.reason or r.status)
+    elif p.what == "auto" and r.valid is False and r.reason == "acquired":
+        log.info("target %d acquired automatically", r.target_id)
+    elif p.what == "reacquire":
+        log.debug("target %d: %s", r.target_id, r.reason)
