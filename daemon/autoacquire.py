@@ -1,9 +1,9 @@
 """Auto-acquisition (``loop.auto_acquire``) off the loop's thread of control.
 
-When no target is tracked, the (slow) search runs in a worker thread at most every
-``AUTO_ACQUIRE_INTERVAL_S`` so the loop keeps its deadline; the loop does not touch the
-tracker while it runs. With a source read as fast as possible (no clock to keep) it runs in
-the loop on the frame at hand.
+When no target is tracked, the (slow) search runs in the acquisition worker
+(``daemon.acquirer``) at most every ``AUTO_ACQUIRE_INTERVAL_S`` so the loop keeps its deadline;
+the loop adopts the region found between frames. With a source read as fast as possible (no
+clock to keep) it runs in the loop on the frame at hand.
 """
 
 from __future__ import annotations
@@ -40,40 +40,37 @@ def yield_to_the_loop() -> None:
 
 
 class AutoAcquirer:
-    """Starts a search for a target when none is tracked; ``busy`` while it runs."""
+    """Starts a search for a target when none is tracked; ``busy`` while it runs. The search
+    is a job of ``acquisitions`` (``daemon.acquirer``): the loop adopts what it finds."""
 
-    def __init__(self, pipeline: Any) -> None:
+    def __init__(self, pipeline: Any, acquisitions: Any = None) -> None:
         self.pipeline = pipeline
+        self.acquisitions = acquisitions
         self.enabled = True
-        self._thread: threading.Thread | None = None
         self._next_s = 0.0
 
     def busy(self) -> bool:
-        if self._thread is not None and not self._thread.is_alive():
-            self._thread = None
-        return self._thread is not None
+        return self.acquisitions is not None and self.acquisitions.busy("auto")
 
     def maybe_start(self, image: Any, now_s: float, in_loop: bool) -> None:
         """Search on ``image`` if due and no target is tracked (``in_loop``: right here)."""
-        if not self.enabled or now_s < self._next_s:
+        if not self.enabled or now_s < self._next_s or self.busy():
             return
         if list(getattr(self.pipeline, "targets", [])):
             return
         self._next_s = now_s + AUTO_ACQUIRE_INTERVAL_S
-        if in_loop:
+        if in_loop or self.acquisitions is None:
             self._acquire(image)
             return
-        self._thread = threading.Thread(
-            target=self._acquire, args=(image,), name="auto-acquire", daemon=True
-        )
-        self._thread.start()
+        try:
+            self.acquisitions.submit(self.pipeline.seed_job(image, None), "auto", now_s)
+        except (SonotrackError, ValueError) as err:
+            log.warning("auto-acquisition failed: %s", err)
 
     def join(self, timeout_s: float) -> None:
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        """Kept for callers of the thread this used to run (the worker is closed elsewhere)."""
 
     def _acquire(self, image: Any) -> None:
-        yield_to_the_loop()
         try:
             found = self.pipeline.auto_acquire(image)
         except (SonotrackError, ValueError) as err:

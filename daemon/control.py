@@ -34,6 +34,8 @@ class Control:
         self.desired: dict[int, dict[str, float]] = {}
         self.profile: str = getattr(pipeline, "profile", settings.calibration.active)
         self.recorder: Output | None = None
+        #: the acquisition worker (``daemon.acquirer.Acquisitions``); None: acquire right here
+        self.acquisitions: Any = None
 
     def handle(self, image: Any) -> None:
         """Apply every queued command (``image``: the last good frame's, for acquisitions);
@@ -70,16 +72,24 @@ class Control:
         if isinstance(c, cmd.AcquireSeed):
             if image is None:
                 raise ValueError("no frame yet to acquire on")
+            if self.acquisitions is not None:  # the loop adopts the result when it is ready
+                job = self.pipeline.seed_job(image, (c.x_px, c.y_px), c.target_id)
+                self.acquisitions.submit(job, "seed")
+                return
             r = self.pipeline.acquire_seed(image, c.x_px, c.y_px, c.target_id)
             log.info("acquire at (%.1f, %.1f) px: target %d %s", c.x_px, c.y_px, r.target_id,
                      r.reason or r.status)
         elif isinstance(c, cmd.AcquireEllipse):
+            if self.acquisitions is not None and c.target_id is not None:
+                self.acquisitions.cancel(c.target_id)  # the ellipse replaces a pending seed
             r = self.pipeline.acquire_ellipse(
                 image, c.cx_px, c.cy_px, c.a_px, c.b_px, c.theta_deg, c.target_id
             )
             log.info("acquire ellipse at (%.1f, %.1f) px: target %d %s", c.cx_px, c.cy_px,
                      r.target_id, r.reason or r.status)
         elif isinstance(c, cmd.Release):
+            if self.acquisitions is not None:
+                self.acquisitions.cancel(c.target_id)
             self.pipeline.release(c.target_id)
             log.info("released %s", "all targets" if c.target_id is None else
                      f"target {c.target_id}")

@@ -15,6 +15,7 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any
 
+from daemon.acquirer import Acquisitions
 from daemon.autoacquire import AutoAcquirer
 from daemon.config import CalibrationProfile
 from daemon.control import Control
@@ -41,6 +42,11 @@ STATUS_INTERVAL_S = 1.0
 SUMMARY_INTERVAL_S = 60.0
 #: at most one "frame not valid" line this often (a damaged source must not flood the journal)
 BAD_FRAME_LOG_INTERVAL_S = 10.0
+#: a tick without a frame waits this many periods at most (the heartbeat's cadence)
+HEARTBEAT_PERIODS = 1.25
+#: the wait for a frame ends this long after the data's expiry, so the not-valid heartbeat
+#: goes out at once (the condition variable's timeout is precise to well under a millisecond)
+EXPIRY_SLACK_S = 0.0005
 
 
 def calibration_loaded(settings: Settings, profile: str) -> bool:
@@ -53,7 +59,8 @@ class RealTimeLoop:
     """frame -> track -> publish. The parts it works with are handed to it."""
 
     def __init__(self, settings: Settings, pipeline: Any, feed: Feed, fanout: Fanout,
-                 control: Control, watchdog: DeadlineWatchdog, notifier: Notifier) -> None:
+                 control: Control, watchdog: DeadlineWatchdog, notifier: Notifier,
+                 acquisitions: Acquisitions | None = None) -> None:
         self.settings = settings
         self.pipeline = pipeline
         self.feed = feed
@@ -61,7 +68,10 @@ class RealTimeLoop:
         self.control = control
         self.watchdog = watchdog
         self.notifier = notifier
-        self.auto = AutoAcquirer(pipeline)
+        self.acquisitions = acquisitions if acquisitions is not None else Acquisitions(pipeline)
+        if control.acquisitions is None:
+            control.acquisitions = self.acquisitions
+        self.auto = AutoAcquirer(pipeline, self.acquisitions)
         self.auto.enabled = settings.loop.auto_acquire
         self.reload_failed = False
         self.heartbeat = 0
@@ -90,18 +100,28 @@ class RealTimeLoop:
 
     # ------------------------------------------------------------------ one iteration
     def tick(self, stopping: Any = None) -> FeatureVector | None:
-        """Wait for a frame (at most ~1.25 periods), process it or publish a heartbeat;
-        ``stopping()`` true after the wait: return at once."""
-        frame = self.feed.take(self.period_s * 1.25)
+        """Wait for a frame (at most ~1.25 periods, or until the data's expiry if sooner),
+        process it or publish a heartbeat; ``stopping()`` true after the wait: return at once.
+        Between frames: adopt finished acquisitions, apply commands."""
+        frame = self.feed.take(self.wait_s(time.monotonic()))
         if stopping is not None and stopping():
             return None
         t_start_s = time.monotonic()
-        if not self.auto.busy():  # else the tracker is acquiring: commands wait a frame
-            image = self.last_frame.image if self.last_frame is not None else None
-            self.control.handle(image)
+        self.acquisitions.adopt_ready(t_start_s)
+        image = self.last_frame.image if self.last_frame is not None else None
+        self.control.handle(image)
         fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
         self.housekeeping(time.monotonic())
         return fv
+
+    def wait_s(self, now_s: float) -> float:
+        """How long to wait for a frame: the heartbeat's cadence, cut short to end just after
+        the newest data expires (the not-valid heartbeat then goes out on time)."""
+        wait = self.period_s * HEARTBEAT_PERIODS
+        expiry = self.watchdog.expiry_s()
+        if expiry is not None and not self._was_stale and expiry >= now_s - EXPIRY_SLACK_S:
+            wait = min(wait, max(expiry - now_s, 0.0) + EXPIRY_SLACK_S)
+        return wait
 
     def process(self, frame: Frame, t_start_s: float) -> FeatureVector:
         bad = str(frame.meta.get("bad", "")) if frame.meta else ""
@@ -128,13 +148,15 @@ class RealTimeLoop:
         """The targets of a good frame, or why the tracker could not give them."""
         if self.control.paused:
             return self._idle_targets(), ""
-        if self.auto.busy():
-            return (), ""  # no target yet: the worker is searching for one
-        self.auto.maybe_start(frame.image, t_start_s, in_loop=self.feed.lossless)
-        if self.auto.busy():
-            return (), ""
+        in_loop = self.feed.lossless  # no clock to keep: acquire right here, reproducibly
+        self.auto.maybe_start(frame.image, t_start_s, in_loop=in_loop)
+        if hasattr(self.pipeline, "defer_reacquire"):
+            self.pipeline.defer_reacquire = not in_loop
         try:
-            return tuple(self.pipeline.process(frame, self._budget_for(frame))), ""
+            targets = tuple(self.pipeline.process(frame, self._budget_for(frame)))
+            if not in_loop:
+                self.acquisitions.reacquire(frame.image)
+            return targets, ""
         except SonotrackError as err:  # the pipeline promises not to; fail safe anyway
             return (), str(err)
         except (ValueError, TypeError) as err:

@@ -22,8 +22,10 @@ from __future__ import annotations
 import importlib
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+from pydantic import BaseModel
 
 from daemon import __version__, registry
 from daemon.commands import CommandQueue
@@ -203,6 +205,143 @@ def restart_sections(
     return new, missed
 
 
+def claims(cfg: Any) -> frozenset[str]:
+    """What a section's output holds exclusively: every non-zero ``port`` or ``device`` of
+    its enabled parts (a TCP port, a serial device). Two outputs with a claim in common cannot
+    run side by side: the old must close before the new can open."""
+    out: set[str] = set()
+
+    def walk(m: Any) -> None:
+        if getattr(m, "enabled", True) is False:
+            return
+        for name, value in m:
+            if isinstance(value, BaseModel):
+                walk(value)
+            elif name in ("port", "device") and value not in (0, "", None):
+                out.add(f"{name}:{value}")
+
+    if isinstance(cfg, BaseModel):
+        walk(cfg)
+    return frozenset(out)
+
+
+@dataclass(slots=True)
+class OutputPlan:
+    """A reload's outputs, built and started beside the running ones (off the loop).
+
+    ``replace``: section -> its new outputs (started; empty: the section is now off), swapped
+    in by ``swap`` between two ticks; ``handover``: the sections whose new output needs what
+    the old one holds (the same port): the old is closed first, then the new started
+    (``hand_over``); ``settings``: what will be in force; ``missed``: for the reload's line."""
+
+    settings: Any
+    old: Any
+    replace: dict[str, list[Output]]
+    handover: list[registry.OutputDriver]
+    missed: list[str]
+    handed: dict[str, list[Output]] = field(default_factory=dict)  # set by ``swap``
+
+
+def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
+                 old: Settings) -> OutputPlan:
+    """Build and start the changed sections' outputs beside the old ones. If one that restores
+    cannot start, none of the new ones is used (they are stopped) and every such section
+    keeps the old settings; one that does not restore keeps its old output and settings."""
+    changed = [d for d in registry.output_drivers() if not d.recording
+               and getattr(new, d.section) != getattr(old, d.section)]
+    replace: dict[str, list[Output]] = {}
+    handover: list[registry.OutputDriver] = []
+    missed: list[str] = []
+    failed, keep_old = False, []
+    for d in changed:
+        if claims(getattr(new, d.section)) & claims(getattr(old, d.section)) and \
+                fanout.of_section(d.section):
+            handover.append(d)
+            continue
+        try:
+            out = build_section(d, new)
+            if out is not None:
+                _start(out, commands)
+            replace[d.section] = [] if out is None else [out]
+        except OutputError as err:
+            log.error("output %s not restarted with these settings (%s); the old one goes on",
+                      d.section, err)
+            failed = failed or d.restore_on_failure
+            keep_old.append(d)
+    if failed:
+        _stop_all([o for outs in replace.values() for o in outs])
+        replace, handover = {}, []
+        restore = [d for d in registry.output_drivers() if d.restore_on_failure and not d.recording]
+        keep_old += restore
+        missed.append(f"outputs (they keep the old {_listed([d.section for d in restore])} "
+                      "settings)")
+    for d in keep_old:
+        if not d.restore_on_failure:
+            missed.append(f"{d.section} output (it keeps the old settings)")
+    if keep_old:
+        new = new.model_copy(update={d.section: getattr(old, d.section) for d in keep_old})
+    return OutputPlan(new, old, replace, handover, missed)
+
+
+def swap(fanout: Fanout, plan: OutputPlan) -> list[Output]:
+    """Between two ticks (cheap): the new outputs take the old ones' places; the handover
+    sections' old outputs leave the fan-out (into ``plan.handed``, for ``hand_over``). Returns
+    the replaced old outputs, for ``stop_outputs`` off the loop."""
+    gone: list[Output] = []
+    for d in plan.handover:
+        plan.handed[d.section] = fanout.of_section(d.section)
+        for o in plan.handed[d.section]:
+            fanout.detach(o)
+    for section, outs in plan.replace.items():
+        olds = fanout.of_section(section)
+        gone += olds
+        for o in olds:
+            fanout.detach(o)
+        for o in outs:
+            fanout.attach(o, section)
+    return gone
+
+
+def hand_over(fanout: Fanout, commands: CommandQueue, plan: OutputPlan,
+              attach: Callable[[Callable[[], None]], None]) -> tuple[Any, list[str]]:
+    """The handover sections (off the loop): close the old output, start the new one; if it
+    cannot start, start the old settings again. ``attach(fn)`` runs ``fn`` on the loop between
+    ticks (it adds the output to the fan-out). Returns the settings in force and what missed."""
+    settings, missed = plan.settings, []
+    for d in plan.handover:
+        _stop_all(plan.handed.get(d.section, []))
+        out = _try_start(d, settings, commands, restoring=True)
+        if out is False:
+            settings = settings.model_copy(update={d.section: getattr(plan.old, d.section)})
+            missed.append(f"{d.section} output (it keeps the old settings)")
+            out = _try_start(d, settings, commands, restoring=False)
+            if out is False:
+                log.error("old %s output could not be restored either", d.section)
+                continue
+        if out is not None:
+            attach(lambda out=out, section=d.section: fanout.attach(out, section))
+    return settings, missed
+
+
+def _try_start(driver: registry.OutputDriver, settings: Settings, commands: CommandQueue,
+               restoring: bool) -> Output | None | bool:
+    """The section's output built and started; None: disabled; False: it could not start."""
+    try:
+        out = build_section(driver, settings)
+        if out is not None:
+            _start(out, commands)
+        return out
+    except OutputError as err:
+        log.error("output %s not restarted with these settings (%s)%s", driver.section, err,
+                  "; restoring the old" if restoring else "")
+        return False
+
+
+def stop_outputs(outs: list[Output]) -> None:
+    """Stop outputs taken out of the fan-out (off the loop: a child process takes a while)."""
+    _stop_all(outs)
+
+
 def _restart_section(fanout: Fanout, commands: CommandQueue, driver: registry.OutputDriver,
                      settings: Settings, restoring: bool) -> bool:
     """Stop the section's outputs and start it with ``settings``; False if it cannot."""
@@ -258,6 +397,19 @@ class Fanout:
         self.outputs.append(out)
         if section is not None:
             self.sections[id(out)] = section
+
+    def attach(self, out: Output, section: str | None = None) -> None:
+        """Hand vectors to ``out`` (already started) from now on."""
+        self.outputs.append(out)
+        if section is not None:
+            self.sections[id(out)] = section
+
+    def detach(self, out: Output) -> None:
+        """Stop handing vectors to ``out`` (the caller stops it)."""
+        if out in self.outputs:
+            self.outputs.remove(out)
+            self._failing.discard(id(out))
+            self.sections.pop(id(out), None)
 
     def remove(self, out: Output) -> None:
         if out in self.outputs:

@@ -18,17 +18,22 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from daemon import __version__
+from daemon.acquirer import Acquisitions
 from daemon.capture import CaptureThread, LatestFrameSlot
-from daemon.config import load_settings, settings_checksum
+from daemon.config import settings_checksum
 from daemon.control import Control
-from daemon.errors import SonotrackError
 from daemon.features import FeatureVector
 from daemon.feed import Feed
 from daemon.frames import Frame, FrameSource
-from daemon.logsetup import set_level
 from daemon.loop import RealTimeLoop
 from daemon.notify import Notifier, watchdog_interval_s
-from daemon.outputs import Fanout, Output, build_sections, identity, restart_sections
+from daemon.outputs import (
+    Fanout,
+    Output,
+    build_sections,
+    identity,
+)
+from daemon.reload import Reloader
 from daemon.sources import CAPTURE_READ_TIMEOUT_S, build_source
 from daemon.watchdog import DeadlineWatchdog
 
@@ -39,7 +44,6 @@ if TYPE_CHECKING:
 __all__ = ["Service", "build_source"]
 
 log = logging.getLogger("sonotrack.service")
-
 
 class Service:
     """Build, ``start()``, ``run()``, ``close()``.
@@ -78,14 +82,17 @@ class Service:
                 self.fanout.sections[id(out)] = section
         self.notifier = notifier if notifier is not None else Notifier()
         self.control = Control(settings, pipeline, self.fanout)
+        self.acquisitions = Acquisitions(pipeline)
+        self.control.acquisitions = self.acquisitions
         self.watchdog = DeadlineWatchdog(1.0 / settings.loop.fps, settings.loop.stale_periods,
                                          watchdog_interval_s(), time.monotonic())
         self.loop = RealTimeLoop(settings, pipeline, self.feed, self.fanout, self.control,
-                                 self.watchdog, self.notifier)
+                                 self.watchdog, self.notifier, self.acquisitions)
         self._record_dir = record_dir
         self._stop = threading.Event()
         self._reload = threading.Event()
         self._started = False
+        self.reloader = Reloader(self)
 
     # ------------------------------------------------------------------ the parts' state
     @property
@@ -137,6 +144,7 @@ class Service:
         if self._record_dir:
             self.control.start_recording(self._record_dir)
         self.notifier.status("starting: waiting for the first frame")
+        self.acquisitions.start()
         self.feed.start()
 
     def request_stop(self) -> None:
@@ -156,7 +164,8 @@ class Service:
         while not self._stop.is_set():
             if self._reload.is_set():
                 self._reload.clear()
-                self.reload()
+                self.reloader.begin()
+            self.reloader.between_ticks()
             self.tick()
             ticks += 1
             if max_ticks is not None and ticks >= max_ticks:
@@ -168,7 +177,8 @@ class Service:
         self._stop.set()
         if not self.feed.stop(1.0):
             log.warning("capture thread did not stop within 1 s")
-        self.loop.auto.join(1.0)
+        self.acquisitions.close(1.0)
+        self.reloader.join(10.0)  # outputs it started are stopped with the others
         w = self.watchdog
         if self._started:
             self.fanout.event("stop", frames=w.frames, deadline_misses=w.deadline_misses,
@@ -181,38 +191,8 @@ class Service:
 
     # ------------------------------------------------------------------ reload (SIGHUP)
     def reload(self) -> bool:
-        """Re-read the configuration file; refuse a bad one (one line), keep the old one."""
-        self.notifier.reloading()
-        try:
-            return self._reload_from(self.config_path)
-        finally:
-            self.notifier.ready(self.loop.status_text(time.monotonic()))
-
-    def _reload_from(self, path: Path | None) -> bool:
-        old = self.settings
-        try:
-            new = load_settings(path)
-            source_change = new.source != old.source or new.loop.fps != old.loop.fps
-            new_source = build_source(new, path) if source_change else None
-            self.pipeline.reconfigure(new)
-        except SonotrackError as err:
-            self._refuse(err)
-            return False
-        if new.calibration.active != old.calibration.active:
-            self.pipeline.select_profile(new.calibration.active)
-        self.control.profile = getattr(self.pipeline, "profile", new.calibration.active)
-        set_level(new.logging.level)
-        self.watchdog.reconfigure(1.0 / new.loop.fps, new.loop.stale_periods)
-        if new_source is not None:
-            self.feed.replace(*new_source)
-        # parts that could not take the new settings: the reload counts as failed (ERROR bit,
-        # CONFIG_RELOAD_FAILED) until a good one, and the settings say what really runs
-        new, missed = restart_sections(self.fanout, self.commands, new, old)
-        self.control.watch_recording()  # a restarted status page follows the recording too
-        self._use(new)
-        self.loop.reload_failed = bool(missed)
-        self._log_reloaded(path, missed)
-        return True
+        """Re-read the configuration file now (``daemon.reload``); False: refused."""
+        return self.reloader.reload()
 
     def _use(self, settings: Settings) -> None:
         """Hand the settings in force to every part (outputs learn the new identity)."""
@@ -220,21 +200,4 @@ class Service:
         self.control.settings = settings
         self.loop.reconfigure(settings)
         self.fanout.set_identity(identity(settings))
-
-    def _log_reloaded(self, path: Path | None, missed: list[str]) -> None:
-        checksum = settings_checksum(self.settings)
-        where, profile = path or "<built-in default>", self.control.profile
-        if missed:
-            log.error("configuration reloaded from %s except the %s (checksum %08x, profile %r)",
-                      where, " and the ".join(missed), checksum, profile)
-        else:
-            log.info("configuration reloaded from %s (checksum %08x, profile %r)",
-                     where, checksum, profile)
-        self.fanout.event("reload", config=str(path or ""), config_checksum=checksum,
-                          profile=profile)
-
-    def _refuse(self, err: Exception) -> None:
-        self.loop.reload_failed = True
-        log.error("configuration reload refused, the running configuration stays: %s", err)
-        self.fanout.event("reload_refused", error=str(err))
 

@@ -82,6 +82,12 @@ class DeadlineWatchdog:
             return True
         return now_s - self.last_capture_s > self.stale_after_s
 
+    def expiry_s(self) -> float | None:
+        """When the newest frame's data goes stale (None: no frame yet, stale already)."""
+        if self.last_capture_s is None:
+            return None
+        return self.last_capture_s + self.stale_after_s
+
     def missed_recently(self, now_s: float) -> bool:
         return self._last_miss_s is not None and now_s - self._last_miss_s <= self.MISS_FLAG_S
 
