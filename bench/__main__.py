@@ -19,6 +19,7 @@ BENCHES = {
     "soak": "bench.soak",
     "modbus": "bench.modbus_load",
     "viewer": "bench.viewer",
+    "stall": "bench.loop_stall",
 }
 
 

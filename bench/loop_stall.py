@@ -1,0 +1,200 @@
+"""Loop stall: the worst gap between two of the loop's publications (``t_publish_s``) while
+acquisitions run and while reloads change the outputs, before (in the loop) and after (worker
+thread or process; reload prepared off the loop and swapped between ticks); and how late the
+not-valid heartbeat comes after the data's expiry when the source goes silent.
+
+``Service.run`` in a thread on the phantom (25 fps, the "distractor" sequence), the status
+page and the Modbus TCP server (child process) on loopback. ``SONOTRACK_STALL_N`` sets the
+repetitions (default 5).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from daemon import commands as cmd
+from daemon.config import load_settings
+from daemon.outputs import OutputBase
+from daemon.service import Service
+
+N = int(os.environ.get("SONOTRACK_STALL_N", "5"))
+
+
+class _Watch(OutputBase):
+    name = "watch"
+
+    def __init__(self) -> None:
+        self.ts: list[float] = []
+        self.frame = None
+        self.cv = threading.Condition()
+
+    def publish_frame(self, frame, fv) -> None:
+        self.frame = frame
+
+    def publish(self, fv) -> None:
+        with self.cv:
+            self.ts.append(fv.t_publish_s)
+            self.cv.notify_all()
+
+    def wait(self, pred, timeout_s: float) -> bool:
+        with self.cv:
+            return self.cv.wait_for(pred, timeout_s)
+
+    def gap_ms(self, t0: float, t1: float) -> float:
+        ts = [t for t in self.ts if t0 <= t <= t1]
+        return max((b - a for a, b in zip(ts, ts[1:], strict=False)), default=0.0) * 1e3
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _write(cfg: Path, http: int, modbus: int) -> None:
+    cfg.write_text(
+        '[source.phantom]\nsequence = "distractor"\n[loop]\nauto_acquire = false\n'
+        "[feature_log]\nenabled = false\n"
+        f'[modbus.tcp]\nhost = "127.0.0.1"\nport = {modbus}\n'
+        f'[http]\nhost = "127.0.0.1"\nport = {http}\n'
+    )
+
+
+def _start(cfg: Path, kind: str):
+    w = _Watch()
+    svc = Service(load_settings(cfg), config_path=cfg)
+    svc.acquisitions.kind = kind
+    svc.fanout.outputs.append(w)
+    svc.start()
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    w.wait(lambda: w.frame is not None and len(w.ts) > 25, 20.0)
+    return svc, w, th
+
+
+def _stop(svc, th) -> None:
+    svc.request_stop()
+    th.join(5.0)
+    svc.close()
+
+
+def _acquisitions(kind: str) -> list[float]:
+    """Worst gap around each seed; ``kind`` "loop": acquired on the loop (as before)."""
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "c.toml"
+        _write(cfg, 0, _port())
+        svc, w, th = _start(cfg, "thread" if kind == "loop" else kind)
+        if kind == "loop":
+            svc.control.acquisitions = None
+        gaps = []
+        try:
+            for _ in range(N):
+                t = next(t for t in w.frame.truth if t.kind == "distractor")
+                n = svc.acquisitions.adopted
+                t0 = time.monotonic()
+                svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 1))
+                if kind == "loop":
+                    w.wait(lambda: 1 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
+                else:
+                    w.wait(lambda n=n: svc.acquisitions.adopted > n, 5.0)
+                k = len(w.ts)
+                w.wait(lambda k=k: len(w.ts) > k + 5, 5.0)
+                gaps.append(w.gap_ms(t0, time.monotonic()))
+                svc.commands.submit(cmd.Release(1))
+                k = len(w.ts)
+                w.wait(lambda k=k: len(w.ts) > k + 10 and 1 not in svc.pipeline.targets, 5.0)
+        finally:
+            _stop(svc, th)
+        return gaps
+
+
+def _reloads(how: str, same_port: bool, section: str) -> list[float]:
+    """Worst gap around each reload changing ``section``'s output; ``how`` "loop": the
+    reload done on the loop's thread between two ticks (as before), "run": SIGHUP's path."""
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "c.toml"
+        ports = {"http": _port(), "modbus": _port()}
+        _write(cfg, ports["http"], ports["modbus"])
+        svc, w, th = _start(cfg, "thread")
+        gaps = []
+        try:
+            for _ in range(N):
+                if not same_port:
+                    ports[section] = _port()
+                text = cfg.read_text()
+                _write(cfg, ports["http"], ports["modbus"])
+                if same_port:  # another setting of the section, same port
+                    key = "stream_fps" if section == "http" else "unit_id"
+                    val = 5 + len(gaps) % 2 if section == "http" else 2 + len(gaps) % 2
+                    head = "[http]\n" if section == "http" else "[modbus]\n"
+                    cfg.write_text(cfg.read_text().replace(head, f"{head}{key} = {val}\n", 1)
+                                   if section == "http" else
+                                   cfg.read_text() + f"[modbus]\n{key} = {val}\n")
+                del text
+                t0 = time.monotonic()
+                if how == "loop":
+                    done = threading.Event()
+                    svc.reloader._between.append(lambda done=done: (svc.reload(), done.set()))
+                    done.wait(15.0)
+                else:
+                    svc.request_reload()
+                    time.sleep(0.05)
+                    w.wait(lambda: svc.reloader._reload_thread is None, 15.0)
+                k = len(w.ts)
+                w.wait(lambda k=k: len(w.ts) > k + 10, 5.0)
+                gaps.append(w.gap_ms(t0, time.monotonic()))
+        finally:
+            _stop(svc, th)
+        return gaps
+
+
+def _stale_late() -> list[float]:
+    """ms from the data's expiry to the first not-valid heartbeat, the source stopped."""
+    out = []
+    for _ in range(N):
+        with tempfile.TemporaryDirectory() as d:
+            cfg = Path(d) / "c.toml"
+            _write(cfg, 0, _port())
+            svc, w, th = _start(cfg, "thread")
+            try:
+                svc.feed.capture.stop(2.0)
+                expiry = svc.watchdog.expiry_s()
+                w.wait(lambda svc=svc, w=w: svc.watchdog.is_stale(w.ts[-1]), 5.0)
+                first = next(t for t in w.ts if t > expiry)
+                out.append((first - expiry) * 1e3)
+            finally:
+                _stop(svc, th)
+    return out
+
+
+def _row(name: str, v: list[float]) -> str:
+    a = np.asarray(v)
+    return f"| {name} | {len(a)} | {np.median(a):.1f} | {a.max():.1f} |"
+
+
+def run() -> str:
+    lines = ["## loop stall (worst gap between two publications, ms; period 40 ms)", "",
+             "| case | n | median | worst |", "|---|---|---|---|"]
+    lines.append(_row("acquisition on the loop (before)", _acquisitions("loop")))
+    lines.append(_row("acquisition in a worker thread", _acquisitions("thread")))
+    lines.append(_row("acquisition in a worker process", _acquisitions("process")))
+    for section in ("modbus", "http"):
+        for same in (False, True):
+            port = "same port" if same else "new port"
+            lines.append(_row(f"reload {section} {port}, on the loop (before)",
+                              _reloads("loop", same, section)))
+            lines.append(_row(f"reload {section} {port}, prepared off the loop",
+                              _reloads("run", same, section)))
+    lines.append(_row("not-valid heartbeat after the expiry", _stale_late()))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(run())
