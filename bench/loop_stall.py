@@ -10,6 +10,7 @@ repetitions (default 5).
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import tempfile
@@ -32,6 +33,7 @@ class _Watch(OutputBase):
 
     def __init__(self) -> None:
         self.ts: list[float] = []
+        self.lat: list[tuple[float, float]] = []  # (t_publish_s, latency_ms) of frames
         self.frame = None
         self.cv = threading.Condition()
 
@@ -41,15 +43,19 @@ class _Watch(OutputBase):
     def publish(self, fv) -> None:
         with self.cv:
             self.ts.append(fv.t_publish_s)
+            if fv.proc_ms > 0:
+                self.lat.append((fv.t_publish_s, fv.latency_ms))
             self.cv.notify_all()
 
     def wait(self, pred, timeout_s: float) -> bool:
         with self.cv:
             return self.cv.wait_for(pred, timeout_s)
 
-    def gap_ms(self, t0: float, t1: float) -> float:
+    def gap_ms(self, t0: float, t1: float) -> tuple[float, float]:
+        """The worst gap between publications and the worst frame latency in [t0, t1]."""
         ts = [t for t in self.ts if t0 <= t <= t1]
-        return max((b - a for a, b in zip(ts, ts[1:], strict=False)), default=0.0) * 1e3
+        gap = max((b - a for a, b in zip(ts, ts[1:], strict=False)), default=0.0) * 1e3
+        return gap, max((v for t, v in self.lat if t0 <= t <= t1), default=0.0)
 
 
 def _port() -> int:
@@ -85,37 +91,56 @@ def _stop(svc, th) -> None:
     svc.close()
 
 
-def _acquisitions(kind: str) -> list[float]:
-    """Worst gap around each seed; ``kind`` "loop": acquired on the loop (as before)."""
+def _adopted_more(svc: Service, n: int) -> bool:
+    return svc.acquisitions.adopted > n
+
+
+def _acquisitions(kind: str) -> list[tuple[float, float]]:
+    """Worst gap and latency around each whole-frame acquisition (the costliest kind: the
+    automatic search) while target 0 is tracked; ``kind`` "loop": computed on the loop's
+    thread between two ticks (as before), "none": no acquisition (the baseline)."""
     with tempfile.TemporaryDirectory() as d:
         cfg = Path(d) / "c.toml"
         _write(cfg, 0, _port())
-        svc, w, th = _start(cfg, "thread" if kind == "loop" else kind)
-        if kind == "loop":
-            svc.control.acquisitions = None
-        gaps = []
+        svc, w, th = _start(cfg, "thread" if kind in ("loop", "none") else kind)
+        t = next(t for t in w.frame.truth if t.kind == "target")
+        svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 0))
+        w.wait(lambda: 0 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
+        svc.acquisitions.start()
+        k = len(w.ts)
+        w.wait(lambda: len(w.ts) > k + 25, 5.0)  # the worker (process) started
+        out = []
         try:
             for _ in range(N):
-                t = next(t for t in w.frame.truth if t.kind == "distractor")
-                n = svc.acquisitions.adopted
+                img = w.frame.image
                 t0 = time.monotonic()
-                svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 1))
+                done = threading.Event()
                 if kind == "loop":
-                    w.wait(lambda: 1 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
+                    tracker = svc.pipeline.tracker
+                    svc.reloader._between.append(
+                        lambda img=img, done=done, tr=tracker: (tr.acquire_seed(img, None, 7),
+                                                                done.set()))
+                    cond = done.is_set
+                elif kind == "none":
+                    done.set()
+                    cond = done.is_set
                 else:
-                    w.wait(lambda n=n: svc.acquisitions.adopted > n, 5.0)
+                    n = svc.acquisitions.adopted
+                    svc.acquisitions.submit(svc.pipeline.seed_job(img, None, 7), "seed")
+                    cond = functools.partial(_adopted_more, svc, n)
+                w.wait(cond, 5.0)
                 k = len(w.ts)
                 w.wait(lambda k=k: len(w.ts) > k + 5, 5.0)
-                gaps.append(w.gap_ms(t0, time.monotonic()))
-                svc.commands.submit(cmd.Release(1))
+                out.append(w.gap_ms(t0, time.monotonic()))
+                svc.commands.submit(cmd.Release(7))
                 k = len(w.ts)
-                w.wait(lambda k=k: len(w.ts) > k + 10 and 1 not in svc.pipeline.targets, 5.0)
+                w.wait(lambda k=k: len(w.ts) > k + 5 and 7 not in svc.pipeline.targets, 5.0)
         finally:
             _stop(svc, th)
-        return gaps
+        return out
 
 
-def _reloads(how: str, same_port: bool, section: str) -> list[float]:
+def _reloads(how: str, same_port: bool, section: str) -> list[tuple[float, float]]:
     """Worst gap around each reload changing ``section``'s output; ``how`` "loop": the
     reload done on the loop's thread between two ticks (as before), "run": SIGHUP's path."""
     with tempfile.TemporaryDirectory() as d:
@@ -174,14 +199,19 @@ def _stale_late() -> list[float]:
     return out
 
 
-def _row(name: str, v: list[float]) -> str:
-    a = np.asarray(v)
-    return f"| {name} | {len(a)} | {np.median(a):.1f} | {a.max():.1f} |"
+def _row(name: str, v: list) -> str:
+    a = np.asarray(v, float).reshape(len(v), -1)
+    cells = " | ".join(f"{np.median(a[:, k]):.1f} | {a[:, k].max():.1f}" for k in range(a.shape[1]))
+    return f"| {name} | {len(a)} | {cells} |"
 
 
 def run() -> str:
-    lines = ["## loop stall (worst gap between two publications, ms; period 40 ms)", "",
-             "| case | n | median | worst |", "|---|---|---|---|"]
+    lines = ["## loop stall (ms; period 40 ms: a gap of 40 is no stall)", "",
+             "gap: the worst gap between two publications around the event; latency: the worst "
+             "capture-to-publish latency of a frame then (a deadline miss is over 40)", "",
+             "| case | n | gap median | gap worst | latency median | latency worst |",
+             "|---|---|---|---|---|---|"]
+    lines.append(_row("no acquisition (baseline)", _acquisitions("none")))
     lines.append(_row("acquisition on the loop (before)", _acquisitions("loop")))
     lines.append(_row("acquisition in a worker thread", _acquisitions("thread")))
     lines.append(_row("acquisition in a worker process", _acquisitions("process")))
@@ -192,7 +222,8 @@ def run() -> str:
                               _reloads("loop", same, section)))
             lines.append(_row(f"reload {section} {port}, prepared off the loop",
                               _reloads("run", same, section)))
-    lines.append(_row("not-valid heartbeat after the expiry", _stale_late()))
+    lines += ["", "| case | n | median | worst |", "|---|---|---|---|",
+              _row("not-valid heartbeat after the expiry (ms)", _stale_late())]
     return "\n".join(lines)
 
 
