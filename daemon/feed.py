@@ -7,6 +7,7 @@ One object the loop reads from (``take``, ``state``) and the lifecycle replaces 
 from __future__ import annotations
 
 import logging
+import threading
 from typing import Any
 
 from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
@@ -24,6 +25,8 @@ class Feed:
         self.slot = LatestFrameSlot()
         self.capture = CaptureThread(source, self.slot, **self.options)
         self._dropped_before = 0  # drops of sources replaced by a reload
+        self._handover: threading.Thread | None = None  # old capture stopping, new starting
+        self._stopped = False
 
     @property
     def dropped_frames(self) -> int:
@@ -53,15 +56,35 @@ class Feed:
         self.capture.start()
 
     def stop(self, timeout_s: float = 1.0) -> bool:
+        self._stopped = True
+        if self._handover is not None:
+            self._handover.join(timeout_s + 1.0)
         return self.capture.stop(timeout_s)
 
     def replace(self, source: FrameSource, options: dict[str, Any]) -> None:
-        """Stop the running source and start ``source`` (a reload changed it)."""
-        self.capture.stop(1.0)
+        """Take frames from ``source`` from now on (a reload changed it). Returns at once: the
+        old capture is stopped and then the new one started in a thread of their own (the
+        old may hold the device the new opens; its read may take a while to end), so the loop
+        only sees no frames meanwhile (and goes stale if that lasts)."""
+        old, old_slot = self.capture, self.slot
         self._dropped_before = self.dropped_frames
+        counted = old_slot.dropped + old.source_gaps
         self.source = source
         self.options = dict(options)
         self.slot = LatestFrameSlot()
         self.capture = CaptureThread(source, self.slot, **self.options)
-        self.capture.start()
-        log.info("source changed to %s", getattr(source, "name", "?"))
+        new, before = self.capture, self._handover
+
+        def hand_over() -> None:
+            if before is not None:
+                before.join()
+            if not old.stop(1.0):
+                log.warning("old source's capture thread did not stop within 1 s")
+            self._dropped_before += old_slot.dropped + old.source_gaps - counted
+            if not self._stopped:
+                new.start()
+                log.info("source changed to %s", getattr(source, "name", "?"))
+
+        self._handover = threading.Thread(target=hand_over, name="source-handover",
+                                          daemon=True)
+        self._handover.start()

@@ -2,11 +2,13 @@
 
 The parts, each handed the ones it works with: the ``Feed`` (source, capture thread, slot),
 the ``Fanout`` of outputs (every output a driver from the registry, the feature log too),
-``Control`` (commands, recording), the ``RealTimeLoop`` (frame -> track -> publish) and the
-``DeadlineWatchdog``. A reload re-reads the file: one that fails validation is refused with one
-log line and the running configuration stays (the ERROR bit and ``CONFIG_RELOAD_FAILED`` stay
-up until a good reload); a changed source is replaced, changed output sections are restarted
-section by section. ``daemon.run`` is the command line face (signals).
+``Control`` (commands, recording), ``Acquisitions`` (the acquisition worker), the
+``RealTimeLoop`` (frame -> track -> publish) and the ``DeadlineWatchdog``. A reload
+(``daemon.reload``) re-reads the file off the loop: one that fails validation is refused with
+one log line and the running configuration stays (the ERROR bit and ``CONFIG_RELOAD_FAILED``
+stay up until a good reload); a changed source is replaced, changed output sections get new
+outputs started beside the old ones and swapped in between two ticks. ``daemon.run`` is the
+command line face (signals).
 """
 
 from __future__ import annotations

@@ -2,8 +2,11 @@
 prepared off the loop, so neither stalls the ticks; staleness is noticed at the expiry.
 
 Real threads (``Service.run`` in a thread), the real phantom, real outputs (the status page
-on loopback). Gaps are measured on the loop's own timestamps (``t_publish_s``); the bounds
-are generous for a loaded CI machine, the real figures are in ``bench/loop_stall.py``.
+on loopback). Gaps are measured on the loop's own timestamps (``t_publish_s``) against two
+periods plus what the machine's load alone costs (the worst gap of an equal window just
+before, less one period: a shared CI machine preempts the loop whatever it does); the loop
+thread's own CPU time per tick must stay under one period. The real figures are in
+``bench/loop_stall.py``.
 """
 
 from __future__ import annotations
@@ -51,6 +54,11 @@ class Watch(OutputBase):
         with self._cv:
             return self._cv.wait_for(lambda: bool(self.fvs) and pred(), timeout_s)
 
+    def bound_s(self, t0_s: float, t1_s: float) -> float:
+        """Two periods, plus the load's own excess over one period in the window before."""
+        quiet = self.max_gap_s(t0_s - (t1_s - t0_s), t0_s)
+        return GAP_BOUND_S + max(quiet - PERIOD_S, 0.0)
+
     def max_gap_s(self, t0_s: float, t1_s: float) -> float:
         ts = [fv.t_publish_s for fv in list(self.fvs) if t0_s <= fv.t_publish_s <= t1_s]
         return max((b - a for a, b in zip(ts, ts[1:], strict=False)), default=0.0)
@@ -78,6 +86,16 @@ class Running:
         self.watch = Watch()
         self.svc = Service(load_settings(cfg), config_path=cfg)
         self.svc.fanout.outputs.append(self.watch)
+        self.ticks: list[tuple[float, float]] = []  # (end, the loop thread's CPU s) per tick
+        tick = self.svc.tick
+
+        def timed_tick():
+            c0 = time.thread_time()
+            fv = tick()
+            self.ticks.append((time.monotonic(), time.thread_time() - c0))
+            return fv
+
+        self.svc.tick = timed_tick  # run() calls self.tick(): the loop's own CPU per tick
 
     def __enter__(self) -> Running:
         self.svc.start()
@@ -89,6 +107,15 @@ class Running:
         self.svc.request_stop()
         self.thread.join(5.0)
         self.svc.close()
+
+    def max_tick_cpu_s(self, t0_s: float, t1_s: float) -> float:
+        return max((c for t, c in list(self.ticks) if t0_s <= t <= t1_s), default=0.0)
+
+    def check_no_stall(self, t0_s: float, t1_s: float, what: str) -> None:
+        gap, bound = self.watch.max_gap_s(t0_s, t1_s), self.watch.bound_s(t0_s, t1_s)
+        assert gap < bound, f"loop stalled {gap * 1e3:.0f} ms {what} (bound {bound * 1e3:.0f})"
+        cpu = self.max_tick_cpu_s(t0_s, t1_s)
+        assert cpu < PERIOD_S, f"a tick took {cpu * 1e3:.0f} ms of the loop's CPU {what}"
 
     def seed_on(self, kind: str, target_id: int) -> None:
         frame = self.watch.frame
@@ -116,8 +143,7 @@ def test_the_loop_keeps_ticking_while_a_second_target_is_acquired(tmp_path: Path
         assert w.wait_for(lambda: _valid(w.fvs[-1], 1) and _valid(w.fvs[-1], 0), 10.0), \
             "the acquired target does not track"
         t1 = time.monotonic()
-        gap = w.max_gap_s(t0, t1)
-        assert gap < GAP_BOUND_S, f"loop stalled {gap * 1e3:.0f} ms while acquiring"
+        r.check_no_stall(t0, t1, "while acquiring")
         # target 0 stayed tracked through it: no frame of it lost to the acquisition
         during = [fv for fv in w.fvs if t0 <= fv.t_publish_s <= t1]
         assert all(any(t.target_id == 0 and t.status == TargetStatus.TRACKING
@@ -169,8 +195,7 @@ def test_a_reload_with_changed_outputs_does_not_stall_the_loop(tmp_path: Path,
         b = a if same_port else _free_port()
         _config(cfg, b, "lateral", "stream_fps = 5.0\n")
         t0, t1 = _reload_and_wait(r, lambda: r.svc.settings.http.stream_fps == 5.0)
-        gap = w.max_gap_s(t0, t1)
-        assert gap < GAP_BOUND_S, f"loop stalled {gap * 1e3:.0f} ms by the reload"
+        r.check_no_stall(t0, t1, "by the reload")
         assert _get(b), "the new page does not answer"
         assert w.fvs[-1].error_code == ErrorCode.NONE
 
@@ -186,7 +211,7 @@ def test_a_reload_whose_new_port_is_taken_leaves_the_old_page_serving(tmp_path: 
         b = busy.getsockname()[1]
         cfg.write_text(cfg.read_text().replace(f"port = {a}\n", f"port = {b}\n"))
         t0, t1 = _reload_and_wait(r, lambda: r.svc.loop.reload_failed)
-        assert w.max_gap_s(t0, t1) < GAP_BOUND_S
+        r.check_no_stall(t0, t1, "by the failing reload")
         assert _get(a), "the old page stopped serving"
         assert r.svc.settings.http.port == a  # the settings say what really runs
         assert w.wait_for(lambda: w.fvs[-1].error_code == ErrorCode.CONFIG_RELOAD_FAILED, 5.0)
@@ -206,3 +231,19 @@ def test_the_not_valid_heartbeat_goes_out_at_the_expiry(tmp_path: Path) -> None:
         stale = next(fv for fv in w.fvs if fv.t_publish_s > last_capture + 3 * PERIOD_S)
         late_s = stale.t_publish_s - (last_capture + 3 * PERIOD_S)
         assert late_s < PERIOD_S, f"stale heartbeat {late_s * 1e3:.1f} ms after the expiry"
+
+
+def test_a_reload_that_changes_the_source_does_not_stall_the_loop(tmp_path: Path) -> None:
+    """The old capture is stopped and the new one started off the loop: it ticks on (without
+    frames for that while: heartbeats), then takes the new source's frames."""
+    cfg = _config(tmp_path / "c.toml", 0, "lateral")
+    with Running(cfg) as r:
+        w = r.watch
+        assert w.wait_for(lambda: w.frame is not None and w.frame.seq > 20, 10.0)
+        old_source = r.svc.feed.source
+        cfg.write_text(cfg.read_text().replace('"lateral"', '"axial"'))
+        t0, t1 = _reload_and_wait(r, lambda: r.svc.feed.source is not old_source)
+        assert w.wait_for(lambda: w.frame is not None and w.frame.seq < 20
+                          and w.fvs[-1].proc_ms > 0, 10.0), "no frame of the new source"
+        r.check_no_stall(t0, t1, "by the source change")
+        assert r.svc.settings.source.phantom.sequence == "axial"
