@@ -150,6 +150,8 @@ class RealTimeLoop:
             return self._idle_targets(), ""
         in_loop = self.feed.lossless  # no clock to keep: acquire right here, reproducibly
         self.auto.maybe_start(frame.image, t_start_s, in_loop=in_loop)
+        if self.auto.busy() and not list(getattr(self.pipeline, "targets", [])):
+            return (), ""  # no target yet: the worker is searching for one
         if hasattr(self.pipeline, "defer_reacquire"):
             self.pipeline.defer_reacquire = not in_loop
         try:
