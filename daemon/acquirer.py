@@ -7,41 +7,59 @@ region does not lie on a target acquired or moved meanwhile). The loop goes on t
 other targets at its rate while a job runs. Each job has its own budget
 (``ACQUIRE_BUDGET_S``): a result that comes later is dropped with one WARNING.
 
-The worker is a thread by default (``WORKER_KIND``); ``"process"`` runs the same jobs in a
-process of its own. ``bench/acquire_stall.py`` measures both: see the figures there.
+The worker is a process of its own by default (``WORKER_KIND``); ``"thread"`` runs the same
+jobs in a thread (the GIL then shares the interpreter with the loop). ``bench/loop_stall.py``
+measures both beside acquisitions on the loop, whole-frame acquisitions (about 28 ms of CPU)
+while a target is tracked: on a loaded 2-core machine the worst frame latency around an
+acquisition was 18 ms with the process, 61 ms with the thread, 60 ms on the loop (median
+gap between publications 51, 48 and 95 ms; 40 is one period). A job costs the loop about
+0.4 ms to pickle (the frame, 320 kB); the answer (1.5 MB with the image area) is unpickled
+by the pool's own thread.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import time
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
+from daemon.childproc import lower_priority, mp_context, stop_signals_blocked
 from daemon.errors import SonotrackError
 from daemon.tracker.tracker import AcquireJob, AcquireOutcome, compute_acquisition
 
 log = logging.getLogger("sonotrack.service")
 
-#: "thread" or "process" (measured in bench/acquire_stall.py)
-WORKER_KIND = "thread"
+#: "process" or "thread" (measured in bench/loop_stall.py: see the module docstring)
+WORKER_KIND = "process"
+#: the worker process's nice value (the loop's own stays as it is)
+WORKER_NICE = 5
 #: seconds a job may take, from its submission to its adoption; later results are dropped
 ACQUIRE_BUDGET_S = 1.0
 #: jobs waiting or running at most (more seeds are refused: the operator clicks again)
 MAX_PENDING = 4
 
 
-def _worker_init() -> None:
-    """Run in the worker (thread or process): below the loop's priority, OpenCV on one thread."""
+def _thread_init() -> None:
+    """Run in the worker thread: below the loop's priority."""
     from daemon.autoacquire import yield_to_the_loop
 
     yield_to_the_loop()
-    if multiprocessing.parent_process() is not None:
-        import cv2
 
-        cv2.setNumThreads(1)
+
+def _process_init() -> None:
+    """Run in the worker process: stop signals ignored (the daemon stops it; a Ctrl-C or
+    systemd's SIGTERM to the whole group must not print a traceback from it), low priority,
+    OpenCV on one thread."""
+    import signal
+
+    import cv2
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    lower_priority(WORKER_NICE)
+    cv2.setNumThreads(1)
 
 
 def _warm() -> bool:
@@ -67,30 +85,47 @@ class Acquisitions:
         self.adopted = 0
         self.dropped = 0
         self._executor: Executor | None = None
+        self._thread_pool: Executor | None = None  # meanwhile the process starts
+        self._warm: Future[bool] | None = None
         self._pending: list[_Pending] = []
 
     # ------------------------------------------------------------------ the worker
     def _pool(self) -> Executor:
         if self._executor is None:
             if self.kind == "process":
-                ctx = multiprocessing.get_context("forkserver")
-                self._executor = ProcessPoolExecutor(1, mp_context=ctx, initializer=_worker_init)
+                ctx = mp_context(["daemon.tracker.tracker"])
+                self._executor = ProcessPoolExecutor(1, mp_context=ctx,
+                                                     initializer=_process_init)
             else:
-                self._executor = ThreadPoolExecutor(1, "acquire", initializer=_worker_init)
+                self._executor = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
         return self._executor
 
     def start(self) -> None:
         """Start the worker now (a process takes a while to import numpy and OpenCV)."""
-        self._pool().submit(_warm)
+        if self._warm is None:
+            with stop_signals_blocked():  # the forkserver and the worker start here
+                self._warm = self._pool().submit(_warm)
+
+    def _ready_pool(self) -> Executor:
+        """The worker process once it runs; until then (seconds on a loaded machine) a
+        thread, so the first acquisitions do not wait for it."""
+        self.start()
+        assert self._warm is not None
+        if self.kind != "process" or self._warm.done():
+            return self._pool()
+        if self._thread_pool is None:
+            self._thread_pool = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
+        return self._thread_pool
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Drop the pending jobs and stop the worker (a running job is not waited for)."""
         for p in self._pending:
             p.future.cancel()
         self._pending = []
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
-            self._executor = None
+        for pool in (self._executor, self._thread_pool):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
+        self._executor = self._thread_pool = self._warm = None
 
     # ------------------------------------------------------------------ jobs
     def busy(self, what: str | None = None) -> bool:
@@ -104,7 +139,8 @@ class Acquisitions:
         if len(self._pending) >= MAX_PENDING:
             log.warning("acquisition refused: %d already under way", len(self._pending))
             return False
-        fut = self._pool().submit(compute_acquisition, job)
+        with stop_signals_blocked():  # a worker process (re)started here inherits the mask
+            fut = self._ready_pool().submit(compute_acquisition, job)
         self._pending.append(_Pending(fut, job, what, time.monotonic() if now_s is None
                                       else now_s))
         return True
