@@ -107,8 +107,8 @@ def _acquisitions(kind: str) -> list[tuple[float, float]]:
         svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 0))
         w.wait(lambda: 0 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
         svc.acquisitions.start()
-        k = len(w.ts)
-        w.wait(lambda: len(w.ts) > k + 25, 5.0)  # the worker (process) started
+        warm = svc.acquisitions._warm
+        w.wait(lambda: warm is not None and warm.done(), 60.0)  # the worker (process) runs
         out = []
         try:
             for _ in range(N):
