@@ -7,14 +7,17 @@ region does not lie on a target acquired or moved meanwhile). The loop goes on t
 other targets at its rate while a job runs. Each job has its own budget
 (``ACQUIRE_BUDGET_S``): a result that comes later is dropped with one WARNING.
 
-The worker is a process of its own by default (``WORKER_KIND``); ``"thread"`` runs the same
-jobs in a thread (the GIL then shares the interpreter with the loop). ``bench/loop_stall.py``
-measures both beside acquisitions on the loop, whole-frame acquisitions (about 28 ms of CPU)
-while a target is tracked: on a loaded 2-core machine the worst frame latency around an
-acquisition was 18 ms with the process, 61 ms with the thread, 60 ms on the loop (median
-gap between publications 51, 48 and 95 ms; 40 is one period). A job costs the loop about
-0.4 ms to pickle (the frame, 320 kB); the answer (1.5 MB with the image area) is unpickled
-by the pool's own thread.
+The worker is a thread by default (``WORKER_KIND``; its work is mostly OpenCV and numpy,
+which release the interpreter); ``"process"`` runs the same jobs in a process of its own (a
+thread takes them until it runs). ``bench/loop_stall.py`` measures both beside acquisitions on
+the loop, whole-frame acquisitions (about 28 ms of CPU) while a target is tracked: on a loaded
+2-core machine (load average 22-27) the median gap between publications around an
+acquisition was 48 ms with the thread, 51 with the process, 95 on the loop (40 is one period,
+the baseline without acquisitions 48), the worst frame latency 61, 18 and 60 ms. The process
+holds the tail better, but in ``tests/test_loop_deadline.py`` it came with 100-230 ms loop
+gaps around reloads in 2 of 4 runs (0 of 4 with the thread), not explained yet: the thread
+stays the default. A job costs the loop about 0.4 ms to pickle for the process (the frame,
+320 kB); the answer (1.5 MB with the image area) is unpickled by the pool's own thread.
 """
 
 from __future__ import annotations
@@ -31,8 +34,8 @@ from daemon.tracker.tracker import AcquireJob, AcquireOutcome, compute_acquisiti
 
 log = logging.getLogger("sonotrack.service")
 
-#: "process" or "thread" (measured in bench/loop_stall.py: see the module docstring)
-WORKER_KIND = "process"
+#: "thread" or "process" (measured in bench/loop_stall.py: see the module docstring)
+WORKER_KIND = "thread"
 #: the worker process's nice value (the loop's own stays as it is)
 WORKER_NICE = 5
 #: seconds a job may take, from its submission to its adoption; later results are dropped

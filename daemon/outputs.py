@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
@@ -309,6 +310,7 @@ def hand_over(fanout: Fanout, commands: CommandQueue, plan: OutputPlan,
     ticks (it adds the output to the fan-out). Returns the settings in force and what missed."""
     settings, missed = plan.settings, []
     for d in plan.handover:
+        t0_s = time.monotonic()
         _stop_all(plan.handed.get(d.section, []))
         out = _try_start(d, settings, commands, restoring=True)
         if out is False:
@@ -320,6 +322,8 @@ def hand_over(fanout: Fanout, commands: CommandQueue, plan: OutputPlan,
                 continue
         if out is not None:
             attach(lambda out=out, section=d.section: fanout.attach(out, section))
+        log.info("output %s handed over (same port): %.0f ms without it", d.section,
+                 (time.monotonic() - t0_s) * 1e3)
     return settings, missed
 
 
