@@ -15,9 +15,11 @@ the loop, whole-frame acquisitions (about 28 ms of CPU) while a target is tracke
 acquisition was 48 ms with the thread, 51 with the process, 95 on the loop (40 is one period,
 the baseline without acquisitions 48), the worst frame latency 61, 18 and 60 ms. The process
 holds the tail better, but in ``tests/test_loop_deadline.py`` it came with 100-230 ms loop
-gaps around reloads in 2 of 4 runs (0 of 4 with the thread), not explained yet: the thread
-stays the default. A job costs the loop about 0.4 ms to pickle for the process (the frame,
-320 kB); the answer (1.5 MB with the image area) is unpickled by the pool's own thread.
+gaps around reloads in 2 of 4 runs under that load (0 of 4 with the thread; 0 of 3 for
+either on a quiet machine, where the medians were 40.6 thread, 43.4 process, 46.0 on the
+loop, baseline 41.9): the thread stays the default. A job costs the loop about 0.4 ms to
+pickle for the process (the frame, 320 kB); the answer (1.5 MB with the image area) is
+unpickled by the pool's own thread.
 """
 
 from __future__ import annotations
