@@ -280,11 +280,18 @@ def test_the_stop_record_carries_the_logs_own_counts(tmp_path: Path) -> None:
 
 
 def test_a_reload_swaps_the_log_only_once_the_new_one_is_open(tmp_path: Path) -> None:
-    """restart_sections with the real feature-log driver: an unwritable new directory keeps
-    the old output (and its settings); a good one replaces it, the lost count carried over."""
+    """A reload's output plan with the real feature-log driver: an unwritable new directory
+    keeps the old output (and its settings); a good one replaces it, the lost count carried
+    over."""
     from daemon.commands import CommandQueue
     from daemon.config import settings_from_dict
-    from daemon.outputs import Fanout, build_sections, restart_sections
+    from daemon.outputs import Fanout, build_sections, plan_outputs, stop_outputs, swap
+
+    def restart_sections(fanout, commands, new, old):
+        """What the reloader does: plan beside the old outputs, swap, stop the replaced."""
+        plan = plan_outputs(fanout, commands, new, old)
+        stop_outputs(swap(fanout, plan))
+        return plan.settings, plan.missed
 
     def settings(directory: Path):
         return settings_from_dict({"feature_log": {"directory": str(directory)},
