@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -60,11 +62,13 @@ RecordingProvider = Callable[[], "RecordingStats | None"]
 class LogHealth:
     """What a logging output (the feature log) reports to the status derivation and the
     metrics: ``failing`` (cannot write now, or lost lines recently: LOG_FAILED), the lines it
-    lost in all, and whether its file is open (a reload swaps it in only then)."""
+    lost in all, and whether its file is open (a reload swaps it in only then);
+    ``lost_frame_lines``: of the lost lines, those of processed frames (an audit's count)."""
 
     failing: bool = False
     lost_lines: int = 0
     open: bool = True
+    lost_frame_lines: int = 0
 
 
 @runtime_checkable
@@ -198,8 +202,10 @@ def recording_driver() -> registry.OutputDriver | None:
 
 def claims(cfg: Any) -> frozenset[str]:
     """What a section's output holds exclusively: every non-zero ``port`` or ``device`` of
-    its enabled parts (a TCP port, a serial device). Two outputs with a claim in common cannot
-    run side by side: the old must close before the new can open."""
+    its enabled parts (a TCP port, a serial device) and every ``directory`` (a log's folder:
+    two writers appending to and rotating the same file would cut each other's lines). Two
+    outputs with a claim in common cannot run side by side: the old must close before the
+    new can open."""
     out: set[str] = set()
 
     def walk(m: Any) -> None:
@@ -210,6 +216,8 @@ def claims(cfg: Any) -> frozenset[str]:
                 walk(value)
             elif name in ("port", "device") and value not in (0, "", None):
                 out.add(f"{name}:{value}")
+            elif name == "directory" and isinstance(value, str) and value:
+                out.add(f"directory:{os.path.realpath(value)}")
 
     if isinstance(cfg, BaseModel):
         walk(cfg)
@@ -223,7 +231,10 @@ class OutputPlan:
     ``replace``: section -> its new outputs (started; empty: the section is now off), swapped
     in by ``swap`` between two ticks; ``handover``: the sections whose new output needs what
     the old one holds (the same port): the old is closed first, then the new started
-    (``hand_over``); ``settings``: what will be in force; ``missed``: for the reload's line."""
+    (``hand_over``); ``queued``: of those, the new outputs that queue before they start
+    (``OutputDriver.queues_before_start``), built but not started: ``swap`` attaches them at
+    once and ``hand_over`` starts them once the old one is closed; ``settings``: what will be
+    in force; ``missed``: for the reload's line."""
 
     settings: Any
     old: Any
@@ -231,6 +242,7 @@ class OutputPlan:
     handover: list[registry.OutputDriver]
     missed: list[str]
     handed: dict[str, list[Output]] = field(default_factory=dict)  # set by ``swap``
+    queued: dict[str, Output | None] = field(default_factory=dict)
 
 
 def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
@@ -244,10 +256,13 @@ def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
     handover: list[registry.OutputDriver] = []
     missed: list[str] = []
     failed, keep_old = False, []
+    queued: dict[str, Output | None] = {}
     for d in changed:
         if claims(getattr(new, d.section)) & claims(getattr(old, d.section)) and \
                 fanout.of_section(d.section):
             handover.append(d)
+            if d.queues_before_start:
+                queued[d.section] = build_section(d, new)
             continue
         try:
             out = build_section(d, new)
@@ -262,7 +277,7 @@ def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
             keep_old.append(d)
     if failed:
         _stop_all([o for outs in replace.values() for o in outs])
-        replace, handover = {}, []
+        replace, handover, queued = {}, [], {}
         restore = [d for d in registry.output_drivers() if d.restore_on_failure and not d.recording]
         keep_old += restore
         missed.append(f"outputs (they keep the old {_listed([d.section for d in restore])} "
@@ -272,7 +287,7 @@ def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
             missed.append(f"{d.section} output (it keeps the old settings)")
     if keep_old:
         new = new.model_copy(update={d.section: getattr(old, d.section) for d in keep_old})
-    return OutputPlan(new, old, replace, handover, missed)
+    return OutputPlan(new, old, replace, handover, missed, queued=queued)
 
 
 def _check_open(driver: registry.OutputDriver, out: Output) -> None:
@@ -295,6 +310,9 @@ def swap(fanout: Fanout, plan: OutputPlan) -> list[Output]:
         plan.handed[d.section] = fanout.of_section(d.section)
         for o in plan.handed[d.section]:
             fanout.detach(o)
+        new = plan.queued.get(d.section)
+        if new is not None:  # it queues what it gets until ``hand_over`` starts it
+            fanout.attach(new, d.section)
     for section, outs in plan.replace.items():
         olds = fanout.of_section(section)
         gone += olds
@@ -313,7 +331,15 @@ def hand_over(fanout: Fanout, commands: CommandQueue, plan: OutputPlan,
     settings, missed = plan.settings, []
     for d in plan.handover:
         t0_s = time.monotonic()
-        _stop_all(plan.handed.get(d.section, []))
+        stop_outputs(plan.handed.get(d.section, []), fanout)
+        if d.section in plan.queued:
+            settings, ok = _start_queued(d, fanout, commands, plan, settings, attach)
+            if not ok:
+                missed.append(f"{d.section} output (it keeps the old settings)")
+            log.info("output %s handed over (same claim): the new one started %.0f ms after "
+                     "the old one closed, nothing missed", d.section,
+                     (time.monotonic() - t0_s) * 1e3)
+            continue
         out = _try_start(d, settings, commands, restoring=True)
         if out is False:
             settings = settings.model_copy(update={d.section: getattr(plan.old, d.section)})
@@ -327,6 +353,28 @@ def hand_over(fanout: Fanout, commands: CommandQueue, plan: OutputPlan,
         log.info("output %s handed over (same port): %.0f ms without it", d.section,
                  (time.monotonic() - t0_s) * 1e3)
     return settings, missed
+
+
+def _start_queued(driver: registry.OutputDriver, fanout: Fanout, commands: CommandQueue,
+                  plan: OutputPlan, settings: Settings,
+                  attach: Callable[[Callable[[], None]], None]) -> tuple[Any, bool]:
+    """Start the section's new output, attached (and queueing) since the swap; if it
+    cannot, it leaves the fan-out and the old settings start again. (settings, started)."""
+    out = plan.queued[driver.section]
+    if out is None:
+        return settings, True
+    try:
+        _start(out, commands)
+        return settings, True
+    except OutputError as err:
+        log.error("output %s not restarted with these settings (%s); restoring the old",
+                  driver.section, err)
+    attach(lambda: fanout.remove(out))
+    settings = settings.model_copy(update={driver.section: getattr(plan.old, driver.section)})
+    old = _try_start(driver, settings, commands, restoring=False)
+    if old not in (None, False):
+        attach(lambda: fanout.attach(old, driver.section))
+    return settings, False
 
 
 def _try_start(driver: registry.OutputDriver, settings: Settings, commands: CommandQueue,
@@ -343,9 +391,13 @@ def _try_start(driver: registry.OutputDriver, settings: Settings, commands: Comm
         return False
 
 
-def stop_outputs(outs: list[Output]) -> None:
-    """Stop outputs taken out of the fan-out (off the loop: a child process takes a while)."""
+def stop_outputs(outs: list[Output], fanout: Fanout | None = None) -> None:
+    """Stop outputs taken out of the fan-out (off the loop: a child process takes a while);
+    the lines a logging output lost until it was closed (its final flush included) are added
+    to ``fanout``'s life-long count."""
     _stop_all(outs)
+    if fanout is not None:
+        fanout.settle(outs)
 
 
 def _listed(items: list[str]) -> str:
@@ -362,7 +414,13 @@ class Fanout:
         self.outputs: list[Output] = list(outputs or [])
         self.sections: dict[int, str] = {}  # id(output) -> its section
         self._failing: set[int] = set()
-        self._lost_before = 0  # lines lost by logging outputs removed since (a reload)
+        # lines (and frame lines) lost by logging outputs stopped since (a reload)
+        self._lost_before = 0
+        self._lost_frames_before = 0
+        #: logging outputs detached but not yet stopped: they may still lose lines (their
+        #: final flush on a full disk), counted until ``settle``
+        self._retired: list[Output] = []
+        self._lock = threading.Lock()
 
     @property
     def failing(self) -> bool:
@@ -392,13 +450,39 @@ class Fanout:
     def log_health(self) -> LogHealth:
         """The logging outputs' health together: failing if one is, their lost lines summed
         over the daemon's life (outputs a reload replaced included)."""
-        failing, lost = False, self._lost_before
+        failing = False
+        lost, frames = self.lost_before()
         for out in self.outputs:
             h = out.log_health()
             if h is not None:
                 failing = failing or h.failing or not h.open
                 lost += h.lost_lines
-        return LogHealth(failing, lost)
+                frames += h.lost_frame_lines
+        return LogHealth(failing, lost, lost_frame_lines=frames)
+
+    def lost_before(self) -> tuple[int, int]:
+        """(lines, frame lines) lost by the logging outputs no longer in the fan-out."""
+        with self._lock:
+            lost, frames = self._lost_before, self._lost_frames_before
+            for out in self._retired:
+                h = out.log_health()
+                if h is not None:
+                    lost, frames = lost + h.lost_lines, frames + h.lost_frame_lines
+        return lost, frames
+
+    def settle(self, outs: list[Output]) -> None:
+        """``outs`` are stopped: their final lost counts join the life-long ones."""
+        with self._lock:
+            for out in outs:
+                if any(out is r for r in self._retired):
+                    self._retired = [r for r in self._retired if r is not out]
+                    self._add_lost(out)
+
+    def _add_lost(self, out: Output) -> None:
+        h = out.log_health()
+        if h is not None:
+            self._lost_before += h.lost_lines
+            self._lost_frames_before += h.lost_frame_lines
 
     def attach(self, out: Output, section: str | None = None) -> None:
         """Hand vectors to ``out`` (already started) from now on."""
@@ -407,15 +491,15 @@ class Fanout:
             self.sections[id(out)] = section
 
     def detach(self, out: Output) -> None:
-        """Stop handing vectors to ``out`` (the caller stops it); its lost lines so far stay
-        counted."""
+        """Stop handing vectors to ``out`` (the caller stops it, with ``stop_outputs(...,
+        fanout)``); its lost lines stay counted, those of its final flush too."""
         if out in self.outputs:
             self.outputs.remove(out)
             self._failing.discard(id(out))
             self.sections.pop(id(out), None)
-            h = out.log_health()
-            if h is not None:
-                self._lost_before += h.lost_lines
+            if out.log_health() is not None:
+                with self._lock:
+                    self._retired.append(out)
 
     def remove(self, out: Output) -> None:
         if out in self.outputs:
@@ -423,9 +507,8 @@ class Fanout:
             self._failing.discard(id(out))
             self.sections.pop(id(out), None)
         _stop_all([out])
-        h = out.log_health()
-        if h is not None:
-            self._lost_before += h.lost_lines
+        with self._lock:
+            self._add_lost(out)
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool = False) -> None:
         for out in self.outputs:
@@ -464,7 +547,11 @@ class Fanout:
         self.each(lambda o: o.set_identity(ident), "set_identity")
 
     def stop(self) -> None:
+        """Stop every output; their final lost counts stay in ``log_health``."""
         _stop_all(self.outputs)
+        with self._lock:
+            for out in self.outputs:
+                self._add_lost(out)
         self.outputs = []
         self.sections = {}
 

@@ -118,6 +118,11 @@ class OutputDriver:
     #: on a reload, start the new output beside the old one and swap only once it reports
     #: itself healthy (``Output.log_health``); else the old one keeps running (the feature log)
     keep_old_until_open: bool = False
+    #: ``publish`` and ``event`` may be called before ``start`` (the output queues them): a
+    #: reload handing the section over (same claim, e.g. the same log directory) attaches
+    #: the new output at once and starts it once the old one is closed, so no vector is
+    #: missed meanwhile (the feature log)
+    queues_before_start: bool = False
 
 
 Driver = SourceDriver | OutputDriver

@@ -87,7 +87,7 @@ class Reloader:
             assert prep.plan is not None
             svc = self.svc
             settings, missed = hand_over(svc.fanout, svc.commands, prep.plan, lambda fn: fn())
-            stop_outputs(gone)
+            stop_outputs(gone, svc.fanout)
             self._finish_reload(prep, settings, missed)
             return True
         finally:
@@ -123,8 +123,8 @@ class Reloader:
         assert plan is not None
 
         def after() -> None:
-            stop_outputs(gone)
             svc = self.svc
+            stop_outputs(gone, svc.fanout)
             settings, missed = hand_over(svc.fanout, svc.commands, plan, self._between.append)
             self._between.append(lambda: (self._finish_reload(prep, settings, missed),
                                           self._reload_done()))

@@ -184,7 +184,8 @@ class Service:
         w = self.watchdog
         if self._started:
             self.fanout.event("stop", frames=w.frames, deadline_misses=w.deadline_misses,
-                              dropped_frames=self.dropped_frames, heartbeat=self.loop.heartbeat)
+                              dropped_frames=self.dropped_frames, heartbeat=self.loop.heartbeat,
+                              lost_before=self.fanout.lost_before())
             self.fanout.stop()
         self.notifier.close()
         if self._started:  # a start that failed says why itself (the CLI's error line)

@@ -16,7 +16,9 @@ Flush policy (``feature_log.flush``):
 
 Neither calls fsync: a power cut can lose what the OS had not written yet. On a clean stop
 (SIGTERM) everything queued is written; the ``stop`` record carries the log's own counts
-(``log_lines_written``, ``log_lines_lost``, ``log_frame_lines_lost``).
+(``log_lines_written``, ``log_lines_lost``, ``log_frame_lines_lost``) and those over the
+daemon's life, the logs a reload replaced included (``log_lines_lost_total``,
+``log_frame_lines_lost_total``).
 
 No line is lost silently. A disk full, a read-only or vanished directory (at start too: the
 daemon runs, flagged), a queue overflowing behind a slow disk: the loop goes on, the lines are
@@ -26,7 +28,8 @@ counted (``lost_lines``; ``FeatureVector.feature_log_lost_lines``, the metric
 writing resumes, with the count. A file whose path vanished is started again (the chunk
 written again: nothing lost if the directory can be made again). A rotation that fails keeps
 the file growing past ``max_bytes`` (flagged), losing nothing. A reload keeps the old log
-until the new one is open.
+until the new one is open; a reload in the same directory hands it over (the old one closed,
+then the new one opened, the lines meanwhile queued in the new one): one writer per file.
 """
 
 from __future__ import annotations
@@ -129,6 +132,7 @@ class FeatureLog:
         self._rotation_failing = False
         self._cut = False  # a cut line could not be truncated away: start the next on its own
         self._thread: threading.Thread | None = None
+        self._started = False  # before ``start`` lines queue and the log is not failing
 
     # ------------------------------------------------------------------ life
     def start(self, must_open: bool = True) -> None:
@@ -144,6 +148,7 @@ class FeatureLog:
                     f"{self.path}: {_why(err)}"
                 ) from None
             self._fail(0, f"cannot open it: {_why(err)}")
+        self._started = True
         self._thread = threading.Thread(target=self._run, name="feature-log", daemon=True)
         self._thread.start()
         if self._fd is not None:
@@ -161,10 +166,12 @@ class FeatureLog:
 
     def health(self) -> LogHealth:
         """Failing (cannot write now, or lost a line in the last ``FAILED_HOLD_S``), the lines
-        lost so far, and whether the file is open. Cheap: read every loop tick."""
+        lost so far (of them, processed frames'), and whether the file is open (not started
+        yet: it only queues, a reload's handover). Cheap: read every loop tick."""
         failing = (self._failing or self._rotation_failing
                    or time.monotonic() - self._last_loss_s < FAILED_HOLD_S)
-        return LogHealth(failing, self.lost_lines, self._fd is not None)
+        return LogHealth(failing, self.lost_lines, self._fd is not None or not self._started,
+                         lost_frame_lines=self.lost_frame_lines)
 
     # ------------------------------------------------------------------ producers (loop)
     def append(self, fv: FeatureVector, frame: bool = True) -> None:
@@ -175,7 +182,11 @@ class FeatureLog:
     def append_event(self, event: str, counts: bool = False, **data: Any) -> None:
         """A non-frame record (reload, source lost/back, start, stop) in the same file.
         ``counts``: with the log's own counts of the lines before it (written, lost, lost
-        frames), taken when it is written (the stop record: an audit can check the file)."""
+        frames), taken when it is written (the stop record: an audit can check the file);
+        ``lost_before``: (lines, frame lines) lost by the logs a reload replaced, added to
+        give the daemon's life-long ``log_lines_lost_total`` and
+        ``log_frame_lines_lost_total``."""
+        before = data.pop("lost_before", None)
         rec = {"event": event, "wall_time_s": time.time(), **data}
         if not counts:
             self._put((json.dumps(rec, separators=(",", ":"), default=str) + "\n").encode())
@@ -185,6 +196,9 @@ class FeatureLog:
             full = {**rec, "log_lines_written": self.written_lines,
                     "log_lines_lost": self.lost_lines,
                     "log_frame_lines_lost": self.lost_frame_lines}
+            if before is not None:
+                full["log_lines_lost_total"] = int(before[0]) + self.lost_lines
+                full["log_frame_lines_lost_total"] = int(before[1]) + self.lost_frame_lines
             return (json.dumps(full, separators=(",", ":"), default=str) + "\n").encode()
 
         self._put(late)
@@ -454,5 +468,8 @@ def _build(cfg: FeatureLogConfig, ctx: OutputContext) -> FeatureLogOutput | None
 
 #: first in the fan-out: opened before the network outputs, so its start event comes first
 #: a reload starts the new log beside the old one and swaps only once the new file is open
+#: a reload in the same directory builds the new log at once (it queues) and opens it once the
+#: old one is closed: one writer per file, no line missed
 DRIVER = OutputDriver("feature_log", FeatureLogConfig, _build, order=0,
-                      restore_on_failure=False, keep_old_until_open=True)
+                      restore_on_failure=False, keep_old_until_open=True,
+                      queues_before_start=True)
