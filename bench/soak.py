@@ -13,10 +13,12 @@ PLC would. The faults (``bench.faults``) run one at a time on a seeded schedule 
 The table: frames, deadline misses (those inside freezes apart), dropped frames, per fault kind
 the worst age of a VALID value the client read (age = client's time - ``capture_time_ms``;
 target <= 3 periods) and the worst loop stall (target < 1 period for acquisitions and reloads),
-feature-log completeness (every processed frame logged or counted in
-``sonotrack_feature_log_lost_lines_total``), the RSS growth of the main process and of the
-Modbus child. Correctness failures (a VALID value past its expiry, a processed frame neither
-logged nor counted, a bad reload applied, the daemon dying) are listed under the table and make
+feature-log completeness (every processed frame logged or counted as lost: exactly, with the
+stop record's life-long ``log_frame_lines_lost_total``, else bounded by
+``sonotrack_feature_log_lost_lines_total`` read 3 s before the end), the RSS growth of the main
+process and of the Modbus child. Correctness failures (a VALID value past its expiry, a
+processed frame neither logged nor counted or counted twice, a corrupt log line, a bad reload
+applied, the daemon dying) are listed under the table and make
 ``python -m bench.soak`` exit 1. What this version of the daemon does not offer (the age
 register, the lost-lines counter) is reported as "not available", never a failure to run.
 """
@@ -574,7 +576,15 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
     processed, how = processed_frames(recs, frames)
     lost = s.lost_counter
     missing = max(processed - figs.frames_logged, 0)
-    uncounted = max(missing - int(lost or 0), 0)
+    life = [r for r in recs if r.get("event") == "stop" and "log_frame_lines_lost_total" in r]
+    if life:  # exact: the daemon's life-long count of lost frame lines, taken at its stop
+        lost_frames: int | None = int(life[-1]["log_frame_lines_lost_total"])
+        uncounted = abs(processed - figs.frames_logged - lost_frames)
+        lost_how = "processed frames' lines lost, the stop record's life-long count"
+    else:  # an older daemon: every lost line, sampled 3 s before the end (a bound)
+        lost_frames = None
+        uncounted = max(missing - int(lost or 0), 0)
+        lost_how = f"lost lines counted ({LOST_METRIC})"
     freeze_misses = figs.kinds.get("freeze").deadline_misses if "freeze" in figs.kinds else 0
     stall_drops = sum(figs.kinds[k].dropped_frames for k in ("stall", "hang", "freeze")
                       if k in figs.kinds)
@@ -624,9 +634,12 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         f"the target | {cmd_ok} / {cmd_all}; {len(s.reseeds)} | all |",
         f"| feature log: processed - logged = missing ({how}) | {processed} - "
         f"{figs.frames_logged} = {missing} | |",
-        f"| feature log: lost lines counted ({LOST_METRIC}) | "
+        f"| feature log: lost lines counted ({LOST_METRIC}, 3 s before the end) | "
         f"{'not available' if lost is None else int(lost)} | >= missing |",
-        f"| feature log: processed frames neither logged nor counted | {uncounted} | 0 |",
+        f"| feature log: {lost_how} | "
+        f"{lost_frames if lost_frames is not None else 'not available'} | = missing |",
+        f"| feature log: processed frames neither logged nor counted (or counted twice) | "
+        f"{uncounted} | 0 |",
         f"| feature log: corrupt lines | {s.tailer.corrupt_lines} | 0 |",
         _rss_line(s.rss.main, "main"),
         _rss_line(s.rss.child, "Modbus child"),
@@ -655,8 +668,11 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
                         f"{EXPIRY_MS:.0f} ms when asked (worst {worst:.0f} ms; {kinds})")
     if uncounted:
         failures.append(f"feature log: {uncounted} processed frames neither logged nor counted "
-                        f"as lost (lost-lines counter "
-                        f"{'not available' if lost is None else int(lost)})")
+                        f"as lost, or counted twice (lost frame lines "
+                        f"{'not available' if lost_frames is None else lost_frames}, lost-lines "
+                        f"counter {'not available' if lost is None else int(lost)})")
+    if s.tailer.corrupt_lines:
+        failures.append(f"feature log: {s.tailer.corrupt_lines} corrupt lines (cut or mixed)")
     if figs.frames_logged == 0:
         failures.append("no frame was logged")
     calm = figs.kinds.get("none")

@@ -2,8 +2,9 @@
 assertions as ``make soak``, read back by a real pymodbus client polling every 5 ms while the
 faults run (source stalls and hung reads, SIGSTOP of the daemon, acquisitions and releases over
 Modbus and the page, good and bad reloads, the feature log's disk filling, a Modbus flood and
-a page viewer): no VALID value past its expiry, no processed frame neither logged nor counted
-as lost, no bad reload applied. Timing figures are printed, never asserted (the suite passes
+a page viewer): no VALID value past its expiry, every processed frame logged or counted as lost
+(exactly: the stop record's life-long count of lost frame lines), no corrupt line, no bad
+reload applied. Timing figures are printed, never asserted (the suite passes
 with a CPU-bound process on each core).
 """
 
@@ -36,10 +37,6 @@ def test_schedule_runs_every_fault_kind_and_is_reproducible() -> None:
 
 
 @pytest.mark.integration
-@pytest.mark.xfail(strict=False, reason=(
-    "feature-log accounting across reloads: measured on main (seed 6, 60 s, 16:15 UTC): 0 "
-    "VALID polls past expiry (of 11,485), but 25 processed frames neither logged nor counted "
-    "as lost (84 counted) and 1 corrupt line, around a feature_log reload on a full disk"))
 def test_short_soak_meets_the_correctness_targets() -> None:
     lines: list[str] = []
     result = soak(DURATION_S, SEED, say=lines.append)
