@@ -262,7 +262,10 @@ def plan_outputs(fanout: Fanout, commands: CommandQueue, new: Settings,
                 fanout.of_section(d.section):
             handover.append(d)
             if d.queues_before_start:
-                queued[d.section] = build_section(d, new)
+                try:
+                    queued[d.section] = build_section(d, new)
+                except OutputError as err:  # handed over the plain way: it says why there
+                    log.debug("output %s not built ahead of its handover: %s", d.section, err)
             continue
         try:
             out = build_section(d, new)

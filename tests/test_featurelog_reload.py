@@ -17,8 +17,6 @@ import pytest
 from daemon.config import load_settings
 from daemon.service import Service
 
-pytestmark = pytest.mark.integration
-
 
 @pytest.fixture
 def tmpfs(tmp_path: Path):
@@ -82,6 +80,7 @@ def _read(dirs: list[Path]) -> tuple[list[dict], int]:
     return recs, corrupt
 
 
+@pytest.mark.integration
 def test_reloads_on_a_full_disk_log_or_count_every_frame(tmp_path: Path, tmpfs) -> None:
     a, b = tmpfs("a"), tmpfs("b")
     cfg = tmp_path / "sonotrack.toml"
@@ -112,3 +111,16 @@ def test_reloads_on_a_full_disk_log_or_count_every_frame(tmp_path: Path, tmpfs) 
     assert len(stop) == 1 and stop[0]["frames"] == frames
     assert stop[0]["log_frame_lines_lost_total"] == health.lost_frame_lines
     assert stop[0]["log_lines_lost_total"] == health.lost_lines
+
+
+@pytest.mark.unit
+def test_the_log_directory_is_a_claim_however_spelled(tmp_path: Path) -> None:
+    from daemon.drivers.featurelog import FeatureLogConfig
+    from daemon.outputs import claims
+
+    a = FeatureLogConfig(directory=str(tmp_path / "logs"))
+    same = FeatureLogConfig(directory=str(tmp_path / "x" / ".." / "logs"), flush="every_frame")
+    other = FeatureLogConfig(directory=str(tmp_path / "other"))
+    assert claims(a) & claims(same)
+    assert not claims(a) & claims(other)
+    assert claims(FeatureLogConfig(directory=str(tmp_path / "logs"), enabled=False)) == set()
