@@ -17,6 +17,7 @@ import urllib.request
 
 import pytest
 import serial
+from conftest import wait_until
 from expiry_support import Poller, assert_age_register_is_the_age_at_the_read
 from http_support import make_frame, make_fv, truth_targets
 from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
@@ -201,7 +202,9 @@ def test_serial_sends_a_not_valid_telegram_when_the_newest_expires(tmp_path) -> 
             out.publish(fv)
             _t, first = far.until(lambda tg: True, 5.0, "the telegram")
             t_expired, again = far.until(lambda tg: True, 5.0, "the expiry telegram")
-            stats = out.stats()
+            # the writer counts a telegram after writing it: the far end may see it first
+            stats = wait_until(lambda: (s := out.stats())["sent"] >= 2 and s, 5.0,
+                               what="the expiry telegram counted")
         finally:
             out.stop()
             far.close()

@@ -38,9 +38,10 @@ def test_a_frozen_daemon_never_has_valid_values_served_past_their_expiry(tmp_pat
             poller.wait_for(lambda r: r.t_sent_s >= t_stop + FREEZE_S, 10.0 + FREEZE_S,
                             "polls through the freeze")
         finally:
+            t_cont = time.monotonic()  # before the signal: a read sent after it is after this
             os.kill(d.proc.pid, signal.SIGCONT)
-        t_cont = time.monotonic()
-        back = poller.wait_for(lambda r: r.valid, START_TIMEOUT_S, "VALID again after SIGCONT")
+        back = poller.wait_for(lambda r: r.valid and r.t_sent_s > t_cont, START_TIMEOUT_S,
+                               "VALID again after SIGCONT")
     finally:
         poller.stop()
         rc = d.stop()

@@ -186,10 +186,14 @@ def test_valid_bit_goes_down_when_the_source_stops(tmp_path) -> None:
         t_give_up = time.monotonic() + 60.0  # the sequence itself lasts 4 s
         while True:
             x = d.read()
+            assert time.monotonic() < t_give_up, f"valid never went down at the end; last {x}"
             if x["frame_seq"] != last_seq:
                 last_seq, hb_last_new = x["frame_seq"], x["heartbeat"]
             if not x["status_flags"] & VALID:
-                break
+                if last_seq == 99:  # the source ended (earlier, under load, a frame can expire)
+                    break
+                time.sleep(0.01)
+                continue
             assert (x["heartbeat"] - hb_last_new) % 65536 < 37, "valid bit stayed up without frames"
             assert time.monotonic() < t_give_up, f"valid never went down; last {x}"
             time.sleep(0.01)
