@@ -80,6 +80,8 @@ def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path, daemon_pro
         d.proc.send_signal(signal.SIGHUP)
         d.wait_notify(lambda m: m.startswith("READY=1"), 20.0, since_s=t_hup)
         assert any(m.startswith("RELOADING=1") for m in d.notify.received(t_hup))
+        # the notify socket and the stderr pipe are two channels: the line may come later
+        d.wait_for_line("reload refused", 20.0, since_s=t_hup)
         refused = [x for x in d.stderr.splitlines() if "reload refused" in x]
         assert len(refused) == 1 and "loop.fps = 500" in refused[0], d.stderr
         wait_records(features, lambda r: r.get("event") == "reload_refused", 20.0)
@@ -105,7 +107,7 @@ def test_notify_reload_and_sigterm_on_the_real_process(workdir: Path, daemon_pro
         t = deep["targets"][0]
         assert t["semi_major_mm"] == pytest.approx(0.25 * t["semi_major_px"], rel=1e-6)
         assert deep["error_code"] == 0 and "ERROR" not in deep["flag_names"]
-        assert "configuration reloaded" in d.stderr
+        assert d.wait_for_line("configuration reloaded", 20.0, since_s=t_hup)
 
         # SIGTERM: STOPPING=1, exit 0 (promptly: well inside systemd's stop timeout)
         t_term = time.monotonic()
