@@ -287,3 +287,22 @@ def test_api_and_page_say_stale_past_the_expiry_computed_at_the_request() -> Non
     assert status["data_age_ms"] >= 200
     assert not any(t["valid"] for t in status["targets"])
     assert jpeg_expired != jpeg_valid  # the overlay is drawn again, under the expired status
+
+
+def test_metrics_say_not_valid_and_stale_at_a_scrape_past_the_expiry() -> None:
+    from daemon.drivers.http.metrics import Metrics
+
+    def sample(text: str, name: str) -> list[float]:
+        return [float(ln.split()[-1]) for ln in text.splitlines() if ln.startswith(name)]
+
+    fresh, old = Metrics(), Metrics()
+    fresh.observe(expiring_fv(3, 600.0))  # expires long after this test
+    old.observe(expiring_fv(4, 0.12, age_s=1.0))  # handed over, then frozen past its expiry
+    got_fresh, got_old = fresh.render().decode(), old.render().decode()
+    assert sample(got_fresh, "sonotrack_target_valid{") and all(
+        v == 1.0 for v in sample(got_fresh, "sonotrack_target_valid{"))
+    assert sample(got_fresh, "sonotrack_data_stale ") == [0.0]
+    assert sample(got_old, "sonotrack_target_valid{") and all(
+        v == 0.0 for v in sample(got_old, "sonotrack_target_valid{"))
+    assert sample(got_old, "sonotrack_data_stale ") == [1.0]
+    assert sample(got_old, "sonotrack_source_ok ") == [0.0]

@@ -9,6 +9,7 @@ HTTP server's threads.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 
 from prometheus_client import (
@@ -168,6 +169,10 @@ class Metrics:
         self._last_misses = self._count(self.deadline_misses, fv.deadline_misses, self._last_misses)
         self._last_log_lost = self._count(self.log_lost, fv.feature_log_lost_lines,
                                           self._last_log_lost)
+        self._show(fv)
+
+    def _show(self, fv: FeatureVector) -> None:
+        """The gauges of what ``fv`` says (flags, error, per-target validity and area)."""
         flags = fv.flags
         self.source_ok.set(1.0 if flags & StatusFlags.SOURCE_OK else 0.0)
         self.data_stale.set(1.0 if flags & StatusFlags.DATA_STALE else 0.0)
@@ -220,5 +225,9 @@ class Metrics:
 
     # ------------------------------------------------------------------ output
     def render(self) -> bytes:
-        """The text exposition format, for GET /metrics."""
+        """The text exposition format, for GET /metrics; the newest vector's gauges as they
+        stand at the scrape (past its expiry: not valid, stale), like every other output."""
+        last = self._last
+        if last is not None and last.vouches and last.expired(time.monotonic()):
+            self._show(last.as_expired())
         return generate_latest(self.registry)
