@@ -415,3 +415,21 @@ def daemon_process() -> Iterator[Callable[..., DaemonProcess]]:
     yield start
     for d in made:
         d.close()
+
+
+# --------------------------------------------------------------------------- real filesystems
+def mount_tmpfs(where: Path, options: str) -> None:
+    """A real small filesystem (``mount -t tmpfs -o OPTIONS``) at ``where``; the test is
+    skipped where that is not possible (not root, no mount(8), refused)."""
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root and mount(8) for a real small filesystem")
+    where.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
+                       capture_output=True, text=True, timeout=30)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
+
+
+def remount(where: Path, options: str) -> None:
+    """``mount -o remount,OPTIONS`` (``ro``, ``rw``, ``size=...``)."""
+    subprocess.run(["mount", "-o", f"remount,{options}", str(where)], check=True, timeout=30)

@@ -10,7 +10,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import wait_until
+from conftest import mount_tmpfs, remount, wait_until
 
 from daemon.drivers.featurelog import FILE_NAME, FeatureLog, FeatureLogConfig
 from daemon.errors import OutputError
@@ -108,18 +108,6 @@ def test_unwritable_directory_is_one_clear_error(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- never silently
 # Real failures: a small tmpfs that fills, one mounted read-only, a directory removed, a
 # rotation whose rename cannot happen. Every line is either in the file or counted as lost.
-def _mount_tmpfs(where: Path, options: str) -> None:
-    where.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
-                       capture_output=True, text=True, timeout=30)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
-
-
-def _remount(where: Path, options: str) -> None:
-    subprocess.run(["mount", "-o", f"remount,{options}", str(where)], check=True, timeout=30)
-
-
 @pytest.fixture
 def tmpfs(tmp_path: Path):
     """A function mounting a tmpfs at a path under tmp_path; all unmounted afterwards."""
@@ -129,7 +117,7 @@ def tmpfs(tmp_path: Path):
 
     def mount(name: str, options: str) -> Path:
         where = tmp_path / name
-        _mount_tmpfs(where, options)
+        mount_tmpfs(where, options)
         mounted.append(where)
         return where
 
@@ -185,7 +173,7 @@ def test_a_read_only_directory_at_start_runs_flagged_and_resumes(tmpfs, caplog) 
     caplog.set_level(logging.INFO, logger="daemon.drivers.featurelog")
     mnt = tmpfs("ro", "size=1m")
     (mnt / "features").mkdir()
-    _remount(mnt, "ro")
+    remount(mnt, "ro")
     log = FeatureLog(FeatureLogConfig(directory=str(mnt / "features"), flush="every_frame"))
     log.start(must_open=False)  # what the output does: the daemon runs, flagged
     try:
@@ -194,7 +182,7 @@ def test_a_read_only_directory_at_start_runs_flagged_and_resumes(tmpfs, caplog) 
             log.append(fv(i, contour=False))
         assert _settled(log, 40)
         assert log.lost_lines == 40 and log.written_lines == 0
-        _remount(mnt, "rw")
+        remount(mnt, "rw")
         for i in range(40, 60):
             log.append(fv(i, contour=False))
         assert _settled(log, 60)

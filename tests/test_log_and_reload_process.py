@@ -11,14 +11,13 @@ counted as lost.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import mount_tmpfs, remount
 from daemon_support import Proc, base_env, get_json, get_text, metric, wait_until
 from pymodbus.client import ModbusTcpClient
 
@@ -71,20 +70,6 @@ def complete(recs: list[dict]) -> dict:
     return stop
 
 
-def _mount(where: Path, options: str) -> None:
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("needs root and mount(8) for a real small filesystem")
-    where.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
-                       capture_output=True, text=True, timeout=30)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
-
-
-def _remount(where: Path, options: str) -> None:
-    subprocess.run(["mount", "-o", f"remount,{options}", str(where)], check=True, timeout=30)
-
-
 @pytest.fixture
 def mnt(tmp_path: Path):
     where = tmp_path / "mnt"
@@ -94,10 +79,10 @@ def mnt(tmp_path: Path):
 
 # --------------------------------------------------------------------------- feature log
 def test_read_only_log_directory_at_start_runs_flagged_then_resumes(tmp_path, mnt) -> None:
-    _mount(mnt, "size=4m")
+    mount_tmpfs(mnt, "size=4m")
     log_dir = mnt / "features"
     log_dir.mkdir()
-    _remount(mnt, "ro")
+    remount(mnt, "ro")
     d = Proc(config(tmp_path / "c.toml", log_dir))
     try:
         http, mb = d.http_port(), d.modbus_port()
@@ -116,7 +101,7 @@ def test_read_only_log_directory_at_start_runs_flagged_then_resumes(tmp_path, mn
         m = get_text(http, "/metrics")
         assert metric(m, "sonotrack_feature_log_lost_lines_total") >= 25
         assert metric(m, "sonotrack_status_flag", 'flag="LOG_FAILED"') == 1.0
-        _remount(mnt, "rw")
+        remount(mnt, "rw")
         back = d.wait_for("feature log: writing to", EVENT_S)
         assert " INFO " in back and "lines lost meanwhile" in back
         # the flag goes down a few seconds after the last loss
@@ -133,7 +118,7 @@ def test_read_only_log_directory_at_start_runs_flagged_then_resumes(tmp_path, mn
 
 
 def test_full_disk_counts_every_lost_line_and_says_when_it_resumes(tmp_path, mnt) -> None:
-    _mount(mnt, "size=32k")  # a few seconds of lines at 25 fps
+    mount_tmpfs(mnt, "size=32k")  # a few seconds of lines at 25 fps
     log_dir = mnt / "features"
     d = Proc(config(tmp_path / "c.toml", log_dir))
     try:
@@ -142,7 +127,7 @@ def test_full_disk_counts_every_lost_line_and_says_when_it_resumes(tmp_path, mnt
         assert " ERROR " in line and "No space left on device" in line
         wait_until(lambda: status(http)["feature_log"]["lost_lines"] > 25, EVENT_S, "losses")
         assert "LOG_FAILED" in status(http)["flag_names"]
-        _remount(mnt, "size=8m")  # room again
+        remount(mnt, "size=8m")  # room again
         back = d.wait_for("feature log: writing to", EVENT_S)
         assert "lines lost meanwhile" in back
         # lines flow again: the file grows
