@@ -162,9 +162,10 @@ def test_illegal_function_address_and_value_exceptions() -> None:
             publish_and_wait(out, truth_fv(1))
             before_hold = c.read_holding_registers(1000, count=13).registers
             # 01: function codes we do not serve
-            assert _exc(c.read_coils(0, count=1)) == 1
-            assert _exc(c.read_discrete_inputs(0, count=1)) == 1
-            assert _exc(c.write_coil(0, True)) == 1
+            # (coils and discrete inputs are served since issue 12: outside the bit map -> 02)
+            assert _exc(c.read_coils(16, count=1)) == 2
+            assert _exc(c.read_discrete_inputs(48, count=1)) == 2
+            assert _exc(c.write_coil(15, True)) == 2
             assert _exc(c.readwrite_registers(read_address=0, read_count=1, write_address=1000,
                                               values=[4])) == 1
             assert _exc(c.mask_write_register(address=1000, and_mask=0, or_mask=4)) == 1

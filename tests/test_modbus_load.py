@@ -201,7 +201,7 @@ def test_malformed_tcp_traffic_while_others_keep_being_served() -> None:
                 socket.create_connection((host, port)).close()
             # well-formed requests with bad function codes and addresses are answered
             with socket.create_connection((host, port)) as s:
-                fc = rng.choice([1, 2, 5, 7, 8, 11, 15, 17, 20, 22, 23, 24, 43, 0x41, 0x64])
+                fc = rng.choice([7, 8, 11, 17, 20, 22, 23, 24, 43, 0x41, 0x64])
                 s.sendall(_mbap(10 + round_, 1, struct.pack(">BHH", fc, 0, 1)))
                 a = _answer(s)
                 assert a[7] == fc | 0x80 and a[8] == 1, (fc, a)

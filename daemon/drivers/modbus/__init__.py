@@ -1,13 +1,18 @@
-"""The Modbus TCP / RTU output driver, along pymodbus's own lines.
+"""The Modbus TCP / RTU output driver: our own framing over asyncio, no protocol library.
 
 - ``config``: the ``[modbus]`` configuration models;
 - ``output``: ``ModbusOutput``, the daemon side (a latest-wins slot, the child process);
-- ``server``: the pymodbus server in its child process (data store, writer, stale rewrite);
-- ``pdu``: the PDU shims (refused function codes, lenient reads);
-- ``access``: the client allow-list; ``logfilter``: what of pymodbus's logging goes out.
+- ``server``: the server in its child process (the writer of the block, expiry, stale rewrite);
+- ``tcp``: the listener and its connections (connection cap, idle timeout, accept back-off);
+- ``rtu``: the serial line (pyserial, non-blocking);
+- ``framing``: MBAP and RTU framing (pure); ``wire``: the PDUs of the codes served (pure);
+- ``dispatch``: what a request is answered; ``store``: the block and the holding registers;
+- ``access``: the client allow-list; ``logfilter``: rate-limited lines a peer can cause;
+- ``pdu``: pymodbus PDU shims of the former server (no longer used by the server).
 
 The registers themselves, their encoding and what a read or write means, are data and pure
-functions in ``daemon.registers``; the child-process plumbing is ``daemon.childproc``.
+functions in ``daemon.registers`` (the bit map in ``daemon.registers.bits``); the
+child-process plumbing is ``daemon.childproc``.
 """
 
 from __future__ import annotations

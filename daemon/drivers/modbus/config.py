@@ -14,6 +14,12 @@ class ModbusTcpConfig(Section):
     enabled: bool = True
     host: str = "127.0.0.1"
     port: int = Field(5020, ge=0, le=65535, description="0: any free port")
+    idle_timeout_s: float = Field(
+        60.0, gt=0, description="a connection without a request for this long is closed"
+    )
+    max_connections: int = Field(
+        32, ge=1, le=1000, description="clients served at once; further ones are refused at once"
+    )
 
 
 class ModbusRtuConfig(Section):

@@ -1,70 +1,67 @@
-"""In the server process: what of pymodbus's logging reaches the daemon's journal.
+"""In the server process: log lines that a client can cause, rate-limited.
 
-Two filters on the child's log handler (``childproc.ChildSide.log_handler``):
-
-- ``StartFailure``: pymodbus says why a server could not start only in a log line ("Failed to
-  start server [Errno 98] ..."), then raises a bare RuntimeError: the line is kept for our own
-  message (one line with the reason) instead of being logged, as is its "Repeating....";
-- ``BurstLimit``: pymodbus logs one line per malformed request, so a client sending garbage
-  could flood the journal: its records are limited to ``burst`` per ``window_s``, the rest
-  counted and reported in one line.
+Anything a peer does (connect from outside the allow-list, lie in a header, exceed the
+connection cap, sit idle, make accept fail) could otherwise flood the journal and, through the
+child's log forwarding, cost the daemon's process time. ``RateLimit`` lets ``burst`` lines of
+one kind out per ``window_s`` and reports the rest in one line when the window ends (at the
+next line of that kind, or at ``flush``).
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 log = logging.getLogger("sonotrack.modbus")
 
 
-class StartFailure(logging.Filter):
-    PREFIX = "Failed to start server "
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._text = ""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        if not record.name.startswith("pymodbus"):
-            return True
-        text = record.getMessage()
-        if text.startswith(self.PREFIX):
-            self._text = text.removeprefix(self.PREFIX)
-            return False
-        return text != "Repeating...."
-
-    def take(self) -> str:
-        """The reason of the last failure to start (once)."""
-        text, self._text = self._text, ""
-        return text
+@dataclass(slots=True)
+class _Window:
+    end_s: float = 0.0
+    sent: int = 0
+    suppressed: int = 0
 
 
-class BurstLimit(logging.Filter):
-    def __init__(self, burst: int = 5, window_s: float = 10.0) -> None:
-        super().__init__()
+class RateLimit:
+    """Per-kind limit on log lines: ``limit.warning("kind", fmt, *args)``."""
+
+    def __init__(self, burst: int = 3, window_s: float = 10.0,
+                 logger: logging.Logger = log) -> None:
         self.burst = burst
         self.window_s = window_s
-        self._window_end_s = 0.0
-        self._in_window = 0
-        self._suppressed = 0
+        self.logger = logger
+        self._kinds: dict[str, _Window] = {}
+        self.suppressed_total = 0
 
-    def filter(self, record: logging.LogRecord) -> bool:
-        if not record.name.startswith("pymodbus"):
-            return True
+    def warning(self, kind: str, msg: str, *args: object) -> None:
+        self.log(logging.WARNING, kind, msg, *args)
+
+    def info(self, kind: str, msg: str, *args: object) -> None:
+        self.log(logging.INFO, kind, msg, *args)
+
+    def log(self, level: int, kind: str, msg: str, *args: object) -> None:
         now = time.monotonic()
-        if now >= self._window_end_s:
-            if self._suppressed:
-                log.warning("modbus: %d more pymodbus messages suppressed in %.0f s",
-                            self._suppressed, self.window_s)
-            self._window_end_s = now + self.window_s
-            self._in_window = self._suppressed = 0
-        self._in_window += 1
-        if self._in_window > self.burst:
-            self._suppressed += 1
-            return False
-        return True
+        w = self._kinds.setdefault(kind, _Window())
+        if now >= w.end_s:
+            self._report(kind, w)
+            w.end_s, w.sent = now + self.window_s, 0
+        if w.sent < self.burst:
+            w.sent += 1
+            self.logger.log(level, msg, *args)
+        else:
+            w.suppressed += 1
+            self.suppressed_total += 1
 
+    def flush(self) -> None:
+        """Report what the ended windows suppressed (called now and then by the server)."""
+        now = time.monotonic()
+        for kind, w in self._kinds.items():
+            if now >= w.end_s:
+                self._report(kind, w)
 
-#: one per server process (the server asks it why it could not start)
-start_failure = StartFailure()
+    def _report(self, kind: str, w: _Window) -> None:
+        if w.suppressed:
+            self.logger.warning("modbus: %d more '%s' lines suppressed in %.0f s", w.suppressed,
+                                kind, self.window_s)
+            w.suppressed = 0
