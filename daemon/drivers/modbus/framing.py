@@ -149,15 +149,19 @@ class RtuFramer:
         buf += data
         out: list[Adu] = []
         while len(buf) >= 4:
+            if not 0 < buf[1] < 0x80:  # no request has this function code
+                self._skip(1)
+                continue
             n = rtu_request_len(buf)
             if n is None and buf[1] in _COUNTED:
                 break  # the byte count has not arrived yet
             if n is None:
                 n = self._crc_match(buf)
                 if n is None:
-                    if len(buf) < MAX_RTU_LEN:
+                    later = self._later_frame(buf)
+                    if later is None and len(buf) < MAX_RTU_LEN:
                         break  # may still complete; a gap drops it
-                    self._skip(1)
+                    self._skip(later or 1)
                     continue
             if n > len(buf):
                 break
@@ -178,6 +182,18 @@ class RtuFramer:
             crc = (crc >> 8) ^ table[(crc ^ buf[i]) & 0xFF]
             if i >= 1 and crc == buf[i + 1] | buf[i + 2] << 8:
                 return i + 3
+        return None
+
+    @staticmethod
+    def _later_frame(buf: bytearray) -> int | None:
+        """The offset of the first whole request of a known layout with a good CRC after the
+        start (the start being noise that no CRC ends yet)."""
+        for k in range(1, len(buf) - 3):
+            n = rtu_request_len(buf[k : k + 11])
+            if n is None or k + n > len(buf):
+                continue
+            if crc16(memoryview(buf)[k : k + n - 2]) == buf[k + n - 2] | buf[k + n - 1] << 8:
+                return k
         return None
 
     def _skip(self, n: int) -> None:

@@ -104,6 +104,9 @@ class TcpServer:
                 continue
             backoff_s = _BACKOFF_FIRST_S
             self._admit(conn, str(peer[0]) if peer else "")
+            # an accept that succeeds at once does not yield: without this, a storm of
+            # connections would starve the connections already open
+            await asyncio.sleep(0)
 
     def _admit(self, conn: socket.socket, host: str) -> None:
         if not peer_allowed(host, self.allow):
