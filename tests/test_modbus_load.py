@@ -262,3 +262,143 @@ def test_garbage_on_the_rtu_line_does_not_stop_the_server(tmp_path) -> None:
             assert c.connect()
             assert not c.read_input_registers(0, count=10).isError()
             c.close()
+
+
+# --------------------------------------------------------------------------- the network side
+def _read_pdu(s: socket.socket) -> tuple[int, bytes]:
+    """One reply: (transaction id, PDU)."""
+    head = _recv_exactly(s, 7)
+    tid, _proto, length, _unit = struct.unpack(">HHHB", head)
+    return tid, _recv_exactly(s, length - 1)
+
+
+def _recv_exactly(s: socket.socket, n: int) -> bytes:
+    buf = b""
+    while len(buf) < n:
+        chunk = s.recv(n - len(buf))
+        assert chunk, f"closed after {len(buf)} of {n} bytes"
+        buf += chunk
+    return buf
+
+
+def _closed_by_server(s: socket.socket, timeout_s: float = 20.0) -> bool:
+    """Whether the server closes ``s`` (EOF or reset) within ``timeout_s``."""
+    s.settimeout(timeout_s)
+    try:
+        while s.recv(4096):
+            pass
+    except ConnectionResetError:
+        return True
+    except TimeoutError:
+        return False
+    return True
+
+
+def _pymodbus_reads(address: tuple[str, int], n: int = 3) -> None:
+    from pymodbus.client import ModbusTcpClient
+
+    c = ModbusTcpClient(address[0], port=address[1], timeout=5, retries=0)
+    assert c.connect()
+    try:
+        for _ in range(n):
+            r = c.read_input_registers(rm.BY_NAME["frame_seq"].address, count=2)
+            assert not r.isError(), r
+    finally:
+        c.close()
+
+
+def test_every_pipelined_request_in_a_segment_is_answered_in_order() -> None:
+    with running_modbus({"stale_after_s": 60.0}) as (out, _q):
+        publish_and_wait(out, truth_fv(5))
+        seq_at = rm.BY_NAME["frame_seq"].address
+        with socket.create_connection(out.tcp_address, timeout=20) as s:
+            for seg in range(120):  # 4 requests per segment, 480 in all
+                s.sendall(b"".join(_mbap(4 * seg + i, 1, struct.pack(">BHH", 4, seq_at, 2))
+                                   for i in range(4)))
+            for tid in range(480):
+                got_tid, pdu = _read_pdu(s)
+                assert got_tid == tid and pdu == bytes([4, 4, 0, 0, 0, 5]), (tid, got_tid, pdu)
+            # a request with its successor's first half in the same segment, then the rest
+            two = _mbap(900, 1, struct.pack(">BHH", 3, seq_at, 2)) * 2
+            s.sendall(two[:15])
+            s.sendall(two[15:])
+            assert [_read_pdu(s)[0] for _ in range(2)] == [900, 900]
+        _pymodbus_reads(out.tcp_address)
+
+
+def test_a_lying_header_closes_that_connection_only_with_rate_limited_lines(caplog) -> None:
+    lies = [struct.pack(">HHHB", 9, 1, 6, 1), struct.pack(">HHHB", 9, 0, 1, 1),
+            struct.pack(">HHHB", 9, 0, 0, 1), struct.pack(">HHHB", 9, 0, 260, 1)]
+    with running_modbus({"stale_after_s": 60.0}) as (out, _q):
+        publish_and_wait(out, truth_fv(6))
+        with socket.create_connection(out.tcp_address, timeout=20) as bystander:
+            for k in range(20):
+                with socket.create_connection(out.tcp_address, timeout=20) as s:
+                    # a good request, then the lie, in one segment: the first is answered
+                    s.sendall(_mbap(k, 1, struct.pack(">BHH", 4, 20, 2)) + lies[k % 4]
+                              + b"\x04\x00\x00\x00\x01")
+                    assert _read_pdu(s) == (k, bytes([4, 4, 0, 0, 0, 6]))
+                    assert _closed_by_server(s), f"lie {k % 4} left the connection open"
+            # the other connection is still served
+            bystander.sendall(_mbap(77, 1, struct.pack(">BHH", 4, 20, 2)))
+            assert _read_pdu(bystander) == (77, bytes([4, 4, 0, 0, 0, 6]))
+        _pymodbus_reads(out.tcp_address)
+        wait_until(lambda: out.stats().get("header_errors") == 20, 20.0, 0.05, "20 header errors")
+    lines = [r for r in caplog.records if "MBAP header" in r.getMessage()]
+    assert 1 <= len(lines) <= 3, [r.getMessage() for r in lines]
+
+
+def test_an_idle_connection_is_closed_a_busy_one_is_not() -> None:
+    with running_modbus({"tcp": {"idle_timeout_s": 0.5}}) as (out, _q):
+        busy = socket.create_connection(out.tcp_address, timeout=20)
+        silent = socket.create_connection(out.tcp_address, timeout=20)
+        half = socket.create_connection(out.tcp_address, timeout=20)
+        half.sendall(_mbap(1, 1, struct.pack(">BHH", 4, 0, 1))[:9])  # half a request, then quiet
+        silent.setblocking(False)
+        tid = 0
+
+        def idle_ones_closed() -> bool:
+            nonlocal tid
+            tid += 1  # the busy client keeps asking meanwhile (paced by its answers)
+            busy.sendall(_mbap(tid & 0xFFFF, 1, struct.pack(">BHH", 4, 0, 1)))
+            assert _read_pdu(busy)[0] == tid & 0xFFFF
+            return out.stats().get("idle_closed") == 2
+
+        try:
+            wait_until(idle_ones_closed, 30.0, 0.01, "the two idle connections to be closed")
+            assert _closed_by_server(silent, 5.0) and _closed_by_server(half, 5.0)
+            busy.sendall(_mbap(1, 1, struct.pack(">BHH", 4, 0, 1)))
+            assert _read_pdu(busy)[0] == 1  # still open and served
+        finally:
+            for s in (busy, silent, half):
+                s.close()
+
+
+def test_connections_beyond_the_cap_are_refused_at_once() -> None:
+    from pymodbus.client import ModbusTcpClient
+
+    with running_modbus({"tcp": {"max_connections": 3}}) as (out, _q):
+        held = [socket.create_connection(out.tcp_address, timeout=20) for _ in range(3)]
+        for i, s in enumerate(held):  # each one admitted and served
+            s.sendall(_mbap(i, 1, struct.pack(">BHH", 4, 0, 1)))
+            assert _read_pdu(s)[0] == i
+        extra = socket.create_connection(out.tcp_address, timeout=20)
+        extra.sendall(_mbap(50, 1, struct.pack(">BHH", 4, 0, 1)))
+        assert _closed_by_server(extra, 20.0)
+        extra.close()
+        c = ModbusTcpClient(out.tcp_address[0], port=out.tcp_address[1], timeout=2, retries=0)
+        try:
+            c.connect()
+            try:
+                refused = c.read_input_registers(0, count=1).isError()
+            except Exception:  # noqa: BLE001 - the client reports the closed connection so
+                refused = True
+            assert refused
+        finally:
+            c.close()
+        wait_until(lambda: out.stats().get("over_cap", 0) >= 2, 20.0, 0.05, "refusals counted")
+        held.pop().close()  # a slot frees: the next client is served
+        wait_until(lambda: out.stats().get("open_connections") == 2, 20.0, 0.05, "slot freed")
+        _pymodbus_reads(out.tcp_address)
+        for s in held:
+            s.close()
