@@ -250,3 +250,40 @@ def test_reload_publishes_the_new_configuration_checksum(tmp_path) -> None:
     finally:
         rc = d.stop()
     assert rc == 0, d.log()[-2000:]
+
+
+def test_coils_pause_and_resume_the_daemon_and_discrete_inputs_follow(tmp_path) -> None:
+    """mbpoll writes coil 0 (pause) and coil 1 (resume); pymodbus and mbpoll read the status
+    bits as discrete inputs, which agree with the status register of the same read's frame."""
+    from daemon.registers import bits
+
+    paused_di = StatusFlags.PAUSED.bit_length() - 1
+    valid_di = StatusFlags.FEATURES_VALID.bit_length() - 1
+    d = Daemon(tmp_path)
+    try:
+        d.wait(lambda x: x["status_flags"] & VALID and x["t0_flags"] & 1, START_TIMEOUT_S,
+               "valid features")
+
+        def inputs() -> list[bool]:
+            r = d.client.read_discrete_inputs(0, count=bits.DISCRETE_INPUT_COUNT)
+            assert not r.isError(), r
+            return r.bits[: bits.DISCRETE_INPUT_COUNT]
+
+        d.process.wait_until(lambda: inputs()[valid_di] and inputs()[bits.DI_VALID_BASE], 20.0,
+                             "VALID as discrete inputs")
+        r = d.mbpoll("-t", "0", "-r", "0", "127.0.0.1", "1")  # coil 0 ON: pause
+        assert r.returncode == 0, r.stdout + r.stderr
+        di = d.process.wait_until(lambda: (x := inputs())[paused_di] and not x[valid_di] and x,
+                                  20.0, "PAUSED up, VALID down as discrete inputs")
+        assert not di[bits.DI_VALID_BASE]
+        r = d.mbpoll("-t", "1", "-r", str(paused_di), "127.0.0.1")
+        assert r.returncode == 0 and f"[{paused_di}]: \t1" in r.stdout, r.stdout + r.stderr
+        assert d.read()["commands_accepted"] == 1
+        assert d.read()["last_command"] == rm.Command.PAUSE
+        r = d.mbpoll("-t", "0", "-r", "1", "127.0.0.1", "1")  # coil 1 ON: resume
+        assert r.returncode == 0, r.stdout + r.stderr
+        d.process.wait_until(lambda: (x := inputs())[valid_di] and not x[paused_di], 20.0,
+                             "valid again after resume")
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()[-2000:]

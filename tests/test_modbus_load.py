@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import socket
 import struct
 import subprocess
@@ -307,6 +308,13 @@ def _pymodbus_reads(address: tuple[str, int], n: int = 3) -> None:
         c.close()
 
 
+def _mbpoll_tcp(out) -> list[str]:
+    """mbpoll reading frame_seq once over TCP."""
+    host, port = out.tcp_address
+    return ["mbpoll", "-m", "tcp", "-p", str(port), "-a", "1", "-0", "-1", "-o", "5",
+            "-t", "3:int", "-B", "-r", str(rm.BY_NAME["frame_seq"].address), host]
+
+
 def test_every_pipelined_request_in_a_segment_is_answered_in_order() -> None:
     with running_modbus({"stale_after_s": 60.0}) as (out, _q):
         publish_and_wait(out, truth_fv(5))
@@ -343,6 +351,9 @@ def test_a_lying_header_closes_that_connection_only_with_rate_limited_lines(capl
             bystander.sendall(_mbap(77, 1, struct.pack(">BHH", 4, 20, 2)))
             assert _read_pdu(bystander) == (77, bytes([4, 4, 0, 0, 0, 6]))
         _pymodbus_reads(out.tcp_address)
+        if shutil.which("mbpoll"):
+            r = subprocess.run(_mbpoll_tcp(out), capture_output=True, text=True, timeout=30)
+            assert r.returncode == 0 and "[20]: \t6" in r.stdout, r.stdout + r.stderr
         wait_until(lambda: out.stats().get("header_errors") == 20, 20.0, 0.05, "20 header errors")
     lines = [r for r in caplog.records if "MBAP header" in r.getMessage()]
     assert 1 <= len(lines) <= 3, [r.getMessage() for r in lines]
@@ -396,9 +407,55 @@ def test_connections_beyond_the_cap_are_refused_at_once() -> None:
             assert refused
         finally:
             c.close()
+        if shutil.which("mbpoll"):  # a third-party master is refused too
+            r = subprocess.run(_mbpoll_tcp(out), capture_output=True, text=True, timeout=30)
+            assert r.returncode != 0, r.stdout
         wait_until(lambda: out.stats().get("over_cap", 0) >= 2, 20.0, 0.05, "refusals counted")
         held.pop().close()  # a slot frees: the next client is served
         wait_until(lambda: out.stats().get("open_connections") == 2, 20.0, 0.05, "slot freed")
         _pymodbus_reads(out.tcp_address)
+        if shutil.which("mbpoll"):  # served once the server has seen that client go
+            wait_until(lambda: subprocess.run(_mbpoll_tcp(out), capture_output=True,
+                                              timeout=30).returncode == 0,
+                       20.0, 0.1, "mbpoll to be served")
         for s in held:
             s.close()
+
+
+@need_socat
+def test_rtu_requests_back_to_back_and_after_noise_are_answered_in_order(tmp_path) -> None:
+    import serial
+
+    from daemon.drivers.modbus.framing import RtuFramer, rtu
+
+    with pty_pair(tmp_path) as (server_end, client_end, _p):
+        overrides = {"tcp": {"enabled": False},
+                     "rtu": {"enabled": True, "port": server_end, "parity": "N"}}
+        with running_modbus(overrides) as (out, _q):
+            publish_and_wait(out, truth_fv(11))
+            seq_at = rm.BY_NAME["frame_seq"].address
+            reqs = [rtu(1, struct.pack(">BHH", 4, seq_at, 2)),
+                    rtu(7, struct.pack(">BHH", 4, seq_at, 2)),  # another device: no answer
+                    rtu(1, struct.pack(">BHH", 2, 16, 4)),
+                    rtu(1, struct.pack(">BHH", 4, 60000, 1))]
+            with serial.Serial(client_end, 19200, timeout=0.2) as line:
+                line.write(b"\x01\x04\x00" + b"".join(reqs))  # noise, then 4 in one write
+                buf, got = b"", []
+                framer = RtuFramer()  # replies of these codes frame like requests do not;
+                deadline = time.monotonic() + 20.0  # so they are cut by their own lengths
+                while len(got) < 3 and time.monotonic() < deadline:
+                    buf += line.read(256)
+                    for n in (9, 6, 5):
+                        if len(buf) >= n and framer and _crc_ok(buf[:n]):
+                            got.append(buf[:n])
+                            buf = buf[n:]
+                            break
+            assert got[0][:7] == bytes([1, 4, 4, 0, 0, 0, 11])
+            assert got[1][:4] == bytes([1, 2, 1, 0b1111])
+            assert got[2][:3] == bytes([1, 0x84, 2])
+
+
+def _crc_ok(frame: bytes) -> bool:
+    from daemon.drivers.modbus.framing import crc16
+
+    return crc16(frame) == 0

@@ -33,6 +33,7 @@ Answer = Callable[[int, bytes], Awaitable[bytes | None]]
 _READ_CHUNK = 65536
 _BACKOFF_FIRST_S = 0.05
 _BACKOFF_MAX_S = 1.0
+_CAP_ROUNDS = 10
 
 
 class TcpServer:
@@ -103,10 +104,14 @@ class TcpServer:
                 backoff_s = min(2 * backoff_s, _BACKOFF_MAX_S)
                 continue
             backoff_s = _BACKOFF_FIRST_S
-            self._admit(conn, str(peer[0]) if peer else "")
             # an accept that succeeds at once does not yield: without this, a storm of
-            # connections would starve the connections already open
-            await asyncio.sleep(0)
+            # connections would starve the connections already open; at the cap, a few loop
+            # rounds let a connection whose peer just closed it go first (a PLC reconnecting)
+            for _ in range(1 if len(self._conns) < self.cfg.max_connections else _CAP_ROUNDS):
+                await asyncio.sleep(0)
+                if len(self._conns) < self.cfg.max_connections:
+                    break
+            self._admit(conn, str(peer[0]) if peer else "")
 
     def _admit(self, conn: socket.socket, host: str) -> None:
         if not peer_allowed(host, self.allow):
