@@ -18,6 +18,7 @@ BENCHES = {
     "hard": "bench.hard_cases",
     "soak": "bench.soak",
     "modbus": "bench.modbus_load",
+    "modbus_fuzz": "bench.modbus_fuzz",
     "viewer": "bench.viewer",
     "stall": "bench.loop_stall",
 }
