@@ -459,3 +459,37 @@ def _crc_ok(frame: bytes) -> bool:
     from daemon.drivers.modbus.framing import crc16
 
     return crc16(frame) == 0
+
+
+def test_accept_out_of_descriptors_backs_off_with_few_lines_and_recovers(caplog) -> None:
+    """The server process's descriptor limit lowered (prlimit) to what it holds: accept fails
+    with EMFILE; the server backs off with a few lines instead of a flood, keeps serving the
+    connections it has, and accepts again once descriptors are free."""
+    import resource
+
+    with running_modbus({"stale_after_s": 60.0}) as (out, _q):
+        publish_and_wait(out, truth_fv(3))
+        pid = out.server_pid
+        assert pid is not None
+        kept = socket.create_connection(out.tcp_address, timeout=20)
+        kept.sendall(_mbap(1, 1, struct.pack(">BHH", 4, 20, 2)))
+        assert _read_pdu(kept)[0] == 1
+        old = resource.prlimit(pid, resource.RLIMIT_NOFILE)
+        in_use = len(os.listdir(f"/proc/{pid}/fd"))
+        resource.prlimit(pid, resource.RLIMIT_NOFILE, (in_use, old[1]))
+        try:
+            waiting = [socket.create_connection(out.tcp_address, timeout=20) for _ in range(5)]
+            wait_until(lambda: out.stats().get("accept_errors", 0) >= 2, 30.0, 0.05,
+                       "accept to fail for want of descriptors")
+            kept.sendall(_mbap(2, 1, struct.pack(">BHH", 4, 20, 2)))  # still served
+            assert _read_pdu(kept)[0] == 2
+        finally:
+            resource.prlimit(pid, resource.RLIMIT_NOFILE, old)
+        for i, s in enumerate(waiting):  # accepted from the backlog once descriptors are free
+            s.sendall(_mbap(10 + i, 1, struct.pack(">BHH", 4, 20, 2)))
+            assert _read_pdu(s)[0] == 10 + i
+            s.close()
+        kept.close()
+    lines = [r.getMessage() for r in caplog.records if "accepting a connection" in r.getMessage()]
+    assert 1 <= len(lines) <= 3, lines
+    assert not any("Traceback" in r.getMessage() for r in caplog.records)

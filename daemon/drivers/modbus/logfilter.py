@@ -4,7 +4,8 @@ Anything a peer does (connect from outside the allow-list, lie in a header, exce
 connection cap, sit idle, make accept fail) could otherwise flood the journal and, through the
 child's log forwarding, cost the daemon's process time. ``RateLimit`` lets ``burst`` lines of
 one kind out per ``window_s`` and reports the rest in one line when the window ends (at the
-next line of that kind, or at ``flush``).
+next line of that kind, or at ``flush``). ``OneLineAsyncio`` does the same for asyncio's own
+records (a bug would show there), one line each without the traceback.
 """
 
 from __future__ import annotations
@@ -65,3 +66,33 @@ class RateLimit:
             self.logger.warning("modbus: %d more '%s' lines suppressed in %.0f s", w.suppressed,
                                 kind, self.window_s)
             w.suppressed = 0
+
+
+class OneLineAsyncio(logging.Filter):
+    """On the child's log handler: asyncio's records without their traceback, at most
+    ``burst`` per ``window_s`` (the rest counted in the next line that goes out)."""
+
+    def __init__(self, burst: int = 3, window_s: float = 10.0) -> None:
+        super().__init__()
+        self.burst, self.window_s = burst, window_s
+        self._w = _Window()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not record.name.startswith("asyncio"):
+            return True
+        now = time.monotonic()
+        if now >= self._w.end_s:
+            if self._w.suppressed:
+                record.msg = f"{record.getMessage()} ({self._w.suppressed} more suppressed)"
+                record.args = None
+            self._w = _Window(end_s=now + self.window_s)
+        self._w.sent += 1
+        if self._w.sent > self.burst:
+            self._w.suppressed += 1
+            return False
+        if record.exc_info:
+            err = record.exc_info[1]
+            record.msg = f"{record.getMessage()}: {type(err).__name__}: {err}"
+            record.args = None
+            record.exc_info = record.exc_text = None
+        return True

@@ -44,7 +44,7 @@ from daemon.childproc import Channel, ChildSide
 from daemon.drivers.modbus.access import parse_allow
 from daemon.drivers.modbus.config import ModbusConfig
 from daemon.drivers.modbus.dispatch import Dispatcher
-from daemon.drivers.modbus.logfilter import RateLimit
+from daemon.drivers.modbus.logfilter import OneLineAsyncio, RateLimit
 from daemon.drivers.modbus.rtu import RtuLine
 from daemon.drivers.modbus.store import Store
 from daemon.drivers.modbus.tcp import TcpServer
@@ -317,7 +317,7 @@ class ModbusServer:
 # --------------------------------------------------------------------------- the process
 def serve(side: ChildSide, cfg_data: dict[str, Any], identity: dict[str, Any]) -> None:
     """The server process's main (run by ``daemon.childproc``): serve until told to stop."""
-    logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # our own lines say what happened
+    side.log_handler.addFilter(OneLineAsyncio(_LOG_BURST, _LOG_WINDOW_S))
     cfg = ModbusConfig.model_validate(cfg_data)
     if cfg.server_cpus:
         try:

@@ -19,7 +19,6 @@ import asyncio
 import contextlib
 import errno
 import socket
-import struct
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
@@ -30,7 +29,7 @@ from daemon.drivers.modbus.logfilter import RateLimit
 
 Answer = Callable[[int, bytes], Awaitable[bytes | None]]
 
-_READ_CHUNK = 65536
+_READ_CHUNK = 16384  #: bounds the answers one read can queue (~350 kB)
 _BACKOFF_FIRST_S = 0.05
 _BACKOFF_MAX_S = 1.0
 _CAP_ROUNDS = 10
@@ -194,7 +193,8 @@ class TcpServer:
 
 
 def _drop(conn: socket.socket) -> None:
-    """Close at once with a reset (no lingering state for a refused peer)."""
+    """Close at once, without reading a byte (a FIN: the peer's first send still succeeds, its
+    read sees the end, as a PLC's driver expects of a refusing server)."""
     with contextlib.suppress(OSError):
-        conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        conn.shutdown(socket.SHUT_RDWR)
     conn.close()
