@@ -11,7 +11,8 @@ frames cross-checked against ``/api/features``, the daemon's log for tracebacks,
 of each process (daemon, Modbus server) before and after.
 
 Daemon pinned to core 0 and this client to core 1 (as a PLC would be on another machine); the
-Modbus server process inherits the daemon's core (the default, at nice 19).
+Modbus server process inherits the daemon's core (the default, at nice 19) in the first run
+and is moved to core 1 (``modbus.server_cpus``) in the second.
 ``SONOTRACK_FUZZ_FRAMES`` (default 100000) and ``SONOTRACK_FUZZ_IDLE_S`` (default 20: the idle
 time in all) change the load.
 """
@@ -165,14 +166,19 @@ def _cross_check(mb_port: int, http_port: int, frames: int = 25, timeout_s: floa
     return same, differ, ident_ok, float(ident["float_check"])
 
 
-def measure(frames: int = FRAMES, idle_s: float = IDLE_S) -> dict:
+def measure(frames: int = FRAMES, idle_s: float = IDLE_S, server_moved: bool = False) -> dict:
+    """One run; with ``server_moved`` the Modbus server process runs on the client's core
+    (``modbus.server_cpus``, the README's advice for a two-core cart)."""
     workdir = Path(tempfile.mkdtemp(prefix="mbfuzz", dir="/tmp"))
     daemon_cpu, client_cpu = split_cores()
-    cfg = write_config(workdir, '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n'
-                                f"max_connections = {HELD + 32}\n[http]\nport = 0\n")
+    moved = server_moved and client_cpu is not None
+    cfg = write_config(workdir, (f"[modbus]\nserver_cpus = [{client_cpu}]\n" if moved else "")
+                       + '[modbus.tcp]\nhost = "127.0.0.1"\nport = 0\n'
+                       f"max_connections = {HELD + 32}\n[http]\nport = 0\n")
     sessions = generate(SEED, frames)
     chunk = -(-len(sessions) // SLICES)
-    out: dict = {"pinned": daemon_cpu is not None, "loadavg": os.getloadavg()[0]}
+    out: dict = {"pinned": daemon_cpu is not None, "loadavg": os.getloadavg()[0],
+                 "server_moved": moved}
     with Daemon(cfg, r"modbus: TCP on 127\.0\.0\.1:(\d+)", daemon_cpu, client_cpu,
                 "modbus fuzz") as d:
         http_port = int(_wait_http_port(d.stderr_path))
@@ -213,7 +219,7 @@ def _wait_http_port(stderr: Path, timeout_s: float = 30.0) -> str:
 
 
 def run() -> str:
-    return _table(measure())
+    return "\n\n".join(_table(measure(server_moved=moved)) for moved in (False, True))
 
 
 def _table(r: dict) -> str:
@@ -233,7 +239,10 @@ def _table(r: dict) -> str:
         f"## modbus fuzz: {n_frames} hostile frames and {HELD} held connections, sonotrackd "
         "on the phantom at 25 fps",
         "",
-        f"{where}; Modbus server on the daemon's core (nice 19); {SLICES} idle slices "
+        f"{where}; Modbus server "
+        + ("on core 1 (modbus.server_cpus)" if r["server_moved"]
+           else "on the daemon's core (the default; nice 19)")
+        + f"; {SLICES} idle slices "
         f"alternating with {SLICES} fuzz slices ({r['fuzz_s']:.0f} s of fuzz in all); load "
         f"average {r['loadavg']:.2f} at the start.",
         "",
