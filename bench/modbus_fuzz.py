@@ -193,6 +193,8 @@ def measure(frames: int = FRAMES, idle_s: float = IDLE_S, server_moved: bool = F
             parts.append(asyncio.run(_fuzz_slice(
                 d.port, sessions[k * chunk : (k + 1) * chunk], held)))
             fuzz_w.append((t0, time.time()))
+            out.setdefault("server_rss_mb", []).append(
+                _memory(d.proc.pid).get("modbus server", float("nan")))
         out["memory_after"] = _memory(d.proc.pid)
         out["fuzz_s"] = sum(b - a for a, b in fuzz_w)
         out["cross"] = _cross_check(d.port, http_port)
@@ -272,6 +274,8 @@ def _table(r: dict) -> str:
         f"closed by the server after a lying header {f.closed_by_server}",
         f"- answers not as expected: {f.mismatch_count}; answers missing: {f.missing}"
         + (f" (first: {f.mismatches[0]})" if f.mismatches else ""),
+        "- Modbus server RSS after each fuzz slice (MB): "
+        + ", ".join(fmt(x, 1) for x in r["server_rss_mb"]),
         f"- held connections: {dict(r['held'])}",
         f"- afterwards: identity {'ok' if ident_ok else '**wrong**'}, float check "
         f"{float_check}, {same} of 25 frames equal to /api/features ({differ} differ)",
