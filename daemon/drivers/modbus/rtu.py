@@ -117,8 +117,11 @@ class RtuLine:
             port = self._port
             if reply is None or port is None:
                 continue
+            frame = rtu(adu.unit, reply)
             try:
-                port.write(rtu(adu.unit, reply))
+                # non-blocking (write_timeout=0): what the line does not take now is lost
+                if (port.write(frame) or 0) < len(frame):
+                    self.counts["rtu_replies_lost"] += 1
             except serial.SerialTimeoutException:
                 self.counts["rtu_replies_lost"] += 1
             except (serial.SerialException, OSError) as err:
