@@ -7,8 +7,10 @@ thread waits until the loop took the previous frame.
 
 The thread owns the source's life: it opens it, reads with a bounded wait, and when the source
 fails (SourceError: unplugged, unreadable) it reports "source lost", closes it and reopens with
-exponential back-off. One ERROR line says what failed; retries that fail the same way log at
-DEBUG only, so a missing grabber does not flood the journal.
+exponential back-off. One ERROR line per outage says what failed (the read that failed, or the
+first open); a reopen that then fails for another reason (an unplugged grabber: the read said
+"device error", the reopen says "gone") is an INFO line, the same reason again DEBUG only, so
+a missing grabber does not flood the journal.
 """
 
 from __future__ import annotations
@@ -188,8 +190,10 @@ class CaptureThread:
             first = self.open_failures == 0 and self.state != SourceState.LOST
             changed = msg != self.error
             self.open_failures += 1
-            if first or changed:
+            if first:
                 log.error("source lost: %s; retrying with back-off", msg)
+            elif changed:
+                log.info("still lost: %s; retrying with back-off", msg)
             else:
                 log.debug("reopen %d failed: %s", self.open_failures, msg)
             self.error = msg

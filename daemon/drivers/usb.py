@@ -6,6 +6,9 @@ to its current ``/dev/videoN`` on every open. The mapping reads sysfs only: each
 directory holds ``idVendor`` and ``idProduct``. A grabber often has several nodes (capture,
 metadata, VBI); the capture node has ``index`` 0.
 
+The sysfs root is ``/sys`` unless ``SONOTRACK_SYSFS_ROOT`` names another tree (tests, and
+containers that mount the host's sysfs elsewhere).
+
 A reset (``usb.core.Device.reset``) needs write access to ``/dev/bus/usb/BBB/DDD`` (a udev rule
 for the service's group); after it the device re-enumerates and its node may change.
 """
@@ -13,6 +16,7 @@ for the service's group); after it the device re-enumerates and its node may cha
 from __future__ import annotations
 
 import logging
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +37,11 @@ class VideoNode:
     index: int  # 0: the capture node of its device
     bus: str  # "usb 1-2" / "pci 0000:00:14.0" / "" when unknown
     usb_id: str | None  # "1b71:3002" for USB devices
+
+
+def sysfs_root() -> str:
+    """Where sysfs is: ``$SONOTRACK_SYSFS_ROOT`` or ``/sys``."""
+    return os.environ.get("SONOTRACK_SYSFS_ROOT") or "/sys"
 
 
 def parse_usb_id(text: str) -> tuple[int, int]:

@@ -11,6 +11,18 @@ that delivers nothing for ``STALL_PERIODS`` timeouts in a row counts as failed. 
 Each open re-resolves the device (a ``usb_id`` is looked up in sysfs again, a by-id link is
 followed again), and after ``usb_reset_after`` failed opens in a row the USB device is reset.
 
+Each frame's ``t_capture_s`` is the driver's buffer timestamp (CLOCK_MONOTONIC, the clock of
+``time.monotonic``; OpenCV hands it out as ``CAP_PROP_POS_MSEC``), so latency counts from the
+capture, not from when Python got the buffer; its ``seq`` advances by the frame periods
+between two timestamps, so frames the driver or OpenCV's queue dropped show as gaps. A
+timestamp that is not on that clock (absent, in the future, older than a second) falls back
+to the time of the read, said once. A buffer that cannot be a frame (an MJPG that does not
+decode or lacks its end marker, a size that does not fit the format) is a bad frame
+(``meta["bad"]``: BAD_FRAME, outputs not valid for it), not a lost source. Analog grabbers
+(usbtv, stk1160) deliver interlaced frames: ``deinterlace = "bob"`` keeps the top field and
+doubles its lines, ``"linear"`` interpolates the missing lines (both remove the comb of
+moving edges; ``"none"`` passes the frame as it is).
+
 ``query_device`` reads the driver name, card, bus and the offered formats and frame sizes with
 the V4L2 ioctls directly (OpenCV cannot enumerate them), for ``sonotrackd devices``.
 """
@@ -26,16 +38,16 @@ import stat
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")  # seconds; if read at first use
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from pydantic import Field  # noqa: E402
+from pydantic import Field, field_validator, model_validator  # noqa: E402
 
 from daemon.config import Section  # noqa: E402
-from daemon.drivers.usb import VideoNode, list_video_nodes  # noqa: E402
+from daemon.drivers.usb import VideoNode, list_video_nodes, sysfs_root  # noqa: E402
 from daemon.errors import SourceError  # noqa: E402
 from daemon.frames import Frame  # noqa: E402
 from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
@@ -44,6 +56,13 @@ log = logging.getLogger(__name__)
 
 #: read timeouts in a row without a frame before the device counts as stalled
 STALL_PERIODS = 4
+#: pixel formats the luma extraction knows (``fourcc`` must be one of them)
+KNOWN_FOURCCS = ("YUYV", "YUY2", "YVYU", "UYVY", "VYUY", "HDYC", "NV12", "NV21", "YU12", "I420",
+                 "YV12", "GREY", "Y800", "MJPG", "JPEG")
+#: the largest frame side V4L2 drivers offer (8K); above it no grabber negotiates anything
+MAX_SIDE_PX = 8192
+#: a buffer timestamp further than this from the read's time is not on the monotonic clock
+TIMESTAMP_TRUST_S = 1.0
 
 
 def fourcc_code(text: str) -> int:
@@ -89,18 +108,60 @@ def luma_from_raw(raw: np.ndarray, fourcc: str, width: int, height: int) -> np.n
     )
 
 
+def deinterlace(gray: np.ndarray, method: str) -> np.ndarray:
+    """The frame without the comb of two fields: ``bob`` repeats each line of the top field
+    (even lines), ``linear`` puts the mean of the top field's neighbours in the odd lines;
+    ``none`` returns the frame as it is."""
+    if method == "none" or gray.shape[0] < 2:
+        return gray
+    top = gray[0::2]
+    out = np.empty_like(gray)
+    out[0::2] = top
+    odd = out[1::2]
+    if method == "bob":
+        odd[:] = top[: odd.shape[0]]
+        return out
+    below = np.concatenate([top[1:], top[-1:]])[: odd.shape[0]]
+    odd[:] = ((top[: odd.shape[0]].astype(np.uint16) + below + 1) // 2).astype(np.uint8)
+    return out
+
+
+def jpeg_problem(raw: np.ndarray) -> str:
+    """Why an MJPG buffer is not a whole JPEG ("" when it looks whole): start and end markers
+    (a driver pads with zeros after the end; a cut buffer has no end marker)."""
+    flat = np.ascontiguousarray(raw).reshape(-1)
+    if flat.size < 4 or flat[0] != 0xFF or flat[1] != 0xD8:
+        return f"MJPG buffer of {flat.size} bytes does not start with a JPEG marker (corrupt)"
+    nz = np.flatnonzero(flat)
+    end = int(nz[-1]) + 1 if nz.size else 0
+    if end < 2 or flat[end - 2] != 0xFF or flat[end - 1] != 0xD9:
+        return f"MJPG buffer of {flat.size} bytes has no JPEG end marker (cut short)"
+    return ""
+
+
 def device_problem(path: str) -> str:
-    """Why a device path is not usable, as far as the file system can tell."""
+    """Why a device path is not usable, as far as opening it and the file system can tell."""
+    open_errno = 0
     try:
-        st = os.stat(path)
+        os.close(os.open(path, os.O_RDWR | os.O_NONBLOCK | os.O_CLOEXEC))
     except FileNotFoundError:
         return "no such device node"
     except OSError as err:
-        return err.strerror or str(err)
-    if not stat.S_ISCHR(st.st_mode):
+        open_errno = err.errno or 0
+        if open_errno == errno.ENODEV:
+            return "the device is gone (ENODEV: unplugged?)"
+        if open_errno == errno.EBUSY:
+            return "busy (another program has it open)"
+    try:
+        st = os.stat(path)
+    except OSError:
+        st = None
+    if st is not None and not stat.S_ISCHR(st.st_mode):
         return "not a character device (not a V4L2 node)"
-    if not os.access(path, os.R_OK | os.W_OK):
+    if open_errno in (errno.EACCES, errno.EPERM):
         return "permission denied (the user needs the 'video' group)"
+    if open_errno:
+        return os.strerror(open_errno)
     return "OpenCV's V4L2 backend could not open it (busy, or not a capture device)"
 
 
@@ -115,15 +176,18 @@ class Negotiated:
 class V4l2Source:
     """FrameSource for a V4L2 capture device (see the module docstring)."""
 
-    def __init__(self, cfg: V4l2SourceConfig, sysfs_root: str | Path = "/sys") -> None:
+    def __init__(self, cfg: V4l2SourceConfig, sysfs_root: str | Path | None = None) -> None:
         self.cfg = cfg
-        self.sysfs_root = sysfs_root
+        self.sysfs_root = sysfs_root if sysfs_root is not None else _sysfs_root()
         self.name = f"v4l2:{cfg.usb_id or cfg.device}"
         self.path = cfg.device
         self.negotiated: Negotiated | None = None
         self.failed_opens = 0
         self._cap: cv2.VideoCapture | None = None
         self._seq = 0
+        self._last_t_s: float | None = None
+        self._told_clock = False
+        self._told_negotiation = ""
         self._idle_reads = 0
 
     # ------------------------------------------------------------------ FrameSource
@@ -138,6 +202,8 @@ class V4l2Source:
             raise
         self.failed_opens = 0
         self._idle_reads = 0
+        self._last_t_s = None
+        self._told_clock = False
 
     def read(self, timeout_s: float) -> Frame | None:
         cap = self._cap
@@ -146,8 +212,9 @@ class V4l2Source:
         timeout_s = min(timeout_s, self.cfg.read_timeout_s)
         try:
             ready, _ = cv2.VideoCapture.waitAny([cap], max(int(timeout_s * 1e9), 1))
-        except cv2.error as err:
-            raise SourceError(f"{self.path}: capture failed: {_cv_message(err)}") from None
+        except cv2.error as err:  # POLLERR on the device (unplugged), or no first frame
+            raise SourceError(f"{self.path}: capture failed (device error or unplugged): "
+                              f"{_cv_message(err)}") from None
         if not ready:
             self._idle_reads += 1
             if self._idle_reads >= STALL_PERIODS:
@@ -155,16 +222,28 @@ class V4l2Source:
                     f"{self.path}: no frame for {self._idle_reads * timeout_s:.1f} s (stalled)"
                 )
             return None
-        t_capture_s = time.monotonic()
+        t_read_s = time.monotonic()
         ok, raw = cap.retrieve()
         if not ok or raw is None:
             raise SourceError(f"{self.path}: device stopped delivering frames (unplugged?)")
-        n = self.negotiated
-        gray = luma_from_raw(raw, n.fourcc, n.width, n.height)
         self._idle_reads = 0
-        seq = self._seq
-        self._seq += 1
-        return Frame(image=gray, seq=seq, t_capture_s=t_capture_s, meta={"device": self.path})
+        n = self.negotiated
+        t_capture_s = self._buffer_time(cap, t_read_s)
+        seq = self._next_seq(t_capture_s)
+        meta: dict[str, Any] = {"device": self.path}
+        try:
+            if n.fourcc in ("MJPG", "JPEG") and (why := jpeg_problem(raw)):
+                raise SourceError(why)
+            gray = luma_from_raw(raw, n.fourcc, n.width, n.height)
+            if gray.shape != (n.height, n.width):
+                raise SourceError(f"{n.fourcc} frame of {gray.shape[1]}x{gray.shape[0]} px, "
+                                  f"{n.width}x{n.height} negotiated")
+        except SourceError as err:  # the device is there; this buffer is not a frame
+            meta["bad"] = str(err)
+            gray = np.zeros((n.height, n.width), np.uint8)
+        else:
+            gray = deinterlace(gray, self.cfg.deinterlace)
+        return Frame(image=gray, seq=seq, t_capture_s=t_capture_s, meta=meta)
 
     def close(self) -> None:
         if self._cap is not None:
@@ -172,6 +251,30 @@ class V4l2Source:
             self._cap = None
 
     # ------------------------------------------------------------------ helpers
+    def _buffer_time(self, cap: cv2.VideoCapture, t_read_s: float) -> float:
+        """The buffer's capture time on the monotonic clock, or the read's time if the
+        driver's timestamp is not on it (said once per open)."""
+        t_buf_s = float(cap.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+        if 0.0 < t_buf_s <= t_read_s + 0.005 and t_read_s - t_buf_s < TIMESTAMP_TRUST_S:
+            return t_buf_s
+        if not self._told_clock:
+            self._told_clock = True
+            log.warning("%s: buffer timestamp %.3f s is not on the monotonic clock (now %.3f "
+                        "s); latency counts from the read instead", self.path, t_buf_s,
+                        t_read_s)
+        return t_read_s
+
+    def _next_seq(self, t_capture_s: float) -> int:
+        """Count frame periods between buffer timestamps (a gap is frames dropped)."""
+        period_s = 1.0 / self.negotiated.fps if self.negotiated and self.negotiated.fps > 0 \
+            else 0.0
+        if self._last_t_s is not None and period_s > 0:
+            self._seq += max(1, round((t_capture_s - self._last_t_s) / period_s))
+        elif self._last_t_s is not None:
+            self._seq += 1
+        self._last_t_s = t_capture_s
+        return self._seq
+
     def _resolve(self) -> str:
         if self.cfg.usb_id:
             from daemon.drivers.usb import find_video_node
@@ -205,10 +308,14 @@ class V4l2Source:
         self.negotiated = n
         asked = f"{c.fourcc} {c.width}x{c.height} at {c.fps:g} fps"
         got = f"{n.fourcc} {n.width}x{n.height} at {n.fps:g} fps"
-        if got == asked:
+        said = f"{path}: {asked} -> {got}"
+        if said == self._told_negotiation:  # a reopen that got the same: said already
+            log.debug("%s: reopened, %s", path, got)
+        elif got == asked:
             log.info("%s: open, %s", path, got)
         else:
             log.warning("%s: asked for %s, device negotiated %s", path, asked, got)
+        self._told_negotiation = said
         return cap
 
     def _maybe_reset(self) -> None:
@@ -221,6 +328,10 @@ class V4l2Source:
             reset_device(c.usb_id)
         except SourceError as err:
             log.warning("after %d failed opens: %s", self.failed_opens, err)
+
+
+def _sysfs_root() -> str:
+    return sysfs_root()
 
 
 def _cv_message(err: cv2.error) -> str:
@@ -353,13 +464,30 @@ class V4l2SourceConfig(Section):
     device: str = Field("/dev/video0", min_length=1)
     usb_id: str | None = Field(None, pattern=r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
     fourcc: str = Field("YUYV", min_length=4, max_length=4)
-    width: int = Field(640, ge=16)
-    height: int = Field(480, ge=16)
-    fps: float = Field(25.0, gt=0)
+    width: int = Field(640, ge=16, le=MAX_SIDE_PX)
+    height: int = Field(480, ge=16, le=MAX_SIDE_PX)
+    fps: float = Field(25.0, gt=0, le=1000)
     read_timeout_s: float = Field(0.5, gt=0)
     reopen_backoff_min_s: float = Field(0.5, gt=0)
     reopen_backoff_max_s: float = Field(8.0, gt=0)
     usb_reset_after: int = Field(0, ge=0, description="failed reopens before a USB reset; 0 off")
+    deinterlace: Literal["none", "bob", "linear"] = Field(
+        "none", description="interlaced analog grabbers (usbtv, stk1160): bob or linear")
+
+    @field_validator("fourcc")
+    @classmethod
+    def _known_fourcc(cls, value: str) -> str:
+        if value.upper() not in KNOWN_FOURCCS:
+            raise ValueError(f"{value!r} is not a pixel format the grabber path can read; "
+                             f"one of {', '.join(KNOWN_FOURCCS)}")
+        return value.upper()
+
+    @model_validator(mode="after")
+    def _even_width_for_422(self) -> V4l2SourceConfig:
+        if self.fourcc in ("YUYV", "YUY2", "YVYU", "UYVY", "VYUY", "HDYC") and self.width % 2:
+            raise ValueError(f"width {self.width}: packed 4:2:2 ({self.fourcc}) needs an even "
+                             "width")
+        return self
 
 
 def _build_source(cfg: V4l2SourceConfig, req: SourceRequest) -> tuple[V4l2Source, dict]:
@@ -431,7 +559,7 @@ def _node_lines(node: VideoNode, query: Any) -> list[str]:
 
 
 def _devices(settings: Any) -> list[str]:
-    return describe(list_video_nodes(), settings)
+    return describe(list_video_nodes(sysfs_root()), settings)
 
 
 DRIVER = SourceDriver("v4l2", V4l2SourceConfig, _build_source, replay_key="device",
