@@ -123,7 +123,8 @@ class EmulatedGrabber:
             head, *rest = line.split(" ")
             if kind is not None and head != kind:
                 continue
-            out.append(Event(head, dict(p.split("=", 1) for p in rest if "=" in p)))
+            out.append(Event(head, dict(p.split("=", 1) if "=" in p else (p, "1")
+                                        for p in rest)))
         return out
 
     def lines(self, prefix: str) -> list[str]:
@@ -131,6 +132,10 @@ class EmulatedGrabber:
             return [ln for ln in self.log_path.read_text().splitlines() if ln.startswith(prefix)]
         except FileNotFoundError:
             return []
+
+    def produced(self) -> dict[int, Event]:
+        """Buffer timestamp (µs) -> the emulator's ``frame`` event (src, seq, corrupt, short)."""
+        return {int(e.fields["ts_us"]): e for e in self.events("frame")}
 
     def source_of(self) -> dict[int, int]:
         """Buffer timestamp (µs) -> source frame index, for every frame produced."""
