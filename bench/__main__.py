@@ -20,6 +20,7 @@ BENCHES = {
     "modbus": "bench.modbus_load",
     "viewer": "bench.viewer",
     "stall": "bench.loop_stall",
+    "v4l2": "bench.v4l2_latency",
 }
 
 

@@ -24,9 +24,12 @@ from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
 from daemon.config import Settings, settings_from_dict
 from daemon.drivers.usb import find_usb_device, find_video_node, list_video_nodes, parse_usb_id
 from daemon.drivers.v4l2 import (
+    KNOWN_FOURCCS,
     V4l2Source,
     V4l2SourceConfig,
+    deinterlace,
     describe,
+    jpeg_problem,
     luma_from_raw,
     query_device,
 )
@@ -202,3 +205,49 @@ def test_devices_on_a_machine_without_any() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("no V4L2 capture devices found on this machine")
+
+
+# --------------------------------------------------------------------------- settings, fields
+@pytest.mark.parametrize(("v4l2", "says"), [
+    ({"fourcc": "H264"}, "source.v4l2.fourcc = 'H264': 'H264' is not a pixel format"),
+    ({"width": 99999}, "source.v4l2.width = 99999: Input should be less than or equal to 8192"),
+    ({"height": 8}, "source.v4l2.height = 8: Input should be greater than or equal to 16"),
+    ({"width": 641}, "source.v4l2.width = 641: packed 4:2:2 (YUYV) needs an even width"),
+    ({"deinterlace": "weave"}, "source.v4l2.deinterlace = 'weave': Input should be 'none'"),
+])
+def test_grabber_settings_out_of_what_v4l2_can_do_are_refused(v4l2: dict, says: str) -> None:
+    from daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError) as ei:
+        settings_from_dict({"source": {"kind": "phantom", "v4l2": v4l2}}, "x.toml")
+    assert str(ei.value).startswith(f"x.toml: {says}")
+
+
+def test_check_config_refuses_an_unreadable_fourcc(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[source]\nkind = "v4l2"\n[source.v4l2]\nfourcc = "H264"\n')
+    r = subprocess.run([sys.executable, "-m", "daemon", "check-config", str(cfg)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    assert r.stderr.strip().splitlines() == [
+        f"sonotrackd check-config: error: {cfg}: source.v4l2.fourcc = 'H264': 'H264' is not a "
+        "pixel format the grabber path can read; one of " + ", ".join(KNOWN_FOURCCS)]
+    assert V4l2SourceConfig(fourcc="mjpg").fourcc == "MJPG"
+
+
+def test_deinterlace_bob_and_linear_from_the_top_field() -> None:
+    img = np.arange(5 * 3, dtype=np.uint8).reshape(5, 3) * 10
+    assert deinterlace(img, "none") is img
+    bob = deinterlace(img, "bob")
+    assert np.array_equal(bob[0::2], img[0::2]) and np.array_equal(bob[1::2], img[0:4:2])
+    lin = deinterlace(img, "linear")
+    assert np.array_equal(lin[0::2], img[0::2])
+    assert np.array_equal(lin[1], (img[0].astype(int) + img[2] + 1) // 2)
+    assert np.array_equal(lin[3], (img[2].astype(int) + img[4] + 1) // 2)
+
+
+def test_a_jpeg_without_its_markers_is_named(gray: np.ndarray) -> None:
+    jpg = cv2.imencode(".jpg", gray)[1].reshape(-1)
+    assert jpeg_problem(np.concatenate([jpg, np.zeros(64, np.uint8)])) == ""  # driver padding
+    assert "cut short" in jpeg_problem(jpg[: jpg.size // 2])
+    assert "does not start with a JPEG marker" in jpeg_problem(np.full(100, 7, np.uint8))

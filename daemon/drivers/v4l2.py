@@ -44,7 +44,7 @@ os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")  # seconds; if r
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from pydantic import Field, field_validator, model_validator  # noqa: E402
+from pydantic import Field, ValidationInfo, field_validator  # noqa: E402
 
 from daemon.config import Section  # noqa: E402
 from daemon.drivers.usb import VideoNode, list_video_nodes, sysfs_root  # noqa: E402
@@ -482,12 +482,13 @@ class V4l2SourceConfig(Section):
                              f"one of {', '.join(KNOWN_FOURCCS)}")
         return value.upper()
 
-    @model_validator(mode="after")
-    def _even_width_for_422(self) -> V4l2SourceConfig:
-        if self.fourcc in ("YUYV", "YUY2", "YVYU", "UYVY", "VYUY", "HDYC") and self.width % 2:
-            raise ValueError(f"width {self.width}: packed 4:2:2 ({self.fourcc}) needs an even "
-                             "width")
-        return self
+    @field_validator("width")
+    @classmethod
+    def _even_width_for_422(cls, value: int, info: ValidationInfo) -> int:
+        fourcc = info.data.get("fourcc", "")
+        if fourcc in ("YUYV", "YUY2", "YVYU", "UYVY", "VYUY", "HDYC") and value % 2:
+            raise ValueError(f"packed 4:2:2 ({fourcc}) needs an even width")
+        return value
 
 
 def _build_source(cfg: V4l2SourceConfig, req: SourceRequest) -> tuple[V4l2Source, dict]:

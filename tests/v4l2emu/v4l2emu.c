@@ -638,8 +638,9 @@ static int dqbuf(dev_t_ *d, struct v4l2_buffer *b) {
     (void)r;
     *b = d->done[idx];
     d->state[idx] = 0;
-    logf_("dqbuf seq=%u ts_us=%llu", b->sequence,
-          (unsigned long long)b->timestamp.tv_sec * 1000000ull + b->timestamp.tv_usec);
+    logf_("dqbuf seq=%u ts_us=%llu at_us=%llu", b->sequence,
+          (unsigned long long)b->timestamp.tv_sec * 1000000ull + b->timestamp.tv_usec,
+          (unsigned long long)(now_ns() / 1000));
     return 0;
 }
 
