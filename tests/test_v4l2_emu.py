@@ -164,9 +164,23 @@ def test_devices_lists_the_emulated_grabber_with_its_formats(tmp_path: Path) -> 
     lines = r.stdout.splitlines()
     assert lines[0] == f"* {DEVICE}  usbtv  [usb 1-2, USB 1b71:3002]"
     assert lines[1] == "    driver usbtv, card 'usbtv', bus usb-0000:00:14.0-2"
-    assert lines[2] == "    YUYV (YUYV 4:2:2): 720x576, 720x480"
-    assert lines[3] == "    GREY (8-bit Greyscale): 720x576, 720x480"
+    assert lines[2] == "    YUYV (YUYV 4:2:2): 720x576 (25 fps), 720x480 (29.97 fps)"
+    assert lines[3] == "    GREY (8-bit Greyscale): 720x576 (25 fps), 720x480 (29.97 fps)"
     assert lines[-1] == "configured grabber: 1b71:3002 (in use); marked *"
+
+
+def test_read_io_gives_one_frame_per_call(tmp_path: Path) -> None:
+    """The read() method of V4L2 (no buffers): each call one frame of the current format."""
+    src = phantom_frames(4)
+    g = EmulatedGrabber(tmp_path, src, formats="GREY")
+    code = (f"import os, numpy as np; fd = os.open({g.device!r}, os.O_RDWR); "
+            "a = [np.frombuffer(os.read(fd, 640 * 480), np.uint8) for _ in range(2)]; "
+            f"os.close(fd); np.save({str(tmp_path / 'r.npy')!r}, np.stack(a))")
+    r = subprocess.run([sys.executable, "-c", code], env=child_env(g), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    got = np.load(tmp_path / "r.npy").reshape(2, 480, 640)
+    assert np.array_equal(got[0], src[0]) and np.array_equal(got[1], src[1])
 
 
 def test_calibrate_grabs_from_the_emulated_grabber(tmp_path: Path) -> None:

@@ -380,7 +380,20 @@ def _ioc(direction: int, nr: int, size: int) -> int:
 
 VIDIOC_QUERYCAP = _ioc(2, 0, ctypes.sizeof(_Capability))
 VIDIOC_ENUM_FMT = _ioc(3, 2, ctypes.sizeof(_FmtDesc))
+class _FrmIvalEnum(ctypes.Structure):
+    _fields_ = [
+        ("index", ctypes.c_uint32),
+        ("pixel_format", ctypes.c_uint32),
+        ("width", ctypes.c_uint32),
+        ("height", ctypes.c_uint32),
+        ("type", ctypes.c_uint32),
+        ("u", ctypes.c_uint32 * 6),  # discrete: numerator, denominator; stepwise: min/max/step
+        ("reserved", ctypes.c_uint32 * 2),
+    ]
+
+
 VIDIOC_ENUM_FRAMESIZES = _ioc(3, 74, ctypes.sizeof(_FrmSizeEnum))
+VIDIOC_ENUM_FRAMEINTERVALS = _ioc(3, 75, ctypes.sizeof(_FrmIvalEnum))
 _BUF_TYPE_VIDEO_CAPTURE = 1
 _CAP_VIDEO_CAPTURE = 0x1
 _CAP_DEVICE_CAPS = 0x80000000
@@ -391,7 +404,7 @@ _FRMSIZE_DISCRETE = 1
 class FormatInfo:
     fourcc: str
     description: str
-    sizes: list[str] = field(default_factory=list)  # "720x576" or "16-1920x16-1080"
+    sizes: list[str] = field(default_factory=list)  # "720x576 (25 fps)" or "16-1920x16-1080"
 
 
 @dataclass
@@ -433,6 +446,25 @@ def query_device(path: str) -> DeviceInfo:
         os.close(fd)
 
 
+def _rates(fd: int, pixelformat: int, width: int, height: int) -> str:
+    """The frame rates offered at one size ("25, 30" or "1-30"; "" when not listed)."""
+    rates: list[str] = []
+    for k in range(32):
+        v = _FrmIvalEnum(index=k, pixel_format=pixelformat, width=width, height=height)
+        try:
+            fcntl.ioctl(fd, VIDIOC_ENUM_FRAMEINTERVALS, v)
+        except OSError:
+            break
+        if v.type == _FRMSIZE_DISCRETE:
+            if v.u[0]:
+                rates.append(f"{round(v.u[1] / v.u[0], 2):g}")
+        else:  # continuous or stepwise: the slowest and fastest
+            if v.u[0] and v.u[2]:
+                rates.append(f"{round(v.u[3] / v.u[2], 2):g}-{round(v.u[1] / v.u[0], 2):g}")
+            break
+    return ", ".join(rates)
+
+
 def _formats(fd: int) -> list[FormatInfo]:
     out = []
     for i in range(64):
@@ -449,7 +481,8 @@ def _formats(fd: int) -> list[FormatInfo]:
             except OSError:
                 break
             if s.type == _FRMSIZE_DISCRETE:
-                fmt.sizes.append(f"{s.u[0]}x{s.u[1]}")
+                rates = _rates(fd, d.pixelformat, s.u[0], s.u[1])
+                fmt.sizes.append(f"{s.u[0]}x{s.u[1]}" + (f" ({rates} fps)" if rates else ""))
             else:
                 fmt.sizes.append(f"{s.u[0]}-{s.u[1]}x{s.u[3]}-{s.u[4]}")
                 break
