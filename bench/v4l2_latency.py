@@ -5,8 +5,9 @@ The latency the daemon publishes counts from the buffer's timestamp (the driver'
 CLOCK_MONOTONIC time of the frame), so it includes the time the frame waited in the driver's
 queue before OpenCV dequeued it; the emulator's log gives that dequeue time, which splits it
 in two: buffer -> DQBUF (queue, poll wake-up) and DQBUF -> publish (luma, tracking, outputs).
-Run with the driver's minimum of 1 buffer and of 2 (vb2 drivers such as usbtv keep 2 or
-more whatever OpenCV asks). ``SONOTRACK_V4L2_BENCH_S`` sets the seconds per run (default 20).
+Run with a driver that grants the two buffers the daemon asks for and with one that insists
+on four (vb2 drivers set their own minimum whatever OpenCV asks). ``SONOTRACK_V4L2_BENCH_S``
+sets the seconds per run (default 20).
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ def measure(min_buffers: int) -> dict | None:
 
 
 def run() -> str:
-    results = [measure(n) for n in (1, 2)]
+    results = [measure(n) for n in (1, 4)]
     if results[0] is None:
         return "## v4l2 latency\n\nnot available: no C compiler to build tests/v4l2emu"
     lines = [
@@ -97,8 +98,9 @@ def run() -> str:
         "",
         f"{DURATION_S:g} s per run; latency from the buffer's timestamp to the publication.",
         "",
-        "| driver buffers | frames published / produced | valid | capture->publish p50 / p99 "
-        "/ max (ms) | buffer->DQBUF p50 / p99 (ms) | DQBUF->publish p50 / p99 (ms) | load avg |",
+        "| driver's minimum buffers | frames published / produced | valid "
+        "| capture->publish p50 / p99 / max (ms) | buffer->DQBUF p50 / p99 (ms) "
+        "| DQBUF->publish p50 / p99 (ms) | load avg |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in results:

@@ -61,6 +61,8 @@ def test_raw_formats_give_the_sent_frames_exactly(tmp_path: Path, fourcc: str) -
     d = probe(g, tmp_path, 6, fourcc=fourcc)
     assert list(d["negotiated"]) == [fourcc, "640", "480", "25.0"]
     assert [ln for ln in d["log"]] == [f"INFO {DEVICE}: open, {fourcc} 640x480 at 25 fps"]
+    # a driver that grants exactly what is asked: two buffers (OpenCV's waitAny needs two)
+    assert g.lines("reqbufs ")[-1] == "reqbufs 2"
     for img, k in zip(d["images"], sources_of(g, d["t_capture"]), strict=True):
         assert np.array_equal(img, src[k % len(src)])
     # capture time = the buffer's timestamp, before the read; seq counts frame periods

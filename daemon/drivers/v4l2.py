@@ -1,9 +1,13 @@
 """Frame source for a USB frame grabber through OpenCV's V4L2 backend; V4L2 device queries.
 
-Opening asks for the configured pixel format, size and rate with one buffer (so a frame is
-never older than one period), then accepts and logs what the device negotiated: many grabbers
-offer only 720x576 / 720x480 and some only UYVY. The raw buffer is kept
-(``CAP_PROP_CONVERT_RGB = 0``) and the luma plane taken as the gray frame, no colour round trip.
+Opening asks for the configured pixel format, size and rate with two buffers
+(``CAPTURE_BUFFERS``) and accepts and logs what the device negotiated: many grabbers offer
+only 720x576 / 720x480 and some only UYVY. Two, not one: OpenCV's ``waitAny`` holds the first
+frame it dequeues as pending and then polls for the next, so a driver that grants exactly
+one buffer never has one queued again and no frame ever comes (seen on the emulated grabber,
+tests/v4l2emu); with two, a frame waits at most about a period in the driver's queue, and
+the latency counts that wait (below). The raw buffer is kept (``CAP_PROP_CONVERT_RGB = 0``)
+and the luma plane taken as the gray frame, no colour round trip.
 
 Reads never hang the loop: ``VideoCapture.waitAny`` waits at most the read timeout, and a device
 that delivers nothing for ``STALL_PERIODS`` timeouts in a row counts as failed. Failures raise
@@ -54,6 +58,8 @@ from daemon.registry import SourceDriver, SourceRequest  # noqa: E402
 
 log = logging.getLogger(__name__)
 
+#: driver buffers asked for: OpenCV's waitAny needs two (see the module docstring)
+CAPTURE_BUFFERS = 2
 #: read timeouts in a row without a frame before the device counts as stalled
 STALL_PERIODS = 4
 #: pixel formats the luma extraction knows (``fourcc`` must be one of them)
@@ -295,7 +301,7 @@ class V4l2Source:
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, c.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, c.height)
             cap.set(cv2.CAP_PROP_FPS, c.fps)
-            cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+            cap.set(cv2.CAP_PROP_BUFFERSIZE, CAPTURE_BUFFERS)
             cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)
         finally:
             cv2.utils.logging.setLogLevel(level)

@@ -4,7 +4,9 @@
 the library serves, and gives the environment (``env``) that makes a child process see the
 device ``device`` through ``LD_PRELOAD``. ``unplug``/``replug``/``stall``/``corrupt``/``cut``
 write the control file (atomically); ``events`` reads the library's event log (open, formats
-asked and given, every frame produced with its timestamp and source frame).
+asked and given, every frame produced with its timestamp and source frame). ``min_buffers``:
+the fewest buffers the "driver" grants (1: as many as asked, like uvcvideo; vb2 drivers often
+insist on 2 to 4).
 
 The library is built once per source text with the system compiler into the temp directory
 (``library()``; None without a compiler: the tests skip, ``.ci/run`` installs gcc).
@@ -55,7 +57,7 @@ class EmulatedGrabber:
 
     def __init__(self, workdir: Path, frames: np.ndarray, *, device: str = DEVICE,
                  sizes: str | None = None, formats: str | None = None,
-                 mjpeg: list[bytes] | None = None, min_buffers: int = 2,
+                 mjpeg: list[bytes] | None = None, min_buffers: int = 1,
                  driver: str = "usbtv", card: str = "usbtv") -> None:
         lib = library()
         if lib is None:
