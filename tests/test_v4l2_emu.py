@@ -114,9 +114,9 @@ def test_a_refused_size_and_rate_is_negotiated_and_said_once(tmp_path: Path) -> 
     assert d["images"].shape == (4, 576, 720)
 
 
-def interlaced_source() -> np.ndarray:
+def interlaced_source(lines: int = 576) -> np.ndarray:
     """Fields that differ: a bright bar that moves 40 px between successive fields."""
-    frames = np.full((8, 576, 720), 30, np.uint8)
+    frames = np.full((8, lines, 720), 30, np.uint8)
     for i in range(8):
         frames[i, 200:380, 100 + 40 * i:180 + 40 * i] = 220
     return frames
@@ -139,6 +139,19 @@ def test_interlaced_frames_go_through_the_deinterlace_setting(tmp_path: Path,
             below = np.concatenate([top[1:], top[-1:]]).astype(int)
             assert np.array_equal(img[1::2], (top.astype(int) + below + 1) // 2)
             assert np.array_equal(img[0::2], top)
+
+
+def test_ntsc_frames_send_the_bottom_field_first(tmp_path: Path) -> None:
+    src = interlaced_source(480)
+    g = EmulatedGrabber(tmp_path, src, sizes="720x480")
+    d = probe(g, tmp_path, 2, width=720, height=480)
+    assert list(d["negotiated"][:3]) == ["YUYV", "720", "480"]
+    assert float(d["negotiated"][3]) == pytest.approx(30000 / 1001)
+    assert list(d["log"]) == [f"WARNING {DEVICE}: asked for YUYV 720x480 at 25 fps, device "
+                              "negotiated YUYV 720x480 at 29.97 fps"]
+    for img, k in zip(d["images"], sources_of(g, d["t_capture"]), strict=True):
+        assert np.array_equal(img[1::2], src[k % 8][1::2])  # earlier field: bottom
+        assert np.array_equal(img[0::2], src[(k + 1) % 8][0::2])
 
 
 def make_sysfs(root: Path, node: str = "video42") -> Path:
