@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import START_TIMEOUT_S, DaemonProcess
-from v4l2emu import DEVICE, EmulatedGrabber, library
+from v4l2emu import DEVICE, EmulatedGrabber, library, sysfs_tree, unplug_node
 
 from daemon.drivers.phantom import render
 from daemon.features import ErrorCode, StatusFlags
@@ -194,3 +194,28 @@ def test_corrupt_mjpg_buffers_are_bad_frames_not_a_crash(tmp_path: Path) -> None
                      "valid tracking after the bad frames")
         assert d.stop() == 0
     assert not errors(d)  # the device was never lost
+
+
+def test_a_grabber_by_usb_id_that_comes_back_under_another_node(tmp_path: Path) -> None:
+    """udev removes the node on unplug; the replugged grabber gets /dev/video43: the daemon
+    finds it again by its USB id (sysfs) and resumes, still with one ERROR line."""
+    other = "/dev/video43"
+    g = EmulatedGrabber(tmp_path / "emu", video(still=100, moving=0), aliases=(other,))
+    sysfs = sysfs_tree(tmp_path / "sys")
+    g.env["SONOTRACK_SYSFS_ROOT"] = str(sysfs)
+    with start(tmp_path, g, v4l2='usb_id = "1b71:3002"') as d:
+        d.wait_until(lambda: valid_after(tmp_path, 0.0), START_TIMEOUT_S, "a valid target")
+        before = len(errors(d))
+        unplug_node(sysfs)
+        g.unplug()
+        d.wait_for_line("source lost:", 30.0)
+        d.wait_for_line("still lost: USB grabber 1b71:3002: no video node found", 30.0)
+        t_replug = time.monotonic()
+        sysfs_tree(sysfs, "video43")
+        g.replug()
+        d.wait_until(lambda: valid_after(tmp_path, t_replug), 30.0,
+                     "valid tracking after the replug")
+        assert d.stop() == 0
+    assert len(errors(d)) - before == 1, errors(d)
+    assert d.count(f"{DEVICE}: open, YUYV 640x480 at 25 fps") == 1
+    assert d.count(f"{other}: open, YUYV 640x480 at 25 fps") == 1  # the new node is said

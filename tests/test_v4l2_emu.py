@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from v4l2emu import DEVICE, EmulatedGrabber, library
+from v4l2emu import DEVICE, EmulatedGrabber, library, sysfs_tree
 
 from daemon.drivers.phantom import render
 
@@ -93,6 +93,15 @@ def test_mjpeg_frames_decode_and_bad_buffers_are_bad_frames(tmp_path: Path) -> N
     assert any("no JPEG end marker (cut short)" in b for b in d["bad"])
 
 
+def test_timestamps_off_the_monotonic_clock_fall_back_to_the_read_time(tmp_path: Path) -> None:
+    g = EmulatedGrabber(tmp_path, phantom_frames(), realtime_stamps=True)
+    d = probe(g, tmp_path, 5)
+    said = [ln for ln in d["log"] if "is not on the monotonic clock" in ln]
+    assert len(said) == 1 and said[0].startswith(f"WARNING {DEVICE}: buffer timestamp")
+    assert np.all(d["t_capture"] <= d["t_read"]) and np.all(d["t_read"] - d["t_capture"] < 1.0)
+    assert np.all(np.diff(d["seq"]) >= 1)
+
+
 def test_short_raw_buffers_do_not_break_the_stream(tmp_path: Path) -> None:
     """OpenCV hands a YUYV buffer of the full size whatever ``bytesused`` says (the tail is
     the previous frame's): not detectable here, but the stream goes on."""
@@ -154,25 +163,11 @@ def test_ntsc_frames_send_the_bottom_field_first(tmp_path: Path) -> None:
         assert np.array_equal(img[0::2], src[(k + 1) % 8][0::2])
 
 
-def make_sysfs(root: Path, node: str = "video42") -> Path:
-    usb = root / "devices" / "pci0000:00" / "0000:00:14.0" / "usb1" / "1-2"
-    intf = usb / "1-2:1.0"
-    intf.mkdir(parents=True)
-    (usb / "idVendor").write_text("1b71\n")
-    (usb / "idProduct").write_text("3002\n")
-    cls = root / "class" / "video4linux" / node
-    cls.mkdir(parents=True)
-    (cls / "name").write_text("usbtv\n")
-    (cls / "index").write_text("0\n")
-    (cls / "device").symlink_to(intf)
-    return root
-
-
 def test_devices_lists_the_emulated_grabber_with_its_formats(tmp_path: Path) -> None:
     g = EmulatedGrabber(tmp_path / "emu", phantom_frames(2), sizes="720x576,720x480")
     cfg = tmp_path / "c.toml"
     cfg.write_text('[source]\nkind = "v4l2"\n[source.v4l2]\nusb_id = "1b71:3002"\n')
-    env = child_env(g, SONOTRACK_SYSFS_ROOT=str(make_sysfs(tmp_path / "sys")))
+    env = child_env(g, SONOTRACK_SYSFS_ROOT=str(sysfs_tree(tmp_path / "sys")))
     r = subprocess.run([sys.executable, "-m", "daemon", "devices", "--config", str(cfg)],
                        env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -205,7 +200,7 @@ def test_calibrate_grabs_from_the_emulated_grabber(tmp_path: Path) -> None:
     frames = np.stack([render_nwire(PhantomSpec(sx_mm_per_px=0.24, seed=s)).image
                        for s in range(4)])
     g = EmulatedGrabber(tmp_path / "emu", frames)
-    sysfs = make_sysfs(tmp_path / "sys")
+    sysfs = sysfs_tree(tmp_path / "sys")
     cfg = tmp_path / "c.toml"
     cfg.write_text('[source]\nkind = "v4l2"\n[source.v4l2]\nusb_id = "1b71:3002"\n')
     r = subprocess.run([sys.executable, "-m", "daemon", "calibrate", "--pattern", "horizontal",

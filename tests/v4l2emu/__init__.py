@@ -46,6 +46,27 @@ def library() -> Path | None:
     return out
 
 
+def sysfs_tree(root: Path, node: str = "video42") -> Path:
+    """A sysfs-shaped tree under ``root``: the grabber (USB 1b71:3002, usbtv) as ``node``;
+    called again with another node after ``unplug_node``, it comes back under that number."""
+    intf = root / "devices" / "pci0000:00" / "0000:00:14.0" / "usb1" / "1-2" / "1-2:1.0"
+    if not intf.is_dir():
+        intf.mkdir(parents=True)
+        (intf.parent / "idVendor").write_text("1b71\n")
+        (intf.parent / "idProduct").write_text("3002\n")
+    cls = root / "class" / "video4linux" / node
+    cls.mkdir(parents=True)
+    (cls / "name").write_text("usbtv\n")
+    (cls / "index").write_text("0\n")
+    (cls / "device").symlink_to(intf)
+    return root
+
+
+def unplug_node(root: Path, node: str = "video42") -> None:
+    """What udev does when the grabber goes: its class entry disappears."""
+    shutil.rmtree(root / "class" / "video4linux" / node)
+
+
 @dataclass
 class Event:
     kind: str
@@ -58,7 +79,8 @@ class EmulatedGrabber:
     def __init__(self, workdir: Path, frames: np.ndarray, *, device: str = DEVICE,
                  sizes: str | None = None, formats: str | None = None,
                  mjpeg: list[bytes] | None = None, min_buffers: int = 1,
-                 driver: str = "usbtv", card: str = "usbtv") -> None:
+                 driver: str = "usbtv", card: str = "usbtv", aliases: tuple[str, ...] = (),
+                 realtime_stamps: bool = False) -> None:
         lib = library()
         if lib is None:
             raise RuntimeError("no C compiler (gcc) to build the emulated V4L2 device")
@@ -73,13 +95,16 @@ class EmulatedGrabber:
         self._id = 0
         _, h, w = self.frames.shape
         self.env: dict[str, str] = {
-            "LD_PRELOAD": str(lib), "V4L2EMU_DEVICE": device, "V4L2EMU_FRAMES": str(self.raw),
+            "LD_PRELOAD": str(lib), "V4L2EMU_DEVICE": ":".join((device, *aliases)),
+            "V4L2EMU_FRAMES": str(self.raw),
             "V4L2EMU_FRAMES_SIZE": f"{w}x{h}", "V4L2EMU_CONTROL": str(self.control_path),
             "V4L2EMU_LOG": str(self.log_path), "V4L2EMU_MIN_BUFFERS": str(min_buffers),
             "V4L2EMU_DRIVER": driver, "V4L2EMU_CARD": card,
         }
         if sizes:
             self.env["V4L2EMU_SIZES"] = sizes
+        if realtime_stamps:
+            self.env["V4L2EMU_CLOCK"] = "realtime"
         if formats:
             self.env["V4L2EMU_FORMATS"] = formats
         if mjpeg:

@@ -1,7 +1,8 @@
 /* v4l2emu: a V4L2 capture device in user space, for tests (LD_PRELOAD).
  *
  * Loaded into a process with LD_PRELOAD, it answers open/openat/close/ioctl/mmap/poll/select/
- * read for one device path (V4L2EMU_DEVICE) and passes every other call to libc (dlsym
+ * read for one device (V4L2EMU_DEVICE: its path, or up to 4 paths separated by ':', the
+ * numbers a re-plugged grabber may come back under) and passes every other call to libc (dlsym
  * RTLD_NEXT). The device's fd is a real eventfd (readable while a filled buffer waits), so
  * poll and select on it block and wake like on a kernel node; its buffers live in a memfd that
  * mmap maps, so the frames are shared memory as with a real driver.
@@ -17,7 +18,8 @@
  * size negotiated, as usbtv does).
  *
  * DQBUF gives bytesused, sequence (frames the device produced, dropped ones included) and a
- * CLOCK_MONOTONIC timestamp (the frame's scheduled end). Faults come from a control file
+ * CLOCK_MONOTONIC timestamp (the frame's scheduled end; V4L2EMU_CLOCK=realtime: wall time,
+ * as a driver off the monotonic clock would). Faults come from a control file
  * (V4L2EMU_CONTROL, lines key=value, read at open and on every frame period):
  *   unplugged=1     open fails with ENODEV, DQBUF/QBUF with ENODEV, poll says POLLERR
  *   stall_ms=N      no frame for N ms       \
@@ -94,6 +96,9 @@ static pthread_once_t once = PTHREAD_ONCE_INIT;
 static pthread_mutex_t mu = PTHREAD_MUTEX_INITIALIZER;
 static pthread_cond_t cv = PTHREAD_COND_INITIALIZER;
 static const char *dev_path;
+static char dev_paths[4][256];   /* V4L2EMU_DEVICE: up to 4 paths, ':'-separated, one device */
+static int n_paths;
+static int realtime_stamps;      /* V4L2EMU_CLOCK=realtime: a driver stamping wall time */
 static const char *ctl_path;
 static const char *log_path;
 static const char *driver_name = "v4l2emu";
@@ -214,6 +219,19 @@ static void init(void) {
     real_read = dlsym(RTLD_NEXT, "read");
     for (int i = 0; i < MAX_FDS; i++) devs[i].fd = -1;
     dev_path = getenv("V4L2EMU_DEVICE");
+    if (dev_path) {
+        const char *p = dev_path;
+        while (*p && n_paths < 4) {
+            const char *e = strchr(p, ':');
+            size_t n = e ? (size_t)(e - p) : strlen(p);
+            if (n && n < sizeof dev_paths[0]) {
+                memcpy(dev_paths[n_paths], p, n);
+                dev_paths[n_paths++][n] = 0;
+            }
+            p += n + (e ? 1 : 0);
+        }
+    }
+    realtime_stamps = getenv("V4L2EMU_CLOCK") && !strcmp(getenv("V4L2EMU_CLOCK"), "realtime");
     ctl_path = getenv("V4L2EMU_CONTROL");
     log_path = getenv("V4L2EMU_LOG");
     if (getenv("V4L2EMU_DRIVER")) driver_name = getenv("V4L2EMU_DRIVER");
@@ -396,9 +414,15 @@ static void produce_one(dev_t_ *d, uint64_t t_ns) {
     b->field = mode_of(d->w, d->h) && mode_of(d->w, d->h)->interlaced ? V4L2_FIELD_INTERLACED
                                                                         : V4L2_FIELD_NONE;
     b->sequence = seq;
+    if (realtime_stamps) {
+        struct timespec rt;
+        clock_gettime(CLOCK_REALTIME, &rt);
+        t_ns += (uint64_t)rt.tv_sec * 1000000000ull + (uint64_t)rt.tv_nsec - now_ns();
+    }
     b->timestamp.tv_sec = (time_t)(t_ns / 1000000000ull);
     b->timestamp.tv_usec = (suseconds_t)(t_ns % 1000000000ull / 1000);
-    b->flags = V4L2_BUF_FLAG_MAPPED | V4L2_BUF_FLAG_DONE | V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC |
+    b->flags = V4L2_BUF_FLAG_MAPPED | V4L2_BUF_FLAG_DONE |
+               (realtime_stamps ? 0 : V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC) |
                V4L2_BUF_FLAG_TSTAMP_SRC_EOF | (corrupt ? V4L2_BUF_FLAG_ERROR : 0);
     d->state[idx] = 2;
     d->done_order[d->ndone++] = idx;
@@ -505,7 +529,10 @@ static int open_dev(int flags) {
 
 static int is_dev(const char *path) {
     ensure_init();
-    return dev_path && path && strcmp(path, dev_path) == 0;
+    if (!path) return 0;
+    for (int i = 0; i < n_paths; i++)
+        if (strcmp(path, dev_paths[i]) == 0) return 1;
+    return 0;
 }
 
 #define OPEN_BODY(REAL, ...)                                        \
