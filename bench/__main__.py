@@ -21,6 +21,7 @@ BENCHES = {
     "modbus_fuzz": "bench.modbus_fuzz",
     "viewer": "bench.viewer",
     "stall": "bench.loop_stall",
+    "v4l2": "bench.v4l2_latency",
 }
 
 
