@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "devices": ("daemon.devices", "list V4L2 capture devices"),
     "registers": ("daemon.registermap", "print the Modbus register map"),
     "calibrate": ("tools.calibrate", "pixel spacing from N-wire phantom images"),
+    "servo-sim": ("daemon.servosim", "closed-loop servo simulation: the law drives a probe"),
 }
 
 

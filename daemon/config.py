@@ -200,6 +200,44 @@ class LoopConfig(_Section):
         return self
 
 
+class ServoConfig(_Section):
+    """``[servo]``: the visual-servoing law V = -lambda L+ e (``daemon.servo``; docs/servo.md).
+
+    Off by default: a robot never moves on a vector from a configuration that did not ask."""
+
+    enabled: bool = False
+    interaction: Literal["current", "mean"] = Field(
+        "current", description="L at the current features, or (L + L*) / 2 (thesis 3.6)")
+    targets: list[int] = Field([0], min_length=1, description="targets servoed on, stacked")
+    features: list[Literal["cx_mm", "cy_mm", "theta_mm_deg"]] = Field(
+        ["cx_mm", "cy_mm", "theta_mm_deg"], min_length=1,
+        description="features used (those with a desired value s*)")
+    axes: list[Literal["vx", "vy", "wz"]] = Field(
+        ["vx", "vy", "wz"], min_length=1, description="probe axes the robot may move")
+    gain_vx_per_s: float = Field(1.0, gt=0, le=50, description="lambda of vx")
+    gain_vy_per_s: float = Field(1.0, gt=0, le=50, description="lambda of vy")
+    gain_wz_per_s: float = Field(1.0, gt=0, le=50, description="lambda of wz")
+    deadband_mm: float = Field(0.05, ge=0, description="|e| below this: 0 (cx, cy)")
+    deadband_deg: float = Field(0.1, ge=0, description="|e| below this: 0 (theta)")
+    max_v_mm_s: float = Field(10.0, gt=0, description="saturation of vx and vy")
+    max_wz_deg_s: float = Field(10.0, gt=0, description="saturation of wz")
+    max_acc_mm_s2: float = Field(50.0, gt=0, description="limit on the change of vx, vy")
+    max_alpha_deg_s2: float = Field(100.0, gt=0, description="limit on the change of wz")
+    timeout_s: float = Field(0.12, gt=0, description="a command older than this is zero")
+    origin_x_mm: float = Field(
+        19.2, description="probe frame origin (the rotation axis), x in the image's mm")
+    origin_y_mm: float = Field(0.0, description="probe frame origin, depth in the image's mm")
+    flip_x: bool = Field(False, description="probe x points to the image's left")
+
+    @model_validator(mode="after")
+    def _no_repeats(self) -> ServoConfig:
+        for key in ("targets", "features", "axes"):
+            values = getattr(self, key)
+            if len(set(values)) != len(values):
+                raise ValueError(f"servo.{key} = {values}: an entry is repeated")
+        return self
+
+
 class LoggingConfig(_Section):
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
@@ -243,6 +281,7 @@ class SettingsBase(_Section):
     tracking: TrackingConfig = TrackingConfig()
     loop: LoopConfig = LoopConfig()
     logging: LoggingConfig = LoggingConfig()
+    servo: ServoConfig = ServoConfig()
 
     def design(self) -> SnakeDesign:
         """Derived physical parameters and matrices (raises DesignError)."""
