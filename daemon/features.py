@@ -16,7 +16,10 @@ import dataclasses
 import math
 from dataclasses import asdict, dataclass, field
 from enum import IntFlag, StrEnum
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
+
+if TYPE_CHECKING:
+    from daemon.servo import ServoCommand
 
 
 class TargetStatus(StrEnum):
@@ -210,6 +213,9 @@ class FeatureVector:
     profile: str = ""
     targets: tuple[TargetFeatures, ...] = ()
     desired: dict[int, dict[str, float]] = field(default_factory=dict)
+    #: the servo law's command for this vector (``daemon.servo``); None: servo disabled.
+    #: An output sends ``servo.live(now)``: zero and not valid past its own expiry
+    servo: ServoCommand | None = None
 
     @property
     def valid(self) -> bool:
@@ -254,4 +260,6 @@ class FeatureVector:
                 if isinstance(v, float) and not math.isfinite(v):
                     t[k] = None
         d["desired"] = {str(k): v for k, v in self.desired.items()}
+        if d["servo"] is not None and not math.isfinite(d["servo"]["t_expiry_s"]):
+            d["servo"]["t_expiry_s"] = None
         return d

@@ -25,6 +25,7 @@ from daemon.feed import Feed
 from daemon.frames import Frame
 from daemon.notify import Notifier
 from daemon.outputs import Fanout
+from daemon.servo import ServoLaw
 from daemon.sources import simulated
 from daemon.status import LoopStatus, derive, invalid, status_text
 from daemon.watchdog import DeadlineWatchdog
@@ -75,6 +76,7 @@ class RealTimeLoop:
         self.auto = AutoAcquirer(pipeline, self.acquisitions)
         self.auto.enabled = settings.loop.auto_acquire
         self.simulated = simulated(settings)  # the source driver's own declaration
+        self.servo = ServoLaw(settings.servo, 1.0 / settings.loop.fps)
         self.reload_failed = False
         self.heartbeat = 0
         self.ready = False
@@ -97,6 +99,7 @@ class RealTimeLoop:
         self.settings = settings
         self.auto.enabled = settings.loop.auto_acquire
         self.simulated = simulated(settings)
+        self.servo.reconfigure(settings.servo, 1.0 / settings.loop.fps)
         if self.last_fv is not None:
             self.last_fv = dataclasses.replace(
                 self.last_fv, targets=invalid(self.last_fv.targets, "configuration reloaded"))
@@ -193,7 +196,7 @@ class RealTimeLoop:
             simulated=self.simulated, log_failed=log_health.failing,
         ))
         self.heartbeat += 1
-        return FeatureVector(
+        fv = FeatureVector(
             seq=seq, heartbeat=self.heartbeat, t_capture_s=t_capture_s, t_publish_s=t_publish_s,
             wall_time_s=time.time(), flags=d.flags, error_code=d.error, proc_ms=proc_ms,
             latency_ms=latency_ms, dropped_frames=self.feed.dropped_frames,
@@ -202,6 +205,8 @@ class RealTimeLoop:
             targets=d.targets, desired={k: dict(v) for k, v in self.control.desired.items()},
             t_expiry_s=t_capture_s + self.watchdog.stale_after_s,  # outputs enforce it
         )
+        # the servo command rides on the vector it was computed from (None: disabled)
+        return dataclasses.replace(fv, servo=self.servo.step(fv)) if self.servo.enabled else fv
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:
         self.fanout.publish(fv, frame, heartbeat=heartbeat)

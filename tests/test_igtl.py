@@ -3,6 +3,7 @@ send, a client that reads nothing, the port taken, and pyigtl's own client."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import socket
 import time
@@ -163,3 +164,23 @@ def test_pyigtl_client_receives_the_transform(server) -> None:
         assert np.asarray(msg.matrix)[:2, 3] == pytest.approx([18.8, 19.2], abs=1e-5)
     finally:
         client.stop()
+
+
+def test_the_servo_velocity_goes_as_a_string_until_its_expiry(server) -> None:
+    from daemon.servo import ServoCommand
+
+    r = Reader(server.port)
+    connected(server)
+    fv = vector()
+    live = ServoCommand(valid=True, vx_mm_s=1.5, vy_mm_s=-0.25, wz_deg_s=2.0,
+                        t_s=fv.t_capture_s, t_expiry_s=fv.t_capture_s + 60.0, active=True)
+    server.publish(dataclasses.replace(fv, servo=live))
+    msgs = r.read_until(lambda m: m.type == "STRING", 10.0)
+    text = msgs[-1].body[4:].decode()  # encoding, length, then the text
+    assert msgs[-1].device == "sonotrack/servo"
+    assert text == "valid=1 vx_mm_s=1.5000 vy_mm_s=-0.2500 wz_deg_s=2.0000"
+    old = dataclasses.replace(live, t_expiry_s=fv.t_capture_s - 1.0)
+    server.publish(dataclasses.replace(vector(seq=2), servo=old))
+    msgs = r.read_until(lambda m: m.type == "STRING", 10.0)
+    assert msgs[-1].body[4:].decode().startswith("valid=0 vx_mm_s=0.0000 vy_mm_s=0.0000")
+    r.close()
