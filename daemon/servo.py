@@ -117,6 +117,7 @@ class ServoLaw:
         self.period_s = period_s
         self.enabled = cfg.enabled  # a command (Modbus, page) may switch it at run time
         self._prev: ServoCommand | None = None
+        self._prev_key: tuple[float, str] | None = None  # the capture and s* behind _prev
 
     def reconfigure(self, cfg: ServoConfig, period_s: float | None = None) -> None:
         """New settings from the next step; the velocity ramps from zero again."""
@@ -135,10 +136,12 @@ class ServoLaw:
     def step(self, fv: FeatureVector) -> ServoCommand:
         """The command for this vector (a heartbeat repeating a capture repeats its command)."""
         prev = self._prev
-        if prev is not None and prev.t_s == fv.t_capture_s:
+        key = (fv.t_capture_s, repr(sorted(fv.desired.items())))
+        if prev is not None and fv.valid and key == self._prev_key:
             return prev.live(fv.t_publish_s)
         cmd = self._command(fv)
         self._prev = cmd if cmd.valid else None
+        self._prev_key = key
         return cmd
 
     def _command(self, fv: FeatureVector) -> ServoCommand:

@@ -168,3 +168,12 @@ def test_config_refuses_repeats_and_unknown_features() -> None:
         settings_from_dict({"servo": {"axes": ["vx", "vx"]}})
     with pytest.raises(ConfigError, match="servo.features"):
         settings_from_dict({"servo": {"features": ["area_mm2"]}})
+
+
+def test_a_heartbeat_that_is_no_longer_valid_or_has_a_new_s_star_is_recomputed() -> None:
+    lw = law()
+    a = lw.step(vector(t=10.0))
+    assert a.valid
+    assert not lw.step(vector(t=10.0, valid=False)).valid
+    moved = lw.step(vector(t=10.0, desired={0: {**DESIRED, "cx_mm": 10.0}}))
+    assert moved.valid and moved.velocity != a.velocity

@@ -274,6 +274,10 @@ class IgtlOutput(OutputBase):
         log.info("igtl: OpenIGTLink server on %s:%d", self.cfg.host, self.port)
 
     def publish(self, fv: FeatureVector) -> None:
+        """Hand the vector to the server thread (latest wins); OutputError (the fan-out's
+        OUTPUT_FAILED) if that thread has died."""
+        if self._thread is not None and not self._thread.is_alive():
+            raise OutputError("igtl: the server thread has stopped (see the log)")
         self._put(fv, False)
 
     def publish_heartbeat(self, fv: FeatureVector) -> None:
@@ -456,4 +460,6 @@ def _build(cfg: IgtlConfig, ctx: OutputContext) -> IgtlOutput | None:
     return IgtlOutput(cfg, Calibration(*profiles[cal.active]), profiles)
 
 
-DRIVER = OutputDriver("igtl", IgtlConfig, _build, order=60)
+#: not restore_on_failure: a reload whose new [igtl] cannot start keeps the old server alone,
+#: and does not roll the robot-facing outputs (modbus, serial, http) back with it
+DRIVER = OutputDriver("igtl", IgtlConfig, _build, order=60, restore_on_failure=False)
