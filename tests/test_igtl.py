@@ -184,3 +184,36 @@ def test_the_servo_velocity_goes_as_a_string_until_its_expiry(server) -> None:
     msgs = r.read_until(lambda m: m.type == "STRING", 10.0)
     assert msgs[-1].body[4:].decode().startswith("valid=0 vx_mm_s=0.0000 vy_mm_s=0.0000")
     r.close()
+
+
+def test_point_contour_and_image_at_its_own_rate() -> None:
+    server = IgtlOutput(IgtlConfig(enabled=True, port=0, contour="point", image_fps=5.0),
+                        Calibration(0.1, 0.2))
+    server.start()
+    r = Reader(server.port)
+    try:
+        connected(server)
+        image = np.arange(480 * 640, dtype=np.uint32).reshape(480, 640).astype(np.uint8)
+        fv = vector()
+        server.publish_frame(Frame(image, 1, 100.0), fv)
+        server.publish(fv)
+        msgs = r.read_until(lambda m: m.type == "IMAGE", 10.0)
+        point = next(m for m in msgs if m.type == "POINT")
+        assert point.device == "sonotrack/contour0" and len(point.body) == 16 * 136
+        img = pyigtl.ImageMessage()
+        img._unpack_content(msgs[-1].body)
+        assert img.image.shape[-2:] == (480, 640) and np.array_equal(img.image[0], image)
+        # spacing sx, sy; the corner learnt from the target (cx_px - cx_mm / sx)
+        assert img.ijk_to_world_matrix[0, 0] == pytest.approx(0.1)
+        assert img.ijk_to_world_matrix[1, 1] == pytest.approx(0.2)
+        assert img.world_coordinate_system == "ras"  # the TRANSFORMs' frame, not flipped
+        x0 = 300.0 - 18.8 / 0.1
+        assert img.ijk_to_world_matrix[0, 3] == pytest.approx(-x0 * 0.1, abs=1e-4)
+        # 5 a second: a frame 0.1 s later sends no IMAGE
+        server.publish_frame(Frame(image, 2, 100.1), fv)
+        server.publish(vector(seq=2))
+        later = r.read_until(lambda m: m.type == "TRANSFORM", 10.0)
+        assert not [m for m in later if m.type == "IMAGE"]
+    finally:
+        r.close()
+        server.stop()

@@ -215,8 +215,10 @@ def image_message(frame: Frame, cal: Calibration, ts: float) -> Any:
     m = np.diag([cal.sx, cal.sy, 1.0, 1.0]).astype(np.float32)
     m[0, 3], m[1, 3] = -cal.x0_px * cal.sx, -cal.y0_px * cal.sy
     img = np.ascontiguousarray(frame.image[np.newaxis, ...])
-    return pyigtl.ImageMessage(img, ijk_to_world_matrix=m, timestamp=ts,
-                               device_name=f"{DEVICE_PREFIX}/image")
+    # flagged RAS: a receiver takes the numbers as they are, as it does a TRANSFORM's (LPS
+    # would have it negate x and y of the image alone, and the contour would not lie on it)
+    return pyigtl.ImageMessage(img, ijk_to_world_matrix=m, world_coordinate_system="ras",
+                               timestamp=ts, device_name=f"{DEVICE_PREFIX}/image")
 
 
 # --------------------------------------------------------------------------- the server
