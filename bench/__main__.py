@@ -22,6 +22,7 @@ BENCHES = {
     "viewer": "bench.viewer",
     "stall": "bench.loop_stall",
     "v4l2": "bench.v4l2_latency",
+    "servo": "bench.servo",
 }
 
 
