@@ -857,16 +857,15 @@ int poll(struct pollfd *fds, nfds_t n, int timeout_ms) {
         if (find(fds[i].fd)) any = 1;
     if (any) refresh_control();
     gone = any && unplugged;
-    pthread_mutex_unlock(&mu);
-    if (!any) return real_poll(fds, n, timeout_ms);
-    if (gone) {  /* a real node gone: POLLERR at once */
-        int k = 0;
+    int k = 0;
+    if (gone)  /* a real node gone: POLLERR at once */
         for (nfds_t i = 0; i < n; i++) {
             fds[i].revents = find(fds[i].fd) ? (POLLERR | POLLHUP) : 0;
             k += fds[i].revents != 0;
         }
-        return k;
-    }
+    pthread_mutex_unlock(&mu);
+    if (!any) return real_poll(fds, n, timeout_ms);
+    if (gone) return k;
     int r = real_poll(fds, n, timeout_ms);
     if (r <= 0) return r;
     pthread_mutex_lock(&mu);
