@@ -111,9 +111,16 @@ class PotentialConfig(_Section):
     )
 
 
+#: the largest profile id (65535 reads "no profile" in the registers)
+MAX_PROFILE_ID = 0xFFFE
+
+
 class CalibrationProfile(_Section):
     """Pixel spacing of one scanner depth setting."""
 
+    id: int | None = Field(
+        None, ge=0, le=MAX_PROFILE_ID,
+        description="stable profile number (the registers' profile_index and cmd_profile)")
     sx_mm_per_px: PositiveFloat = 0.1
     sy_mm_per_px: PositiveFloat = 0.1
     depth_mm: float | None = Field(None, gt=0)
@@ -124,7 +131,7 @@ class CalibrationProfile(_Section):
 class CalibrationConfig(_Section):
     active: str = "default"
     profiles: dict[str, CalibrationProfile] = Field(
-        default_factory=lambda: {"default": CalibrationProfile()}
+        default_factory=lambda: {"default": CalibrationProfile(id=0)}
     )
 
     @model_validator(mode="after")
@@ -136,8 +143,29 @@ class CalibrationConfig(_Section):
             )
         return self
 
+    @model_validator(mode="after")
+    def _ids_unique(self) -> CalibrationConfig:
+        seen: dict[int, str] = {}
+        for name, p in sorted(self.profiles.items()):
+            if p.id is None:
+                continue
+            if p.id in seen:
+                raise ValueError(
+                    f"calibration.profiles.{name}.id = {p.id}: already the id of profile "
+                    f"{seen[p.id]!r} (profile ids must be unique)")
+            seen[p.id] = name
+        return self
+
     def active_profile(self) -> CalibrationProfile:
         return self.profiles[self.active]
+
+    def profile_numbers(self) -> dict[str, int]:
+        """Profile name -> its number in the registers: its ``id``. Only when no profile
+        has an id, the index in the sorted names (map version 1's numbering, which adding a
+        profile changes); a profile without an id beside others with one has no number."""
+        if any(p.id is not None for p in self.profiles.values()):
+            return {n: p.id for n, p in sorted(self.profiles.items()) if p.id is not None}
+        return {n: i for i, n in enumerate(sorted(self.profiles))}
 
 
 class RoiConfig(_Section):
@@ -176,10 +204,23 @@ class TrackingConfig(_Section):
     reacquire: bool = True
     otsu_levels: int = Field(3, ge=2, le=8, description="classes of the multi-level Otsu")
     morph_radius_px: int = Field(3, ge=0, le=32)
-    max_targets: int = Field(4, ge=1, le=8)
+    max_targets: int = Field(4, ge=1, description="targets tracked at most (at most the "
+                             "register map's target blocks)")
     min_quality: float = Field(
         0.5, ge=0, le=1, description="a converged contour is valid only at this quality (0..1)"
     )
+
+    @field_validator("max_targets")
+    @classmethod
+    def _max_targets_in_the_map(cls, value: int) -> int:
+        from daemon.registers.table import MAX_TARGETS  # the map's target blocks
+
+        if value > MAX_TARGETS:
+            raise ValueError(
+                f"tracking.max_targets = {value}: the register map has {MAX_TARGETS} target "
+                f"blocks (targets {MAX_TARGETS}..{value - 1} would never be published); at "
+                f"most {MAX_TARGETS}")
+        return value
 
 
 # --------------------------------------------------------------------------- daemon sections

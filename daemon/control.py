@@ -3,16 +3,25 @@ and recording control. Applied by the loop between frames, on its thread.
 
 Holds the operator's state the loop reads: ``paused``, ``desired`` (s* per target) and the
 calibration ``profile`` in use.
+
+Every command ends in an ``Outcome`` reported to its producer (``Submitted.report``; the
+Modbus handshake shows it as DONE or FAILED with a reason): at once for what is done between
+two frames, and for a seed acquisition handed to the worker when its result is adopted (the
+slot is chosen at submission, so its adoption is recognised), dropped or over
+``PENDING_TIMEOUT_S``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from daemon import commands as cmd
-from daemon.errors import SonotrackError
+from daemon.commands import DONE, Failure, Outcome
+from daemon.errors import ConfigError, SonotrackError
 from daemon.features import SERVO_FIELDS
 from daemon.outputs import Fanout, Output, build_section, recording_driver
 
@@ -20,6 +29,35 @@ if TYPE_CHECKING:
     from daemon.config import SettingsBase as Settings
 
 log = logging.getLogger("sonotrack.service")
+
+#: a seed acquisition not reported within this long fails with TIMEOUT (the worker drops its
+#: results after ``acquirer.ACQUIRE_BUDGET_S``, 1 s; this only catches what got lost)
+PENDING_TIMEOUT_S = 5.0
+
+
+class CommandFailedError(ValueError):
+    """A command that cannot be carried out, and why (``reason``: the handshake's code)."""
+
+    def __init__(self, reason: Failure, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+@dataclass(slots=True)
+class _PendingSeed:
+    """A seed acquisition under way in the worker, in slot ``target_id``."""
+
+    item: cmd.Submitted
+    target_id: int
+    t_submit_s: float
+
+
+def _failure(err: Exception) -> Failure:
+    if isinstance(err, CommandFailedError):
+        return err.reason
+    if isinstance(err, ConfigError):
+        return Failure.NO_SUCH_PROFILE
+    return Failure.ERROR
 
 
 class Control:
@@ -36,20 +74,31 @@ class Control:
         self.recorder: Output | None = None
         #: the acquisition worker (``daemon.acquirer.Acquisitions``); None: acquire right here
         self.acquisitions: Any = None
+        self._pending: list[_PendingSeed] = []
 
-    def handle(self, image: Any) -> None:
-        """Apply every queued command (``image``: the last good frame's, for acquisitions);
-        a command that cannot be applied is refused with one WARNING."""
-        for c in self.commands.drain():
+    def handle(self, image: Any, now_s: float | None = None) -> None:
+        """Apply every queued command (``image``: the last good frame's, for acquisitions)
+        and report how each ended; a command that cannot be applied is refused with one
+        WARNING. Seed acquisitions finished since the last call are reported too."""
+        now_s = time.monotonic() if now_s is None else now_s
+        self._report_pending(now_s)
+        for item in self.commands.take():
+            c = item.command
             try:
-                self.apply(c, image)
+                outcome = self.apply(c, image, item, now_s)
             except (SonotrackError, ValueError, TypeError) as err:
                 log.warning("command %s refused: %s", type(c).__name__, err)
+                outcome = Outcome(False, _failure(err), str(err))
+            if outcome is not None:
+                item.report(outcome)
 
-    def apply(self, c: cmd.Command, image: Any) -> None:
+    def apply(self, c: cmd.Command, image: Any, item: cmd.Submitted | None = None,
+              now_s: float = 0.0) -> Outcome | None:
+        """Carry ``c`` out; its Outcome, or None when it is reported later (a seed
+        acquisition in the worker, reported to ``item``). Raises for a refusal."""
         if isinstance(c, cmd.AcquireSeed | cmd.AcquireEllipse | cmd.Release):
-            self._target_command(c, image)
-        elif isinstance(c, cmd.SelectProfile):
+            return self._target_command(c, image, item, now_s)
+        if isinstance(c, cmd.SelectProfile):
             self.pipeline.select_profile(c.name)
             self.profile = c.name
             log.info("calibration profile %r selected", c.name)
@@ -62,24 +111,64 @@ class Control:
             self.paused = False
             log.info("resumed")
         elif isinstance(c, cmd.StartRecording):
-            self.start_recording(c.directory)
+            if not self.start_recording(c.directory):
+                raise CommandFailedError(Failure.UNAVAILABLE, "recording is not available")
         elif isinstance(c, cmd.StopRecording):
             self.stop_recording()
         else:
             raise ValueError(f"unknown command {c!r}")
+        return DONE
 
-    def _target_command(self, c: cmd.Command, image: Any) -> None:
-        if isinstance(c, cmd.AcquireSeed):
-            if image is None:
-                raise ValueError("no frame yet to acquire on")
-            if self.acquisitions is not None:  # the loop adopts the result when it is ready
-                job = self.pipeline.seed_job(image, (c.x_px, c.y_px), c.target_id)
-                self.acquisitions.submit(job, "seed")
-                return
+    # ------------------------------------------------------------------ targets
+    def _free_slot(self) -> int:
+        """The lowest slot with no target and no acquisition under way."""
+        busy = set(self.pipeline.targets) | {p.target_id for p in self._pending}
+        slot = 0
+        while slot in busy or self.acquisitions.in_flight(slot):
+            slot += 1
+        return slot
+
+    def _seed(self, c: cmd.AcquireSeed, image: Any, item: cmd.Submitted | None,
+              now_s: float) -> Outcome | None:
+        if image is None:
+            raise CommandFailedError(Failure.NO_FRAME, "no frame yet to acquire on")
+        if self.acquisitions is None:
             r = self.pipeline.acquire_seed(image, c.x_px, c.y_px, c.target_id)
             log.info("acquire at (%.1f, %.1f) px: target %d %s", c.x_px, c.y_px, r.target_id,
                      r.reason or r.status)
-        elif isinstance(c, cmd.AcquireEllipse):
+            return DONE if r.target_id >= 0 and r.reason == "acquired" else Outcome(
+                False, Failure.NOT_FOUND, r.reason)
+        # the loop adopts the result when it is ready; the slot is chosen here, so that
+        # adoption is recognised (``_report_pending``)
+        slot = self._free_slot() if c.target_id is None else c.target_id
+        job = self.pipeline.seed_job(image, (c.x_px, c.y_px), slot)
+        if self.acquisitions.submit(job, "seed") is False:
+            raise CommandFailedError(Failure.BUSY, "too many acquisitions under way")
+        if item is None:
+            return DONE
+        self._pending.append(_PendingSeed(item, slot, now_s))
+        return None
+
+    def _report_pending(self, now_s: float) -> None:
+        """Report the seed acquisitions that are no longer under way: DONE when their slot
+        now holds a target, else NOT_FOUND; TIMEOUT past PENDING_TIMEOUT_S."""
+        keep = []
+        for p in self._pending:
+            if now_s - p.t_submit_s > PENDING_TIMEOUT_S:
+                p.item.report(Outcome(False, Failure.TIMEOUT, "acquisition not done in time"))
+            elif self.acquisitions is not None and self.acquisitions.in_flight(p.target_id):
+                keep.append(p)
+            elif p.target_id in self.pipeline.targets:
+                p.item.report(DONE)
+            else:
+                p.item.report(Outcome(False, Failure.NOT_FOUND, "no target acquired there"))
+        self._pending = keep
+
+    def _target_command(self, c: cmd.Command, image: Any, item: cmd.Submitted | None,
+                        now_s: float) -> Outcome | None:
+        if isinstance(c, cmd.AcquireSeed):
+            return self._seed(c, image, item, now_s)
+        if isinstance(c, cmd.AcquireEllipse):
             if self.acquisitions is not None and c.target_id is not None:
                 self.acquisitions.cancel(c.target_id)  # the ellipse replaces a pending seed
             r = self.pipeline.acquire_ellipse(
@@ -93,6 +182,7 @@ class Control:
             self.pipeline.release(c.target_id)
             log.info("released %s", "all targets" if c.target_id is None else
                      f"target {c.target_id}")
+        return DONE
 
     def _set_desired(self, c: cmd.SetDesired) -> None:
         values = {}
@@ -111,21 +201,23 @@ class Control:
         log.info("desired features of target %d: %s", c.target_id, values)
 
     # ------------------------------------------------------------------ recording
-    def start_recording(self, directory: str | None) -> None:
+    def start_recording(self, directory: str | None) -> bool:
+        """Start a recording; False (and a WARNING) when none is available."""
         if self.recorder is not None:
-            raise ValueError("already recording")
+            raise CommandFailedError(Failure.WRONG_STATE, "already recording")
         driver = recording_driver()
         if driver is None:
             log.warning("recording not available: no recording output is registered")
-            return
+            return False
         rec = build_section(driver, self.settings, record_dir=directory)
         if rec is None:
-            return
+            return False
         self.fanout.add(rec, self.commands)
         self.recorder = rec
         self.watch_recording()
         stats = rec.recording_stats()
         log.info("recording into %s", stats.directory if stats else directory)
+        return True
 
     def watch_recording(self) -> None:
         """Let outputs that show the recording (the status page) follow the running one."""
@@ -136,7 +228,7 @@ class Control:
 
     def stop_recording(self) -> None:
         if self.recorder is None:
-            raise ValueError("not recording")
+            raise CommandFailedError(Failure.WRONG_STATE, "not recording")
         self.fanout.remove(self.recorder)
         self.recorder = None
         log.info("recording stopped")

@@ -103,7 +103,9 @@ class TargetFeatures:
     cy_px: float = _feature(
         "px", "centre y in the image (y down)", label="y", frame="px", shape="cy")
     theta_deg: float = _feature(
-        "deg", "orientation of the major axis in the image, [-90, 90)", label="angle",
+        "deg", "orientation of the major axis in the image, (-90, 90], from the image +x "
+        "axis, positive counter-clockwise as seen on screen; 0 for a circle; undefined "
+        "(ANGLE_UNDEFINED) when semi-major / semi-minor is below 1.1", label="angle",
         frame="px", shape="theta_deg")
     semi_major_px: float = _feature(
         "px", "semi-major axis in the image", label="semi-major", frame="px",
@@ -124,8 +126,9 @@ class TargetFeatures:
         "mm", "centre y (active calibration)", label="y (depth)", frame="mm", shape="cy",
         servo=True)
     theta_mm_deg: float = _feature(
-        "deg", "orientation of the major axis in mm space, [-90, 90)", label="angle",
-        frame="mm", shape="theta_deg", servo=True)
+        "deg", "orientation of the major axis in mm space, (-90, 90], as theta_deg; "
+        "undefined (ANGLE_UNDEFINED) when semi-major / semi-minor in mm is below 1.1",
+        label="angle", frame="mm", shape="theta_deg", servo=True)
     semi_major_mm: float = _feature(
         "mm", "semi-major axis (active calibration)", label="semi-major", frame="mm",
         shape="semi_major")
@@ -170,6 +173,18 @@ FEATURE_FIELDS: tuple[str, ...] = tuple(f.name for f in FEATURES)
 #: features a controller can servo on; desired values s* and errors e = s - s* exist for these
 SERVO_FIELDS: tuple[str, ...] = tuple(f.name for f in FEATURES if f.servo)
 BY_NAME: dict[str, Feature] = {f.name: f for f in FEATURES}
+
+
+#: below this ratio of semi-major to semi-minor axis the orientation is undefined (a round
+#: target's angle swings from frame to frame); targets then carry ANGLE_UNDEFINED
+ANGLE_MIN_AXIS_RATIO = 1.1
+
+
+def angle_defined(t: TargetFeatures) -> bool:
+    """Whether ``theta_deg`` and ``theta_mm_deg`` mean something: the axis ratio is at least
+    ANGLE_MIN_AXIS_RATIO in pixels and in mm (False for a target without values)."""
+    return all(a > 0.0 and a >= ANGLE_MIN_AXIS_RATIO * b for a, b in (
+        (t.semi_major_px, t.semi_minor_px), (t.semi_major_mm, t.semi_minor_mm)))
 
 
 def finite32(x: float) -> bool:

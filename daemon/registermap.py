@@ -12,7 +12,13 @@ import json
 import sys
 
 from daemon import registers as rm
-from daemon.features import SERVO_FIELDS
+from daemon.features import (
+    SERVO_FIELDS,
+    FeatureVector,
+    StatusFlags,
+    TargetFeatures,
+    TargetStatus,
+)
 
 COLUMNS = ("table", "address", "count", "type", "unit", "name", "description")
 
@@ -84,6 +90,162 @@ def _md_codes(title: str, codes: dict[int, str], key: str) -> list[str]:
     return [*out, ""]
 
 
+def _md_integer_block(by_group: dict[str, list[rm.Field]]) -> list[str]:
+    bf = rm.BY_NAME
+    n_int = rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE
+    scales = ", ".join(f"{u or 'no unit'} as {sc.type} in {sc.unit}"
+                       for u, sc in rm.INT_SCALES.items())
+    t0 = by_group["integer target 0"]
+    return [
+        "## Integer block (controllers without floats)",
+        "",
+        "For controllers whose Modbus handles 16-bit integers only (a UR-class robot "
+        "controller, a small PLC), the same values as scaled integers: "
+        f"input registers {rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1} ({n_int} registers, "
+        "one read), mirrored in holding registers like the rest. `value = register * scale`; "
+        f"the scale follows the unit of the feature: {scales}. The times are uint16 in "
+        f"{rm.INT_MS_SCALE:g} ms, saturating at 65535. Every value is rounded to the nearest "
+        "count. int32 values (areas) take two registers in the word order.",
+        "",
+        "The block is written in the same step as the floats, from the same frame: VALID "
+        "(bit 0 of `int_t<n>_flags`) is set exactly when the float block's is, and a target "
+        "that is not valid, or expired, reads 0 with VALID clear. A value that does not fit "
+        "its integer (e.g. more than 327.67 mm) sets OVERRANGE (bit 3) and clears this "
+        "block's VALID for that target, its values 0 (fail safe: never a clipped number); the "
+        "float block still carries it.",
+        "",
+        "### Integer status and the command handshake",
+        "",
+        *_md_table(by_group["integer status"] + by_group["command handshake"]),
+        "",
+        *_md_codes("`cmd_state` values", bf["cmd_state"].values, "code"),
+        *_md_codes("`cmd_reason` values", bf["cmd_reason"].values, "code"),
+        f"### Integer targets (block n at {rm.INT_TARGET_BASE} + {rm.INT_TARGET_STRIDE} n, "
+        f"n = 0..{rm.MAX_TARGETS - 1})",
+        "",
+        f"Target 0 is shown; target n's field is at the address plus {rm.INT_TARGET_STRIDE} n.",
+        "",
+        *_md_table(t0),
+        "",
+        *_md_codes("`t<n>_flags` and `int_t<n>_flags` bits", bf["int_t0_flags"].bits, "bit"),
+        *_md_worked_example(),
+    ]
+
+
+def _example_context() -> rm.Context:
+    """A frame for the worked example: target 0 tracked, s* set for cx_mm."""
+    t = TargetFeatures(
+        0, TargetStatus.TRACKING, True, area_px=4712.4, cx_px=312.25, cy_px=188.5,
+        theta_deg=-12.5, semi_major_px=50.0, semi_minor_px=30.0, eccentricity=0.8,
+        area_mm2=47.124, cx_mm=31.22, cy_mm=18.85, theta_mm_deg=-12.5, semi_major_mm=5.0,
+        semi_minor_mm=3.0, iterations=12, quality=0.92)
+    flags = (StatusFlags.RUNNING | StatusFlags.SOURCE_OK | StatusFlags.TARGET_ACQUIRED
+             | StatusFlags.FEATURES_VALID | StatusFlags.CALIBRATION_LOADED)
+    fv = FeatureVector(seq=70001, heartbeat=70001, t_capture_s=0.0, t_publish_s=0.0123,
+                       wall_time_s=0.0, flags=flags, proc_ms=9.87, latency_ms=12.3,
+                       profile="default", targets=(t,), desired={0: {"cx_mm": 32.47}})
+    return rm.Context(fv, {"profile_ids": {"default": 0}}, "ABCD", handshake=(17, 1, 2, 0))
+
+
+def _md_worked_example() -> list[str]:
+    ctx = _example_context()
+    regs = rm.encode_read_block(ctx)
+    bf = rm.BY_NAME
+
+    def row(name: str) -> str:
+        f = bf[name]
+        raw = regs[f.address:f.end]
+        v = rm.decode_value(f, raw)
+        shown = " ".join(str(r) for r in raw)
+        if f.scale:
+            meaning = f"{v * f.scale:.6g} {f.unit.split(' ')[-1]}"
+        elif f.bits:
+            meaning = ", ".join(d.split(":")[0] for b, d in f.bits.items() if v >> b & 1)
+        elif f.values:
+            meaning = f.values[v].split(":")[0]
+        else:
+            meaning = str(v)
+        if f.type == rm.RegType.INT16 and raw[0] >= 0x8000:
+            shown += f" (- 65536 = {v})"
+        elif f.type == rm.RegType.INT32:
+            shown += f" ({raw[0]} * 65536 + {raw[1]} = {v})"
+        return f"| {f.address} | `{name}` | {shown} | {_md_escape(meaning)} |"
+
+    names = ["int_status_flags", "int_heartbeat", "int_frame_seq", "cmd_echo_id", "cmd_state",
+             "int_t0_frame_seq", "int_t0_flags", "int_t0_area_mm2", "int_t0_cx_mm",
+             "int_t0_cy_mm", "int_t0_theta_mm_deg", "int_t0_e_cx_mm", "int_t0_frame_seq"]
+    return [
+        "### Worked example: a 16-bit-only controller",
+        "",
+        "A controller that reads each register as an unsigned 16-bit number (0..65535), as a "
+        "UR-class robot's Modbus client does, polls registers "
+        f"{rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1} (one FC03 or FC04 read of "
+        f"{rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE} registers where it can; else one signal "
+        "per register). A frame with target 0 at (31.22, 18.85) mm, an area of 47.12 mm2, "
+        "-12.5 deg, and s* = 32.47 mm set for cx_mm, after command 17 (ACQUIRE_SEED) is done, "
+        "reads (ABCD):",
+        "",
+        "| address | name | registers read | meaning |",
+        "|---:|---|---|---|",
+        *[row(n) for n in names[:-1]],
+        "",
+        "The steps, with `s16(r) = r - 65536 if r >= 32768 else r`:",
+        "",
+        f"1. Read `int_t0_frame_seq` ({bf['int_t0_frame_seq'].address}), then the values, "
+        "then `int_t0_frame_seq` again: the same number both times means every value read "
+        "belongs to that one frame (a single read of the block always does). Watch "
+        "`int_heartbeat` change (25 a second) to know the daemon is alive.",
+        f"2. Use the values only when bit 0 (VALID) of `int_t0_flags` "
+        f"({bf['int_t0_flags'].address}) is 1; skip the angle when bit 2 (ANGLE_UNDEFINED) "
+        "is 1.",
+        f"3. Positions and errors: `cx_mm = s16(r) * 0.01`, so `int_t0_e_cx_mm` "
+        f"{regs[bf['int_t0_e_cx_mm'].address]} is s16 "
+        f"{rm.decode_value(bf['int_t0_e_cx_mm'], regs[bf['int_t0_e_cx_mm'].address:])}, "
+        "-1.25 mm (31.22 - 32.47).",
+        "4. Areas are int32: `area = s32(hi * 65536 + lo) * 0.01` mm2 with the high word "
+        "first (ABCD; with `modbus.word_order = \"CDAB\"` the low word comes first).",
+        "5. A command: write its arguments, a new `cmd_id` (1013) and `cmd_code` (1000) "
+        "(one FC16 1000..1013, or the arguments first and `cmd_code` last with FC06), then "
+        "poll `cmd_echo_id` / `cmd_state` (210, 212) until the id is yours and the state is "
+        "DONE (2) or FAILED (3, reason at 213).",
+        "",
+    ]
+
+
+def _md_handshake(by_group: dict[str, list[rm.Field]]) -> list[str]:
+    bf = rm.BY_NAME
+    a = {n: bf[n].address for n in ("cmd_id", "cmd_code", "cmd_echo_id", "cmd_state",
+                                   "cmd_reason")}
+    return [
+        "**Command handshake.** Write a new `cmd_id` (holding "
+        f"{a['cmd_id']}) with the command (in the same FC16 as `cmd_code`, or before it). "
+        f"As soon as the write is accepted, `cmd_echo_id` (input {a['cmd_echo_id']}) holds "
+        f"that id and `cmd_state` (input {a['cmd_state']}) is EXECUTING (1), the previous "
+        "command's state and reason cleared; when the daemon has carried it out, DONE (2), or "
+        f"FAILED (3) with `cmd_reason` (input {a['cmd_reason']}) saying why. An acquisition "
+        "is DONE when its target exists (state acquiring or tracking), FAILED (NOT_FOUND) when "
+        "nothing was found there. NONE (0) is DONE at once. A refused write (an exception) "
+        "changes none of them. The next command clears them. A PLC that does not change "
+        "`cmd_id` between commands still sees each state in turn, but cannot tell two "
+        "commands apart.",
+        "",
+    ]
+
+
+def _md_profiles() -> list[str]:
+    return [
+        "**Profile numbers.** `cmd_profile` and `profile_index` use each calibration "
+        "profile's `id` from the configuration (`[calibration.profiles.depth_75mm]` "
+        "`id = 3`); ids are unique (a duplicate is refused when the configuration is "
+        "loaded) and stay when profiles are added or removed. A profile without an `id` "
+        "beside profiles with one has no number (65535 while it is active; Modbus cannot "
+        "select it). Only a configuration in which no profile has an `id` numbers them by "
+        "their sorted names (0, 1, ...), as map version 1 did: adding a profile then "
+        "renumbers the others, so give every profile an `id`.",
+        "",
+    ]
+
+
 def as_markdown() -> str:
     """The text of docs/registers.md (a test fails when the file differs)."""
     by_group: dict[str, list[rm.Field]] = {}
@@ -112,7 +274,7 @@ def as_markdown() -> str:
         f"- **Read-only data** lives in input registers 0..{rm.READ_BLOCK_COUNT - 1} (FC04) and "
         "is mirrored read-only at the same addresses in holding registers (FC03) for PLCs "
         "that only read holding registers.",
-        "- **32-bit values** (uint32, float32 IEEE 754) take two registers. Word order is "
+        "- **32-bit values** (uint32, int32, float32 IEEE 754) take two registers. Word order is "
         "configurable with `modbus.word_order`: `ABCD` (default, big-endian: high word at the "
         "lower address) or `CDAB` (word-swapped: low word first). Bytes inside a register are "
         "always big-endian. Check your setting by reading "
@@ -122,6 +284,8 @@ def as_markdown() -> str:
         f"{bf['word_order'].address}) says which one is served.",
         "- **Strings** hold two ASCII characters per register, the first in the high byte, "
         "padded with NUL.",
+        "- **Signed integers** (int16, int32) are two's complement: a register read as "
+        "unsigned 0..65535 means `v - 65536` when it is 32768 or more.",
         f"- Registers inside 0..{rm.READ_BLOCK_COUNT - 1} that no field names are reserved "
         "and read 0.",
         f"- A read may span at most {rm.MAX_READ_COUNT} registers (exception 03 beyond).",
@@ -156,6 +320,8 @@ def as_markdown() -> str:
         "and wraps from 65535 to 0.",
         "- `frame_seq` (uint32) is the source's frame number and wraps at 2^32; gaps mean "
         "frames dropped by the source or the loop.",
+        "- The **integer block** (below) is written in the same step as the floats, from the "
+        "same values, with the same rules: not valid, or expired, is VALID clear and 0.",
         "- Targets are published in slot `target_id` (0.."
         f"{rm.MAX_TARGETS - 1}); targets with a higher id are not in the map.",
         "",
@@ -182,6 +348,7 @@ def as_markdown() -> str:
         "",
         *_md_codes("`t<n>_flags` bits", bf["t0_flags"].bits, "bit"),
         *_md_codes("`t<n>_state` values", bf["t0_state"].values, "code"),
+        *_md_integer_block(by_group),
         "## Holding registers (read-write)",
         "",
         f"Writes anywhere else (the mirror 0..{rm.READ_BLOCK_COUNT - 1}, unmapped addresses) "
@@ -204,6 +371,8 @@ def as_markdown() -> str:
         f"`last_command` (input {bf['last_command'].address}) at once; the tracker carries "
         "it out between two frames.",
         "",
+        *_md_handshake(by_group),
+        *_md_profiles(),
         f"### Desired features `s*` (block n at {rm.DESIRED_BASE} + {rm.DESIRED_STRIDE} n)",
         "",
         f"Target 0 is shown; target n's block is at the address plus {rm.DESIRED_STRIDE} n. "

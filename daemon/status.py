@@ -83,6 +83,8 @@ def derive(targets: tuple[TargetFeatures, ...], s: LoopStatus) -> Derived:
         error = ErrorCode.OUTPUT_FAILED
     elif s.log_failed:
         error = ErrorCode.LOG_FAILED
+    elif s.deadline_missed:  # the least of the errors: the values are late, not wrong
+        error = ErrorCode.DEADLINE
     if error != ErrorCode.NONE:
         flags |= StatusFlags.ERROR
     return Derived(flags, error, targets)

@@ -160,7 +160,7 @@ def test_illegal_function_address_and_value_exceptions() -> None:
         c = _client(out)
         try:
             publish_and_wait(out, truth_fv(1))
-            before_hold = c.read_holding_registers(1000, count=13).registers
+            before_hold = c.read_holding_registers(1000, count=14).registers
             # 01: function codes we do not serve
             assert _exc(c.read_coils(0, count=1)) == 1
             assert _exc(c.read_discrete_inputs(0, count=1)) == 1
@@ -172,11 +172,11 @@ def test_illegal_function_address_and_value_exceptions() -> None:
             assert _exc(c.read_device_information()) == 1
             # 02: unmapped or read-only addresses
             assert _exc(c.read_input_registers(rm.READ_BLOCK_COUNT, count=1)) == 2
-            assert _exc(c.read_input_registers(190, count=20)) == 2
+            assert _exc(c.read_input_registers(rm.READ_BLOCK_COUNT - 10, count=20)) == 2
             assert _exc(c.read_holding_registers(500, count=1)) == 2
             assert _exc(c.write_register(A["heartbeat"].address, 7)) == 2  # the mirror
-            assert _exc(c.write_registers(1010, [0, 0, 0, 0])) == 2  # runs past 1012
-            assert _exc(c.write_register(1013, 0)) == 2
+            assert _exc(c.write_registers(1011, [0, 0, 0, 0])) == 2  # runs past 1013
+            assert _exc(c.write_register(1014, 0)) == 2
             # 03: values out of range, unknown command, no such profile
             assert _exc(c.write_register(A["cmd_code"].address, 99)) == 3
             assert _exc(c.write_registers(A["cmd_x_px"].address, _f32_regs(-1.0))) == 3
@@ -187,7 +187,7 @@ def test_illegal_function_address_and_value_exceptions() -> None:
             assert _exc(c.write_registers(A["t0_desired_cx_mm"].address, _f32_regs(2e4))) == 3
             assert _exc(c.write_register(A["t0_desired_mask"].address, 16)) == 3
             # nothing changed, nothing was queued
-            assert c.read_holding_registers(1000, count=13).registers == before_hold
+            assert c.read_holding_registers(1000, count=14).registers == before_hold
             assert q.drain() == []
             assert _read(c, rm.STATUS_BASE, 24)["commands_accepted"] == 0
             # the mirror is intact and the server still serves

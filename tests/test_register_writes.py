@@ -57,8 +57,8 @@ def test_reads_are_limited_to_the_protocols_count() -> None:
         (5, 1000, [1], {}, rm.Refusal.ILLEGAL_FUNCTION),
         (6, 1000, [int(rm.Command.PAUSE)], {"read_only": True}, rm.Refusal.ILLEGAL_ADDRESS),
         (6, 0, [1], {}, rm.Refusal.ILLEGAL_ADDRESS),  # the read-only mirror
-        (6, 1013, [1], {}, rm.Refusal.ILLEGAL_ADDRESS),  # after the command block
-        (16, 1012, [0, 0], {}, rm.Refusal.ILLEGAL_ADDRESS),  # runs past the block
+        (6, 1014, [1], {}, rm.Refusal.ILLEGAL_ADDRESS),  # after the command block
+        (16, 1013, [0, 0], {}, rm.Refusal.ILLEGAL_ADDRESS),  # runs past the block
         (6, 1000, [max(rm.Command) + 1], {}, rm.Refusal.ILLEGAL_VALUE),  # unknown command
         (6, 1001, [rm.MAX_TARGETS], {}, rm.Refusal.ILLEGAL_VALUE),  # no such slot
         (16, 1002, regs("cmd_x_px", math.nan), {}, rm.Refusal.ILLEGAL_VALUE),
@@ -79,7 +79,7 @@ def test_a_command_with_its_arguments_in_one_write() -> None:
     values = [int(rm.Command.ACQUIRE_SEED), 2, *regs("cmd_x_px", 123.5), *regs("cmd_y_px", 77.25)]
     d = store.write(16, 1000, values)
     assert d == rm.WriteDecision(None, cmds.AcquireSeed(123.5, 77.25, target_id=2),
-                                 int(rm.Command.ACQUIRE_SEED))
+                                 int(rm.Command.ACQUIRE_SEED), 0)  # cmd_id as stored
 
 
 def test_arguments_first_then_the_code_alone() -> None:

@@ -5,9 +5,10 @@ the server lives in ``daemon.drivers.modbus``:
 
 - ``table``: the fields (addresses, types, units, ranges, value getters) and the identity;
 - ``codec``: registers <-> values, the whole read block of one frame in one go;
-- ``writes``: the count limit of reads, the validation of writes and the command they carry.
+- ``writes``: the count limit of reads, the validation of writes and the command they carry;
+- ``handshake``: the command handshake (``cmd_echo_id`` .. ``cmd_reason``) as pure functions.
 
-Every public name of the three is importable from ``daemon.registers`` (``rm.FIELDS``,
+Every public name of the four is importable from ``daemon.registers`` (``rm.FIELDS``,
 ``rm.encode_read_block``, ``rm.decide_write``, ...).
 """
 
@@ -15,10 +16,12 @@ from daemon.features import target_publishable
 from daemon.registers.codec import (
     decode_block,
     decode_field,
+    decode_scaled,
     decode_value,
     encode_read_block,
     encode_value,
 )
+from daemon.registers.handshake import CommandStatus, Handshake, finished, started
 from daemon.registers.table import (
     AGE_SATURATED_MS,
     ANY_TARGET,
@@ -30,7 +33,15 @@ from daemon.registers.table import (
     DESIRED_STRIDE,
     FIELDS,
     FLOAT_CHECK_VALUE,
+    HANDSHAKE_BASE,
     IDENTITY_BASE,
+    INT_MS_SCALE,
+    INT_RANGES,
+    INT_SCALES,
+    INT_STATUS_BASE,
+    INT_TARGET_BASE,
+    INT_TARGET_SCALES,
+    INT_TARGET_STRIDE,
     MAP_VERSION,
     MAX_IMAGE_PX,
     MAX_READ_COUNT,
@@ -42,21 +53,28 @@ from daemon.registers.table import (
     STATUS_BASE,
     SUPPORTED_FUNCTION_CODES,
     TARGET_BASE,
+    TARGET_FLAG_ANGLE_UNDEFINED,
     TARGET_FLAG_DESIRED_SET,
+    TARGET_FLAG_OVERRANGE,
     TARGET_FLAG_VALID,
     TARGET_STATE_CODES,
     TARGET_STRIDE,
     WRITE_FIELDS,
     Command,
+    CommandState,
     Context,
     Field,
     Getter,
+    IntScale,
     RegType,
     Table,
     data_age_ms,
     fields_overlapping,
     holding_ranges,
     identity_from_settings,
+    profile_numbers,
+    profile_table,
+    scale_to_int,
 )
 from daemon.registers.writes import (
     WRITE_FUNCTION_CODES,
@@ -69,6 +87,11 @@ from daemon.registers.writes import (
 )
 
 __all__ = [
+    "HANDSHAKE_BASE", "INT_MS_SCALE", "INT_RANGES", "INT_SCALES", "INT_STATUS_BASE",
+    "INT_TARGET_BASE", "INT_TARGET_SCALES", "INT_TARGET_STRIDE", "TARGET_FLAG_ANGLE_UNDEFINED",
+    "TARGET_FLAG_OVERRANGE", "CommandState", "CommandStatus", "Handshake", "IntScale",
+    "decode_scaled",
+    "finished", "profile_numbers", "profile_table", "scale_to_int", "started",
     "AGE_SATURATED_MS", "ANY_TARGET", "BY_NAME", "COMMAND_BASE", "COMMAND_HELP", "DESIRED_BASE",
     "DESIRED_RANGES",
     "DESIRED_STRIDE", "FIELDS", "FLOAT_CHECK_VALUE", "IDENTITY_BASE", "MAP_VERSION",

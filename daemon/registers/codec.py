@@ -1,7 +1,8 @@
 """Registers <-> values: the codec of the register map (``table.FIELDS``).
 
 Big-endian bytes in every register; 32-bit values in the configured word order (ABCD, or CDAB
-with the words swapped). ``encode_read_block`` writes one frame's whole read block at once.
+with the words swapped); signed integers in two's complement. ``encode_read_block`` writes one
+frame's whole read block at once (floats and the integer block from one ``Context``).
 """
 
 from __future__ import annotations
@@ -35,6 +36,10 @@ def encode_value(f: Field, value: Any, word_order: str = "ABCD") -> list[int]:
         raw = struct.pack(">H", int(value) & 0xFFFF)
     elif f.type == RegType.UINT32:
         raw = struct.pack(">I", int(value) & 0xFFFFFFFF)
+    elif f.type == RegType.INT16:
+        raw = struct.pack(">H", int(value) & 0xFFFF)
+    elif f.type == RegType.INT32:
+        raw = struct.pack(">I", int(value) & 0xFFFFFFFF)
     else:
         x = float(value)
         raw = struct.pack(">f", x if finite32(x) or math.isnan(x) else math.nan)
@@ -54,7 +59,18 @@ def decode_value(f: Field, regs: Sequence[int], word_order: str = "ABCD") -> Any
         return struct.unpack(">H", raw)[0]
     if f.type == RegType.UINT32:
         return struct.unpack(">I", raw)[0]
+    if f.type == RegType.INT16:
+        return struct.unpack(">h", raw)[0]
+    if f.type == RegType.INT32:
+        return struct.unpack(">i", raw)[0]
     return struct.unpack(">f", raw)[0]
+
+
+def decode_scaled(f: Field, regs: Sequence[int], word_order: str = "ABCD") -> float:
+    """A scaled integer field's value in its unit (register value times ``f.scale``)."""
+    if f.scale is None:
+        raise ValueError(f"{f.name} is not a scaled integer")
+    return decode_value(f, regs, word_order) * f.scale
 
 
 def decode_field(f: Field, regs: Sequence[int], start: int, word_order: str = "ABCD") -> Any:
@@ -91,14 +107,14 @@ def encode_read_block(ctx: Context) -> list[int]:
         assert f.get is not None
         off = 2 * f.address
         v = f.get(ctx)
-        if f.type == RegType.UINT16:
+        if f.type in (RegType.UINT16, RegType.INT16):
             _U16.pack_into(buf, off, int(v) & 0xFFFF)
             continue
         if f.type == RegType.STRING:
             raw = str(v).encode("ascii", "replace")[: f.chars]
             buf[off : off + len(raw)] = raw
             continue
-        if f.type == RegType.UINT32:
+        if f.type in (RegType.UINT32, RegType.INT32):
             _U32.pack_into(buf, off, int(v) & 0xFFFFFFFF)
         else:
             x = float(v)

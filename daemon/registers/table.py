@@ -7,14 +7,17 @@ zero-based protocol addresses. The per-target feature fields follow ``features.F
 
 Layout (MAP_VERSION 1):
 
-- input registers 0..199 (FC04), mirrored read-only in holding registers 0..199 (FC03):
+- input registers 0..323 (FC04), mirrored read-only in holding registers 0..323 (FC03):
   identity 0..15, status 16..39 (``data_age_ms`` at 37 is computed at each read), target n
-  (0..3) at 40 + 40 n .. 79 + 40 n;
-- holding registers 1000..1012: the command word and its arguments (FC06/FC16);
+  (0..3) at 40 + 40 n .. 79 + 40 n (float32); the integer block for controllers without
+  floats: integer status 200..209, the command handshake 210..213, integer target n at
+  220 + 26 n .. 245 + 26 n (int16 / int32, fixed scale by unit: ``INT_SCALES``), one read
+  (200..323, 124 registers) for all of it;
+- holding registers 1000..1013: the command word, its arguments and its id (FC06/FC16);
 - holding registers 1100 + 10 n .. 1108 + 10 n: the desired features s* of target n.
 
-32-bit values (uint32 and float32) take two registers in the configured word order: ABCD (the
-high word first, big-endian, the default) or CDAB (the low word first).
+32-bit values (uint32, int32 and float32) take two registers in the configured word order:
+ABCD (the high word first, big-endian, the default) or CDAB (the low word first).
 """
 
 from __future__ import annotations
@@ -25,8 +28,9 @@ from dataclasses import dataclass, field
 from enum import IntEnum, StrEnum
 from typing import Any
 
-from daemon.features import BY_NAME as FEATURE_BY_NAME
+from daemon.commands import FAILURE_HELP
 from daemon.features import (
+    ANGLE_MIN_AXIS_RATIO,
     FEATURES,
     SERVO_FIELDS,
     ErrorCode,
@@ -34,9 +38,11 @@ from daemon.features import (
     StatusFlags,
     TargetFeatures,
     TargetStatus,
+    angle_defined,
     finite32,
     target_publishable,
 )
+from daemon.features import BY_NAME as FEATURE_BY_NAME
 
 MAP_VERSION = 1
 PRODUCT = "sonotrack"
@@ -46,7 +52,11 @@ IDENTITY_BASE = 0
 STATUS_BASE = 16
 TARGET_BASE = 40
 TARGET_STRIDE = 40
-READ_BLOCK_COUNT = TARGET_BASE + MAX_TARGETS * TARGET_STRIDE  # 200 registers
+INT_STATUS_BASE = 200  #: the integer block: status (16-bit copies and scaled values)
+HANDSHAKE_BASE = 210  #: the command handshake (the command's id, state and reason)
+INT_TARGET_BASE = 220  #: integer target n at INT_TARGET_BASE + INT_TARGET_STRIDE n
+INT_TARGET_STRIDE = 26
+READ_BLOCK_COUNT = INT_TARGET_BASE + MAX_TARGETS * INT_TARGET_STRIDE  # 324 registers
 COMMAND_BASE = 1000
 DESIRED_BASE = 1100
 DESIRED_STRIDE = 10
@@ -73,8 +83,40 @@ class Table(StrEnum):
 class RegType(StrEnum):
     UINT16 = "uint16"
     UINT32 = "uint32"
+    INT16 = "int16"  # two's complement
+    INT32 = "int32"  # two's complement, two registers in the word order
     FLOAT32 = "float32"
     STRING = "string"  # two ASCII characters per register, first in the high byte; NUL padded
+
+
+#: the range of each integer type
+INT_RANGES: dict[RegType, tuple[int, int]] = {
+    RegType.INT16: (-0x8000, 0x7FFF),
+    RegType.INT32: (-0x80000000, 0x7FFFFFFF),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class IntScale:
+    """How a feature of one unit goes into the integer block: ``value = raw * scale``."""
+
+    type: RegType
+    scale: float
+    unit: str  #: the unit of one count, as documented ("0.01 mm")
+
+
+#: the integer block's encoding of every feature unit (``features.FEATURES`` carry the unit);
+#: a feature with a unit missing here fails at import, so none is left out
+INT_SCALES: dict[str, IntScale] = {
+    "px": IntScale(RegType.INT16, 0.1, "0.1 px"),  # +-3276.7 px
+    "px2": IntScale(RegType.INT32, 1.0, "px2"),
+    "deg": IntScale(RegType.INT16, 0.01, "0.01 deg"),  # +-327.67 deg
+    "": IntScale(RegType.INT16, 0.0001, "1/10000"),  # eccentricity 0..1
+    "mm": IntScale(RegType.INT16, 0.01, "0.01 mm"),  # +-327.67 mm
+    "mm2": IntScale(RegType.INT32, 0.01, "0.01 mm2"),  # +-21 474 836.47 mm2
+}
+#: scale of the integer status block's times (proc_ms, latency_ms): 0.1 ms, saturating
+INT_MS_SCALE = 0.1
 
 
 class Command(IntEnum):
@@ -112,9 +154,45 @@ TARGET_STATE_CODES: dict[str, int] = {
     TargetStatus.ACQUIRING: 3,
 }
 
-#: bits of t<n>_flags
+#: bits of t<n>_flags (and int_t<n>_flags)
 TARGET_FLAG_VALID = 1 << 0
 TARGET_FLAG_DESIRED_SET = 1 << 1
+TARGET_FLAG_ANGLE_UNDEFINED = 1 << 2
+#: int_t<n>_flags only: a value does not fit its integer (the integer values are then 0 and
+#: VALID clear; the float block is not affected)
+TARGET_FLAG_OVERRANGE = 1 << 3
+
+TARGET_FLAG_HELP: dict[int, str] = {
+    0: "VALID: the values of this target are valid (else all 0)",
+    1: "DESIRED_SET: desired features s* are set for this target",
+    2: "ANGLE_UNDEFINED: the target is nearly round (semi-major / semi-minor below "
+    f"{ANGLE_MIN_AXIS_RATIO:g}, in px or mm): theta_deg and theta_mm_deg (and their errors) "
+    "are not meaningful; only with VALID",
+}
+INT_TARGET_FLAG_HELP: dict[int, str] = {
+    **TARGET_FLAG_HELP,
+    3: "OVERRANGE: a value of this target does not fit its integer (this block's values are "
+    "then 0 and VALID clear; the float block still has them)",
+}
+
+
+class CommandState(IntEnum):
+    """``cmd_state``: where the last command written to ``cmd_code`` is."""
+
+    IDLE = 0
+    EXECUTING = 1
+    DONE = 2
+    FAILED = 3
+
+
+COMMAND_STATE_HELP: dict[CommandState, str] = {
+    CommandState.IDLE: "no command since the start",
+    CommandState.EXECUTING: "accepted, being carried out",
+    CommandState.DONE: "carried out",
+    CommandState.FAILED: "failed; cmd_reason says why",
+}
+#: ``cmd_reason`` codes (``daemon.commands.Failure``)
+COMMAND_REASON_HELP: dict[int, str] = {int(k): f"{k.name}: {v}" for k, v in FAILURE_HELP.items()}
 
 _STATUS_BIT_HELP: dict[StatusFlags, str] = {
     StatusFlags.RUNNING: "the real-time loop is running and publishing",
@@ -161,18 +239,22 @@ class Context:
     commands_accepted: int = 0
     last_command: int = 0
     now_s: float = 0.0  #: time.monotonic() of the write (data_age_ms)
+    #: the command handshake's registers (cmd_echo_id, cmd_echo_code, cmd_state, cmd_reason)
+    handshake: tuple[int, int, int, int] = (0, 0, 0, 0)
     slots: list[TargetFeatures | None] = field(init=False)
     ok: list[bool] = field(init=False)
     vals: list[tuple[float, ...]] = field(init=False)
     errs: list[tuple[float, ...]] = field(init=False)
+    int_ok: list[bool] = field(init=False)  #: the integer block's VALID per slot
+    overrange: list[bool] = field(init=False)
+    ints: list[tuple[int, ...]] = field(init=False)  #: features then errors, scaled
 
     def __post_init__(self) -> None:
         self.slots = _slot_targets(self.fv)
         self.ok = [target_publishable(self.fv, t) for t in self.slots]
         zeros_v = (0.0,) * len(FEATURES)
         zeros_e = (0.0,) * len(SERVO_FIELDS)
-        self.vals = []
-        self.errs = []
+        self.vals, self.errs = [], []
         for n, t in enumerate(self.slots):
             if not self.ok[n] or t is None or self.fv is None:
                 self.vals.append(zeros_v)
@@ -181,6 +263,15 @@ class Context:
             self.vals.append(t.values())
             e = t.errors(self.fv.desired.get(n))
             self.errs.append(tuple(x if finite32(x) else 0.0 for x in e))
+        self.ints, self.int_ok, self.overrange = [], [], []
+        for n in range(MAX_TARGETS):
+            scaled = [scale_to_int(x, s) for x, s in zip(
+                (*self.vals[n], *self.errs[n]), INT_TARGET_SCALES, strict=True)]
+            fits = all(x is not None for x in scaled)
+            self.overrange.append(self.ok[n] and not fits)
+            self.int_ok.append(self.ok[n] and fits)
+            self.ints.append(tuple(x or 0 for x in scaled) if self.int_ok[n] else
+                             (0,) * len(scaled))
 
 
 Getter = Callable[[Context], Any]
@@ -207,12 +298,13 @@ class Field:
     values: dict[int, str] = field(default_factory=dict)  # enumerations: code -> meaning
     bits: dict[int, str] = field(default_factory=dict)  # bit fields: bit number -> meaning
     target: int | None = None  # per-target fields: the slot
+    scale: float | None = None  # scaled integers: value = register value * scale
 
     @property
     def count(self) -> int:
         if self.type == RegType.STRING:
             return (self.chars + 1) // 2
-        return 2 if self.type in (RegType.UINT32, RegType.FLOAT32) else 1
+        return 2 if self.type in (RegType.UINT32, RegType.INT32, RegType.FLOAT32) else 1
 
     @property
     def end(self) -> int:
@@ -249,6 +341,8 @@ class Field:
             d["bits"] = {str(k): v for k, v in self.bits.items()}
         if self.target is not None:
             d["target"] = self.target
+        if self.scale is not None:
+            d["scale"] = self.scale
         return d
 
 
@@ -280,11 +374,45 @@ def _slot_targets(fv: FeatureVector | None) -> list[TargetFeatures | None]:
     return out
 
 
-def _target_flags(ctx: Context, n: int) -> int:
-    flags = TARGET_FLAG_VALID if ctx.ok[n] else 0
+def scale_to_int(x: float, s: IntScale) -> int | None:
+    """``x`` in counts of ``s.scale`` (rounded), or None when it does not fit ``s.type``."""
+    if not math.isfinite(x):
+        return None
+    lo, hi = INT_RANGES[s.type]
+    raw = round(x / s.scale)
+    return raw if lo <= raw <= hi else None
+
+
+def _int_target_scales() -> tuple[IntScale, ...]:
+    missing = sorted({f.unit for f in FEATURES} - set(INT_SCALES))
+    if missing:
+        raise RuntimeError(f"registers: no integer scale for the feature units {missing}")
+    return (*(INT_SCALES[f.unit] for f in FEATURES),
+            *(INT_SCALES[FEATURE_BY_NAME[s].unit] for s in SERVO_FIELDS))
+
+
+#: the scale of each integer target value: the features, then the errors of SERVO_FIELDS
+INT_TARGET_SCALES: tuple[IntScale, ...] = _int_target_scales()
+
+
+def _target_flags(ctx: Context, n: int, integer: bool = False) -> int:
+    valid = ctx.int_ok[n] if integer else ctx.ok[n]
+    flags = TARGET_FLAG_VALID if valid else 0
     if ctx.fv is not None and ctx.fv.desired.get(n):
         flags |= TARGET_FLAG_DESIRED_SET
+    t = ctx.slots[n]
+    if valid and t is not None and not angle_defined(t):
+        flags |= TARGET_FLAG_ANGLE_UNDEFINED
+    if integer and ctx.overrange[n]:
+        flags |= TARGET_FLAG_OVERRANGE
     return flags
+
+
+def _ms_tenths_u16(x_ms: float) -> int:
+    """A time in ms as 0.1 ms counts in a uint16, saturating at 65535 (6553.5 ms)."""
+    if not math.isfinite(x_ms) or x_ms <= 0.0:
+        return 0
+    return min(round(x_ms / INT_MS_SCALE), 0xFFFF)
 
 
 def _target_state(ctx: Context, n: int) -> int:
@@ -304,11 +432,25 @@ def _target_quality(ctx: Context, n: int) -> int:
     return _u16(round(1000.0 * min(max(t.quality, 0.0), 1.0)))
 
 
+def profile_numbers(identity: dict[str, Any]) -> dict[str, int]:
+    """Profile name -> its number in the registers (``profile_index``, ``cmd_profile``): the
+    identity's ``profile_ids`` (the profiles' configured ``id``s), or for an identity without
+    them the index in its sorted ``profiles``."""
+    ids = identity.get("profile_ids")
+    if ids is not None:
+        return {str(k): int(v) for k, v in dict(ids).items()}
+    return {str(name): i for i, name in enumerate(identity.get("profiles", ()))}
+
+
+def profile_table(identity: dict[str, Any]) -> dict[int, str]:
+    """Profile number -> name (what ``cmd_profile`` selects)."""
+    return {num: name for name, num in profile_numbers(identity).items()}
+
+
 def _profile_index(ctx: Context) -> int:
-    profiles = list(ctx.identity.get("profiles", ()))
-    if ctx.fv is None or ctx.fv.profile not in profiles:
+    if ctx.fv is None:
         return NO_PROFILE
-    return profiles.index(ctx.fv.profile)
+    return profile_numbers(ctx.identity).get(ctx.fv.profile, NO_PROFILE)
 
 
 def _fv(attr: str, conv: Callable[[Any], Any]) -> Getter:
@@ -342,6 +484,67 @@ def _expiry_ms(ctx: Context) -> int:
 
 
 # --------------------------------------------------------------------------- the table
+def _add_integer_block(add: Callable[..., None], earlier: dict[str, Field]) -> None:
+    """Integer status 200.., the handshake 210.., integer targets 220.. (see the module);
+    ``earlier``: the fields made so far (the status fields copied here)."""
+    I, U16 = Table.INPUT, RegType.UINT16
+    a, g = INT_STATUS_BASE, "integer status"
+    for i, name in enumerate(("status_flags", "error_code", "heartbeat", "targets_valid")):
+        add(f"int_{name}", I, a + i, U16, "", f"{name}, as at {earlier[name].address}", g,
+            get=earlier[name].get, values=earlier[name].values, bits=earlier[name].bits)
+    add("int_frame_seq", I, a + 4, U16, "", "frame_seq, low 16 bits (wraps at 65535)", g,
+        get=_fv("seq", _u16))
+    add("int_profile_index", I, a + 5, U16, "", "profile_index, as at "
+        f"{earlier['profile_index'].address}", g, get=_profile_index)
+    add("int_proc_ms", I, a + 6, U16, "0.1 ms",
+        "processing time of the frame, saturating at 65535", g,
+        get=_fv("proc_ms", _ms_tenths_u16))
+    add("int_latency_ms", I, a + 7, U16, "0.1 ms",
+        "capture-to-publication latency, saturating at 65535", g,
+        get=_fv("latency_ms", _ms_tenths_u16))
+
+    a, g = HANDSHAKE_BASE, "command handshake"
+    add("cmd_echo_id", I, a, U16, "",
+        "cmd_id of the last command written to cmd_code (its state follows)", g,
+        get=lambda c: c.handshake[0])
+    add("cmd_echo_code", I, a + 1, U16, "", "cmd_code of that command", g,
+        values={int(k): k.name for k in Command}, get=lambda c: c.handshake[1])
+    add("cmd_state", I, a + 2, U16, "", "state of that command", g,
+        values={int(k): f"{k.name}: {v}" for k, v in COMMAND_STATE_HELP.items()},
+        get=lambda c: c.handshake[2])
+    add("cmd_reason", I, a + 3, U16, "", "why it failed (FAILED), else 0", g,
+        values=dict(COMMAND_REASON_HELP), get=lambda c: c.handshake[3])
+
+    for n in range(MAX_TARGETS):
+        _add_integer_target(add, n)
+
+
+def _add_integer_target(add: Callable[..., None], n: int) -> None:
+    I, U16 = Table.INPUT, RegType.UINT16
+    a, g = INT_TARGET_BASE + n * INT_TARGET_STRIDE, f"integer target {n}"
+    add(f"int_t{n}_frame_seq", I, a, U16, "",
+        "frame_seq, low 16 bits, of the frame these values belong to", g, target=n,
+        get=_fv("seq", _u16))
+    add(f"int_t{n}_flags", I, a + 1, U16, "", "target bits of this block", g, target=n,
+        bits=dict(INT_TARGET_FLAG_HELP), get=lambda c, n=n: _target_flags(c, n, True))
+    add(f"int_t{n}_state", I, a + 2, U16, "", "target state, as t<n>_state", g, target=n,
+        values={v: str(k) for k, v in TARGET_STATE_CODES.items()},
+        get=lambda c, n=n: _target_state(c, n))
+    add(f"int_t{n}_quality", I, a + 3, U16, "1/1000", "quality, as t<n>_quality", g,
+        target=n, get=lambda c, n=n: _target_quality(c, n))
+    names = (*(f.name for f in FEATURES), *(f"e_{s}" for s in SERVO_FIELDS))
+    descs = (*(f.description for f in FEATURES),
+             *(f"error e = s - s* of {s} (0 when no s* is set)" for s in SERVO_FIELDS))
+    off = a + 4
+    for i, (name, desc, sc) in enumerate(zip(names, descs, INT_TARGET_SCALES, strict=True)):
+        add(f"int_t{n}_{name}", I, off, sc.type, sc.unit, desc, g, target=n, scale=sc.scale,
+            get=lambda c, n=n, i=i: c.ints[n][i])
+        off += 2 if sc.type == RegType.INT32 else 1
+    if off > a + INT_TARGET_STRIDE:
+        raise RuntimeError(f"registers: integer target block needs {off - a} registers, "
+                           f"has {INT_TARGET_STRIDE}")
+
+
 def _build_fields() -> tuple[Field, ...]:
     fs: list[Field] = []
     I, H = Table.INPUT, Table.HOLDING
@@ -404,8 +607,8 @@ def _build_fields() -> tuple[Field, ...]:
     add("deadline_misses", I, a + 16, U32, "", "frame deadlines missed since start", "status",
         get=_fv("deadline_misses", _u32))
     add("profile_index", I, a + 18, U16, "",
-        f"active calibration profile, index in the sorted profile names ({NO_PROFILE}: unknown)",
-        "status", get=_profile_index)
+        "number of the active calibration profile: its id (calibration.profiles.<name>.id); "
+        f"{NO_PROFILE}: a profile without an id", "status", get=_profile_index)
     add("commands_accepted", I, a + 19, U16, "",
         "commands accepted over Modbus since start, wraps", "status",
         get=lambda c: _u16(c.commands_accepted))
@@ -428,9 +631,7 @@ def _build_fields() -> tuple[Field, ...]:
             "frame_seq of the frame these values belong to (for reads of this block alone)",
             g, target=n, get=_fv("seq", _u32))
         add(f"t{n}_flags", I, a + 2, U16, "", "target bits", g, target=n,
-            bits={0: "VALID: the values of this target are valid (else all 0)",
-                  1: "DESIRED_SET: desired features s* are set for this target"},
-            get=lambda c, n=n: _target_flags(c, n))
+            bits=dict(TARGET_FLAG_HELP), get=lambda c, n=n: _target_flags(c, n))
         add(f"t{n}_state", I, a + 3, U16, "", "target state", g, target=n,
             values={v: str(k) for k, v in TARGET_STATE_CODES.items()},
             get=lambda c, n=n: _target_state(c, n))
@@ -448,6 +649,8 @@ def _build_fields() -> tuple[Field, ...]:
             add(f"t{n}_e_{fname}", I, base_e + 2 * i, F32, FEATURE_BY_NAME[fname].unit,
                 f"error e = s - s* of {fname} (0 when no s* is set)", g, target=n,
                 get=lambda c, n=n, i=i: c.errs[n][i])
+
+    _add_integer_block(add, {f.name: f for f in fs})
 
     # command block (writable)
     a = COMMAND_BASE
@@ -470,8 +673,11 @@ def _build_fields() -> tuple[Field, ...]:
     add("cmd_theta_deg", H, a + 10, F32, "deg", "ellipse orientation", "command",
         writable=True, minimum=-180.0, maximum=180.0)
     add("cmd_profile", H, a + 12, U16, "",
-        "calibration profile, index in the sorted profile names", "command",
+        "calibration profile number (its id, as profile_index reads it)", "command",
         writable=True, minimum=0, maximum=0xFFFE)
+    add("cmd_id", H, a + 13, U16, "",
+        "the command's id, chosen by the PLC (a new one for each command); cmd_echo_id "
+        "echoes it", "command", writable=True, minimum=0, maximum=0xFFFF)
 
     # desired features s* (writable)
     for n in range(MAX_TARGETS):
@@ -521,4 +727,5 @@ def identity_from_settings(settings: Any, version: str | None = None) -> dict[st
         "config_checksum": settings_checksum(settings),
         "map_version": MAP_VERSION,
         "profiles": sorted(settings.calibration.profiles),
+        "profile_ids": settings.calibration.profile_numbers(),
     }

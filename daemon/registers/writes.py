@@ -14,7 +14,7 @@ command queue (06) is for the server to say: it is known only once the command i
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -55,12 +55,14 @@ class WriteDecision:
 
     ``refusal`` set: refuse with it and store nothing. Otherwise store the values, submit
     ``command`` (if any) and, when ``command_code`` is not None (``cmd_code`` was written,
-    NONE included), count it as an accepted command of that code.
+    NONE included), count it as an accepted command of that code and start the handshake
+    with ``command_id`` (``cmd_id`` as written with it or stored; ``handshake.started``).
     """
 
     refusal: Refusal | None = None
     command: cmds.Command | None = None
     command_code: int | None = None
+    command_id: int | None = None
 
 
 def check_read(count: int) -> Refusal | None:
@@ -87,13 +89,13 @@ def decide_write(
     *,
     word_order: str = "ABCD",
     read_only: bool = False,
-    profiles: Sequence[str] = (),
+    profiles: Mapping[int, str] | Sequence[str] = (),
 ) -> WriteDecision:
     """Check a write of ``values`` at ``address``; ``stored(a)`` is register ``a`` as stored.
 
     A field the write covers only in part is judged with its other registers as stored, so a
-    PLC may write a float's two registers in two requests. ``profiles`` are the identity's
-    profile names (``cmd_profile`` indexes them).
+    PLC may write a float's two registers in two requests. ``profiles``: profile number ->
+    name (``table.profile_table``; a plain list of names is numbered by position).
     """
     if function_code not in WRITE_FUNCTION_CODES:
         return WriteDecision(Refusal.ILLEGAL_FUNCTION)
@@ -113,9 +115,11 @@ def decide_write(
         return WriteDecision(Refusal.ILLEGAL_VALUE)
     command: cmds.Command | None = None
     code: int | None = None
+    cmd_id: int | None = None
     if any(f.name == "cmd_code" for f in touched):
         args = {f.name: merged(f) for f in FIELDS if f.group == "command"}
         code = int(args["cmd_code"])
+        cmd_id = int(args["cmd_id"])
         built = decode_command(args, profiles)
         if built is False:
             return WriteDecision(Refusal.ILLEGAL_VALUE)
@@ -127,14 +131,20 @@ def decide_write(
         pairs = tuple((s, float(vals[f"t{n}_desired_{s}"])) for i, s in enumerate(SERVO_FIELDS)
                       if mask & (1 << i))
         command = cmds.SetDesired(target_id=n, values=pairs)
-    return WriteDecision(None, command, code)
+    return WriteDecision(None, command, code, cmd_id)
 
 
-def decode_command(a: dict[str, Any], profiles: Sequence[str] = ()) -> cmds.Command | None | bool:
+def _by_number(profiles: Mapping[int, str] | Sequence[str]) -> Mapping[int, str]:
+    return profiles if isinstance(profiles, Mapping) else dict(enumerate(profiles))
+
+
+def decode_command(a: dict[str, Any], profiles: Mapping[int, str] | Sequence[str] = ()
+                   ) -> cmds.Command | None | bool:
     """The command the command block's values describe (``a``: field name -> value).
 
     None for NONE (accepted, no effect); False when not acceptable (unknown code, a target
     slot outside the map, an ellipse without area, a profile number with no profile).
+    ``profiles``: number -> name, as for ``decide_write``.
     """
     try:
         code = Command(int(a["cmd_code"]))
@@ -161,10 +171,10 @@ def decode_command(a: dict[str, Any], profiles: Sequence[str] = ()) -> cmds.Comm
     if code == Command.RESUME:
         return cmds.Resume()
     if code == Command.SELECT_PROFILE:
-        idx = int(a["cmd_profile"])
-        if not 0 <= idx < len(profiles):
+        name = _by_number(profiles).get(int(a["cmd_profile"]))
+        if name is None:
             return False
-        return cmds.SelectProfile(name=profiles[idx])
+        return cmds.SelectProfile(name=name)
     if code == Command.START_RECORDING:
         return cmds.StartRecording()
     return cmds.StopRecording()

@@ -3,7 +3,9 @@
 The server (``server.py``) runs in a child process of its own (``daemon.childproc``), so
 serving many clients never competes with the real-time loop for the interpreter lock; the loop
 only puts the newest FeatureVector in a slot (``publish`` never blocks) and a feeder thread
-sends it over the pipe.
+sends it over the pipe. The commands the server submits carry a callback: when the loop has
+carried one out (or it failed), the feeder sends its ``Outcome`` back to the server that asked
+(``("done", request, outcome)``), which shows it in the command handshake.
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ class ModbusOutput(OutputBase):
         self._proc: ChildProcess | None = None
         self._cond = threading.Condition()
         self._latest: FeatureVector | None = None
+        #: command outcomes for the server, sent by the feeder (the loop must not block)
+        self._reports: list[tuple[Callable[[Message], None], Message]] = []
         self._closing = False
         self._feeder: threading.Thread | None = None
         self._stats: dict[str, Any] = {}
@@ -157,17 +161,27 @@ class ModbusOutput(OutputBase):
         if kind == "stats":
             self._stats = msg[1]
         elif kind == "cmd":
-            ok = self._commands is not None and self._commands.submit(msg[2])
-            reply(("reply", msg[1], ok))
+            request = msg[1]
+
+            def on_done(outcome: cmds.Outcome) -> None:  # on the loop's thread: queue it
+                with self._cond:
+                    self._reports.append((reply, ("done", request, outcome)))
+                    self._cond.notify()
+
+            ok = self._commands is not None and self._commands.submit(msg[2], on_done)
+            reply(("reply", request, ok))
 
     def _feed(self) -> None:
         while True:
             with self._cond:
-                while self._latest is None and not self._closing:
+                while self._latest is None and not self._reports and not self._closing:
                     self._cond.wait(0.5)
                 if self._closing:
                     return
                 fv, self._latest = self._latest, None
+                reports, self._reports = self._reports, []
+            for send, msg in reports:  # to the server process that submitted the command
+                send(msg)
             proc = self._proc
-            if proc is not None:
+            if proc is not None and fv is not None:
                 proc.send(("fv", _slim(fv)))

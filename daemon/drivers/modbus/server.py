@@ -110,7 +110,8 @@ class ModbusServer:
         self.identity = identity
         self.channel = channel
         self._allow = parse_allow(cfg.allow)
-        self._profiles: list[str] = list(self.identity.get("profiles", ()))
+        self._profiles: dict[int, str] = rm.profile_table(self.identity)
+        self.handshake = rm.Handshake()  # cmd_echo_id .. cmd_reason (registers.handshake)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._wake: asyncio.Event | None = None
         self._stop_event: asyncio.Event | None = None
@@ -142,7 +143,7 @@ class ModbusServer:
 
     def set_identity(self, identity: dict[str, Any]) -> None:
         """New identity after a configuration reload (checksum, profile names)."""
-        self._profiles = list(identity.get("profiles", ()))
+        self._profiles = rm.profile_table(identity)
         self.identity = identity
 
     def on_fv(self, fv: FeatureVector) -> None:
@@ -164,6 +165,17 @@ class ModbusServer:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._resolve, request, ok)
 
+    def on_done(self, request: int, outcome: cmds.Outcome) -> None:
+        """(receiver thread) How a submitted command ended (the handshake's DONE/FAILED)."""
+        loop = self._loop
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._finish, request, outcome)
+
+    def _finish(self, request: int, outcome: cmds.Outcome) -> None:
+        if self.handshake.finish(request, outcome) and self._loop is not None:
+            self._loop.create_task(self._write_command_status())
+
     def _resolve(self, request: int, ok: bool) -> None:
         fut = self._replies.pop(request, None)
         if fut is not None and not fut.done():
@@ -177,8 +189,9 @@ class ModbusServer:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(stop_event.set)
 
-    async def _submit(self, command: cmds.Command) -> bool:
-        """Hand a command to the daemon's queue; False when it is full (or does not answer)."""
+    async def _submit(self, command: cmds.Command) -> int | None:
+        """Hand a command to the daemon's queue: its request number (the handshake's ticket),
+        or None when the queue is full (or does not answer)."""
         assert self._loop is not None
         self._next_request += 1
         request = self._next_request
@@ -186,10 +199,10 @@ class ModbusServer:
         self._replies[request] = fut
         self.channel.send(("cmd", request, command))
         try:
-            return await asyncio.wait_for(fut, timeout=_REPLY_TIMEOUT_S)
+            return request if await asyncio.wait_for(fut, timeout=_REPLY_TIMEOUT_S) else None
         except TimeoutError:
             self._replies.pop(request, None)
-            return False
+            return None
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -351,7 +364,7 @@ class ModbusServer:
 
     def _context(self, fv: FeatureVector | None) -> rm.Context:
         return rm.Context(fv, self.identity, self.cfg.word_order, self.commands_accepted,
-                          self.last_command, time.monotonic())
+                          self.last_command, time.monotonic(), self.handshake.registers())
 
     async def _write_frame(self, fv: FeatureVector | None) -> None:
         """One frame's block into input registers and the holding mirror, no await between
@@ -441,14 +454,17 @@ class ModbusServer:
         if decision.refusal is not None:
             return ExcCodes(decision.refusal)
         command = decision.command
+        ticket = None
         if command is not None:
-            if not await self._submit(command):
+            ticket = await self._submit(command)
+            if ticket is None:
                 log.warning("modbus: command queue full; %s refused (busy)", command)
                 return ExcCodes.DEVICE_BUSY
             log.info("modbus: command %s", command)
         if decision.command_code is not None:
             self.commands_accepted = (self.commands_accepted + 1) & 0xFFFF
             self.last_command = decision.command_code
+            self.handshake.start(decision.command_id, decision.command_code, ticket)
             await self._write_command_status()
             self._send_stats()
         return None
@@ -459,6 +475,7 @@ class ModbusServer:
         assert fl.address == fa.end
         regs = rm.encode_value(fa, ctx.commands_accepted) + rm.encode_value(fl, ctx.last_command)
         await self._internal_write(fa.address, regs)
+        await self._internal_write(rm.HANDSHAKE_BASE, list(ctx.handshake))
 
 
 # --------------------------------------------------------------------------- the process
@@ -481,6 +498,8 @@ def serve(side: ChildSide, cfg_data: dict[str, Any], identity: dict[str, Any]) -
             server.on_fv(msg[1])
         elif kind == "reply":
             server.on_reply(msg[1], msg[2])
+        elif kind == "done":
+            server.on_done(msg[1], msg[2])
         elif kind == "identity":
             server.set_identity(msg[1])
 
