@@ -463,3 +463,114 @@ def test_server_process_runs_on_the_configured_cpus() -> None:
         assert os.sched_getaffinity(0) == set(cpus)  # the daemon itself is not moved
     finally:
         out.stop()
+
+
+# --------------------------------------------------------------------------- PLC conventions
+def _handshake(c: ModbusTcpClient) -> tuple[int, int, int, int]:
+    d = _read(c, rm.HANDSHAKE_BASE, 4)
+    return d["cmd_echo_id"], d["cmd_echo_code"], d["cmd_state"], d["cmd_reason"]
+
+
+def _take_one(q: CommandQueue) -> cmds.Submitted:
+    got: list[cmds.Submitted] = []
+    wait_until(lambda: got.extend(q.take()) or got, 5.0, 0.005, "the command in the queue")
+    assert len(got) == 1, got
+    return got[0]
+
+
+def test_command_handshake_echoes_the_id_and_shows_the_daemons_outcome() -> None:
+    """The test stands in for the daemon's loop: it takes the command from the queue and
+    reports its outcome through the callback, as ``Control.handle`` does."""
+    S, F = rm.CommandState, cmds.Failure
+    with running_modbus() as (out, q):
+        c = _client(out)
+        try:
+            assert _handshake(c) == (0, 0, S.IDLE, 0)
+            # arguments, id and code in one FC16 (1000..1013)
+            x, y = _f32_regs(210.0), _f32_regs(99.5)
+            assert not c.write_registers(1000, [rm.Command.ACQUIRE_SEED, 1, *x, *y] + [0] * 7
+                                         + [501]).isError()
+            assert _handshake(c) == (501, rm.Command.ACQUIRE_SEED, S.EXECUTING, 0)
+            item = _take_one(q)
+            assert item.command == cmds.AcquireSeed(210.0, 99.5, target_id=1)
+            item.report(cmds.Outcome(False, F.NOT_FOUND, "no region there"))
+            wait_until(lambda: _handshake(c)[2] == S.FAILED, 5.0, 0.005, "FAILED")
+            assert _handshake(c) == (501, rm.Command.ACQUIRE_SEED, S.FAILED, F.NOT_FOUND)
+            # the next command (id first, then the code alone) clears state and reason
+            assert not c.write_register(A["cmd_id"].address, 502).isError()
+            assert _handshake(c)[0] == 501  # the id alone is no command
+            assert not c.write_register(A["cmd_code"].address, rm.Command.PAUSE).isError()
+            assert _handshake(c) == (502, rm.Command.PAUSE, S.EXECUTING, 0)
+            # frames written meanwhile carry the handshake as it is
+            publish_and_wait(out, truth_fv(9))
+            assert _handshake(c) == (502, rm.Command.PAUSE, S.EXECUTING, 0)
+            _take_one(q).report(cmds.DONE)
+            wait_until(lambda: _handshake(c)[2] == S.DONE, 5.0, 0.005, "DONE")
+            assert _handshake(c) == (502, rm.Command.PAUSE, S.DONE, 0)
+            # the holding mirror shows the same; a refused write changes nothing
+            r = c.read_holding_registers(rm.HANDSHAKE_BASE, count=4)
+            assert tuple(r.registers) == (502, rm.Command.PAUSE, S.DONE, 0)
+            assert _exc(c.write_registers(1000, [99] + [0] * 12 + [503])) == 3
+            assert _handshake(c) == (502, rm.Command.PAUSE, S.DONE, 0)
+            # NONE: DONE at once, nothing queued
+            assert not c.write_registers(1000, [0] * 13 + [504]).isError()
+            assert _handshake(c) == (504, 0, S.DONE, 0) and q.drain() == []
+        finally:
+            c.close()
+
+
+def test_integer_block_over_tcp_matches_the_floats_and_goes_down_with_them() -> None:
+    with running_modbus({"stale_after_s": 0.2}) as (out, _q):
+        c = _client(out)
+        try:
+            publish_and_wait(out, truth_fv(77))
+            n_int = rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE
+            ints = _read(c, rm.INT_STATUS_BASE, n_int)  # the whole integer block, one read
+            held = rm.decode_block(c.read_holding_registers(rm.INT_STATUS_BASE, count=n_int)
+                                   .registers, rm.INT_STATUS_BASE)
+            assert held == ints  # mirrored
+            floats = _read(c, 40, 80) | _read(c, 120, 80)
+            assert ints["int_frame_seq"] == 77
+            assert ints["int_status_flags"] & StatusFlags.FEATURES_VALID
+            for n in range(4):
+                assert ints[f"int_t{n}_flags"] & rm.TARGET_FLAG_VALID
+                for name in (*FEATURE_FIELDS, "e_cx_mm"):
+                    f = A[f"int_t{n}_{name}"]
+                    x = floats[f"t{n}_{name}"]
+                    assert abs(ints[f.name] * f.scale - x) <= f.scale / 2 + 1e-6 * abs(x)
+            # publishing stops: the integer block goes not valid and 0 with the floats
+            wait_until(lambda: not _read(c, rm.INT_STATUS_BASE, n_int)["int_status_flags"]
+                       & StatusFlags.FEATURES_VALID, 5.0, 0.02, "the integer block to expire")
+            ints = _read(c, rm.INT_STATUS_BASE, n_int)
+            assert ints["int_status_flags"] & StatusFlags.DATA_STALE
+            for n in range(4):
+                assert ints[f"int_t{n}_flags"] & rm.TARGET_FLAG_VALID == 0
+                assert ints[f"int_t{n}_cx_mm"] == 0 and ints[f"int_t{n}_area_mm2"] == 0
+        finally:
+            c.close()
+
+
+def test_profiles_are_selected_and_read_by_their_stable_ids() -> None:
+    ident = dict(IDENTITY, profile_ids={"deep": 3, "default": 7, "shallow": 12})
+    with running_modbus(identity=ident) as (out, q):
+        c = _client(out)
+        try:
+            publish_and_wait(out, truth_fv(5))  # its profile is "default"
+            assert _read(c, rm.STATUS_BASE, 24)["profile_index"] == 7
+            assert _read(c, rm.INT_STATUS_BASE, 8)["int_profile_index"] == 7
+            assert not c.write_registers(1000, [rm.Command.SELECT_PROFILE, rm.ANY_TARGET]
+                                         + [0] * 10 + [12]).isError()
+            assert q.drain() == [cmds.SelectProfile("shallow")]
+            # an index of the sorted names that is no id is refused
+            assert _exc(c.write_registers(1000, [rm.Command.SELECT_PROFILE, rm.ANY_TARGET]
+                                          + [0] * 10 + [1])) == 3
+            assert q.drain() == []
+            # a reload adds a profile with its own id: the others keep theirs
+            out.set_identity(dict(ident, profile_ids={"deep": 3, "default": 7, "shallow": 12,
+                                                      "extra": 1}))
+            wait_until(lambda: not c.write_registers(
+                1000, [rm.Command.SELECT_PROFILE, rm.ANY_TARGET] + [0] * 10 + [1]).isError(),
+                5.0, 0.02, "the new identity")
+            assert q.drain() == [cmds.SelectProfile("extra")]
+        finally:
+            c.close()

@@ -28,7 +28,7 @@ from daemon import registers as rm
 from daemon.features import FEATURE_FIELDS
 
 FIRST = (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE)  # 16, 104
-SECOND = (FIRST[0] + FIRST[1], rm.READ_BLOCK_COUNT - FIRST[0] - FIRST[1])  # 120, 80
+SECOND = (FIRST[0] + FIRST[1], rm.INT_STATUS_BASE - FIRST[0] - FIRST[1])  # 120, 80 (targets 2, 3)
 
 
 def check_first(d: dict) -> int:

@@ -139,3 +139,81 @@ def test_desired_values_go_out_with_their_mask() -> None:
     assert d.command == cmds.SetDesired(n, ())
     assert store.write(6, base + 2 * len(SERVO_FIELDS), [1 << len(SERVO_FIELDS)]).refusal == \
         rm.Refusal.ILLEGAL_VALUE
+
+
+# --------------------------------------------------------------------------- the handshake
+S = rm.CommandState
+F = cmds.Failure
+
+
+def test_the_command_id_written_with_the_code_or_before_it_is_the_handshakes_id() -> None:
+    store = Store()
+    d = store.write(16, 1000, [int(rm.Command.PAUSE)] + [0] * 12 + [41])  # 1000..1013
+    assert (d.command, d.command_code, d.command_id) == (cmds.Pause(), 4, 41)
+    assert store.write(6, A["cmd_id"].address, [42]).command_code is None  # the id alone
+    d = store.write(6, 1000, [int(rm.Command.RESUME)])
+    assert (d.command, d.command_id) == (cmds.Resume(), 42)
+    # a refused command leaves the stored id and starts nothing
+    d = store.write(16, 1000, [99] + [0] * 12 + [43])
+    assert d.refusal == rm.Refusal.ILLEGAL_VALUE and d.command_id is None
+    assert store(A["cmd_id"].address) == 42
+
+
+def test_selected_profiles_are_numbered_by_their_ids() -> None:
+    store = Store()
+    by_id = {3: "depth_75mm", 7: "depth_130mm"}
+    for number, want in ((3, "depth_75mm"), (7, "depth_130mm"), (0, None), (4, None)):
+        store.put("cmd_profile", number)
+        d = rm.decide_write(6, 1000, [int(rm.Command.SELECT_PROFILE)], store, profiles=by_id)
+        if want is None:
+            assert d.refusal == rm.Refusal.ILLEGAL_VALUE and d.command is None
+        else:
+            assert d.refusal is None and d.command == cmds.SelectProfile(want)
+
+
+def test_handshake_executing_then_done_or_failed_with_its_reason() -> None:
+    hs = rm.Handshake()
+    assert hs.registers() == (0, 0, S.IDLE, 0)
+    hs.start(41, int(rm.Command.ACQUIRE_SEED), ticket=5)
+    assert hs.registers() == (41, 1, S.EXECUTING, 0)
+    assert hs.finish(5, cmds.Outcome(False, F.NOT_FOUND, "no region")) is True
+    assert hs.registers() == (41, 1, S.FAILED, F.NOT_FOUND)
+    # the next command clears the reason at once
+    hs.start(42, int(rm.Command.PAUSE), ticket=6)
+    assert hs.registers() == (42, 4, S.EXECUTING, 0)
+    assert hs.finish(6, cmds.DONE) is True
+    assert hs.registers() == (42, 4, S.DONE, 0)
+    # a second report of the same ticket changes nothing
+    assert hs.finish(6, cmds.Outcome(False, F.ERROR)) is False
+    assert hs.registers() == (42, 4, S.DONE, 0)
+
+
+def test_a_late_report_of_an_earlier_command_changes_nothing() -> None:
+    hs = rm.Handshake()
+    hs.start(1, int(rm.Command.ACQUIRE_SEED), ticket=10)
+    hs.start(2, int(rm.Command.RELEASE), ticket=11)  # before the acquisition's report
+    assert hs.finish(10, cmds.Outcome(False, F.NOT_FOUND)) is False
+    assert hs.registers() == (2, 3, S.EXECUTING, 0)
+    assert hs.finish(11, cmds.DONE) and hs.registers() == (2, 3, S.DONE, 0)
+
+
+def test_a_report_that_overtakes_its_start_is_kept_for_it() -> None:
+    hs = rm.Handshake()
+    assert hs.finish(3, cmds.Outcome(False, F.WRONG_STATE)) is False  # came first
+    hs.start(9, int(rm.Command.STOP_RECORDING), ticket=3)
+    assert hs.registers() == (9, 8, S.FAILED, F.WRONG_STATE)
+    for t in range(100, 100 + 3 * rm.handshake.EARLY_REPORTS):  # never-started: bounded
+        hs.finish(t, cmds.DONE)
+    assert len(hs._early) <= rm.handshake.EARLY_REPORTS
+
+
+def test_none_is_done_at_once_and_a_failure_without_a_reason_is_error() -> None:
+    assert rm.started(7, int(rm.Command.NONE), None).registers() == (7, 0, S.DONE, 0)
+    st = rm.started(None, int(rm.Command.PAUSE), 1)  # no id (a coil): 0
+    assert st.registers() == (0, 4, S.EXECUTING, 0)
+    assert rm.finished(st, 1, cmds.Outcome(False)).registers() == (0, 4, S.FAILED, F.ERROR)
+
+
+def test_every_failure_reason_is_documented_in_the_map() -> None:
+    assert set(A["cmd_reason"].values) == {int(f) for f in F}
+    assert set(A["cmd_state"].values) == {int(s) for s in S}

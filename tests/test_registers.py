@@ -221,3 +221,191 @@ def test_quality_is_published_in_thousandths_and_zero_when_not_valid() -> None:
     assert d["t2_quality"] == 1000  # clipped to 0..1
     assert d["t3_quality"] == 0  # not finite: 0
 
+
+
+# --------------------------------------------------------------------------- the integer block
+INT_FEATURES = (*FEATURE_FIELDS, *(f"e_{s}" for s in SERVO_FIELDS))
+
+
+def _floats_and_ints(d: dict, n: int) -> list[tuple[str, float, int, rm.Field]]:
+    out = []
+    for name in INT_FEATURES:
+        f = rm.BY_NAME[f"int_t{n}_{name}"]
+        out.append((name, d[f"t{n}_{name}"], d[f"int_t{n}_{name}"], f))
+    return out
+
+
+def test_every_feature_and_error_has_an_integer_register_scaled_by_its_unit() -> None:
+    from daemon.features import BY_NAME as FEAT
+
+    for n in range(rm.MAX_TARGETS):
+        for name in INT_FEATURES:
+            f = rm.BY_NAME[f"int_t{n}_{name}"]
+            unit = FEAT[name.removeprefix("e_")].unit
+            assert (f.type, f.scale, f.unit) == (rm.INT_SCALES[unit].type,
+                                                  rm.INT_SCALES[unit].scale,
+                                                  rm.INT_SCALES[unit].unit), f.name
+            assert f.type in (rm.RegType.INT16, rm.RegType.INT32)
+            assert rm.INT_TARGET_BASE + n * rm.INT_TARGET_STRIDE <= f.address
+            assert f.end <= rm.INT_TARGET_BASE + (n + 1) * rm.INT_TARGET_STRIDE
+    # the documented scales
+    assert rm.INT_SCALES["mm"].scale == 0.01 and rm.INT_SCALES["deg"].scale == 0.01
+    assert rm.INT_SCALES["mm2"].type == rm.RegType.INT32
+
+
+@pytest.mark.parametrize("word_order,pymodbus_order", [("ABCD", "big"), ("CDAB", "little")])
+def test_integer_block_is_the_floats_rounded_to_their_scale(word_order: str,
+                                                             pymodbus_order: str) -> None:
+    from test_modbus_peers import truth_target
+
+    t1 = truth_target(4242, 1)
+    fv = truth_fv(4242, desired={1: {"cx_mm": t1.cx_mm + 5.0, "theta_mm_deg": t1.theta_mm_deg
+                                     - 60.0, "area_mm2": 5.0}})
+    regs = rm.encode_read_block(_ctx(fv, word_order))
+    d = rm.decode_block(regs, 0, word_order=word_order)
+    for n in range(4):
+        assert d[f"int_t{n}_flags"] & rm.TARGET_FLAG_VALID
+        assert d[f"int_t{n}_frame_seq"] == 4242
+        assert d[f"int_t{n}_state"] == d[f"t{n}_state"]
+        assert d[f"int_t{n}_quality"] == d[f"t{n}_quality"]
+        for name, x, raw, f in _floats_and_ints(d, n):
+            assert abs(raw * f.scale - x) <= f.scale / 2 + 1e-9 * abs(x), (n, name, raw, x)
+            # pymodbus's own codec reads the same signed integer
+            dt = DT.INT16 if f.type == rm.RegType.INT16 else DT.INT32
+            assert ModbusTcpClient.convert_from_registers(
+                regs[f.address:f.end], dt, word_order=pymodbus_order) == raw
+    assert d["int_t1_e_cx_mm"] < 0 < d["int_t1_e_theta_mm_deg"]  # signed values
+    assert d["int_t1_flags"] & rm.TARGET_FLAG_DESIRED_SET
+    for name in ("status_flags", "error_code", "heartbeat", "targets_valid", "profile_index"):
+        assert d[f"int_{name}"] == d[name]
+    assert d["int_frame_seq"] == 4242
+    assert d["int_proc_ms"] == round(fv.proc_ms * 10) and d["int_latency_ms"] == round(
+        fv.latency_ms * 10)
+
+
+@pytest.mark.parametrize("how", ["not valid", "expired", "one target lost"])
+def test_integer_block_follows_the_float_blocks_valid_rule(how: str) -> None:
+    fv = truth_fv(20)
+    if how == "not valid":
+        fv = truth_fv(20, valid=False)
+    elif how == "expired":
+        fv = fv.as_expired()
+    else:
+        fv = truth_fv(20, invalid_slots=(2,))
+    d = rm.decode_block(rm.encode_read_block(_ctx(fv)), 0)
+    for n in range(4):
+        valid = bool(d[f"t{n}_flags"] & rm.TARGET_FLAG_VALID)
+        assert bool(d[f"int_t{n}_flags"] & rm.TARGET_FLAG_VALID) == valid
+        assert valid == (how == "one target lost" and n != 2)
+        if not valid:
+            assert all(d[f"int_t{n}_{name}"] == 0 for name in INT_FEATURES)
+            assert d[f"int_t{n}_quality"] == 0
+            assert d[f"int_t{n}_flags"] & ~rm.TARGET_FLAG_DESIRED_SET == 0
+
+
+def test_a_value_out_of_integer_range_clears_that_targets_integer_valid_only() -> None:
+    fv = truth_fv(30, n_targets=2)
+    big = dataclasses.replace(fv.targets[1], cy_mm=400.0)  # beyond 327.67 mm
+    fv = dataclasses.replace(fv, targets=(fv.targets[0], big))
+    d = rm.decode_block(rm.encode_read_block(_ctx(fv)), 0)
+    assert d["t1_flags"] & rm.TARGET_FLAG_VALID and d["t1_cy_mm"] == pytest.approx(400.0)
+    assert d["int_t1_flags"] & rm.TARGET_FLAG_VALID == 0
+    assert d["int_t1_flags"] & rm.TARGET_FLAG_OVERRANGE
+    assert all(d[f"int_t1_{name}"] == 0 for name in INT_FEATURES)
+    assert d["int_t0_flags"] & rm.TARGET_FLAG_VALID
+    assert not d["int_t0_flags"] & rm.TARGET_FLAG_OVERRANGE
+    assert not d["t1_flags"] & rm.TARGET_FLAG_OVERRANGE  # a bit of the integer block only
+    assert rm.scale_to_int(327.67, rm.INT_SCALES["mm"]) == 32767
+    assert rm.scale_to_int(327.68, rm.INT_SCALES["mm"]) is None
+    assert rm.scale_to_int(-327.68, rm.INT_SCALES["mm"]) == -32768
+    assert rm.scale_to_int(math.nan, rm.INT_SCALES["mm"]) is None
+
+
+@pytest.mark.parametrize(("axes_px", "axes_mm", "undefined"), [
+    ((10.0, 9.5), (1.0, 0.95), True),  # ratio 1.05: round
+    ((11.0, 10.0), (1.1, 1.0), False),  # exactly 1.1: defined
+    ((20.0, 10.0), (2.0, 1.9), True),  # round in mm (anisotropic pixels)
+    ((20.0, 10.0), (2.0, 1.0), False),
+])
+def test_angle_undefined_below_an_axis_ratio_of_1_1(axes_px, axes_mm, undefined) -> None:
+    from daemon.features import angle_defined
+
+    fv = truth_fv(40, n_targets=1)
+    t = dataclasses.replace(fv.targets[0], semi_major_px=axes_px[0], semi_minor_px=axes_px[1],
+                            semi_major_mm=axes_mm[0], semi_minor_mm=axes_mm[1])
+    assert angle_defined(t) is not undefined
+    for valid in (True, False):
+        fv2 = dataclasses.replace(fv, targets=(dataclasses.replace(t, valid=valid),))
+        d = rm.decode_block(rm.encode_read_block(_ctx(fv2)), 0)
+        want = undefined and valid  # flags are cleared when not valid
+        assert bool(d["t0_flags"] & rm.TARGET_FLAG_ANGLE_UNDEFINED) == want
+        assert bool(d["int_t0_flags"] & rm.TARGET_FLAG_ANGLE_UNDEFINED) == want
+
+
+def test_times_in_the_integer_status_saturate() -> None:
+    fv = dataclasses.replace(truth_fv(1), proc_ms=7000.0, latency_ms=math.inf)
+    d = rm.decode_block(rm.encode_read_block(_ctx(fv)), 0)
+    assert d["int_proc_ms"] == 65535 and d["int_latency_ms"] == 0
+
+
+# --------------------------------------------------------------------------- profile numbers
+def test_profile_index_is_the_profiles_id() -> None:
+    ident = dict(IDENTITY, profile_ids={"default": 7, "deep": 3})
+    d = rm.decode_block(rm.encode_read_block(rm.Context(truth_fv(1), ident, "ABCD")), 0)
+    assert d["profile_index"] == 7 == d["int_profile_index"]
+    ident = dict(IDENTITY, profile_ids={"deep": 3})  # the active one has no id
+    d = rm.decode_block(rm.encode_read_block(rm.Context(truth_fv(1), ident, "ABCD")), 0)
+    assert d["profile_index"] == rm.NO_PROFILE
+    assert rm.profile_table(ident) == {3: "deep"}
+    # an identity without ids (an older daemon side): the index in the sorted names
+    assert rm.profile_table(IDENTITY) == dict(enumerate(IDENTITY["profiles"]))
+
+
+def _settings(toml: str):
+    import tomllib
+
+    from daemon.config import settings_from_dict
+
+    return settings_from_dict(tomllib.loads(toml), "x.toml")
+
+
+def test_profile_ids_come_from_the_config_and_stay_when_a_profile_is_added() -> None:
+    two = ("[calibration]\nactive = 'depth_75mm'\n"
+           "[calibration.profiles.depth_75mm]\nid = 3\n"
+           "[calibration.profiles.depth_130mm]\nid = 1\n")
+    s = _settings(two)
+    assert rm.identity_from_settings(s)["profile_ids"] == {"depth_75mm": 3, "depth_130mm": 1}
+    s = _settings(two + "[calibration.profiles.depth_100mm]\nid = 2\n")
+    ids = rm.identity_from_settings(s)["profile_ids"]
+    assert ids == {"depth_75mm": 3, "depth_130mm": 1, "depth_100mm": 2}
+    # no ids anywhere: the sorted names, as before (map version 1)
+    s = _settings("[calibration.profiles.b]\n[calibration.profiles.a]\n[calibration]\n"
+                  "active = 'a'\n")
+    assert rm.identity_from_settings(s)["profile_ids"] == {"a": 0, "b": 1}
+    assert Settings().calibration.profile_numbers() == {"default": 0}
+
+
+def test_a_duplicate_profile_id_is_refused_with_one_line() -> None:
+    from daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        _settings("[calibration.profiles.default]\nid = 3\n[calibration.profiles.deep]\nid = 3\n")
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert msg == ("x.toml: calibration.profiles.default.id = 3: already the id of profile "
+                   "'deep' (profile ids must be unique)")
+
+
+def test_max_targets_beyond_the_maps_target_blocks_is_refused(tmp_path: Path) -> None:
+    from daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"tracking\.max_targets = 8: the register map has 4"):
+        _settings("[tracking]\nmax_targets = 8\n")
+    assert _settings(f"[tracking]\nmax_targets = {rm.MAX_TARGETS}\n")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[tracking]\nmax_targets = 8\n")
+    r = subprocess.run([sys.executable, "-m", "daemon", "check-config", str(cfg)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "tracking.max_targets = 8" in lines[0], r.stderr
