@@ -146,3 +146,151 @@ def test_rtu_adapter_that_disappears_is_reopened(tmp_path) -> None:
             assert list(floats(r.stdout).values()) == [rm.MAP_VERSION]
     finally:
         stop_socat(proc)
+
+
+# --------------------------------------------------------------------------- PLC conventions
+def ints16(stdout: str) -> dict[int, int]:
+    """mbpoll's 16-bit lines, '[241]: 	65036 (-500)' or '[234]: 	3975' -> signed values."""
+    out = {}
+    for a, raw, signed in re.findall(r"^\[(\d+)\]:\s+(\d+)(?: \((-?\d+)\))?", stdout, re.M):
+        out[int(a)] = int(signed) if signed else int(raw)
+    return out
+
+
+def test_mbpoll_reads_the_integer_block_as_signed_16_bit_values() -> None:
+    from test_modbus_peers import truth_target
+
+    t0 = truth_target(321, 0)
+    with running_modbus() as (out, _q):
+        publish_and_wait(out, truth_fv(321, desired={0: {"cx_mm": t0.cx_mm + 5.0}}))
+        base = rm.INT_TARGET_BASE
+        r = mbpoll(*tcp_args(out, "-t", "3", "-r", str(base), "-c", str(rm.INT_TARGET_STRIDE)))
+        assert r.returncode == 0, r.stdout + r.stderr
+        got = ints16(r.stdout)
+        assert got[A["int_t0_frame_seq"].address] == 321
+        assert got[A["int_t0_flags"].address] & rm.TARGET_FLAG_VALID
+        for name in ("cx_px", "cy_px", "theta_deg", "cx_mm", "cy_mm", "theta_mm_deg",
+                     "semi_major_mm", "eccentricity"):
+            f = A[f"int_t0_{name}"]
+            assert got[f.address] * f.scale == pytest.approx(getattr(t0, name), abs=f.scale)
+        f = A["int_t0_e_cx_mm"]
+        assert got[f.address] == -500  # -5.00 mm, a negative int16
+        # the int32 area with mbpoll's 32-bit integer type (big endian: ABCD)
+        f = A["int_t0_area_mm2"]
+        r = mbpoll(*tcp_args(out, "-t", "3:int", "-B", "-r", str(f.address)))
+        assert list(floats(r.stdout).values()) == [round(t0.area_mm2 / f.scale)]
+        # the same through the holding mirror (FC03), as controllers that only read those
+        r = mbpoll(*tcp_args(out, "-t", "4", "-r", str(base), "-c", str(rm.INT_TARGET_STRIDE)))
+        assert ints16(r.stdout) == got
+
+
+def _tilt_daemon(tmp_path, extra: str = ""):
+    """sonotrackd on the phantom's 'tilt' sequence (the target stays at (304, 245) px), no
+    automatic acquisition, Modbus on a free port: (process, port)."""
+    from conftest import START_TIMEOUT_S, DaemonProcess
+
+    cfg = tmp_path / "sonotrack.toml"
+    cfg.write_text(
+        "[source]\nkind = \"phantom\"\n[source.phantom]\nsequence = \"tilt\"\n"
+        "[loop]\nauto_acquire = false\n[modbus.tcp]\nport = 0\n"
+        "[http]\nenabled = false\n[feature_log]\nenabled = false\n" + extra)
+    d = DaemonProcess(cfg, cwd=tmp_path)
+    try:
+        m = d.wait_for_line(re.compile(r"modbus: TCP on 127\.0\.0\.1:(\d+)"), START_TIMEOUT_S)
+    except AssertionError:
+        d.close()
+        raise
+    return d, int(m.group(1))
+
+
+def _mb(port: int, *args: str, write: tuple[int, ...] = ()) -> subprocess.CompletedProcess:
+    """mbpoll against the daemon: a read (``args``), or a write of ``write`` from ``-r``."""
+    return mbpoll("-m", "tcp", "-p", str(port), "-a", "1", "-0", "-1", "-o", "10", *args,
+                  "127.0.0.1", *map(str, write))
+
+
+def _command(port: int, cmd_id: int, code: int) -> None:
+    """The id first (FC06 at 1013), then the code alone (FC06 at 1000), as a PLC may."""
+    for address, value in ((A["cmd_id"].address, cmd_id), (A["cmd_code"].address, code)):
+        r = _mb(port, "-t", "4", "-r", str(address), write=(int(value),))
+        assert r.returncode == 0, r.stdout + r.stderr
+
+
+def _wait_state(d, port: int, cmd_id: int, timeout_s: float = 20.0) -> tuple[int, ...]:
+    """Poll the handshake with mbpoll until cmd_id is DONE or FAILED: (id, code, state,
+    reason)."""
+    S = rm.CommandState
+
+    def ended():
+        r = _mb(port, "-t", "3", "-r", str(rm.HANDSHAKE_BASE), "-c", "4", "-1")
+        v = tuple(ints16(r.stdout).values())
+        return v if len(v) == 4 and v[0] == cmd_id and v[2] in (S.DONE, S.FAILED) else None
+
+    return d.wait_until(ended, timeout_s, f"command {cmd_id} to end")
+
+
+def test_mbpoll_drives_the_command_handshake_of_a_running_daemon(tmp_path) -> None:
+    S, F = rm.CommandState, cmds.Failure
+    d, port = _tilt_daemon(tmp_path)
+    try:
+        seed = rm.encode_value(A["cmd_x_px"], 304.0) + rm.encode_value(A["cmd_y_px"], 245.0)
+        # one FC16 1000..1013: ACQUIRE_SEED into slot 0 at the target, id 11
+        values = [int(rm.Command.ACQUIRE_SEED), 0, *seed] + [0] * 7 + [11]
+        r = _mb(port, "-t", "4", "-r", "1000", write=tuple(values))
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert _wait_state(d, port, 11) == (11, rm.Command.ACQUIRE_SEED, S.DONE, 0)
+        # the target is tracked: its integer block becomes valid near the seed
+        def tracked():
+            r = _mb(port, "-t", "3", "-r", str(rm.INT_TARGET_BASE), "-c", "8", "-1")
+            v = ints16(r.stdout)
+            return v if v and v[A["int_t0_flags"].address] & rm.TARGET_FLAG_VALID else None
+
+        v = d.wait_until(tracked, 20.0, "target 0 valid in the integer block")
+        assert abs(v[A["int_t0_cx_px"].address] * 0.1 - 304.0) < 10.0
+        assert abs(v[A["int_t0_cy_px"].address] * 0.1 - 245.0) < 10.0
+        # a seed where there is nothing to acquire: FAILED, NOT_FOUND (id written first)
+        empty = rm.encode_value(A["cmd_x_px"], 5.0) + rm.encode_value(A["cmd_y_px"], 5.0)
+        assert _mb(port, "-t", "4", "-r", "1001", write=(1, *empty)).returncode == 0
+        _command(port, 12, rm.Command.ACQUIRE_SEED)
+        assert _wait_state(d, port, 12) == (12, rm.Command.ACQUIRE_SEED, S.FAILED,
+                                            F.NOT_FOUND)
+        # stopping a recording that is not running: FAILED, WRONG_STATE; the next clears it
+        _command(port, 13, rm.Command.STOP_RECORDING)
+        assert _wait_state(d, port, 13) == (13, rm.Command.STOP_RECORDING, S.FAILED,
+                                            F.WRONG_STATE)
+        _command(port, 14, rm.Command.PAUSE)
+        assert _wait_state(d, port, 14) == (14, rm.Command.PAUSE, S.DONE, 0)
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.tail()
+
+
+def test_mbpoll_selects_profiles_by_their_stable_ids(tmp_path) -> None:
+    S = rm.CommandState
+    d, port = _tilt_daemon(tmp_path, "[calibration]\nactive = \"shallow\"\n"
+                           "[calibration.profiles.shallow]\nid = 7\n"
+                           "[calibration.profiles.deep]\nid = 3\nsx_mm_per_px = 0.2\n"
+                           "sy_mm_per_px = 0.2\n")
+    try:
+        idx = A["profile_index"].address
+
+        def profile() -> int | None:
+            r = _mb(port, "-t", "3", "-r", str(idx), "-1")
+            v = list(ints16(r.stdout).values())
+            return v[0] if v and v[0] != rm.NO_PROFILE else None
+
+        assert d.wait_until(profile, 20.0, "a profile number") == 7
+        # select id 3 ("deep"; sorted names would have made it 0)
+        values = [int(rm.Command.SELECT_PROFILE), rm.ANY_TARGET] + [0] * 10 + [3, 21]
+        assert _mb(port, "-t", "4", "-r", "1000", write=tuple(values)).returncode == 0
+        assert _wait_state(d, port, 21) == (21, rm.Command.SELECT_PROFILE, S.DONE, 0)
+        d.wait_until(lambda: profile() == 3, 20.0, "profile 3 active")
+        r = _mb(port, "-t", "3", "-r", str(A["int_profile_index"].address), "-1")
+        assert list(ints16(r.stdout).values()) == [3]
+        # 0 and 1 (indices of sorted names) are no ids: refused with exception 03
+        values[12] = 1
+        r = _mb(port, "-t", "4", "-r", "1000", write=tuple(values))
+        assert r.returncode != 0 and "Illegal data value" in r.stdout + r.stderr
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.tail()
