@@ -189,6 +189,7 @@ class RealTimeLoop:
             source_state=self.feed.state, stale=stale, paused=self.control.paused, bad=bad,
             calibration_loaded=calibration_loaded(self.settings, self.control.profile),
             deadline_missed=self.watchdog.missed_recently(t_publish_s),
+            deadline_failing=self.watchdog.deadlines_failing(t_publish_s),
             reload_failed=self.reload_failed, outputs_failing=self.fanout.failing,
             simulated=self.simulated, log_failed=log_health.failing,
         ))

@@ -28,6 +28,8 @@ class LoopStatus:
     outputs_failing: bool
     simulated: bool = False  # the source driver declares its frames simulated (the phantom)
     log_failed: bool = False  # the feature log cannot write or lost lines recently
+    #: deadlines are being missed (not one late frame: watchdog.deadlines_failing)
+    deadline_failing: bool = False
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,7 @@ def derive(targets: tuple[TargetFeatures, ...], s: LoopStatus) -> Derived:
         error = ErrorCode.OUTPUT_FAILED
     elif s.log_failed:
         error = ErrorCode.LOG_FAILED
-    elif s.deadline_missed:  # the least of the errors: the values are late, not wrong
+    elif s.deadline_failing:  # the least of the errors: the values are late, not wrong
         error = ErrorCode.DEADLINE
     if error != ErrorCode.NONE:
         flags |= StatusFlags.ERROR

@@ -36,6 +36,11 @@ class DeadlineWatchdog:
     MISS_FLAG_S = 1.0
     #: window of the frame rate and latency shown in STATUS
     RATE_WINDOW_S = 1.0
+    #: deadlines "are being missed" (the DEADLINE error code) when at least this share of the
+    #: frames of the last RATE_WINDOW_S missed, and at least DEADLINE_ERROR_MIN_MISSES of them
+    #: (or all, when fewer were processed): a lone miss only raises DEADLINE_MISSED
+    DEADLINE_ERROR_SHARE = 0.25
+    DEADLINE_ERROR_MIN_MISSES = 2
 
     def __init__(
         self, period_s: float, stale_periods: int, interval_s: float | None, now_s: float
@@ -114,6 +119,14 @@ class DeadlineWatchdog:
             return None
         lat = sorted(v for _, v in self._recent)
         return lat[len(lat) // 2]
+
+    def deadlines_failing(self, now_s: float) -> bool:
+        """Whether frame deadlines are being missed (see DEADLINE_ERROR_SHARE)."""
+        self._trim(now_s)
+        limit_ms = self.period_s * 1e3
+        missed = sum(1 for _, latency_ms in self._recent if latency_ms > limit_ms)
+        least = min(self.DEADLINE_ERROR_MIN_MISSES, len(self._recent))
+        return missed >= max(least, 1) and missed >= self.DEADLINE_ERROR_SHARE * len(self._recent)
 
     def _trim(self, now_s: float) -> None:
         while self._recent and now_s - self._recent[0][0] > self.RATE_WINDOW_S:

@@ -127,13 +127,37 @@ ALL_WELL = LoopStatus(source_state=SourceState.OK, stale=False, paused=False, ba
                       outputs_failing=False)
 
 
-def test_a_missed_deadline_is_error_code_deadline_the_least_of_the_errors() -> None:
-    d = derive((), dataclasses.replace(ALL_WELL, deadline_missed=True))
+def test_deadlines_being_missed_is_error_code_deadline_the_least_of_the_errors() -> None:
+    s = dataclasses.replace(ALL_WELL, deadline_missed=True, deadline_failing=True)
+    d = derive((), s)
     assert d.error == ErrorCode.DEADLINE == 3
     assert d.flags & StatusFlags.ERROR and d.flags & StatusFlags.DEADLINE_MISSED
-    assert derive((), ALL_WELL).error == ErrorCode.NONE
+    # one late frame: the bit, not the error
+    d = derive((), dataclasses.replace(ALL_WELL, deadline_missed=True))
+    assert d.error == ErrorCode.NONE and d.flags & StatusFlags.DEADLINE_MISSED
+    assert not d.flags & StatusFlags.ERROR
     for other, code in (({"log_failed": True}, ErrorCode.LOG_FAILED),
                         ({"outputs_failing": True}, ErrorCode.OUTPUT_FAILED),
                         ({"reload_failed": True}, ErrorCode.CONFIG_RELOAD_FAILED)):
-        s = dataclasses.replace(ALL_WELL, deadline_missed=True, **other)
-        assert derive((), s).error == code
+        assert derive((), dataclasses.replace(s, **other)).error == code
+
+
+def test_the_watchdog_says_deadlines_are_failing_only_for_more_than_a_lone_miss() -> None:
+    from daemon.watchdog import DeadlineWatchdog
+
+    period = 0.04
+    w = DeadlineWatchdog(period, 3, None, 0.0)
+    t = 0.0
+    for i in range(25):  # one second at 25 fps, one frame late
+        t += period
+        late = 0.05 if i == 10 else 0.01
+        w.frame_done(t - late, t - 0.005, t)
+    assert w.missed_recently(t) and not w.deadlines_failing(t)
+    for _ in range(6):  # 6 more late frames: 7 of the last 25
+        t += period
+        w.frame_done(t - 0.05, t - 0.005, t)
+    assert w.deadlines_failing(t)
+    assert not w.deadlines_failing(t + 2.0)  # a second later, nothing in the window
+    slow = DeadlineWatchdog(period, 3, None, 0.0)
+    slow.frame_done(0.0, 0.9, 1.0)  # one frame a second, every one late
+    assert slow.deadlines_failing(1.0)

@@ -214,7 +214,9 @@ _ERROR_CODE_HELP: dict[int, str] = {
     ErrorCode.NONE: "no error",
     ErrorCode.SOURCE_LOST: "the frame source is lost",
     ErrorCode.CONFIG_RELOAD_FAILED: "a configuration reload failed (old one kept)",
-    ErrorCode.DEADLINE: "frame deadlines are being missed",
+    ErrorCode.DEADLINE: "frame deadlines are being missed: a quarter or more of the last "
+    "second's frames, and 2 or more (or all), were late (a lone late frame only sets "
+    "DEADLINE_MISSED); the values stay valid",
     ErrorCode.OUTPUT_FAILED: "an output failed",
     ErrorCode.BAD_FRAME: "a frame had the wrong type or shape",
     ErrorCode.LOG_FAILED: "the feature log cannot write (lines are counted as lost)",
