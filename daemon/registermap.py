@@ -297,9 +297,10 @@ def as_markdown() -> str:
         f"registers {rm.STATUS_BASE}..{rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - 1} "
         f"({rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE} registers) gets status "
         "and targets 0 and 1 of one frame; targets 2 and 3 "
-        f"({rm.TARGET_BASE + 2 * rm.TARGET_STRIDE}..{rm.READ_BLOCK_COUNT - 1}) need a second "
+        f"({rm.TARGET_BASE + 2 * rm.TARGET_STRIDE}..{rm.INT_STATUS_BASE - 1}) need a second "
         "read: every target block starts with its own copy of `frame_seq`, so compare it with "
-        "the first read's to know whether both reads come from the same frame.",
+        "the first read's to know whether both reads come from the same frame. The integer "
+        f"block ({rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1}) is one read of its own.",
         "- **Valid bit**: `status_flags` bit 3 (FEATURES_VALID) and each target's "
         "`t<n>_flags` bit 0 (VALID). When the frame is not valid, or a target is not valid "
         "(not tracking, not converged, a value not finite), that target's VALID bit is clear "
