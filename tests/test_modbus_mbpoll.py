@@ -149,11 +149,12 @@ def test_rtu_adapter_that_disappears_is_reopened(tmp_path) -> None:
 
 
 # --------------------------------------------------------------------------- PLC conventions
-def ints16(stdout: str) -> dict[int, int]:
-    """mbpoll's 16-bit lines, '[241]: 	65036 (-500)' or '[234]: 	3975' -> signed values."""
+def ints16(stdout: str, signed: bool = True) -> dict[int, int]:
+    """mbpoll's 16-bit lines, '[241]: 	65036 (-500)' or '[234]: 	3975' -> the values as
+    int16 (mbpoll's number in brackets) or, ``signed`` False, as uint16."""
     out = {}
-    for a, raw, signed in re.findall(r"^\[(\d+)\]:\s+(\d+)(?: \((-?\d+)\))?", stdout, re.M):
-        out[int(a)] = int(signed) if signed else int(raw)
+    for a, raw, neg in re.findall(r"^\[(\d+)\]:\s+(\d+)(?: \((-?\d+)\))?", stdout, re.M):
+        out[int(a)] = int(neg) if neg and signed else int(raw)
     return out
 
 
@@ -223,7 +224,7 @@ def _wait_state(d, port: int, cmd_id: int, timeout_s: float = 20.0) -> tuple[int
 
     def ended():
         r = _mb(port, "-t", "3", "-r", str(rm.HANDSHAKE_BASE), "-c", "4", "-1")
-        v = tuple(ints16(r.stdout).values())
+        v = tuple(ints16(r.stdout, signed=False).values())
         return v if len(v) == 4 and v[0] == cmd_id and v[2] in (S.DONE, S.FAILED) else None
 
     return d.wait_until(ended, timeout_s, f"command {cmd_id} to end")
@@ -276,7 +277,7 @@ def test_mbpoll_selects_profiles_by_their_stable_ids(tmp_path) -> None:
 
         def profile() -> int | None:
             r = _mb(port, "-t", "3", "-r", str(idx), "-1")
-            v = list(ints16(r.stdout).values())
+            v = list(ints16(r.stdout, signed=False).values())
             return v[0] if v and v[0] != rm.NO_PROFILE else None
 
         assert d.wait_until(profile, 20.0, "a profile number") == 7
@@ -286,7 +287,7 @@ def test_mbpoll_selects_profiles_by_their_stable_ids(tmp_path) -> None:
         assert _wait_state(d, port, 21) == (21, rm.Command.SELECT_PROFILE, S.DONE, 0)
         d.wait_until(lambda: profile() == 3, 20.0, "profile 3 active")
         r = _mb(port, "-t", "3", "-r", str(A["int_profile_index"].address), "-1")
-        assert list(ints16(r.stdout).values()) == [3]
+        assert list(ints16(r.stdout, signed=False).values()) == [3]
         # 0 and 1 (indices of sorted names) are no ids: refused with exception 03
         values[12] = 1
         r = _mb(port, "-t", "4", "-r", "1000", write=tuple(values))
