@@ -99,26 +99,32 @@ _F32 = struct.Struct(">f")
 _BLOCK = struct.Struct(f">{READ_BLOCK_COUNT}H")
 
 
+def _plan(types: tuple[RegType, ...]) -> list[tuple[int, Any]]:
+    return [(2 * f.address, f.get) for f in READ_FIELDS if f.type in types]
+
+
+# the read block's fields by encoding, laid out once (byte offset, getter)
+_P16 = _plan((RegType.UINT16, RegType.INT16))
+_P32 = _plan((RegType.UINT32, RegType.INT32))
+_PF32 = _plan((RegType.FLOAT32,))
+_PSTR = [(2 * f.address, f.get, f.chars) for f in READ_FIELDS if f.type == RegType.STRING]
+_WIDE = sorted(off for off, _ in _P32 + _PF32)  # swapped with CDAB
+
+
 def encode_read_block(ctx: Context) -> list[int]:
     """The whole read-only block (registers 0..READ_BLOCK_COUNT-1) for one frame."""
     buf = bytearray(2 * READ_BLOCK_COUNT)
-    cdab = ctx.word_order == "CDAB"
-    for f in READ_FIELDS:
-        assert f.get is not None
-        off = 2 * f.address
-        v = f.get(ctx)
-        if f.type in (RegType.UINT16, RegType.INT16):
-            _U16.pack_into(buf, off, int(v) & 0xFFFF)
-            continue
-        if f.type == RegType.STRING:
-            raw = str(v).encode("ascii", "replace")[: f.chars]
-            buf[off : off + len(raw)] = raw
-            continue
-        if f.type in (RegType.UINT32, RegType.INT32):
-            _U32.pack_into(buf, off, int(v) & 0xFFFFFFFF)
-        else:
-            x = float(v)
-            _F32.pack_into(buf, off, x if finite32(x) or math.isnan(x) else math.nan)
-        if cdab:
+    for off, get in _P16:
+        _U16.pack_into(buf, off, int(get(ctx)) & 0xFFFF)
+    for off, get in _P32:
+        _U32.pack_into(buf, off, int(get(ctx)) & 0xFFFFFFFF)
+    for off, get in _PF32:
+        x = float(get(ctx))
+        _F32.pack_into(buf, off, x if finite32(x) or math.isnan(x) else math.nan)
+    for off, get, chars in _PSTR:
+        raw = str(get(ctx)).encode("ascii", "replace")[:chars]
+        buf[off : off + len(raw)] = raw
+    if ctx.word_order == "CDAB":
+        for off in _WIDE:
             buf[off : off + 4] = buf[off + 2 : off + 4] + buf[off : off + 2]
     return list(_BLOCK.unpack(buf))

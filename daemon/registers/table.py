@@ -265,15 +265,13 @@ class Context:
             self.vals.append(t.values())
             e = t.errors(self.fv.desired.get(n))
             self.errs.append(tuple(x if finite32(x) else 0.0 for x in e))
+        zeros_i = (0,) * len(INT_TARGET_SCALES)
         self.ints, self.int_ok, self.overrange = [], [], []
         for n in range(MAX_TARGETS):
-            scaled = [scale_to_int(x, s) for x, s in zip(
-                (*self.vals[n], *self.errs[n]), INT_TARGET_SCALES, strict=True)]
-            fits = all(x is not None for x in scaled)
-            self.overrange.append(self.ok[n] and not fits)
-            self.int_ok.append(self.ok[n] and fits)
-            self.ints.append(tuple(x or 0 for x in scaled) if self.int_ok[n] else
-                             (0,) * len(scaled))
+            scaled = _scaled_target(self.vals[n], self.errs[n]) if self.ok[n] else None
+            self.overrange.append(self.ok[n] and scaled is None)
+            self.int_ok.append(scaled is not None)
+            self.ints.append(zeros_i if scaled is None else scaled)
 
 
 Getter = Callable[[Context], Any]
@@ -395,6 +393,19 @@ def _int_target_scales() -> tuple[IntScale, ...]:
 
 #: the scale of each integer target value: the features, then the errors of SERVO_FIELDS
 INT_TARGET_SCALES: tuple[IntScale, ...] = _int_target_scales()
+_INT_LIMITS = tuple((s.scale, *INT_RANGES[s.type]) for s in INT_TARGET_SCALES)
+
+
+def _scaled_target(vals: tuple[float, ...], errs: tuple[float, ...]) -> tuple[int, ...] | None:
+    """A publishable target's values and errors (finite: ``Context`` made sure) in counts;
+    None when one does not fit (``scale_to_int``, inlined: once per target and frame)."""
+    out = []
+    for x, (scale, lo, hi) in zip((*vals, *errs), _INT_LIMITS, strict=True):
+        raw = round(x / scale)
+        if not lo <= raw <= hi:
+            return None
+        out.append(raw)
+    return tuple(out)
 
 
 def _target_flags(ctx: Context, n: int, integer: bool = False) -> int:
