@@ -45,11 +45,24 @@ class CommandFailedError(ValueError):
 
 @dataclass(slots=True)
 class _PendingSeed:
-    """A seed acquisition under way in the worker, in slot ``target_id``."""
+    """A seed acquisition under way in the worker, in slot ``target_id`` (``before``: the
+    slot's target when it was asked for, see ``_slot_token``)."""
 
     item: cmd.Submitted
     target_id: int
     t_submit_s: float
+    before: object | None = None
+
+
+def _slot_token(pipeline: Any, slot: int) -> object | None:
+    """What holds slot ``slot`` now: the tracker's target object (an adopted acquisition makes
+    a new one, so a seed into a lost target's slot is told from the lost target), or for a
+    pipeline without a tracker whether the slot is taken."""
+    tracker = getattr(pipeline, "tracker", None)
+    targets = getattr(tracker, "_targets", None)
+    if isinstance(targets, dict):
+        return targets.get(slot)
+    return True if slot in pipeline.targets else None
 
 
 def _failure(err: Exception) -> Failure:
@@ -146,19 +159,20 @@ class Control:
             raise CommandFailedError(Failure.BUSY, "too many acquisitions under way")
         if item is None:
             return DONE
-        self._pending.append(_PendingSeed(item, slot, now_s))
+        self._pending.append(_PendingSeed(item, slot, now_s, _slot_token(self.pipeline, slot)))
         return None
 
     def _report_pending(self, now_s: float) -> None:
         """Report the seed acquisitions that are no longer under way: DONE when their slot
-        now holds a target, else NOT_FOUND; TIMEOUT past PENDING_TIMEOUT_S."""
+        now holds a new target, else NOT_FOUND; TIMEOUT past PENDING_TIMEOUT_S."""
         keep = []
         for p in self._pending:
             if now_s - p.t_submit_s > PENDING_TIMEOUT_S:
                 p.item.report(Outcome(False, Failure.TIMEOUT, "acquisition not done in time"))
             elif self.acquisitions is not None and self.acquisitions.in_flight(p.target_id):
                 keep.append(p)
-            elif p.target_id in self.pipeline.targets:
+            elif (held := _slot_token(self.pipeline, p.target_id)) is not None and (
+                    held is not p.before):
                 p.item.report(DONE)
             else:
                 p.item.report(Outcome(False, Failure.NOT_FOUND, "no target acquired there"))

@@ -95,6 +95,33 @@ def test_a_seed_is_done_when_its_target_exists_and_fails_where_there_is_none(wor
             acq.close()
 
 
+def test_a_seed_into_a_taken_slot_is_done_only_when_it_replaces_the_target() -> None:
+    control, acq = _control(worker=True)
+    assert acq is not None
+    img, truth = render("tilt", 0, 1)
+    t = next(x for x in truth if x.kind == "target")
+
+    def outcome_of(c: cmds.Command) -> Outcome:
+        got = _submit(control, c)
+
+        def reported() -> bool:
+            acq.adopt_ready(0.0)
+            control.handle(img)
+            return bool(got)
+
+        wait_until(reported, 20.0, 0.01, f"{c} to report")
+        return got[0]
+
+    try:
+        assert outcome_of(cmds.AcquireSeed(t.cx_px, t.cy_px, 0)) == DONE
+        # slot 0 holds a target: a seed there that finds nothing is not done
+        assert outcome_of(cmds.AcquireSeed(5.0, 5.0, 0)).reason == Failure.NOT_FOUND
+        assert outcome_of(cmds.AcquireSeed(t.cx_px, t.cy_px, 0)) == DONE  # re-seeded
+        assert list(control.pipeline.targets) == [0]
+    finally:
+        acq.close()
+
+
 def test_a_seed_the_worker_never_answers_times_out() -> None:
     control, acq = _control(worker=True)
     assert acq is not None
