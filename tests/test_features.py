@@ -120,3 +120,19 @@ def test_the_serial_output_does_not_need_the_modbus_map() -> None:
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+def test_theta_is_documented_and_undefined_for_a_round_target() -> None:
+    from daemon.features import ANGLE_MIN_AXIS_RATIO, BY_NAME, angle_defined
+
+    for name in ("theta_deg", "theta_mm_deg"):
+        desc = BY_NAME[name].description
+        assert "(-90, 90]" in desc and "ANGLE_UNDEFINED" in desc and "1.1" in desc
+    assert ANGLE_MIN_AXIS_RATIO == 1.1
+    t = _target()
+    ellipse = dataclasses.replace(t, semi_major_px=30.0, semi_minor_px=20.0,
+                                  semi_major_mm=3.0, semi_minor_mm=2.0)
+    assert angle_defined(ellipse)
+    circle = dataclasses.replace(ellipse, semi_minor_px=29.0, semi_minor_mm=2.9)
+    assert not angle_defined(circle)
+    assert not angle_defined(dataclasses.replace(t, **{f: 0.0 for f in FEATURE_FIELDS}))
