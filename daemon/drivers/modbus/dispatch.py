@@ -35,12 +35,12 @@ class Host(Protocol):
     """What the dispatcher needs of the server."""
 
     cfg: ModbusConfig
-    profiles: list[str]
+    profiles: dict[int, str]
     store: Store
 
     def before_read(self) -> FeatureVector | None: ...
-    async def submit(self, command: cmds.Command) -> bool: ...
-    def command_counted(self, code: int) -> None: ...
+    async def submit(self, command: cmds.Command) -> int | None: ...
+    def command_counted(self, code: int, cmd_id: int | None, ticket: int | None) -> None: ...
 
 
 class Dispatcher:
@@ -127,8 +127,10 @@ class Dispatcher:
             self.writes_refused += 1
             return wire.exception_reply(req.function, int(decision.refusal))
         command = decision.command
+        ticket = None
         if command is not None:
-            if not await self.host.submit(command):
+            ticket = await self.host.submit(command)
+            if ticket is None:
                 self.writes_refused += 1
                 self.limit.warning("busy", "modbus: command queue full; %s refused (busy)",
                                    command)
@@ -137,7 +139,7 @@ class Dispatcher:
         if store:
             self.host.store.write_holding(req.address, req.values)
         if decision.command_code is not None:
-            self.host.command_counted(decision.command_code)
+            self.host.command_counted(decision.command_code, decision.command_id, ticket)
         return wire.write_reply(req)
 
     def stats(self) -> dict[str, Any]:

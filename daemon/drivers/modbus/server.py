@@ -69,7 +69,8 @@ class ModbusServer:
         self.cfg = cfg
         self.identity = identity
         self.channel = channel
-        self.profiles: list[str] = list(self.identity.get("profiles", ()))
+        self.profiles: dict[int, str] = rm.profile_table(self.identity)
+        self.handshake = rm.Handshake()  # cmd_echo_id .. cmd_reason (registers.handshake)
         self.store = Store(cfg.word_order)
         self.limit = RateLimit(_LOG_BURST, _LOG_WINDOW_S)
         self.dispatch = Dispatcher(self, self.limit)
@@ -99,7 +100,7 @@ class ModbusServer:
 
     def set_identity(self, identity: dict[str, Any]) -> None:
         """New identity after a configuration reload (checksum, profile names)."""
-        self.profiles = list(identity.get("profiles", ()))
+        self.profiles = rm.profile_table(identity)
         self.identity = identity
 
     def on_fv(self, fv: FeatureVector) -> None:
@@ -121,6 +122,17 @@ class ModbusServer:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._resolve, request, ok)
 
+    def on_done(self, request: int, outcome: cmds.Outcome) -> None:
+        """(receiver thread) How a submitted command ended (the handshake's DONE/FAILED)."""
+        loop = self._loop
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._finish, request, outcome)
+
+    def _finish(self, request: int, outcome: cmds.Outcome) -> None:
+        if self.handshake.finish(request, outcome):
+            self._write_command_status()
+
     def _resolve(self, request: int, ok: bool) -> None:
         fut = self._replies.pop(request, None)
         if fut is not None and not fut.done():
@@ -135,8 +147,9 @@ class ModbusServer:
                 loop.call_soon_threadsafe(stop_event.set)
 
     # ------------------------------------------------------------------ for the dispatcher
-    async def submit(self, command: cmds.Command) -> bool:
-        """Hand a command to the daemon's queue; False when it is full (or does not answer)."""
+    async def submit(self, command: cmds.Command) -> int | None:
+        """Hand a command to the daemon's queue: its request number (the handshake's ticket),
+        or None when the queue is full (or does not answer)."""
         assert self._loop is not None
         self._next_request += 1
         request = self._next_request
@@ -144,15 +157,17 @@ class ModbusServer:
         self._replies[request] = fut
         self.channel.send(("cmd", request, command))
         try:
-            return await asyncio.wait_for(fut, timeout=_REPLY_TIMEOUT_S)
+            return request if await asyncio.wait_for(fut, timeout=_REPLY_TIMEOUT_S) else None
         except TimeoutError:
             self._replies.pop(request, None)
-            return False
+            return None
 
-    def command_counted(self, code: int) -> None:
-        """An accepted command (``cmd_code`` written, or a coil): acknowledge it in the block."""
+    def command_counted(self, code: int, cmd_id: int | None, ticket: int | None) -> None:
+        """An accepted command (``cmd_code`` written, or a coil): acknowledge it in the block
+        and start its handshake (``ticket``: its submission, None if nothing was submitted)."""
         self.commands_accepted = (self.commands_accepted + 1) & 0xFFFF
         self.last_command = code
+        self.handshake.start(cmd_id, code, ticket)
         self._write_command_status()
         self._send_stats()
 
@@ -283,7 +298,7 @@ class ModbusServer:
 
     def _context(self, fv: FeatureVector | None) -> rm.Context:
         return rm.Context(fv, self.identity, self.cfg.word_order, self.commands_accepted,
-                          self.last_command, time.monotonic())
+                          self.last_command, time.monotonic(), self.handshake.registers())
 
     def _write_frame(self, fv: FeatureVector | None) -> None:
         """One frame's block into the store, in one step (a vector already past its expiry
@@ -312,6 +327,7 @@ class ModbusServer:
         assert fl.address == fa.end
         regs = rm.encode_value(fa, ctx.commands_accepted) + rm.encode_value(fl, ctx.last_command)
         self.store.patch(fa.address, regs)
+        self.store.patch(rm.HANDSHAKE_BASE, list(ctx.handshake))
 
 
 # --------------------------------------------------------------------------- the process
@@ -332,6 +348,8 @@ def serve(side: ChildSide, cfg_data: dict[str, Any], identity: dict[str, Any]) -
             server.on_fv(msg[1])
         elif kind == "reply":
             server.on_reply(msg[1], msg[2])
+        elif kind == "done":
+            server.on_done(msg[1], msg[2])
         elif kind == "identity":
             server.set_identity(msg[1])
 
