@@ -133,9 +133,10 @@ def served():
         publish_and_wait(out, truth_fv(77))
         c = ModbusTcpClient(*out.tcp_address[:1], port=out.tcp_address[1], timeout=5)
         assert c.connect()
-        half = rm.READ_BLOCK_COUNT // 2
-        block = (c.read_input_registers(0, count=half).registers
-                 + c.read_input_registers(half, count=rm.READ_BLOCK_COUNT - half).registers)
+        block: list[int] = []
+        while len(block) < rm.READ_BLOCK_COUNT:  # in reads the protocol allows
+            n = min(rm.MAX_READ_COUNT, rm.READ_BLOCK_COUNT - len(block))
+            block += c.read_input_registers(len(block), count=n).registers
         c.close()
         yield out, block
 
