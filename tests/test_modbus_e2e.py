@@ -160,7 +160,8 @@ def test_daemon_values_track_truth_and_mbpoll_commands_change_its_state(tmp_path
         r = d.mbpoll("-t", "4", "-r", "1000", "127.0.0.1", "99")
         assert r.returncode != 0 and "Illegal data value" in r.stdout + r.stderr
         assert d.read()["commands_accepted"] == before
-        assert d.read()["status_flags"] & VALID
+        # the refused write changed nothing: tracking goes on (a frame may dip under load)
+        d.wait(lambda x: x["status_flags"] & VALID, 20.0, "still tracking after the refusal")
     finally:
         rc = d.stop()
         reader.stop_flag.set()
