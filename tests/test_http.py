@@ -408,14 +408,15 @@ def test_loopback_server_refuses_foreign_host_names(server):
 
 def test_binding_beyond_loopback_is_explicit_and_warned(server, caplog):
     caplog.set_level(logging.INFO, logger="sonotrack.http")
-    srv, _ = server(host="0.0.0.0")
+    srv, _ = server(host="0.0.0.0", token="0123456789abcdef", allowed_hosts=["cart-7.example"])
     assert any(
         r.levelno == logging.WARNING and "not loopback" in r.getMessage() for r in caplog.records
     )
     with socket.create_connection(("127.0.0.1", srv.port), timeout=5):
         pass
-    # any host name is answered when the operator chose a network address
+    # the names the operator allowed are answered, others not (tests/test_http_access.py)
     assert _get(srv, "/api/status", {"Host": "cart-7.example:8080"})[0] == 200
+    assert _get(srv, "/api/status", {"Host": "other.example:8080"})[0] == 403
 
 
 def test_metrics_count_frames_drops_misses_and_track_targets(server):

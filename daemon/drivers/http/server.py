@@ -19,7 +19,10 @@ Endpoints:
 Writes are JSON only (``Content-Type: application/json``; a cross-site form cannot send it
 without a CORS preflight, which is never granted), refused with 403 when
 ``http.allow_writes`` is false, and turned into ``daemon.commands`` objects on the loop's
-command queue. On a loopback address only loopback host names are answered (DNS rebinding).
+command queue. Who is answered (``guard``): Host names (loopback names on a loopback server,
+plus addresses and ``http.allowed_hosts`` beyond it: no DNS rebinding), a browser's Origin
+(the page's own, for writes), the bearer token (``http.token``: writes; reads too with
+``http.read_token_required``), body size and JSON depth (one line, 4xx).
 
 Expiry is enforced here too, at each request on the server's own clock: past the newest vector's
 ``t_expiry_s`` (its capture + ``loop.stale_periods`` periods), /api/features, /api/status, the
@@ -30,7 +33,6 @@ DATA_STALE), even while the loop publishes nothing.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import json
 import logging
 import math
@@ -45,7 +47,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 from daemon import commands as cmd
-from daemon.drivers.http import HttpConfig, overlay
+from daemon.drivers.http import HttpConfig, guard, is_loopback, overlay
+from daemon.drivers.http.guard import MAX_BODY_BYTES, RequestError  # noqa: F401 (re-exported)
 from daemon.drivers.http.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from daemon.drivers.http.metrics import Metrics
 from daemon.drivers.http.page import PAGE_HTML, TABLE_FEATURES
@@ -56,26 +59,16 @@ from daemon.outputs import OutputBase, RecordingStats
 
 log = logging.getLogger("sonotrack.http")
 
-MAX_BODY_BYTES = 4096
 MAX_VIEWERS = 4
 MAX_TARGET_ID = 7  # TrackingConfig.max_targets is at most 8; the loop checks its own limit
 SOCKET_TIMEOUT_S = 10.0  # a stalled client frees its thread after this
 #: in a target of /api/status beside the page table's features (TABLE_FEATURES): the page's
 #: centre in px, and the eccentricity
 STATUS_EXTRA_FEATURES: tuple[str, ...] = ("eccentricity", "cx_px", "cy_px")
-_LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
 _BOUNDARY = "sonotrackframe"
 #: with no new frame for this long, the last one is shown again under the newest status (the
 #: image must not keep saying VALID while the loop says the data is stale)
 STALE_REDRAW_S = 0.5
-
-
-class RequestError(Exception):
-    """A request the API refuses: HTTP status and one line saying what is wrong."""
-
-    def __init__(self, status: HTTPStatus, message: str) -> None:
-        super().__init__(message)
-        self.status = status
 
 
 def _finite(obj: Any) -> Any:
@@ -87,15 +80,6 @@ def _finite(obj: Any) -> Any:
     if isinstance(obj, list | tuple):
         return [_finite(v) for v in obj]
     return obj
-
-
-def is_loopback(host: str) -> bool:
-    if host in _LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 class _Snapshot:
@@ -500,7 +484,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     # quiet: requests go to the debug log, not stderr
     def log_message(self, format: str, *args: Any) -> None:
-        log.debug("%s %s", self.address_string(), format % args)
+        log.debug("%s %s", self.address_string(), guard.redact(format % args))
 
     @property
     def status(self) -> StatusServer:
@@ -525,23 +509,26 @@ class _Handler(BaseHTTPRequestHandler):
     def _error(self, code: int, message: str) -> None:
         self._json(code, {"error": message})
 
-    def _host_ok(self) -> bool:
-        """On loopback, answer only loopback host names (no DNS rebinding from a web page)."""
-        if not is_loopback(self.status.cfg.host):
-            return True
-        host = (self.headers.get("Host") or "").strip()
-        if host.startswith("["):
-            name = host[: host.find("]") + 1] if "]" in host else host
-        else:
-            name = host.rsplit(":", 1)[0] if ":" in host else host
-        return is_loopback(name)
+    def _refuse(self, err: RequestError) -> None:
+        if err.close:
+            self.close_connection = True  # the body was not read: this connection is done
+        extra = {"WWW-Authenticate": 'Bearer realm="sonotrack"'} if err.status == 401 else None
+        body = json.dumps({"error": str(err)}, separators=(",", ":")).encode()
+        self._send(err.status, body, "application/json", extra)
 
-    # ---------------------------------------------------------------- methods
     def do_GET(self) -> None:  # noqa: N802
-        if not self._host_ok():
-            self._error(HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server")
+        path, _, query = self.path.partition("?")
+        cfg = self.status.cfg
+        try:
+            guard.check_host(cfg, self.headers.get("Host"))
+            if path not in ("/", "/index.html"):  # the page itself holds no data: it asks
+                guard.check_read_token(cfg, self.headers.get("Authorization"), query)
+        except RequestError as err:
+            self._refuse(err)
             return
-        path = self.path.split("?", 1)[0]
+        self._get(path)
+
+    def _get(self, path: str) -> None:
         st = self.status
         if path in ("/", "/index.html"):
             self._send(
@@ -550,7 +537,9 @@ class _Handler(BaseHTTPRequestHandler):
                 "text/html; charset=utf-8",
                 {
                     "Content-Security-Policy": "default-src 'self'; "
-                    "script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline' 'self'"
+                    "script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline' 'self'; "
+                    "frame-ancestors 'none'",
+                    "X-Frame-Options": "DENY",
                 },
             )
         elif path == "/api/status":
@@ -575,55 +564,39 @@ class _Handler(BaseHTTPRequestHandler):
             self._error(HTTPStatus.NOT_FOUND, f"{path}: no such page")
 
     def do_POST(self) -> None:  # noqa: N802
+        """Host, Origin, token and allow_writes are checked before the body is read."""
         path = self.path.split("?", 1)[0]
         st = self.status
         try:
-            if not self._host_ok():
-                raise RequestError(
-                    HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server"
-                )
-            body = self._read_json(path)
+            guard.check_host(st.cfg, self.headers.get("Host"))
+            guard.check_origin(self.headers.get("Origin"), self.headers.get("Host"))
+            guard.check_write_token(st.cfg, self.headers.get("Authorization"))
             if not st.cfg.allow_writes:
                 raise RequestError(
-                    HTTPStatus.FORBIDDEN, f"{path}: writes are disabled (http.allow_writes = false)"
+                    HTTPStatus.FORBIDDEN,
+                    f"{path}: writes are disabled (http.allow_writes = false)",
+                    close=True,
                 )
+            body = self._read_json(path)
             command = st.command_for(path, body)
             st.submit(command)
         except RequestError as err:
-            self._error(err.status, str(err))
+            self._refuse(err)
             return
         self._json(HTTPStatus.ACCEPTED, {"ok": True, "command": type(command).__name__})
 
+    def do_OPTIONS(self) -> None:  # noqa: N802
+        """No CORS preflight is ever granted: another site's page cannot write here."""
+        self.close_connection = True
+        self._error(HTTPStatus.FORBIDDEN, "cross-origin requests are not allowed")
+
     def _read_json(self, path: str) -> dict[str, Any]:
         ctype = (self.headers.get("Content-Type") or "").split(";", 1)[0].strip().lower()
-        try:
-            length = int(self.headers.get("Content-Length") or "0")
-        except ValueError:
-            raise RequestError(HTTPStatus.BAD_REQUEST, "Content-Length: not a number") from None
-        if length > MAX_BODY_BYTES or length < 0:
-            self.close_connection = True
-            raise RequestError(
-                HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
-                f"{path}: body of {length} bytes: at most {MAX_BODY_BYTES}",
-            )
+        length = guard.body_length(
+            self.headers.get("Content-Length"), self.headers.get("Transfer-Encoding"), path
+        )
         raw = self.rfile.read(length) if length else b""
-        if ctype != "application/json":
-            raise RequestError(
-                HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
-                f"{path}: Content-Type must be application/json (got {ctype or 'none'})",
-            )
-        if not raw.strip():
-            return {}
-        try:
-            body = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise RequestError(HTTPStatus.BAD_REQUEST, f"{path}: bad JSON: {err}") from None
-        if not isinstance(body, dict):
-            raise RequestError(
-                HTTPStatus.BAD_REQUEST,
-                f"{path}: body must be a JSON object, got {type(body).__name__}",
-            )
-        return body
+        return guard.parse_body(raw, ctype, path)
 
     def _client_gone(self, wait_s: float) -> bool:
         """Wait up to ``wait_s`` (in short steps, so stop() is prompt); True if the viewer
