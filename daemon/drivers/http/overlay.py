@@ -23,6 +23,18 @@ COLOURS: dict[str, tuple[int, int, int]] = {
     TargetStatus.IDLE.value: (160, 160, 160),
 }
 MINOR_AXIS = (255, 200, 60)
+#: BGR of the whole-image states (distinct from each other and from the targets' colours)
+STATE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "NO DATA": (70, 70, 255),
+    "STALE": (0, 140, 255),  # orange: the data is old, the source may be fine
+    "SOURCE LOST": (70, 70, 255),  # red
+    "PAUSED": (255, 160, 60),  # blue
+    "VALID": (80, 220, 80),
+    "NOT VALID": (70, 70, 255),
+}
+SIMULATED_COLOUR = (255, 90, 200)  # violet
+DASH_PX, GAP_PX = 7.0, 5.0
+Contour = tuple[tuple[float, float], ...]
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _SHIFT = 4  # sub-pixel drawing: coordinates in 1/16 px
 _ONE = 1 << _SHIFT
@@ -50,10 +62,11 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
 Box = tuple[int, int, int, int]  # x0, y0, x1, y1
 
 
-def _box(t: TargetFeatures) -> Box | None:
-    """Bounding box of what is drawn for a target (contour, or centre and axes)."""
-    if t.contour_px:
-        c = np.asarray(t.contour_px, dtype=float)
+def _box(t: TargetFeatures, last: Contour | None = None) -> Box | None:
+    """Bounding box of what is drawn for a target (contour, last contour, or centre and axes)."""
+    contour = t.contour_px or last
+    if contour:
+        c = np.asarray(contour, dtype=float)
         x0, y0 = c.min(axis=0)
         x1, y1 = c.max(axis=0)
     elif t.valid:
@@ -68,12 +81,38 @@ def _overlaps(a: Box, b: Box) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-def draw_target(img: np.ndarray, t: TargetFeatures) -> None:
-    """Contour, centre marker and principal axes of one target (labels: ``draw_label``)."""
+def draw_dashed(img: np.ndarray, contour: Contour, colour: tuple[int, int, int]) -> None:
+    """A closed polygon as dashes of DASH_PX with gaps of GAP_PX, along its length."""
+    pts = np.asarray(contour, dtype=float)
+    if len(pts) < 2:
+        return
+    period, phase = DASH_PX + GAP_PX, 0.0
+    for p, q in zip(pts, np.roll(pts, -1, axis=0), strict=True):
+        seg = float(np.hypot(*(q - p)))
+        s = 0.0
+        while s < seg:
+            into = phase % period
+            if into < DASH_PX:
+                e = min(seg, s + DASH_PX - into)
+                a, b = p + (q - p) * (s / seg), p + (q - p) * (e / seg)
+                cv2.line(img, _pt(*a), _pt(*b), colour, 2, cv2.LINE_AA, _SHIFT)
+            else:
+                e = min(seg, s + period - into)
+            phase += e - s
+            s = e
+
+
+def draw_target(img: np.ndarray, t: TargetFeatures, last: Contour | None = None) -> None:
+    """Contour, centre marker and principal axes of one target (labels: ``draw_label``).
+
+    A target without a contour now (lost, re-acquiring) is drawn dashed at ``last``, the
+    contour it last had while tracked, in its state's colour (lost: red)."""
     colour = COLOURS.get(str(t.status), COLOURS[TargetStatus.IDLE.value])
     if t.contour_px:
         pts = np.array([_pt(x, y) for x, y in t.contour_px], dtype=np.int32)
         cv2.polylines(img, [pts], True, colour, 2, cv2.LINE_AA, _SHIFT)
+    elif last:
+        draw_dashed(img, last, colour)
     if not t.valid:
         return
     cx, cy = t.cx_px, t.cy_px
@@ -106,9 +145,12 @@ def draw_target(img: np.ndarray, t: TargetFeatures) -> None:
     cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS, 12, 2)
 
 
-def draw_label(img: np.ndarray, t: TargetFeatures, taken: list[Box]) -> None:
-    """The target's values beside it, where they cover no target and no other label."""
-    box = _box(t)
+def draw_label(
+    img: np.ndarray, t: TargetFeatures, taken: list[Box], last: Contour | None = None
+) -> None:
+    """The target's values beside it, where they cover no target and no other label; a
+    target that is not valid says its state and why."""
+    box = _box(t, last)
     if box is None:
         return
     colour = COLOURS.get(str(t.status), COLOURS[TargetStatus.IDLE.value])
@@ -118,7 +160,9 @@ def draw_label(img: np.ndarray, t: TargetFeatures, taken: list[Box]) -> None:
             f"({t.cx_mm:.1f}, {t.cy_mm:.1f}) mm {t.theta_mm_deg:+.1f} deg",
         ]
     else:
-        lines = [f"#{t.target_id} {t.status}"]
+        lines = [f"#{t.target_id} {str(t.status).upper()}"]
+        if t.reason:
+            lines.append(t.reason[:40])
     w = max(cv2.getTextSize(s, _FONT, 0.45, 1)[0][0] for s in lines) + 4
     h = 16 * len(lines)
     x0, y0, x1, y1 = box
@@ -148,27 +192,40 @@ def draw_label(img: np.ndarray, t: TargetFeatures, taken: list[Box]) -> None:
         _text(img, s, choice[0] + 2, choice[1] + 12 + 16 * i, colour)
 
 
-def draw_overlay(image: np.ndarray, fv: FeatureVector | None, fps: float | None) -> np.ndarray:
-    """The frame in BGR with every target drawn and a one-line status at the bottom left."""
+def state_of(fv: FeatureVector | None) -> str:
+    """The whole image's state, in the page's order: stale data before a lost source (an
+    expired vector clears SOURCE_OK too, yet the source may be fine)."""
+    if fv is None:
+        return "NO DATA"
+    if fv.flags & StatusFlags.DATA_STALE:
+        return "STALE"
+    if not fv.flags & StatusFlags.SOURCE_OK:
+        return "SOURCE LOST"
+    if fv.flags & StatusFlags.PAUSED:
+        return "PAUSED"
+    return "VALID" if fv.valid else "NOT VALID"
+
+
+def draw_overlay(
+    image: np.ndarray,
+    fv: FeatureVector | None,
+    fps: float | None,
+    last_contours: dict[int, Contour] | None = None,
+) -> np.ndarray:
+    """The frame in BGR with every target drawn and a one-line status at the bottom left.
+
+    ``last_contours``: per target id, the contour it had when last tracked (drawn dashed for
+    a target that has none now)."""
     img = to_bgr(image)
+    last_contours = last_contours or {}
     if fv is not None:
         for t in fv.targets:
-            draw_target(img, t)
-        taken = [b for b in (_box(t) for t in fv.targets) if b is not None]
+            draw_target(img, t, last_contours.get(t.target_id))
+        taken = [b for b in (_box(t, last_contours.get(t.target_id)) for t in fv.targets) if b]
         for t in fv.targets:
-            draw_label(img, t, taken)
-    if fv is None:
-        line, colour = "NO DATA", COLOURS[TargetStatus.LOST.value]
-    elif not fv.flags & StatusFlags.SOURCE_OK:
-        line, colour = "SOURCE LOST", COLOURS[TargetStatus.LOST.value]
-    elif fv.flags & StatusFlags.DATA_STALE:
-        line, colour = "STALE", COLOURS[TargetStatus.LOST.value]
-    elif fv.flags & StatusFlags.PAUSED:
-        line, colour = "PAUSED", COLOURS[TargetStatus.ACQUIRING.value]
-    elif fv.valid:
-        line, colour = "VALID", COLOURS[TargetStatus.TRACKING.value]
-    else:
-        line, colour = "NOT VALID", COLOURS[TargetStatus.LOST.value]
+            draw_label(img, t, taken, last_contours.get(t.target_id))
+    line = state_of(fv)
+    colour = STATE_COLOURS[line]
     if fv is not None:
         rate = f"{fps:.1f} fps" if fps else "-- fps"
         line += f"  {rate}  lat {fv.latency_ms:.0f} ms  seq {fv.seq}"
@@ -176,6 +233,11 @@ def draw_overlay(image: np.ndarray, fv: FeatureVector | None, fps: float | None)
     y0 = img.shape[0] - th_px - 14  # bottom left, on a dark box: legible over any overlay
     cv2.rectangle(img, (0, y0), (tw + 16, img.shape[0]), (0, 0, 0), -1)
     _text(img, line, 8, img.shape[0] - 8, colour, 0.5)
+    if fv is not None and fv.flags & StatusFlags.SIMULATED:
+        (sw, sh), _ = cv2.getTextSize("SIMULATED", _FONT, 0.5, 1)
+        x0 = img.shape[1] - sw - 16
+        cv2.rectangle(img, (x0, 0), (img.shape[1], sh + 14), (0, 0, 0), -1)
+        _text(img, "SIMULATED", x0 + 8, sh + 6, SIMULATED_COLOUR, 0.5)
     return img
 
 

@@ -53,7 +53,7 @@ from daemon.drivers.http.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from daemon.drivers.http.metrics import Metrics
 from daemon.drivers.http.page import PAGE_HTML, TABLE_FEATURES
 from daemon.errors import OutputError
-from daemon.features import FeatureVector, StatusFlags
+from daemon.features import FeatureVector, StatusFlags, TargetStatus
 from daemon.frames import Frame
 from daemon.outputs import OutputBase, RecordingStats
 
@@ -85,12 +85,16 @@ def _finite(obj: Any) -> Any:
 class _Snapshot:
     """One frame with its features: swapped in whole by the loop, read whole by viewers."""
 
-    __slots__ = ("frame", "fv", "jpeg")
+    __slots__ = ("frame", "fv", "jpeg", "last")
 
-    def __init__(self, frame: Frame, fv: FeatureVector) -> None:
+    def __init__(
+        self, frame: Frame, fv: FeatureVector, last: dict[int, overlay.Contour] | None = None
+    ) -> None:
         self.frame = frame
         self.fv = fv
         self.jpeg: bytes | None = None  # filled once, by the first viewer that needs it
+        #: the last tracked contour of each target that has none now (drawn dashed)
+        self.last = last or {}
 
 
 class _RateMeter:
@@ -146,6 +150,7 @@ class StatusServer(OutputBase):
         self._viewers = 0
         self._viewers_lock = threading.Lock()
         self._recording: Callable[[], RecordingStats | None] | None = None
+        self._last_contours: dict[int, overlay.Contour] = {}
 
     # ------------------------------------------------------------------ Output interface
     def start(self, commands: cmd.CommandQueue) -> None:
@@ -184,8 +189,23 @@ class StatusServer(OutputBase):
 
     def publish_frame(self, frame: Frame, fv: FeatureVector) -> None:
         """Newest frame and features win; the JPEG is made later, only if someone watches."""
-        self._snap = _Snapshot(frame, fv)
+        self._snap = _Snapshot(frame, fv, self._remember_contours(fv))
         self.publish(fv)
+
+    def _remember_contours(self, fv: FeatureVector) -> dict[int, overlay.Contour]:
+        """Keep each tracked target's contour (a reference, no copy); return the remembered
+        ones of the targets that have none now. A target no longer listed is forgotten."""
+        known = self._last_contours
+        ids = {t.target_id for t in fv.targets}
+        for tid in [k for k in known if k not in ids]:
+            del known[tid]
+        missing: dict[int, overlay.Contour] = {}
+        for t in fv.targets:
+            if t.contour_px and t.status == TargetStatus.TRACKING:
+                known[t.target_id] = t.contour_px
+            elif not t.contour_px and t.target_id in known:
+                missing[t.target_id] = known[t.target_id]
+        return missing
 
     def stop(self) -> None:
         """Stop serving and close every stream; idempotent."""
@@ -233,7 +253,7 @@ class StatusServer(OutputBase):
             old = self._stale
             if old is not None and old.frame is snap.frame and old.fv.heartbeat == fv.heartbeat:
                 return old
-            self._stale = _Snapshot(snap.frame, fv.as_expired())
+            self._stale = _Snapshot(snap.frame, fv.as_expired(), snap.last)
             return self._stale
         if snap is None or fv is None or fv is snap.fv:
             return snap
@@ -242,7 +262,7 @@ class StatusServer(OutputBase):
         old = self._stale
         if old is not None and old.frame is snap.frame and fv.t_publish_s - old.fv.t_publish_s < 1:
             return old
-        self._stale = _Snapshot(snap.frame, fv)
+        self._stale = _Snapshot(snap.frame, fv, snap.last)
         return self._stale
 
     def jpeg(self, snap: _Snapshot) -> bytes:
@@ -250,7 +270,9 @@ class StatusServer(OutputBase):
         if snap.jpeg is None:
             with self._encode_lock:
                 if snap.jpeg is None:
-                    img = overlay.draw_overlay(snap.frame.image, snap.fv, self._rate.fps)
+                    img = overlay.draw_overlay(
+                        snap.frame.image, snap.fv, self._rate.fps, snap.last
+                    )
                     snap.jpeg = overlay.encode_jpeg(img)
         return snap.jpeg
 
@@ -265,6 +287,8 @@ class StatusServer(OutputBase):
             "viewers": self._viewers,
             "frame_size": None,
             "recording": None,
+            # what the page must send: the token for writes (http.token), for reads too
+            "auth": {"writes": bool(self.cfg.token), "reads": self.cfg.read_token_required},
         }
         if snap is not None:
             h, w = snap.frame.image.shape[:2]
@@ -294,6 +318,8 @@ class StatusServer(OutputBase):
                 "running": bool(flags & StatusFlags.RUNNING),
                 "paused": bool(flags & StatusFlags.PAUSED),
                 "simulated": bool(flags & StatusFlags.SIMULATED),
+                # the active profile is a configured one, not the built-in placeholder
+                "calibrated": bool(flags & StatusFlags.CALIBRATION_LOADED),
                 "feature_log": {
                     "failed": bool(flags & StatusFlags.LOG_FAILED),
                     "lost_lines": fv.feature_log_lost_lines,
