@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import shutil
 import subprocess
 import tempfile
@@ -238,3 +239,51 @@ def click_frame_pixel(driver, x_px: float, y_px: float) -> None:
     ActionChains(driver).move_to_element_with_offset(
         img, int(round(dx)), int(round(dy))
     ).click().perform()
+
+
+# ---------------------------------------------------------------------- a synthetic scene
+#: where the synthetic scene's targets sit (frame pixels), up to four
+SCENE_CENTRES: tuple[tuple[float, float], ...] = ((160.0, 140.0), (470.0, 150.0),
+                                                  (170.0, 350.0), (460.0, 340.0))
+SCENE_AXES_PX = (48.0, 32.0)
+
+
+def scene_image(n: int) -> np.ndarray:
+    """A 640x480 gray frame with ``n`` dark ellipses at SCENE_CENTRES (no shared data)."""
+    img = np.full((480, 640), 120, np.uint8)
+    a, b = SCENE_AXES_PX
+    for cx, cy in SCENE_CENTRES[:n]:
+        cv2.ellipse(img, (int(cx), int(cy)), (int(a), int(b)), -20, 0, 360, 25, -1)
+    return img
+
+
+def scene_target(i: int, status: TargetStatus = TargetStatus.TRACKING, reason: str = ""):
+    """TargetFeatures of ellipse ``i`` of the scene (0.1 mm/px), contour only when tracked."""
+    cx, cy = SCENE_CENTRES[i]
+    a, b = SCENE_AXES_PX
+    th = np.radians(20.0)
+    s = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    xs = cx + a * np.cos(s) * np.cos(th) + b * np.sin(s) * np.sin(th)
+    ys = cy - a * np.cos(s) * np.sin(th) + b * np.sin(s) * np.cos(th)
+    tracking = status == TargetStatus.TRACKING
+    return TargetFeatures(
+        target_id=i, status=status, valid=tracking, reason=reason,
+        area_px=float(np.pi * a * b), cx_px=cx, cy_px=cy, theta_deg=20.0,
+        semi_major_px=a, semi_minor_px=b, eccentricity=float(np.sqrt(1 - (b / a) ** 2)),
+        area_mm2=float(np.pi * a * b) * 0.01, cx_mm=cx * 0.1, cy_mm=cy * 0.1, theta_mm_deg=20.0,
+        semi_major_mm=a * 0.1, semi_minor_mm=b * 0.1, iterations=12, stop="converged",
+        contour_px=tuple(zip(xs.tolist(), ys.tolist(), strict=True)) if tracking else None,
+    )
+
+
+def click_frame_pixel_exact(driver, x_px: int, y_px: int) -> float:
+    """Press and release the mouse on the CSS pixel that shows frame pixel (x_px, y_px)'s
+    centre (as a real mouse would: whole CSS pixels); returns the display scale."""
+    r = frame_rect(driver)
+    s = r["w"] / 640.0
+    x = math.floor(r["x"] + (x_px + 0.5) * s)
+    y = math.floor(r["y"] + (y_px + 0.5) * s)
+    for kind in ("mousePressed", "mouseReleased"):
+        driver.execute_cdp_cmd("Input.dispatchMouseEvent", {
+            "type": kind, "x": x, "y": y, "button": "left", "clickCount": 1})
+    return s

@@ -553,3 +553,50 @@ def test_without_new_frames_the_image_follows_the_newest_status(server):
     assert sum(_is_green(again[p]) for p in on_contour) == 0
     # same frame underneath: away from the overlay the pixels agree
     assert np.abs(again[100:140, 200:260].astype(int) - first[100:140, 200:260]).mean() < 3
+
+
+def _red(view: np.ndarray) -> np.ndarray:
+    b, g, r = (view[:, :, i].astype(int) for i in range(3))
+    return (r > 180) & (g < 120) & (b < 120)
+
+
+def test_a_lost_target_is_drawn_dashed_red_at_its_last_contour_with_the_reason(server):
+    from http_support import scene_image, scene_target
+
+    from daemon.drivers.http import overlay
+
+    srv, _ = server()
+    image = scene_image(2)
+    tracked = (scene_target(0), scene_target(1))
+    srv.publish_frame(make_frame(1, image), make_fv(1, tracked))
+    lost = (scene_target(0, TargetStatus.LOST, "quality 0.1 below 0.3"), scene_target(1))
+    srv.publish_frame(make_frame(2, image), make_fv(2, lost))
+    img = _jpeg(srv)
+    assert srv.current().last == {0: tracked[0].contour_px}  # only the one without a contour
+    pts = np.asarray(tracked[0].contour_px)
+    dense = np.concatenate([np.linspace(p, q, 6, endpoint=False)
+                            for p, q in zip(pts, np.roll(pts, -1, axis=0), strict=True)])
+    on_contour = [_red(img[round(y) : round(y) + 1, round(x) : round(x) + 1]).any()
+                  for x, y in dense]
+    assert 0.3 < np.mean(on_contour) < 0.9  # red along the old contour, with gaps: dashed
+    x1, y1 = tracked[1].contour_px[0]
+    assert not _red(img[int(y1) - 2 : int(y1) + 3, int(x1) - 2 : int(x1) + 3]).any()
+    # the label says why (drawn by the overlay beside the old contour)
+    plain = overlay.draw_overlay(image, make_fv(2, lost), None)
+    with_reason = overlay.draw_overlay(image, make_fv(2, lost), None, srv.current().last)
+    assert (plain != with_reason).any()
+    # released: forgotten
+    srv.publish_frame(make_frame(3, image), make_fv(3, (scene_target(1),)))
+    assert srv.current().last == {} and 0 not in srv._last_contours
+
+
+def test_stale_data_is_drawn_as_stale_not_as_a_lost_source():
+    from daemon.drivers.http import overlay
+
+    fv = make_fv(1)
+    assert overlay.state_of(fv.as_expired()) == "STALE"
+    lost = dataclasses.replace(fv, flags=fv.flags & ~StatusFlags.SOURCE_OK)
+    assert overlay.state_of(lost) == "SOURCE LOST"
+    paused = dataclasses.replace(fv, flags=fv.flags | StatusFlags.PAUSED)
+    assert overlay.state_of(paused) == "PAUSED"
+    assert len({overlay.STATE_COLOURS[s] for s in ("STALE", "SOURCE LOST", "PAUSED")}) == 3

@@ -33,7 +33,7 @@ STATE_COLOURS: dict[str, tuple[int, int, int]] = {
     "NOT VALID": (70, 70, 255),
 }
 SIMULATED_COLOUR = (255, 90, 200)  # violet
-DASH_PX, GAP_PX = 7.0, 5.0
+DASH_PX, GAP_PX = 8.0, 6.0
 Contour = tuple[tuple[float, float], ...]
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _SHIFT = 4  # sub-pixel drawing: coordinates in 1/16 px

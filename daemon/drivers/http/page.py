@@ -380,16 +380,18 @@ async function poll() {
   }
   setTimeout(poll, 250);
 }
-async function post(path, body, retried) {
+async function post(path, body, attempt) {
+  const tries = attempt || 0;
   try {
     const headers = { "Content-Type": "application/json", ...authHeaders() };
     const r = await fetch(path, { method: "POST", headers, body: JSON.stringify(body || {}) });
     const j = await r.json().catch(() => ({}));
-    if (r.status === 401 && !retried) {
-      if (token()) sessionStorage.removeItem(TOKEN_KEY);
-      const t = await askToken(j.error === "wrong token" ? "wrong token: try again"
-                               : "changes need the daemon's token (http.token)");
-      if (t) return post(path, body, true);
+    if (r.status === 401 && tries < 3) {
+      const wrong = !!token();
+      if (wrong) sessionStorage.removeItem(TOKEN_KEY);
+      const t = await askToken(wrong ? "wrong token: try again"
+                                     : "changes need the daemon's token (http.token)");
+      if (t) return post(path, body, tries + 1);
       say(path.replace("/api/", "") + ": not sent (no token)", true);
     } else if (r.ok) say(path.replace("/api/", "") + ": sent", false);
     else say(j.error || ("HTTP " + r.status), true);
@@ -405,10 +407,16 @@ $("frame").addEventListener("click", (ev) => {
   const [w, h] = frameSize(img);
   if (!w || !h || !rect.width || !rect.height) { say("no frame yet", true); return; }
   // display -> frame: a display position u covers frame coordinate u * w / width, whose
-  // pixel centres sit at integers (hence -0.5)
+  // pixel centres sit at integers (hence -0.5). A mouse reports whole CSS pixels: the
+  // pointer is in that pixel, so the centre of its part inside the image is the best
+  // estimate of where it points
+  const at = (v, start, size) => {
+    const a = v - start;
+    return Number.isInteger(v) ? (Math.max(a, 0) + Math.min(a + 1, size)) / 2 : a;
+  };
   const clamp = (v, hi) => Math.min(Math.max(v, -0.5), hi);
-  const x = clamp((ev.clientX - rect.left) * w / rect.width - 0.5, w - 0.5);
-  const y = clamp((ev.clientY - rect.top) * h / rect.height - 0.5, h - 0.5);
+  const x = clamp(at(ev.clientX, rect.left, rect.width) * w / rect.width - 0.5, w - 0.5);
+  const y = clamp(at(ev.clientY, rect.top, rect.height) * h / rect.height - 0.5, h - 0.5);
   const mark = $("click-mark");
   mark.style.left = (ev.clientX - rect.left) + "px";
   mark.style.top = (ev.clientY - rect.top) + "px";
