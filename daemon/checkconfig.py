@@ -1,10 +1,10 @@
 """``sonotrackd check-config [FILE]``: validate a configuration and show what it derives.
 
 Prints the derived physical parameters (gamma, k1, k2, k3, dt), the force balances they keep
-and the poles of the discrete system, or the errors (exit status 2 through the CLI). The frame
-source is checked as ``sonotrackd run`` checks it, so a configuration that passes here is not
-refused at start for its source (an absent grabber is only noted: the daemon waits for it).
-"""
+and the poles of the discrete system, or the errors (exit status 78, EX_CONFIG, through the
+CLI). The frame source is checked as ``sonotrackd run`` checks it, so a configuration that
+passes here is not refused at start for its source (an absent grabber is only noted: the daemon
+waits for it)."""
 
 from __future__ import annotations
 
@@ -12,21 +12,26 @@ import argparse
 
 import numpy as np
 
-from daemon.config import load_settings, settings_checksum
+from daemon.config import find_config, load_settings, settings_checksum
 from daemon.sources import build_source, describe_source, simulated
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", nargs="?", metavar="FILE", help="configuration (default: built-in)")
+    p.add_argument(
+        "file", nargs="?", metavar="FILE",
+        help="configuration (default: $SONOTRACK_CONFIG, else /etc/sonotrack/sonotrack.toml, "
+        "else the built-in defaults)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    settings = load_settings(args.file)
-    build_source(settings, args.file)
+    path, origin = find_config(args.file)
+    settings = load_settings(path)
+    build_source(settings, path)
     d = settings.design()
     s = settings.snake
     r = d.ratios()
-    print(f"configuration: {args.file or '<built-in default>'}  OK")
+    print(f"configuration: {path or '<built-in default>'} ({origin})  OK")
     print(f"checksum: {settings_checksum(settings):08x}")
     print(
         f"snake: h = {d.harmonics}, Np = {d.points} (base h0 = {s.base_harmonics}, "

@@ -1,7 +1,10 @@
 """``sonotrackd``: the command line. Each subcommand lives in its own module.
 
-A module named here provides ``configure(parser)`` and ``run(args) -> int``. Typed errors
-(``SonotrackError``) become one line on stderr and exit status 2; no traceback reaches a user.
+A module named here provides ``configure(parser)`` and ``run(args) -> int``; only the chosen
+command's module is imported (``sonotrackd --help`` imports none: it answers at once). Typed
+errors (``SonotrackError``) become one line on stderr and exit status 2, a configuration error
+(``ConfigError``) of ``run`` or ``check-config`` exit status 78 (EX_CONFIG, which the unit
+does not restart on); no traceback reaches a user.
 """
 
 from __future__ import annotations
@@ -14,7 +17,25 @@ import os
 import sys
 
 from daemon import __version__
-from daemon.errors import SonotrackError
+from daemon.errors import ConfigError, SonotrackError
+
+#: sysexits.h EX_CONFIG: the configuration is wrong; restarting will not help
+EX_CONFIG = 78
+#: the commands whose ConfigError is exit status EX_CONFIG
+CONFIG_COMMANDS = frozenset({"run", "check-config"})
+DESCRIPTION = """\
+Track a dark target (cyst, vessel) in ultrasound video and publish its position, size and
+angle to a robot or PLC over Modbus, a serial line, a status page and a feature log."""
+EPILOG = """\
+configuration: --config FILE, else $SONOTRACK_CONFIG, else /etc/sonotrack/sonotrack.toml,
+else the built-in defaults (the daemon says which it uses).
+
+examples:
+  sonotrackd run --config /etc/sonotrack/sonotrack.toml   start tracking
+  sonotrackd check-config my.toml                         check a configuration
+  sonotrackd COMMAND --help                               the options of one command
+
+exit status: 0 done, 2 bad input, 78 configuration error, 130 interrupted."""
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -27,13 +48,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sonotrackd", description=__doc__.splitlines()[0])
+_ALL = object()
+
+
+def build_parser(only: object = _ALL) -> argparse.ArgumentParser:
+    """The parser; ``only``: the one command whose options are set up (None: none, just the
+    list of commands), by default every command."""
+    parser = argparse.ArgumentParser(
+        prog="sonotrackd", description=DESCRIPTION, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"sonotrackd {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
+        if only is not _ALL and name != only:
+            continue
         try:
             importlib.import_module(module).configure(p)
         except ImportError as err:  # a command whose module is missing: say so when used
@@ -41,9 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_in(argv: list[str]) -> str | None:
+    """The command named in ``argv``: the first word that is not an option."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     try:
-        parser = build_parser()  # imports every command's module: Ctrl-C may come meanwhile
+        parser = build_parser(_command_in(argv))  # imports that command: Ctrl-C may come
         args = parser.parse_args(argv)
     except KeyboardInterrupt:
         return 130
@@ -57,7 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     except SonotrackError as err:
         logging.getLogger("sonotrack").debug("error", exc_info=True)
         print(f"sonotrackd {args.command}: error: {err}", file=sys.stderr)
-        return 2
+        # the daemon's configuration is wrong (the unit must not restart); for the tools a
+        # ConfigError mostly names their own command-line input: bad input, 2
+        config_cmd = args.command in CONFIG_COMMANDS
+        return EX_CONFIG if isinstance(err, ConfigError) and config_cmd else 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

@@ -36,6 +36,9 @@ from daemon.errors import ConfigError, DriverError
 from daemon.tracker.dynamics import DesignError, SnakeDesign
 
 REPO_DEFAULT_PATH = Path(__file__).resolve().parent.parent / "config" / "default.toml"
+#: where an installed daemon's configuration lives, and the variable that names another one
+SYSTEM_CONFIG_PATH = Path("/etc/sonotrack/sonotrack.toml")
+CONFIG_ENV = "SONOTRACK_CONFIG"
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 
@@ -359,6 +362,22 @@ def settings_from_dict(data: dict[str, Any], origin: str = "<config>") -> Settin
             f"{origin}: [snake]: no usable snake design from these values ({err})"
         ) from None
     return settings
+
+
+def find_config(
+    explicit: str | Path | None, env: dict[str, str] | None = None
+) -> tuple[Path | None, str]:
+    """The configuration file to use and where that choice came from: ``--config``, else
+    ``$SONOTRACK_CONFIG``, else ``/etc/sonotrack/sonotrack.toml`` when it exists, else None
+    (the built-in defaults). A file named by the first two must exist (load_settings says so)."""
+    env = os.environ if env is None else env
+    if explicit:
+        return Path(explicit), "--config"
+    if env.get(CONFIG_ENV):
+        return Path(env[CONFIG_ENV]), f"${CONFIG_ENV}"
+    if SYSTEM_CONFIG_PATH.is_file():
+        return SYSTEM_CONFIG_PATH, "system configuration"
+    return None, "built-in default"
 
 
 def load_settings(path: str | Path | None = None) -> SettingsBase:

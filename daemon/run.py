@@ -9,10 +9,9 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-from pathlib import Path
 from typing import Any
 
-from daemon.config import REPO_DEFAULT_PATH, load_settings
+from daemon.config import REPO_DEFAULT_PATH, find_config, load_settings
 from daemon.logsetup import setup_logging
 
 log = logging.getLogger("sonotrack.service")
@@ -21,7 +20,8 @@ log = logging.getLogger("sonotrack.service")
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", metavar="FILE",
-        help=f"configuration file (TOML); default: {REPO_DEFAULT_PATH}",
+        help="configuration file (TOML); default: $SONOTRACK_CONFIG, else "
+        "/etc/sonotrack/sonotrack.toml, else the built-in defaults",
     )
     parser.add_argument(
         "--record", metavar="DIR", help="record the frames and features into DIR from the start"
@@ -31,12 +31,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from daemon.service import Service
 
-    path = Path(args.config) if args.config else (
-        REPO_DEFAULT_PATH if REPO_DEFAULT_PATH.exists() else None
-    )
+    path, origin = find_config(args.config)
+    if path is None and REPO_DEFAULT_PATH.exists():
+        path = REPO_DEFAULT_PATH  # the built-in defaults as a file: SIGHUP re-reads it
     settings = load_settings(path)
     setup_logging(settings.logging.level)
     service = Service(settings, config_path=path, record_dir=args.record)
+    log.info("configuration: %s (%s)", path or "<built-in default>", origin)
 
     def on_stop(signum: int, _frame: Any) -> None:
         log.info("%s: stopping", signal.Signals(signum).name)

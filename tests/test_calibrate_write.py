@@ -183,3 +183,19 @@ def test_bad_profile_names(config, name) -> None:
 def test_missing_file(tmp_path) -> None:
     with pytest.raises(CalibrationError, match="does not exist"):
         write_profile(tmp_path / "nope.toml", "default", {"sx_mm_per_px": 0.24})
+
+
+def test_activate_makes_the_new_profile_the_active_one(config) -> None:
+    before = config.read_text()
+    values = {"sx_mm_per_px": 0.31, "sy_mm_per_px": 0.29}
+    res = write_profile(config, "depth_100mm", values, activate=True)
+    assert res.activated and res.created_profile
+    s = load_settings(config)
+    assert s.calibration.active == "depth_100mm"
+    assert s.calibration.active_profile().sx_mm_per_px == 0.31
+    diff = changed_lines(before, config.read_text())
+    assert '- active = "default"' in diff and '+ active = "depth_100mm"' in diff
+    assert not [d for d in diff if d.startswith("- ") and d != '- active = "default"']
+    # without --activate the active profile stays
+    write_profile(config, "depth_75mm", {"sx_mm_per_px": 0.24})
+    assert load_settings(config).calibration.active == "depth_100mm"

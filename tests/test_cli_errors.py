@@ -44,10 +44,11 @@ def sonotrackd(*args: str, stdout: object = subprocess.PIPE) -> subprocess.Compl
     )
 
 
-def one_line_error(r: subprocess.CompletedProcess[str], *needles: str) -> str:
-    """The run failed with status 2 and one stderr line holding every needle."""
+def one_line_error(r: subprocess.CompletedProcess[str], *needles: str, code: int = 2) -> str:
+    """The run failed with status ``code`` (2: bad input, 78: a configuration error of run or
+    check-config) and one stderr line holding every needle."""
     assert "Traceback" not in r.stderr, r.stderr
-    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert r.returncode == code, (r.returncode, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert lines, "nothing on stderr"
     for needle in needles:
@@ -134,7 +135,7 @@ def test_wrong_toml_types_and_nan_are_refused_naming_each_key(tmp_path: Path) ->
     line = one_line_error(
         sonotrackd("check-config", str(cfg)),
         "types.toml: snake.harmonics = true", "snake.dt = nan: Input should be a finite number",
-        "modbus.tcp.port = '5020'",
+        "modbus.tcp.port = '5020'", code=78,
     )
     assert line.count("types.toml:") == 3
 
@@ -162,7 +163,7 @@ def test_missing_video_source_is_caught_by_check_config_and_run(tmp_path: Path) 
     for command in ("check-config", "run --config"):
         r = sonotrackd(*command.split(), str(cfg))
         one_line_error(r, "video.toml: source.video.path = '/nonexistent/a.avi'",
-                       "no such file or folder")
+                       "no such file or folder", code=78)
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr  # refused before any log
 
 

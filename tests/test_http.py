@@ -190,6 +190,8 @@ class _StreamClient:
         head = self._until(b"\r\n\r\n").decode()
         assert head.startswith("HTTP/1.1 200"), head
         assert "multipart/x-mixed-replace" in head
+        self.boundary = head.split("boundary=", 1)[1].split("\r\n", 1)[0].strip()
+        assert self._until(b"\r\n") == f"--{self.boundary}".encode()  # the first one at once
 
     def _fill(self) -> None:
         chunk = self.sock.recv(65536)
@@ -212,12 +214,14 @@ class _StreamClient:
     def part(self) -> bytes:
         """The next JPEG."""
         headers = self._until(b"\r\n\r\n").decode().strip().splitlines()
-        assert headers[0].startswith("--")
         length = next(
             int(h.split(":")[1]) for h in headers if h.lower().startswith("content-length")
         )
         data = self._exactly(length)
-        assert data[:2] == b"\xff\xd8" and self._exactly(2) == b"\r\n"
+        assert data[:2] == b"\xff\xd8"
+        # the part is closed by the next boundary at once (a browser shows it only then)
+        closing = f"\r\n--{self.boundary}\r\n".encode()
+        assert self._exactly(len(closing)) == closing
         return data
 
     def quiet_for(self, seconds: float) -> bool:

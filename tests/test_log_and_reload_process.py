@@ -193,7 +193,7 @@ def test_empty_file_at_start_is_exit_2_in_one_line_for_run_and_check_config(
     for args in (["run", "--config", str(p)], ["check-config", str(p)]):
         r = sonotrackd(*args)
         lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert r.returncode == 78 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
         assert f"{p}: empty configuration" in lines[0] and "all-defaults" in lines[0]
 
 

@@ -127,7 +127,7 @@ def test_image_folder_with_a_corrupt_frame_in_the_middle(tmp_path: Path) -> None
 )
 def test_bad_input_is_one_line_and_exit_2(args: list[str], needle: str) -> None:
     r = sonotrackd(*args)
-    assert r.returncode == 2
+    assert r.returncode == (78 if args[0] == "check-config" else 2)  # 78: EX_CONFIG
     assert needle in r.stderr
     assert "Traceback" not in r.stderr
 

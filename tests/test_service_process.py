@@ -177,7 +177,7 @@ def test_bad_configuration_at_start_is_one_line_and_status_2(
         [sys.executable, "-m", "daemon", "run", "--config", str(cfg)], cwd=workdir, env=env,
         capture_output=True, text=True, timeout=60,
     )
-    assert out.returncode == 2
+    assert out.returncode == 78  # EX_CONFIG (the unit's RestartPreventExitStatus)
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sonotrackd run: error: "), out.stderr
     assert message in lines[0]

@@ -75,7 +75,7 @@ def test_install_writes_a_grabber_configuration_the_service_accepts(tmp_path: Pa
     conf.write_text(conf.read_text().replace('kind = "v4l2"', 'kind = "phantom"'))
     r = subprocess.run([sys.executable, "-m", "daemon", "check-config", str(conf)], env=env,
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.returncode == 78 and len(r.stderr.strip().splitlines()) == 1, r.stderr  # EX_CONFIG
     assert "source.kind = 'phantom' is a simulator" in r.stderr
     assert "allow_simulated = true" in r.stderr and "Traceback" not in r.stderr
 
@@ -99,7 +99,7 @@ def test_phantom_under_the_unit_is_refused_in_one_line(tmp_path: Path, allow) ->
     code = d.proc.wait(60)
     d._reader.join(5)
     lines = d.stderr.strip().splitlines()
-    assert code == 2, d.stderr
+    assert code == 78, d.stderr  # EX_CONFIG: the unit does not restart
     assert len(lines) == 1 and "Traceback" not in d.stderr, d.stderr
     assert lines[0].startswith("sonotrackd run: error: ")
     assert "is a simulator, not a scanner" in lines[0] and "allow_simulated = true" in lines[0]

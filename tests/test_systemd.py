@@ -318,3 +318,14 @@ def test_install_refuses_bad_options_and_python_before_changing_anything(tmp_pat
     assert not dest.exists()
     res = _run(UNINSTALL, dest, PREFIX="/")
     assert res.returncode == 2 and "refusing" in res.stderr
+
+
+def test_a_configuration_error_stops_the_unit_instead_of_restarting_it(tmp_path):
+    one = {k: v[-1] for k, v in unit_settings().items()}
+    assert one["Service.RestartPreventExitStatus"] == "78"
+    bad = tmp_path / "sonotrack.toml"
+    bad.write_text("[http]\nport = 99999\n")
+    r = subprocess.run([sys.executable, "-m", "daemon", "run", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 78, r.stderr  # the status the unit does not restart on
+    assert "http.port" in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr

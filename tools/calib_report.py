@@ -33,6 +33,9 @@ class Outcome:
     written: bool = False
     backup: str | None = None
     created_profile: bool = False
+    #: calibration.active: whether it names this profile (after writing), and which it names
+    active: bool = False
+    active_profile: str | None = None
     dry_run: bool = False
     forced: bool = False
     refused: str | None = None
@@ -70,6 +73,7 @@ def report_dict(cal: Calibration, out: Outcome) -> dict[str, Any]:
         written=out.written,
         backup=out.backup,
         created_profile=out.created_profile,
+        active=out.active,
         dry_run=out.dry_run,
         forced=out.forced,
         refused=out.refused,
@@ -162,7 +166,12 @@ def _outcome_lines(out: Outcome) -> list[str]:
             + (" (new profile)" if out.created_profile else "")
             + f"; previous file kept as {out.backup}"
         )
-        lines.append("a running daemon applies it on SIGHUP (systemctl reload sonotrackd)")
+        if out.active:
+            lines.append(f"calibration.active = {out.profile!r}: a running daemon applies it on "
+                         "SIGHUP (systemctl reload sonotrackd)")
+        else:
+            lines.append(f"not active: the daemon keeps profile {out.active_profile!r} "
+                         "(--activate makes this one active, applied on SIGHUP)")
     elif out.refused:
         lines.append(f"NOT written: {out.refused}")
     elif out.dry_run:

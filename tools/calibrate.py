@@ -1,16 +1,18 @@
 """``sonotrackd calibrate``: pixel spacing of one depth setting from N-wire phantom pictures.
 
     sonotrackd calibrate IMAGE... --pattern {horizontal,vertical,diagonal} --profile NAME
-        [--config FILE] [--spacing-mm X[,Y]] [--frames N] [--dry-run] [--json] [--png FILE]
+        [--config FILE] [--activate] [--spacing-mm X[,Y]] [--frames N] [--dry-run] [--json]
+        [--png FILE]
 
 IMAGE: image files, video files (every frame) or folders of images; with none, ``--frames``
 frames (default 10) are grabbed from the configuration's frame source. The result goes into
-``[calibration.profiles.NAME]`` of ``--config`` (comments kept, atomic, with a backup) unless
-``--dry-run``; it is refused when the uncertainty is above ``--max-rel-sigma`` or a frame has
-fewer than ``--min-dots`` usable wires (``--force`` writes anyway). Bad input (unreadable,
-black or blank pictures, no pattern, frames that disagree) is one line and exit status 2, with
-the configuration untouched. ``--self-test`` measures the built-in synthetic phantom.
-"""
+``[calibration.profiles.NAME]`` of the configuration (``--config``, else ``$SONOTRACK_CONFIG``,
+else /etc/sonotrack/sonotrack.toml; comments kept, atomic, with a backup) unless ``--dry-run``,
+and ``--activate`` makes it ``calibration.active``; it is refused when the uncertainty is above
+``--max-rel-sigma`` or a frame has fewer than ``--min-dots`` usable wires (``--force`` writes
+anyway). Bad input (unreadable, black or blank pictures, no pattern, frames that disagree) is
+one line and exit status 2, with the configuration untouched. ``--self-test`` measures the
+built-in synthetic phantom."""
 
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import sys
 import numpy as np
 
 from daemon.argtypes import count, non_negative_float, positive_float
-from daemon.config import load_settings
+from daemon.config import find_config, load_settings
 from daemon.errors import CalibrationError
 from tools import calib_input, calib_report, config_write, nwire
 from tools.nwire import DEFAULT_SPACING_MM, PATTERNS, Calibration
@@ -42,7 +44,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--pattern", choices=PATTERNS, help="the phantom's wire pattern")
     parser.add_argument("--profile", metavar="NAME", help="calibration profile (depth setting)")
-    parser.add_argument("--config", metavar="FILE", help="configuration to read and write")
+    parser.add_argument(
+        "--config", metavar="FILE",
+        help="configuration to read and write (default: $SONOTRACK_CONFIG, else "
+        "/etc/sonotrack/sonotrack.toml)",
+    )
+    parser.add_argument(
+        "--activate", action="store_true",
+        help="also make the profile the active one (calibration.active)",
+    )
     parser.add_argument(
         "--spacing-mm", metavar="X[,Y]",
         help="real wire spacing (default 15 horizontal, 10 vertical, 7.5,5 diagonal)",
@@ -120,15 +130,17 @@ def run(args: argparse.Namespace) -> int:
         raise CalibrationError("--profile NAME is required (the depth setting's profile)")
     pattern, profile = args.pattern, config_write.check_profile_name(args.profile)
     spacing = parse_spacing(args.spacing_mm, pattern)
-    settings = load_settings(args.config)
+    path, origin = find_config(args.config)
+    config = str(path) if path is not None else None
+    settings = load_settings(path)
     target = None
     if not args.dry_run:
-        if args.config is None:
+        if path is None:
             raise CalibrationError(
                 "nothing to write into: give --config FILE (the daemon's configuration) "
                 "or --dry-run"
             )
-        target = config_write.check_writable(args.config)
+        target = config_write.check_writable(path)
     if args.area:
         polygon = parse_area(args.area)
     elif settings.roi.mode == "polygon" and settings.roi.polygon:
@@ -158,8 +170,10 @@ def run(args: argparse.Namespace) -> int:
     cal = nwire.combine(analyses, spacing, args.tolerance_mm)
 
     out = calib_report.Outcome(
-        profile, args.config, dry_run=args.dry_run, forced=args.force, png=args.png
+        profile, config, dry_run=args.dry_run, forced=args.force, png=args.png,
+        active_profile=settings.calibration.active,
     )
+    out.notes.append(f"configuration: {path or '<built-in default>'} ({origin})")
     out.created_profile = profile not in settings.calibration.profiles
     refusal = quality_problem(cal, args.max_rel_sigma, args.min_dots)
     if refusal and args.force:
@@ -178,9 +192,12 @@ def run(args: argparse.Namespace) -> int:
         calib_report.render_png(frames[0].image, analyses[0], args.png, cal, note)
 
     if target is not None and not out.refused:
-        res = config_write.write_profile(target, profile, profile_values(cal, args.depth_mm))
+        res = config_write.write_profile(
+            target, profile, profile_values(cal, args.depth_mm), activate=args.activate
+        )
         out.written, out.backup = True, str(res.backup)
         out.created_profile = res.created_profile
+        out.active = res.activated or settings.calibration.active == profile
 
     if args.json:
         print(json.dumps(calib_report.report_dict(cal, out), indent=2))

@@ -40,6 +40,7 @@ class WriteResult:
     backup: Path
     created_profile: bool
     keys: tuple[str, ...]
+    activated: bool = False  # calibration.active now names the profile
 
 
 def check_writable(path: str | Path) -> Path:
@@ -68,9 +69,11 @@ def updated_text(
     profile: str,
     values: dict[str, float],
     implicit_profiles: dict[str, dict[str, float]] | None = None,
+    activate: bool = False,
 ) -> tuple[str, bool]:
     """The file's text with ``values`` set in ``[calibration.profiles.<profile>]``, and whether
-    the profile had to be created. Other keys, comments and layout are kept.
+    the profile had to be created. Other keys, comments and layout are kept. ``activate``:
+    ``calibration.active`` is set to the profile too.
 
     A file without a ``calibration.profiles`` table runs on the built-in profiles; a new table
     would replace them, so ``implicit_profiles`` (name -> keys) are written out with it and the
@@ -117,8 +120,10 @@ def updated_text(
         for k in PROFILE_KEYS:
             if k in values:
                 table[k] = values[k]
+    if activate:
+        cal["active"] = profile
     new_text = tomlkit.dumps(doc)
-    _check_only_profile_changed(original, new_text, profile, values, implicit_profiles)
+    _check_only_profile_changed(original, new_text, profile, values, implicit_profiles, activate)
     return new_text, created
 
 
@@ -128,6 +133,7 @@ def _check_only_profile_changed(
     profile: str,
     values: dict[str, float],
     implicit_profiles: dict[str, dict[str, float]] | None,
+    activate: bool = False,
 ) -> None:
     """The edited document must mean the old one plus exactly the new values: a guard against
     layouts the editor may mishandle (dotted keys spread over tables, for one)."""
@@ -139,6 +145,8 @@ def _check_only_profile_changed(
     if "profiles" not in cal:
         cal["profiles"] = {k: dict(v) for k, v in (implicit_profiles or {}).items()}
     cal["profiles"].setdefault(profile, {}).update(values)
+    if activate:
+        cal["active"] = profile
     if old != new:
         raise CalibrationError(
             f"cannot edit this configuration's layout safely (dotted keys?): write "
@@ -148,8 +156,11 @@ def _check_only_profile_changed(
         )
 
 
-def write_profile(path: str | Path, profile: str, values: dict[str, float]) -> WriteResult:
-    """Set ``values`` in the profile of the file at ``path`` (see the module docstring).
+def write_profile(
+    path: str | Path, profile: str, values: dict[str, float], activate: bool = False
+) -> WriteResult:
+    """Set ``values`` in the profile of the file at ``path`` (see the module docstring), and
+    with ``activate`` make it ``calibration.active``.
 
     Raises CalibrationError, with the file untouched, when it cannot be read, the result would
     not validate, or the write fails.
@@ -172,7 +183,7 @@ def write_profile(path: str | Path, profile: str, values: dict[str, float]) -> W
         name: p.model_dump(exclude_none=True)
         for name, p in current.calibration.profiles.items()
     }
-    new_text, created = updated_text(text, profile, values, implicit)
+    new_text, created = updated_text(text, profile, values, implicit, activate)
     st = real.stat()
     mode = stat.S_IMODE(st.st_mode)
     tmp = _write_temp(real, new_text.encode("utf-8"), mode)
@@ -198,7 +209,7 @@ def write_profile(path: str | Path, profile: str, values: dict[str, float]) -> W
             tmp.unlink()
     _fsync_dir(real.parent)
     keys = tuple(k for k in PROFILE_KEYS if k in values)
-    return WriteResult(real, backup, created, keys)
+    return WriteResult(real, backup, created, keys, activate)
 
 
 def _write_temp(real: Path, data: bytes, mode: int) -> Path:

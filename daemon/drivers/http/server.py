@@ -69,6 +69,9 @@ _BOUNDARY = "sonotrackframe"
 #: with no new frame for this long, the last one is shown again under the newest status (the
 #: image must not keep saying VALID while the loop says the data is stale)
 STALE_REDRAW_S = 0.5
+#: with nothing new, the last image is sent again this often: a browser shows a part of the
+#: stream only once the next one comes, and the last one (the STALE image) must show too
+REPEAT_S = 1.0
 
 
 def _finite(obj: Any) -> Any:
@@ -655,22 +658,28 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_header("Cache-Control", "no-store")
             self.send_header("Connection", "close")
             self.end_headers()
+            # each part is followed at once by the next boundary: a browser shows a part only
+            # once it knows the part has ended, and the last one (say, the STALE image after
+            # the loop went quiet) must not wait for a frame that may never come
+            self.wfile.write(f"--{_BOUNDARY}\r\n".encode())
             period_s = 1.0 / st.cfg.stream_fps
             sent: _Snapshot | None = None
-            next_s = time.monotonic()
+            next_s = sent_s = time.monotonic()
             while not st._stopping.is_set():
                 snap = st.current()
-                if snap is not None and snap is not sent:
+                new = snap is not None and snap is not sent
+                if new or (sent is not None and time.monotonic() - sent_s >= REPEAT_S):
+                    snap = snap if new else sent
                     jpeg = st.jpeg(snap)
                     self.wfile.write(
-                        f"--{_BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
-                        f"Content-Length: {len(jpeg)}\r\n\r\n".encode()
+                        f"Content-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
                         + jpeg
-                        + b"\r\n"
+                        + f"\r\n--{_BOUNDARY}\r\n".encode()
                     )
                     self.wfile.flush()
-                    st.metrics.stream_frames.inc()
-                    sent = snap
+                    if new:
+                        st.metrics.stream_frames.inc()
+                    sent, sent_s = snap, time.monotonic()
                 next_s = max(next_s + period_s, time.monotonic())
                 if self._client_gone(max(next_s - time.monotonic(), 0.0)):
                     break
