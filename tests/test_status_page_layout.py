@@ -256,3 +256,29 @@ def test_a_foreign_sites_page_cannot_write(browser, served, host):
         assert q.drain() == []
     finally:
         site.close()
+
+
+def _orange_in_status_strip(driver) -> int:
+    """Orange (STALE) pixels in the image's bottom-left status strip, as the browser shows it."""
+    return driver.execute_script(
+        "const img = document.getElementById('frame'), c = document.createElement('canvas');"
+        "c.width = 640; c.height = 480; const g = c.getContext('2d'); g.drawImage(img, 0, 0);"
+        "const d = g.getImageData(0, 450, 320, 30).data; let n = 0;"
+        "for (let i = 0; i < d.length; i += 4)"
+        "  if (d[i] > 150 && d[i + 1] > 50 && d[i + 1] < 0.8 * d[i] && d[i + 2] < 100) n++;"
+        "return n;"
+    )
+
+
+def test_the_image_itself_turns_stale_when_the_data_expires(browser, served):
+    srv, q, pub = served(2)
+    pub.stop()
+    image = scene_image(2)
+    for i in range(10):  # vectors that expire 0.2 s after capture, then nothing more
+        fv = make_fv(i, (scene_target(0), scene_target(1)))
+        fv = dataclasses.replace(fv, t_expiry_s=fv.t_capture_s + 0.2)
+        srv.publish_frame(Frame(image=image, seq=i, t_capture_s=fv.t_capture_s), fv)
+    open_page(browser, srv)
+    wait_for(browser, lambda d: text(d, "badge") == "STALE", what="STALE badge")
+    # the last image must show too (a browser shows a stream's part once the next one comes)
+    wait_for(browser, lambda d: _orange_in_status_strip(d) > 100, what="STALE drawn on the image")

@@ -174,7 +174,7 @@ def shoot(state: str, out: Path, driver) -> Path:
         _wait(driver, f"return document.getElementById('badge').textContent === '{badge}'")
         _wait(driver, "return Number(document.getElementById('seq').textContent) > 25"
               if not stop_early else "return true")
-        time.sleep(0.8)  # a few more stream frames: the image under the same state
+        time.sleep(1.6)  # the stream repeats its last image each second: it shows too
         driver.save_screenshot(str(path))
     finally:
         stop.set()

@@ -1,6 +1,7 @@
 """The status page output: the technician's page, JSON API, MJPEG stream and metrics.
 
-``server`` (the HTTP server, the Output), ``page`` (the HTML document), ``overlay`` (the image
+``server`` (the HTTP server, the Output), ``page`` (the HTML document), ``guard`` (who is
+answered: Host, Origin, token, bodies), ``overlay`` (the image
 drawn for the stream), ``metrics`` (Prometheus). This module holds only what the registry
 reads (the ``[http]`` model and ``DRIVER``); the server and OpenCV load when it is built.
 """
