@@ -5,15 +5,16 @@
 The real status page output (built through the registry, as the daemon builds it) is fed a
 synthetic scene: a speckled frame with dark ellipses and their features, in each state the
 page distinguishes (valid, uncalibrated and simulated, a lost target with its reason, paused,
-stale, source lost, four targets). Each state is photographed in headless Chromium (under
-Selenium, the viewport set to exactly 1280x800) once the page shows it, into
-``docs/status_page_<state>.png``.
+stale, source lost, four targets) and the token dialog of a page on a network address. Each
+state is photographed in headless Chromium (under Selenium, the viewport set to exactly
+1280x800) once the page shows it, into ``docs/status_page_<state>.png``.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import math
 import subprocess
 import sys
@@ -109,7 +110,11 @@ STATES: dict[str, tuple[int, Callable[[int], FeatureVector], bool]] = {
         i, _invalid((target(0), target(1)), "source lost"), BASE & ~StatusFlags.SOURCE_OK),
         False),
     "four_targets": (4, lambda i: vector(i, tuple(target(k) for k in range(4))), False),
+    "token_dialog": (2, lambda i: vector(i, (target(0), target(1))), False),
 }
+#: states shown by a page on a network address (a token), and what is clicked first
+HTTP_CONFIG = {"token_dialog": {"host": "0.0.0.0", "token": "docs-screenshot-token-0"}}
+CLICK = {"token_dialog": "btn-pause"}
 
 
 def _server(settings):
@@ -153,7 +158,7 @@ def _wait(driver, script: str, timeout_s: float = 20.0) -> None:
 def shoot(state: str, out: Path, driver) -> Path:
     """Feed the state into a fresh server, load the page, wait until it shows it, save."""
     n, make, stop_early = STATES[state]
-    srv = _server(settings_from_dict({"http": {"port": 0}}))
+    srv = _server(settings_from_dict({"http": {"port": 0, **HTTP_CONFIG.get(state, {})}}))
     image, stop = scene(n), threading.Event()
 
     def publish() -> None:
@@ -168,12 +173,16 @@ def shoot(state: str, out: Path, driver) -> Path:
     th.start()
     path = out / f"status_page_{state}.png"
     try:
-        driver.get(srv.url)
+        driver.get(f"http://127.0.0.1:{srv.port}/")
+        driver.execute_script("sessionStorage.clear()")
         _wait(driver, "return document.getElementById('frame').naturalWidth === 640")
         badge = EXPECTED_BADGE.get(state, "VALID")
         _wait(driver, f"return document.getElementById('badge').textContent === '{badge}'")
         _wait(driver, "return Number(document.getElementById('seq').textContent) > 25"
               if not stop_early else "return true")
+        if state in CLICK:
+            driver.find_element("id", CLICK[state]).click()
+            _wait(driver, "return document.getElementById('token-dialog').className === 'open'")
         time.sleep(1.6)  # the stream repeats its last image each second: it shows too
         driver.save_screenshot(str(path))
     finally:
@@ -194,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"screenshots: {bad[0]!r}: no such state ({', '.join(STATES)})", file=sys.stderr)
         return 2
+    logging.getLogger("sonotrack.http").setLevel(logging.ERROR)  # "not loopback" is on purpose
     driver = start_browser(args.chromium, args.chromedriver)
     try:
         for state in args.states:
