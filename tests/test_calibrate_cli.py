@@ -310,3 +310,20 @@ def test_self_test_passes(capsys) -> None:
     rep = json.loads(capsys.readouterr().out)
     assert rep["passed"] is True and len(rep["results"]) == 6
     assert all(abs(r["error_rel"]) <= 0.02 for r in rep["results"])
+
+
+def test_activate_makes_the_measured_profile_the_one_the_daemon_uses(tmp_path, config) -> None:
+    h = phantom_png(tmp_path, "h.png", pattern="horizontal", sx_mm_per_px=0.31, seed=3)
+    r = cli(str(h), "--pattern", "horizontal", "--profile", "depth_100mm", "--config",
+            str(config))
+    assert r.returncode == 0, r.stderr
+    assert "not active: the daemon keeps profile 'default'" in r.stdout
+    assert f"configuration: {config} (--config)" in r.stdout
+    assert load_settings(config).calibration.active == "default"
+    r = cli(str(h), "--pattern", "horizontal", "--profile", "depth_100mm", "--config",
+            str(config), "--activate", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["active"] is True
+    s = load_settings(config)
+    assert s.calibration.active == "depth_100mm"
+    assert s.calibration.active_profile().sx_mm_per_px == pytest.approx(0.31, rel=0.01)
