@@ -213,3 +213,16 @@ def test_oversized_and_chunked_bodies_are_refused(server):
         reply = s.recv(4096).decode()
     assert reply.startswith("HTTP/1.1 411") and "Content-Length" in reply
     assert q.drain() == []
+
+
+def test_refusals_are_counted_and_logged_at_most_once_per_interval(server, caplog):
+    caplog.set_level(logging.WARNING, logger="sonotrack.http")
+    srv, _ = server(host="0.0.0.0", token=TOKEN)
+    for _ in range(20):
+        assert post(srv, "/api/pause", Authorization=bearer("guess-0123456789abcd"))[0] == 401
+    assert request(srv, "GET", "/api/status", Host="evil.example")[0] == 403
+    lines = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert len(lines) == 1 and "wrong token" in lines[0] and "127.0.0.1" in lines[0]
+    metrics = request(srv, "GET", "/metrics")[1].decode()
+    assert 'sonotrack_http_refused_total{code="401"} 20.0' in metrics
+    assert 'sonotrack_http_refused_total{code="403"} 1.0' in metrics

@@ -144,6 +144,12 @@ class Metrics:
         self.stream_frames = Counter(
             "sonotrack_http_stream_frames", "JPEG frames sent to viewers", registry=r
         )
+        self.refused = Counter(
+            "sonotrack_http_refused",
+            "requests refused by the page's guard (401 token, 403 host or origin, 4xx body)",
+            ["code"],
+            registry=r,
+        )
         self._last: FeatureVector | None = None
         self._last_seq: int | None = None
         self._last_dropped = 0

@@ -72,6 +72,8 @@ STALE_REDRAW_S = 0.5
 #: with nothing new, the last image is sent again this often: a browser shows a part of the
 #: stream only once the next one comes, and the last one (the STALE image) must show too
 REPEAT_S = 1.0
+#: refused tokens, hosts and origins are logged at most this often (with a count)
+REFUSAL_LOG_INTERVAL_S = 10.0
 
 
 def _finite(obj: Any) -> Any:
@@ -154,6 +156,9 @@ class StatusServer(OutputBase):
         self._viewers_lock = threading.Lock()
         self._recording: Callable[[], RecordingStats | None] | None = None
         self._last_contours: dict[int, overlay.Contour] = {}
+        self._refusal_lock = threading.Lock()
+        self._refusals = 0
+        self._refusal_logged_s = -math.inf
 
     # ------------------------------------------------------------------ Output interface
     def start(self, commands: cmd.CommandQueue) -> None:
@@ -403,6 +408,17 @@ class StatusServer(OutputBase):
             )
         raise RequestError(HTTPStatus.NOT_FOUND, f"{path}: no such endpoint")
 
+    def log_refusal(self, client: str, why: str) -> None:
+        """One WARNING per REFUSAL_LOG_INTERVAL_S with the count since the last one."""
+        with self._refusal_lock:
+            self._refusals += 1
+            now_s = time.monotonic()
+            if now_s - self._refusal_logged_s < REFUSAL_LOG_INTERVAL_S:
+                return
+            n, self._refusals, self._refusal_logged_s = self._refusals, 0, now_s
+        log.warning("status page: refused %s: %s (%d refused since the last such line)",
+                    client, why, n)
+
     def submit(self, command: cmd.Command) -> None:
         if self._commands is None or not self._commands.submit(command):
             raise RequestError(HTTPStatus.SERVICE_UNAVAILABLE, "command queue full: try again")
@@ -539,6 +555,11 @@ class _Handler(BaseHTTPRequestHandler):
         self._json(code, {"error": message})
 
     def _refuse(self, err: RequestError) -> None:
+        """Answer a refusal in one line; count it, and log a refused token, Host or Origin
+        (someone is knocking) at most once per REFUSAL_LOG_INTERVAL_S."""
+        self.status.metrics.refused.labels(code=str(int(err.status))).inc()
+        if err.status in (HTTPStatus.UNAUTHORIZED, HTTPStatus.FORBIDDEN):
+            self.status.log_refusal(self.client_address[0], str(err))
         if err.close:
             self.close_connection = True  # the body was not read: this connection is done
         extra = {"WWW-Authenticate": 'Bearer realm="sonotrack"'} if err.status == 401 else None
