@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     d = settings.design()
     s = settings.snake
     r = d.ratios()
-    print(f"configuration: {path or '<built-in default>'} ({origin})  OK")
+    print(f"configuration: {f'{path} ({origin})' if path else '<built-in default>'}  OK")
     print(f"checksum: {settings_checksum(settings):08x}")
     print(
         f"snake: h = {d.harmonics}, Np = {d.points} (base h0 = {s.base_harmonics}, "

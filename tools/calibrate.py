@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         profile, config, dry_run=args.dry_run, forced=args.force, png=args.png,
         active_profile=settings.calibration.active,
     )
-    out.notes.append(f"configuration: {path or '<built-in default>'} ({origin})")
+    out.notes.append(f"configuration: {f'{path} ({origin})' if path else '<built-in default>'}")
     out.created_profile = profile not in settings.calibration.profiles
     refusal = quality_problem(cal, args.max_rel_sigma, args.min_dots)
     if refusal and args.force:

@@ -70,6 +70,7 @@ _PAGE = """<!doctype html>
   #btn-token { margin-left:auto; padding:3px 10px; flex:none; }
   main { display:grid; grid-template-columns:minmax(0, 1fr) 440px; gap:14px; padding:14px;
          align-items:start; }
+  @media (max-width: 900px) { main { grid-template-columns:minmax(0, 1fr); } }
   #left { min-width:0; display:flex; flex-direction:column; gap:6px; }
   #view { position:relative; background:#000; border:1px solid var(--line); line-height:0;
           aspect-ratio:4 / 3; overflow:hidden; }
