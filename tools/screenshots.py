@@ -52,7 +52,7 @@ def scene(n: int, seed: int = 7) -> np.ndarray:
         axes = (int(AXES_PX[0]), int(AXES_PX[1]))
         cv2.ellipse(mask, (int(cx), int(cy)), axes, -20, 0, 360, 1, -1)
     img = np.where(mask > 0, img * 0.15, img)
-    return cv2.GaussianBlur(img.astype(np.uint8), (3, 3), 0)
+    return cv2.GaussianBlur(img.astype(np.uint8), (7, 7), 2.0)  # speckle grains, small PNGs
 
 
 def target(i: int, status: TargetStatus = TargetStatus.TRACKING, reason: str = "",
@@ -78,7 +78,7 @@ BASE = StatusFlags.RUNNING | StatusFlags.SOURCE_OK | StatusFlags.CALIBRATION_LOA
 
 
 def vector(seq: int, targets: tuple[TargetFeatures, ...], flags: StatusFlags = BASE,
-           expiry_s: float = math.inf) -> FeatureVector:
+           expiry_s: float = math.inf, profile: str = "depth_75mm") -> FeatureVector:
     if any(t.valid for t in targets):
         flags |= StatusFlags.TARGET_ACQUIRED | StatusFlags.FEATURES_VALID
     if any(t.status == TargetStatus.LOST for t in targets):
@@ -86,7 +86,7 @@ def vector(seq: int, targets: tuple[TargetFeatures, ...], flags: StatusFlags = B
     now = time.monotonic()
     return FeatureVector(seq=seq, heartbeat=seq, t_capture_s=now, t_publish_s=now,
                          wall_time_s=time.time(), flags=flags, proc_ms=7.4, latency_ms=12.0,
-                         profile="depth_75mm", targets=targets, t_expiry_s=expiry_s)
+                         profile=profile, targets=targets, t_expiry_s=expiry_s)
 
 
 def _invalid(targets, why):
@@ -98,7 +98,8 @@ STATES: dict[str, tuple[int, Callable[[int], FeatureVector], bool]] = {
     "valid": (2, lambda i: vector(i, (target(0), target(1))), False),
     "uncalibrated_simulated": (2, lambda i: vector(
         i, (target(0, mm=0.1), target(1, mm=0.1)),
-        (BASE & ~StatusFlags.CALIBRATION_LOADED) | StatusFlags.SIMULATED), False),
+        (BASE & ~StatusFlags.CALIBRATION_LOADED) | StatusFlags.SIMULATED, profile="default"),
+        False),
     "lost_target": (2, lambda i: vector(i, (
         target(0) if i < 20 else target(0, TargetStatus.LOST, "quality 0.21 below 0.30"),
         target(1))), False),
