@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import http.server
 import threading
-import time
 
 import pytest
 from conftest import wait_until
@@ -252,8 +251,7 @@ def test_a_foreign_sites_page_cannot_write(browser, served, host):
                  what="the daemon's refusal")
         body = browser.find_element("tag name", "body").text
         assert "origin" in body and site.url.rstrip("/") in body
-        time.sleep(0.2)  # nothing may arrive late either (bounded: the reply came already)
-        assert q.drain() == []
+        assert q.drain() == []  # a command is queued before the reply, never after it
     finally:
         site.close()
 
