@@ -190,6 +190,8 @@ class _StreamClient:
         head = self._until(b"\r\n\r\n").decode()
         assert head.startswith("HTTP/1.1 200"), head
         assert "multipart/x-mixed-replace" in head
+        self.boundary = head.split("boundary=", 1)[1].split("\r\n", 1)[0].strip()
+        assert self._until(b"\r\n") == f"--{self.boundary}".encode()  # the first one at once
 
     def _fill(self) -> None:
         chunk = self.sock.recv(65536)
@@ -212,12 +214,14 @@ class _StreamClient:
     def part(self) -> bytes:
         """The next JPEG."""
         headers = self._until(b"\r\n\r\n").decode().strip().splitlines()
-        assert headers[0].startswith("--")
         length = next(
             int(h.split(":")[1]) for h in headers if h.lower().startswith("content-length")
         )
         data = self._exactly(length)
-        assert data[:2] == b"\xff\xd8" and self._exactly(2) == b"\r\n"
+        assert data[:2] == b"\xff\xd8"
+        # the part is closed by the next boundary at once (a browser shows it only then)
+        closing = f"\r\n--{self.boundary}\r\n".encode()
+        assert self._exactly(len(closing)) == closing
         return data
 
     def quiet_for(self, seconds: float) -> bool:
@@ -408,14 +412,15 @@ def test_loopback_server_refuses_foreign_host_names(server):
 
 def test_binding_beyond_loopback_is_explicit_and_warned(server, caplog):
     caplog.set_level(logging.INFO, logger="sonotrack.http")
-    srv, _ = server(host="0.0.0.0")
+    srv, _ = server(host="0.0.0.0", token="0123456789abcdef", allowed_hosts=["cart-7.example"])
     assert any(
         r.levelno == logging.WARNING and "not loopback" in r.getMessage() for r in caplog.records
     )
     with socket.create_connection(("127.0.0.1", srv.port), timeout=5):
         pass
-    # any host name is answered when the operator chose a network address
+    # the names the operator allowed are answered, others not (tests/test_http_access.py)
     assert _get(srv, "/api/status", {"Host": "cart-7.example:8080"})[0] == 200
+    assert _get(srv, "/api/status", {"Host": "other.example:8080"})[0] == 403
 
 
 def test_metrics_count_frames_drops_misses_and_track_targets(server):
@@ -552,3 +557,50 @@ def test_without_new_frames_the_image_follows_the_newest_status(server):
     assert sum(_is_green(again[p]) for p in on_contour) == 0
     # same frame underneath: away from the overlay the pixels agree
     assert np.abs(again[100:140, 200:260].astype(int) - first[100:140, 200:260]).mean() < 3
+
+
+def _red(view: np.ndarray) -> np.ndarray:
+    b, g, r = (view[:, :, i].astype(int) for i in range(3))
+    return (r > 180) & (g < 120) & (b < 120)
+
+
+def test_a_lost_target_is_drawn_dashed_red_at_its_last_contour_with_the_reason(server):
+    from http_support import scene_image, scene_target
+
+    from daemon.drivers.http import overlay
+
+    srv, _ = server()
+    image = scene_image(2)
+    tracked = (scene_target(0), scene_target(1))
+    srv.publish_frame(make_frame(1, image), make_fv(1, tracked))
+    lost = (scene_target(0, TargetStatus.LOST, "quality 0.1 below 0.3"), scene_target(1))
+    srv.publish_frame(make_frame(2, image), make_fv(2, lost))
+    img = _jpeg(srv)
+    assert srv.current().last == {0: tracked[0].contour_px}  # only the one without a contour
+    pts = np.asarray(tracked[0].contour_px)
+    dense = np.concatenate([np.linspace(p, q, 6, endpoint=False)
+                            for p, q in zip(pts, np.roll(pts, -1, axis=0), strict=True)])
+    on_contour = [_red(img[round(y) : round(y) + 1, round(x) : round(x) + 1]).any()
+                  for x, y in dense]
+    assert 0.3 < np.mean(on_contour) < 0.9  # red along the old contour, with gaps: dashed
+    x1, y1 = tracked[1].contour_px[0]
+    assert not _red(img[int(y1) - 2 : int(y1) + 3, int(x1) - 2 : int(x1) + 3]).any()
+    # the label says why (drawn by the overlay beside the old contour)
+    plain = overlay.draw_overlay(image, make_fv(2, lost), None)
+    with_reason = overlay.draw_overlay(image, make_fv(2, lost), None, srv.current().last)
+    assert (plain != with_reason).any()
+    # released: forgotten
+    srv.publish_frame(make_frame(3, image), make_fv(3, (scene_target(1),)))
+    assert srv.current().last == {} and 0 not in srv._last_contours
+
+
+def test_stale_data_is_drawn_as_stale_not_as_a_lost_source():
+    from daemon.drivers.http import overlay
+
+    fv = make_fv(1)
+    assert overlay.state_of(fv.as_expired()) == "STALE"
+    lost = dataclasses.replace(fv, flags=fv.flags & ~StatusFlags.SOURCE_OK)
+    assert overlay.state_of(lost) == "SOURCE LOST"
+    paused = dataclasses.replace(fv, flags=fv.flags | StatusFlags.PAUSED)
+    assert overlay.state_of(paused) == "PAUSED"
+    assert len({overlay.STATE_COLOURS[s] for s in ("STALE", "SOURCE LOST", "PAUSED")}) == 3

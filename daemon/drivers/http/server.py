@@ -19,7 +19,10 @@ Endpoints:
 Writes are JSON only (``Content-Type: application/json``; a cross-site form cannot send it
 without a CORS preflight, which is never granted), refused with 403 when
 ``http.allow_writes`` is false, and turned into ``daemon.commands`` objects on the loop's
-command queue. On a loopback address only loopback host names are answered (DNS rebinding).
+command queue. Who is answered (``guard``): Host names (loopback names on a loopback server,
+plus addresses and ``http.allowed_hosts`` beyond it: no DNS rebinding), a browser's Origin
+(the page's own, for writes), the bearer token (``http.token``: writes; reads too with
+``http.read_token_required``), body size and JSON depth (one line, 4xx).
 
 Expiry is enforced here too, at each request on the server's own clock: past the newest vector's
 ``t_expiry_s`` (its capture + ``loop.stale_periods`` periods), /api/features, /api/status, the
@@ -30,7 +33,6 @@ DATA_STALE), even while the loop publishes nothing.
 from __future__ import annotations
 
 import contextlib
-import ipaddress
 import json
 import logging
 import math
@@ -45,37 +47,33 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
 from daemon import commands as cmd
-from daemon.drivers.http import HttpConfig, overlay
+from daemon.drivers.http import HttpConfig, guard, is_loopback, overlay
+from daemon.drivers.http.guard import MAX_BODY_BYTES, RequestError  # noqa: F401 (re-exported)
 from daemon.drivers.http.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from daemon.drivers.http.metrics import Metrics
 from daemon.drivers.http.page import PAGE_HTML, TABLE_FEATURES
 from daemon.errors import OutputError
-from daemon.features import FeatureVector, StatusFlags
+from daemon.features import FeatureVector, StatusFlags, TargetStatus
 from daemon.frames import Frame
 from daemon.outputs import OutputBase, RecordingStats
 
 log = logging.getLogger("sonotrack.http")
 
-MAX_BODY_BYTES = 4096
 MAX_VIEWERS = 4
 MAX_TARGET_ID = 7  # TrackingConfig.max_targets is at most 8; the loop checks its own limit
 SOCKET_TIMEOUT_S = 10.0  # a stalled client frees its thread after this
 #: in a target of /api/status beside the page table's features (TABLE_FEATURES): the page's
 #: centre in px, and the eccentricity
 STATUS_EXTRA_FEATURES: tuple[str, ...] = ("eccentricity", "cx_px", "cy_px")
-_LOOPBACK_NAMES = {"localhost", "127.0.0.1", "::1", "[::1]"}
 _BOUNDARY = "sonotrackframe"
 #: with no new frame for this long, the last one is shown again under the newest status (the
 #: image must not keep saying VALID while the loop says the data is stale)
 STALE_REDRAW_S = 0.5
-
-
-class RequestError(Exception):
-    """A request the API refuses: HTTP status and one line saying what is wrong."""
-
-    def __init__(self, status: HTTPStatus, message: str) -> None:
-        super().__init__(message)
-        self.status = status
+#: with nothing new, the last image is sent again this often: a browser shows a part of the
+#: stream only once the next one comes, and the last one (the STALE image) must show too
+REPEAT_S = 1.0
+#: refused tokens, hosts and origins are logged at most this often (with a count)
+REFUSAL_LOG_INTERVAL_S = 10.0
 
 
 def _finite(obj: Any) -> Any:
@@ -89,24 +87,19 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def is_loopback(host: str) -> bool:
-    if host in _LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
-
-
 class _Snapshot:
     """One frame with its features: swapped in whole by the loop, read whole by viewers."""
 
-    __slots__ = ("frame", "fv", "jpeg")
+    __slots__ = ("frame", "fv", "jpeg", "last")
 
-    def __init__(self, frame: Frame, fv: FeatureVector) -> None:
+    def __init__(
+        self, frame: Frame, fv: FeatureVector, last: dict[int, overlay.Contour] | None = None
+    ) -> None:
         self.frame = frame
         self.fv = fv
         self.jpeg: bytes | None = None  # filled once, by the first viewer that needs it
+        #: the last tracked contour of each target that has none now (drawn dashed)
+        self.last = last or {}
 
 
 class _RateMeter:
@@ -162,6 +155,10 @@ class StatusServer(OutputBase):
         self._viewers = 0
         self._viewers_lock = threading.Lock()
         self._recording: Callable[[], RecordingStats | None] | None = None
+        self._last_contours: dict[int, overlay.Contour] = {}
+        self._refusal_lock = threading.Lock()
+        self._refusals = 0
+        self._refusal_logged_s = -math.inf
 
     # ------------------------------------------------------------------ Output interface
     def start(self, commands: cmd.CommandQueue) -> None:
@@ -200,8 +197,23 @@ class StatusServer(OutputBase):
 
     def publish_frame(self, frame: Frame, fv: FeatureVector) -> None:
         """Newest frame and features win; the JPEG is made later, only if someone watches."""
-        self._snap = _Snapshot(frame, fv)
+        self._snap = _Snapshot(frame, fv, self._remember_contours(fv))
         self.publish(fv)
+
+    def _remember_contours(self, fv: FeatureVector) -> dict[int, overlay.Contour]:
+        """Keep each tracked target's contour (a reference, no copy); return the remembered
+        ones of the targets that have none now. A target no longer listed is forgotten."""
+        known = self._last_contours
+        ids = {t.target_id for t in fv.targets}
+        for tid in [k for k in known if k not in ids]:
+            del known[tid]
+        missing: dict[int, overlay.Contour] = {}
+        for t in fv.targets:
+            if t.contour_px and t.status == TargetStatus.TRACKING:
+                known[t.target_id] = t.contour_px
+            elif not t.contour_px and t.target_id in known:
+                missing[t.target_id] = known[t.target_id]
+        return missing
 
     def stop(self) -> None:
         """Stop serving and close every stream; idempotent."""
@@ -249,7 +261,7 @@ class StatusServer(OutputBase):
             old = self._stale
             if old is not None and old.frame is snap.frame and old.fv.heartbeat == fv.heartbeat:
                 return old
-            self._stale = _Snapshot(snap.frame, fv.as_expired())
+            self._stale = _Snapshot(snap.frame, fv.as_expired(), snap.last)
             return self._stale
         if snap is None or fv is None or fv is snap.fv:
             return snap
@@ -258,7 +270,7 @@ class StatusServer(OutputBase):
         old = self._stale
         if old is not None and old.frame is snap.frame and fv.t_publish_s - old.fv.t_publish_s < 1:
             return old
-        self._stale = _Snapshot(snap.frame, fv)
+        self._stale = _Snapshot(snap.frame, fv, snap.last)
         return self._stale
 
     def jpeg(self, snap: _Snapshot) -> bytes:
@@ -266,7 +278,9 @@ class StatusServer(OutputBase):
         if snap.jpeg is None:
             with self._encode_lock:
                 if snap.jpeg is None:
-                    img = overlay.draw_overlay(snap.frame.image, snap.fv, self._rate.fps)
+                    img = overlay.draw_overlay(
+                        snap.frame.image, snap.fv, self._rate.fps, snap.last
+                    )
                     snap.jpeg = overlay.encode_jpeg(img)
         return snap.jpeg
 
@@ -281,6 +295,8 @@ class StatusServer(OutputBase):
             "viewers": self._viewers,
             "frame_size": None,
             "recording": None,
+            # what the page must send: the token for writes (http.token), for reads too
+            "auth": {"writes": bool(self.cfg.token), "reads": self.cfg.read_token_required},
         }
         if snap is not None:
             h, w = snap.frame.image.shape[:2]
@@ -310,6 +326,8 @@ class StatusServer(OutputBase):
                 "running": bool(flags & StatusFlags.RUNNING),
                 "paused": bool(flags & StatusFlags.PAUSED),
                 "simulated": bool(flags & StatusFlags.SIMULATED),
+                # the active profile is a configured one, not the built-in placeholder
+                "calibrated": bool(flags & StatusFlags.CALIBRATION_LOADED),
                 "feature_log": {
                     "failed": bool(flags & StatusFlags.LOG_FAILED),
                     "lost_lines": fv.feature_log_lost_lines,
@@ -389,6 +407,17 @@ class StatusServer(OutputBase):
                 HTTPStatus.BAD_REQUEST, f"{path}: action = {action!r}: must be 'start' or 'stop'"
             )
         raise RequestError(HTTPStatus.NOT_FOUND, f"{path}: no such endpoint")
+
+    def log_refusal(self, client: str, why: str) -> None:
+        """One WARNING per REFUSAL_LOG_INTERVAL_S with the count since the last one."""
+        with self._refusal_lock:
+            self._refusals += 1
+            now_s = time.monotonic()
+            if now_s - self._refusal_logged_s < REFUSAL_LOG_INTERVAL_S:
+                return
+            n, self._refusals, self._refusal_logged_s = self._refusals, 0, now_s
+        log.warning("status page: refused %s: %s (%d refused since the last such line)",
+                    client, why, n)
 
     def submit(self, command: cmd.Command) -> None:
         if self._commands is None or not self._commands.submit(command):
@@ -500,7 +529,7 @@ class _Handler(BaseHTTPRequestHandler):
 
     # quiet: requests go to the debug log, not stderr
     def log_message(self, format: str, *args: Any) -> None:
-        log.debug("%s %s", self.address_string(), format % args)
+        log.debug("%s %s", self.address_string(), guard.redact(format % args))
 
     @property
     def status(self) -> StatusServer:
@@ -525,23 +554,31 @@ class _Handler(BaseHTTPRequestHandler):
     def _error(self, code: int, message: str) -> None:
         self._json(code, {"error": message})
 
-    def _host_ok(self) -> bool:
-        """On loopback, answer only loopback host names (no DNS rebinding from a web page)."""
-        if not is_loopback(self.status.cfg.host):
-            return True
-        host = (self.headers.get("Host") or "").strip()
-        if host.startswith("["):
-            name = host[: host.find("]") + 1] if "]" in host else host
-        else:
-            name = host.rsplit(":", 1)[0] if ":" in host else host
-        return is_loopback(name)
+    def _refuse(self, err: RequestError) -> None:
+        """Answer a refusal in one line; count it, and log a refused token, Host or Origin
+        (someone is knocking) at most once per REFUSAL_LOG_INTERVAL_S."""
+        self.status.metrics.refused.labels(code=str(int(err.status))).inc()
+        if err.status in (HTTPStatus.UNAUTHORIZED, HTTPStatus.FORBIDDEN):
+            self.status.log_refusal(self.client_address[0], str(err))
+        if err.close:
+            self.close_connection = True  # the body was not read: this connection is done
+        extra = {"WWW-Authenticate": 'Bearer realm="sonotrack"'} if err.status == 401 else None
+        body = json.dumps({"error": str(err)}, separators=(",", ":")).encode()
+        self._send(err.status, body, "application/json", extra)
 
-    # ---------------------------------------------------------------- methods
     def do_GET(self) -> None:  # noqa: N802
-        if not self._host_ok():
-            self._error(HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server")
+        path, _, query = self.path.partition("?")
+        cfg = self.status.cfg
+        try:
+            guard.check_host(cfg, self.headers.get("Host"))
+            if path not in ("/", "/index.html"):  # the page itself holds no data: it asks
+                guard.check_read_token(cfg, self.headers.get("Authorization"), query)
+        except RequestError as err:
+            self._refuse(err)
             return
-        path = self.path.split("?", 1)[0]
+        self._get(path)
+
+    def _get(self, path: str) -> None:
         st = self.status
         if path in ("/", "/index.html"):
             self._send(
@@ -550,7 +587,9 @@ class _Handler(BaseHTTPRequestHandler):
                 "text/html; charset=utf-8",
                 {
                     "Content-Security-Policy": "default-src 'self'; "
-                    "script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline' 'self'"
+                    "script-src 'unsafe-inline' 'self'; style-src 'unsafe-inline' 'self'; "
+                    "frame-ancestors 'none'",
+                    "X-Frame-Options": "DENY",
                 },
             )
         elif path == "/api/status":
@@ -575,55 +614,39 @@ class _Handler(BaseHTTPRequestHandler):
             self._error(HTTPStatus.NOT_FOUND, f"{path}: no such page")
 
     def do_POST(self) -> None:  # noqa: N802
+        """Host, Origin, token and allow_writes are checked before the body is read."""
         path = self.path.split("?", 1)[0]
         st = self.status
         try:
-            if not self._host_ok():
-                raise RequestError(
-                    HTTPStatus.FORBIDDEN, "host name not allowed on a loopback server"
-                )
-            body = self._read_json(path)
+            guard.check_host(st.cfg, self.headers.get("Host"))
+            guard.check_origin(self.headers.get("Origin"), self.headers.get("Host"))
+            guard.check_write_token(st.cfg, self.headers.get("Authorization"))
             if not st.cfg.allow_writes:
                 raise RequestError(
-                    HTTPStatus.FORBIDDEN, f"{path}: writes are disabled (http.allow_writes = false)"
+                    HTTPStatus.FORBIDDEN,
+                    f"{path}: writes are disabled (http.allow_writes = false)",
+                    close=True,
                 )
+            body = self._read_json(path)
             command = st.command_for(path, body)
             st.submit(command)
         except RequestError as err:
-            self._error(err.status, str(err))
+            self._refuse(err)
             return
         self._json(HTTPStatus.ACCEPTED, {"ok": True, "command": type(command).__name__})
 
+    def do_OPTIONS(self) -> None:  # noqa: N802
+        """No CORS preflight is ever granted: another site's page cannot write here."""
+        self.close_connection = True
+        self._error(HTTPStatus.FORBIDDEN, "cross-origin requests are not allowed")
+
     def _read_json(self, path: str) -> dict[str, Any]:
         ctype = (self.headers.get("Content-Type") or "").split(";", 1)[0].strip().lower()
-        try:
-            length = int(self.headers.get("Content-Length") or "0")
-        except ValueError:
-            raise RequestError(HTTPStatus.BAD_REQUEST, "Content-Length: not a number") from None
-        if length > MAX_BODY_BYTES or length < 0:
-            self.close_connection = True
-            raise RequestError(
-                HTTPStatus.REQUEST_ENTITY_TOO_LARGE,
-                f"{path}: body of {length} bytes: at most {MAX_BODY_BYTES}",
-            )
+        length = guard.body_length(
+            self.headers.get("Content-Length"), self.headers.get("Transfer-Encoding"), path
+        )
         raw = self.rfile.read(length) if length else b""
-        if ctype != "application/json":
-            raise RequestError(
-                HTTPStatus.UNSUPPORTED_MEDIA_TYPE,
-                f"{path}: Content-Type must be application/json (got {ctype or 'none'})",
-            )
-        if not raw.strip():
-            return {}
-        try:
-            body = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise RequestError(HTTPStatus.BAD_REQUEST, f"{path}: bad JSON: {err}") from None
-        if not isinstance(body, dict):
-            raise RequestError(
-                HTTPStatus.BAD_REQUEST,
-                f"{path}: body must be a JSON object, got {type(body).__name__}",
-            )
-        return body
+        return guard.parse_body(raw, ctype, path)
 
     def _client_gone(self, wait_s: float) -> bool:
         """Wait up to ``wait_s`` (in short steps, so stop() is prompt); True if the viewer
@@ -656,22 +679,28 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_header("Cache-Control", "no-store")
             self.send_header("Connection", "close")
             self.end_headers()
+            # each part is followed at once by the next boundary: a browser shows a part only
+            # once it knows the part has ended, and the last one (say, the STALE image after
+            # the loop went quiet) must not wait for a frame that may never come
+            self.wfile.write(f"--{_BOUNDARY}\r\n".encode())
             period_s = 1.0 / st.cfg.stream_fps
             sent: _Snapshot | None = None
-            next_s = time.monotonic()
+            next_s = sent_s = time.monotonic()
             while not st._stopping.is_set():
                 snap = st.current()
-                if snap is not None and snap is not sent:
+                new = snap is not None and snap is not sent
+                if new or (sent is not None and time.monotonic() - sent_s >= REPEAT_S):
+                    snap = snap if new else sent
                     jpeg = st.jpeg(snap)
                     self.wfile.write(
-                        f"--{_BOUNDARY}\r\nContent-Type: image/jpeg\r\n"
-                        f"Content-Length: {len(jpeg)}\r\n\r\n".encode()
+                        f"Content-Type: image/jpeg\r\nContent-Length: {len(jpeg)}\r\n\r\n".encode()
                         + jpeg
-                        + b"\r\n"
+                        + f"\r\n--{_BOUNDARY}\r\n".encode()
                     )
                     self.wfile.flush()
-                    st.metrics.stream_frames.inc()
-                    sent = snap
+                    if new:
+                        st.metrics.stream_frames.inc()
+                    sent, sent_s = snap, time.monotonic()
                 next_s = max(next_s + period_s, time.monotonic())
                 if self._client_gone(max(next_s - time.monotonic(), 0.0)):
                     break
