@@ -68,8 +68,9 @@ def _discrete_inputs() -> tuple[DiscreteInput, ...]:
     out = []
     for flag in StatusFlags:
         b = flag.bit_length() - 1
+        meaning = BY_NAME["status_flags"].bits.get(b, "").partition(": ")[2]
         out.append(DiscreteInput(DI_STATUS_BASE + b, str(flag.name), "status_flags", b,
-                                 f"status_flags bit {b}"))
+                                 meaning or f"status_flags bit {b}"))
     for n in range(MAX_TARGETS):
         out.append(DiscreteInput(DI_VALID_BASE + n, f"T{n}_VALID", f"t{n}_flags",
                                  TARGET_FLAG_VALID.bit_length() - 1,
