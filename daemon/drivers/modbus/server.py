@@ -260,7 +260,7 @@ class ModbusServer:
                     self._write_frame(fv)
             elif not self._stale_written and now - self._last_publish_s > self.cfg.stale_after_s:
                 self._stale_written = True
-                self._write_frame(self._stale(self._last_fv))
+                self._write_frame(_stale(self._last_fv))
                 log.warning("modbus: no feature vector for %.2f s: published as stale",
                             self.cfg.stale_after_s)
             if now >= next_stats:
@@ -271,15 +271,6 @@ class ModbusServer:
                 next_rtu_try = now + _RTU_REOPEN_S
                 if self._open_rtu():
                     log.info("modbus: %s reopened", self.cfg.rtu.port)
-
-    @staticmethod
-    def _stale(fv: FeatureVector | None) -> FeatureVector | None:
-        """The vector as published when the daemon stopped publishing: expired, and RUNNING
-        cleared too."""
-        if fv is None:
-            return None
-        fv = fv.as_expired()
-        return dataclasses.replace(fv, flags=fv.flags & ~StatusFlags.RUNNING)
 
     def _context(self, fv: FeatureVector | None) -> rm.Context:
         return rm.Context(fv, self.identity, self.cfg.word_order, self.commands_accepted,
@@ -312,6 +303,15 @@ class ModbusServer:
         assert fl.address == fa.end
         regs = rm.encode_value(fa, ctx.commands_accepted) + rm.encode_value(fl, ctx.last_command)
         self.store.patch(fa.address, regs)
+
+
+def _stale(fv: FeatureVector | None) -> FeatureVector | None:
+    """The vector as published when the daemon stopped publishing: expired, and RUNNING
+    cleared too."""
+    if fv is None:
+        return None
+    fv = fv.as_expired()
+    return dataclasses.replace(fv, flags=fv.flags & ~StatusFlags.RUNNING)
 
 
 # --------------------------------------------------------------------------- the process
