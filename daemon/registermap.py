@@ -19,6 +19,7 @@ from daemon.features import (
     TargetFeatures,
     TargetStatus,
 )
+from daemon.registers import bits
 
 COLUMNS = ("table", "address", "count", "type", "unit", "name", "description")
 
@@ -31,7 +32,7 @@ def as_json() -> dict:
         "addressing": "zero-based protocol addresses",
         "word_order": "32-bit values: ABCD (high word first) by default, CDAB configurable "
         "(modbus.word_order); see identity field word_order",
-        "function_codes": list(rm.SUPPORTED_FUNCTION_CODES),
+        "function_codes": sorted({*rm.SUPPORTED_FUNCTION_CODES, *bits.BIT_FUNCTION_CODES}),
         "max_read_count": rm.MAX_READ_COUNT,
         "mirror": {"from": "input", "to": "holding", "start": 0, "count": rm.READ_BLOCK_COUNT},
         "fields": [f.to_json() for f in rm.FIELDS],
@@ -268,9 +269,10 @@ def as_markdown() -> str:
         "",
         "- **Addresses are zero-based protocol addresses** (the number in the request). A PLC "
         "that counts from 1 (\"30001\", \"40001\") adds 1.",
-        "- **Function codes**: 03 read holding registers, 04 read input registers, 06 write "
-        "single register, 16 write multiple registers. Every other function code is answered "
-        "with exception 01.",
+        "- **Function codes**: 01 read coils, 02 read discrete inputs, 03 read holding "
+        "registers, 04 read input registers, 05 write single coil, 06 write single register, "
+        "15 write multiple coils, 16 write multiple registers. Every other function code is "
+        "answered with exception 01.",
         f"- **Read-only data** lives in input registers 0..{rm.READ_BLOCK_COUNT - 1} (FC04) and "
         "is mirrored read-only at the same addresses in holding registers (FC03) for PLCs "
         "that only read holding registers.",
@@ -384,15 +386,19 @@ def as_markdown() -> str:
         "",
         *_md_table(d0),
         "",
+        *bits.markdown().splitlines(),
+        "",
         "## Exceptions",
         "",
         "| code | when |",
         "|---:|---|",
-        "| 01 | function code other than 03, 04, 06, 16 |",
-        "| 02 | read or write of an unmapped address; write into the read-only mirror; any "
-        "write in read-only mode |",
+        "| 01 | function code other than 01, 02, 03, 04, 05, 06, 15, 16 |",
+        "| 02 | read or write of an unmapped address (registers, bits, coils); write into the "
+        "read-only mirror; any write in read-only mode |",
         "| 03 | written value out of range or NaN, unknown command, no such profile; read of 0 "
-        f"or more than {rm.MAX_READ_COUNT} registers |",
+        f"or more than {rm.MAX_READ_COUNT} registers or 2000 bits; two coils ON in one write; "
+        "a coil value other than 0xFF00 / 0x0000; a request body that does not fit its "
+        "function code |",
         "| 06 | command queue full (retry) |",
         "| 0B | TCP request for another unit id |",
         "",

@@ -63,7 +63,8 @@ DESIRED_STRIDE = 10
 
 #: the largest FC03/FC04 read (Modbus application protocol: 125 registers)
 MAX_READ_COUNT = 125
-#: function codes the server answers; every other one gets exception 01 (illegal function)
+#: the register function codes served (the bit ones are ``bits.BIT_FUNCTION_CODES``); every
+#: other function code gets exception 01 (illegal function)
 SUPPORTED_FUNCTION_CODES: tuple[int, ...] = (3, 4, 6, 16)
 
 FLOAT_CHECK_VALUE = 1234.5  #: a known float32 a PLC reads to verify its word order
