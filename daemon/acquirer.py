@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -77,6 +78,7 @@ class _Pending:
     job: AcquireJob
     what: str  # "seed", "auto" or "reacquire"
     t_submit_s: float
+    job_id: int = 0  # the n-th job submitted (a recording names it: daemon.journal)
 
 
 class Acquisitions:
@@ -93,6 +95,10 @@ class Acquisitions:
         self._thread_pool: Executor | None = None  # meanwhile the process starts
         self._warm: Future[bool] | None = None
         self._pending: list[_Pending] = []
+        #: told ``(event, fields)`` of every job submitted, taken, dropped (a recording's
+        #: journal, ``daemon.journal``, so a replay adopts each result at the same frame)
+        self.on_event: Callable[[str, dict[str, Any]], None] | None = None
+        self._jobs = 0
 
     # ------------------------------------------------------------------ the worker
     def _pool(self) -> Executor:
@@ -146,9 +152,16 @@ class Acquisitions:
             return False
         with stop_signals_blocked():  # a worker process (re)started here inherits the mask
             fut = self._ready_pool().submit(compute_acquisition, job)
+        self._jobs += 1
         self._pending.append(_Pending(fut, job, what, time.monotonic() if now_s is None
-                                      else now_s))
+                                      else now_s, self._jobs))
+        self._tell("acquire_submit", self._pending[-1])
         return True
+
+    def _tell(self, event: str, p: _Pending) -> None:
+        if self.on_event is not None:
+            self.on_event(event, {"job": p.job_id, "what": p.what, "target_id": p.job.target_id,
+                                  "seed_xy": p.job.seed_xy})
 
     def cancel(self, target_id: int | None) -> None:
         """Forget the jobs for ``target_id`` (None: all): it was released meanwhile."""
@@ -180,6 +193,7 @@ class Acquisitions:
                 keep.pop()
                 p.future.cancel()
                 self.dropped += 1
+                self._tell("acquire_dropped", p)
                 log.warning("%s acquisition dropped: not done within its %.0f ms budget",
                             p.what, self.budget_s * 1e3)
         self._pending = keep
@@ -188,6 +202,7 @@ class Acquisitions:
         return len(done)
 
     def _adopt(self, p: _Pending) -> None:
+        self._tell("acquire_taken", p)
         try:
             out = p.future.result()
         except Exception as err:  # a worker that died, or a bug in the pure step: fail safe

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from daemon.errors import SonotrackError
@@ -48,6 +49,8 @@ class AutoAcquirer:
         self.acquisitions = acquisitions
         self.enabled = True
         self._next_s = 0.0
+        #: told ``("auto_in_loop", {})`` of a search run right here (the recording's journal)
+        self.on_event: Callable[[str, dict[str, Any]], None] | None = None
 
     def busy(self) -> bool:
         return self.acquisitions is not None and self.acquisitions.busy("auto")
@@ -71,6 +74,8 @@ class AutoAcquirer:
         """Kept for callers of the thread this used to run (the worker is closed elsewhere)."""
 
     def _acquire(self, image: Any) -> None:
+        if self.on_event is not None:
+            self.on_event("auto_in_loop", {})
         try:
             found = self.pipeline.auto_acquire(image)
         except (SonotrackError, ValueError) as err:

@@ -20,6 +20,7 @@ from daemon.errors import SonotrackError
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("daemon.run", "run the real-time tracking daemon"),
     "replay": ("daemon.replay", "track a video file, image folder or phantom sequence"),
+    "compare": ("daemon.compare", "compare two runs' features (replay output or recording)"),
     "check-config": ("daemon.checkconfig", "validate a configuration, print derived parameters"),
     "devices": ("daemon.devices", "list V4L2 capture devices"),
     "registers": ("daemon.registermap", "print the Modbus register map"),

@@ -36,6 +36,8 @@ class Control:
         self.recorder: Output | None = None
         #: the acquisition worker (``daemon.acquirer.Acquisitions``); None: acquire right here
         self.acquisitions: Any = None
+        #: told every command applied (``daemon.journal.Journal``: the recording's journal)
+        self.journal: Any = None
 
     def handle(self, image: Any) -> None:
         """Apply every queued command (``image``: the last good frame's, for acquisitions);
@@ -45,6 +47,9 @@ class Control:
                 self.apply(c, image)
             except (SonotrackError, ValueError, TypeError) as err:
                 log.warning("command %s refused: %s", type(c).__name__, err)
+                continue
+            if self.journal is not None:
+                self.journal.command(c)
 
     def apply(self, c: cmd.Command, image: Any) -> None:
         if isinstance(c, cmd.AcquireSeed | cmd.AcquireEllipse | cmd.Release):

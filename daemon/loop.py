@@ -23,6 +23,7 @@ from daemon.errors import SonotrackError
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
 from daemon.feed import Feed
 from daemon.frames import Frame
+from daemon.journal import Journal
 from daemon.notify import Notifier
 from daemon.outputs import Fanout
 from daemon.sources import simulated
@@ -73,6 +74,9 @@ class RealTimeLoop:
         if control.acquisitions is None:
             control.acquisitions = self.acquisitions
         self.auto = AutoAcquirer(pipeline, self.acquisitions)
+        self.journal = Journal(control)  # what a replay of a recording needs to know
+        control.journal = self.journal
+        self.acquisitions.on_event = self.auto.on_event = self.journal.note
         self.auto.enabled = settings.loop.auto_acquire
         self.simulated = simulated(settings)  # the source driver's own declaration
         self.reload_failed = False
@@ -154,7 +158,9 @@ class RealTimeLoop:
         in_loop = self.feed.lossless  # no clock to keep: acquire right here, reproducibly
         self.auto.maybe_start(frame.image, t_start_s, in_loop=in_loop)
         if self.auto.busy() and not list(getattr(self.pipeline, "targets", [])):
+            self.journal.tick(False, not in_loop)
             return (), ""  # no target yet: the worker is searching for one
+        self.journal.tick(True, not in_loop)
         if hasattr(self.pipeline, "defer_reacquire"):
             self.pipeline.defer_reacquire = not in_loop
         try:

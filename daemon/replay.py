@@ -1,7 +1,12 @@
-"""``sonotrackd replay``: track a video file, an image folder or a built-in phantom sequence.
+"""``sonotrackd replay``: track a video file, an image folder, a built-in phantom sequence, or
+a recording.
 
 One JSON object per frame and target (JSON lines) on stdout or in ``--out``. Frames are read
-as fast as possible; every frame is processed (no budget), so a replay is deterministic.
+as fast as possible; every frame is processed (no budget), so a replay is deterministic. A
+recording (``run --record DIR``) is replayed as the live loop ran it (``daemon.playback``):
+its settings, its commands and acquisitions at their frames, its budget cut-offs, with full
+precision, so ``sonotrackd compare DIR/frames.jsonl OUT`` finds no difference. With
+``--seed`` or ``--init-ellipse`` its frames are tracked from those instead.
 """
 
 from __future__ import annotations
@@ -14,10 +19,11 @@ from typing import IO, Any
 
 from daemon.argtypes import count, floats
 from daemon.config import SettingsBase as Settings
-from daemon.config import load_settings
+from daemon.config import load_settings, settings_from_dict
 from daemon.errors import SourceError, UsageError
 from daemon.features import FEATURE_FIELDS, TargetFeatures, TargetStatus
 from daemon.frames import Frame, FrameSource
+from daemon.playback import RecordingSource, follow, is_recording, read_meta
 from daemon.sources import build_source, with_input
 from daemon.tracking import TrackingPipeline
 
@@ -32,8 +38,10 @@ def _ellipse(text: str) -> tuple[float, ...]:
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", metavar="INPUT", help="video file, image folder, or phantom:NAME")
-    p.add_argument("--config", metavar="FILE", help="configuration (default: built-in)")
+    p.add_argument("input", metavar="INPUT",
+                   help="video file, image folder, phantom:NAME, or a recording directory")
+    p.add_argument("--config", metavar="FILE",
+                   help="configuration (default: a recording's own, else built-in)")
     g = p.add_mutually_exclusive_group()
     g.add_argument(
         "--seed",
@@ -62,7 +70,9 @@ def open_source(spec: str, settings: Settings) -> FrameSource:
     return src
 
 
-def record(frame: Frame, f: TargetFeatures, proc_ms: float, contour: bool) -> dict[str, Any]:
+def record(frame: Frame, f: TargetFeatures, proc_ms: float, contour: bool,
+           digits: int | None = 6) -> dict[str, Any]:
+    """One output line; ``digits=None``: every value exactly (a recording's replay)."""
     rec: dict[str, Any] = {
         "frame": frame.seq,
         "target": f.target_id,
@@ -70,8 +80,12 @@ def record(frame: Frame, f: TargetFeatures, proc_ms: float, contour: bool) -> di
         "valid": f.valid,
     }
     for k in FEATURE_FIELDS:
-        rec[k] = round(float(getattr(f, k)), 6) if f.valid or f.status == "tracking" else None
+        v = float(getattr(f, k))
+        rec[k] = (v if digits is None else round(v, digits)) \
+            if f.valid or f.status == "tracking" else None
     rec.update(iterations=f.iterations, stop=f.stop, proc_ms=round(proc_ms, 3))
+    if digits is None:
+        rec["quality"] = f.quality
     if f.reason:
         rec["reason"] = f.reason
     if contour:
@@ -134,9 +148,14 @@ def _start(
 ) -> bool:
     h, w = frame.image.shape[:2]
 
+    area = pipeline.tracker.roi(frame.image)
+
     def inside(option: str, x: float, y: float) -> None:
         if not (0 <= x < w and 0 <= y < h):
             raise UsageError(f"{option} {x:g},{y:g}: outside the {w}x{h} px frame")
+        if not area[int(round(y)), int(round(x))]:
+            raise UsageError(f"{option} {x:g},{y:g}: outside the image area (the scan) of "
+                             "the first frame")
 
     if ellipses:
         for cx, cy, a, b, deg in ellipses:
@@ -160,36 +179,75 @@ def _start(
     return pipeline.auto_acquire(frame.image) is not None
 
 
+def follow_recording(directory: str, pipeline: TrackingPipeline, out: IO[str], contour: bool,
+                     max_frames: int | None) -> int:
+    """Replay a recording as the live loop ran it; the number of frames."""
+    n = 0
+    for frame, targets in follow(directory, pipeline, contour, max_frames,
+                                 warn=lambda w: print(f"sonotrackd replay: {w}", file=sys.stderr)):
+        n += 1
+        for f in targets or (TargetFeatures(-1, TargetStatus.ACQUIRING, False,
+                                            reason="no target"),):
+            out.write(json.dumps(record(frame, f, 0.0, contour, digits=None)) + "\n")
+    out.flush()
+    return n
+
+
+def recording_settings(args: argparse.Namespace) -> Settings:
+    """The settings a recording was made with (``--config`` overrides them)."""
+    saved = read_meta(args.input).get("settings")
+    if args.config or not saved:
+        return load_settings(args.config)
+    return settings_from_dict(saved, f"{args.input}/recording.json")
+
+
 def run(args: argparse.Namespace) -> int:
+    if is_recording(args.input):
+        return _run_recording(args)
     settings = load_settings(args.config)
     pipeline = TrackingPipeline(settings)
     source = open_source(args.input, settings)
-    try:
-        if args.out:
+    return _run_source(args, pipeline, source)
+
+
+def _run_recording(args: argparse.Namespace) -> int:
+    settings = recording_settings(args)
+    pipeline = TrackingPipeline(settings)
+    if args.seed or args.init_ellipse:
+        source = RecordingSource(args.input)
+        source.open()
+        return _run_source(args, pipeline, source)
+    with _Output(args.out) as fh:
+        follow_recording(args.input, pipeline, fh, args.contour, args.max_frames)
+    return 0
+
+
+class _Output:
+    """``--out FILE`` or stdout, as a context manager (stdout is not closed)."""
+
+    def __init__(self, path: str | None) -> None:
+        self.path = path
+        self.fh: IO[str] = sys.stdout
+
+    def __enter__(self) -> IO[str]:
+        if self.path:
             try:
-                fh = open(args.out, "w", encoding="utf-8")  # noqa: SIM115
+                self.fh = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
             except OSError as err:
-                raise SourceError(f"{args.out}: cannot write: {err.strerror}") from None
-            with fh:
-                replay(
-                    source,
-                    pipeline,
-                    fh,
-                    args.seed,
-                    args.init_ellipse,
-                    args.contour,
-                    args.max_frames,
-                )
-        else:
-            replay(
-                source,
-                pipeline,
-                sys.stdout,
-                args.seed,
-                args.init_ellipse,
-                args.contour,
-                args.max_frames,
-            )
+                raise SourceError(f"{self.path}: cannot write: {err.strerror}") from None
+        return self.fh
+
+    def __exit__(self, *exc: object) -> None:
+        if self.path:
+            self.fh.close()
+
+
+def _run_source(args: argparse.Namespace, pipeline: TrackingPipeline,
+                source: FrameSource) -> int:
+    try:
+        with _Output(args.out) as fh:
+            replay(source, pipeline, fh, args.seed, args.init_ellipse, args.contour,
+                   args.max_frames)
     finally:
         source.close()
     return 0

@@ -215,12 +215,15 @@ class TrackingPipeline:
 
     # ---------------------------------------------------------------- frames
     def process(
-        self, frame: Frame, budget_s: float | None = None, with_contour: bool = True
+        self, frame: Frame, budget_s: float | None = None, with_contour: bool = True,
+        iteration_limits: dict[int, int] | None = None,
     ) -> tuple[TargetFeatures, ...]:
-        """Track every target in the frame. A bad frame gives invalid targets, never raises."""
+        """Track every target in the frame. A bad frame gives invalid targets, never raises.
+        ``iteration_limits``: targets cut after that many iterations (a replay of a recorded
+        budget cut, see ``MultiTracker.step``)."""
         deadline = None if budget_s is None else time.perf_counter() + budget_s
         try:
-            results = self.tracker.step(frame.image, deadline)
+            results = self.tracker.step(frame.image, deadline, iteration_limits)
         except FrameShapeError as err:
             return tuple(
                 TargetFeatures(tid, TargetStatus.LOST, False, reason=f"bad frame: {err}")

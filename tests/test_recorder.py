@@ -37,7 +37,7 @@ def _lines(directory: Path) -> list[dict]:
 
 
 def test_records_losslessly_and_the_folder_replays_through_the_video_source(tmp_path):
-    rec = Recorder(tmp_path / "rec", max_queue_frames=50)
+    rec = Recorder(tmp_path / "rec", max_queue_frames=50, fmt="png")
     rec.start(None)
     frames = _frames(6)
     targets = truth_targets(0)
@@ -84,12 +84,12 @@ def test_records_losslessly_and_the_folder_replays_through_the_video_source(tmp_
 
 
 def test_a_second_recording_never_overwrites_the_first(tmp_path):
-    first = Recorder(tmp_path, max_queue_frames=10)
+    first = Recorder(tmp_path, max_queue_frames=10, fmt="png")
     first.start(None)
     first.publish_frame(_frames(1)[0], make_fv(0))
     first.stop()
     assert first.join(10.0)
-    second = Recorder(tmp_path, max_queue_frames=10)
+    second = Recorder(tmp_path, max_queue_frames=10, fmt="png")
     second.start(None)
     second.publish_frame(_frames(1, seq0=7)[0], make_fv(7))
     second.stop()
@@ -103,7 +103,7 @@ def test_slow_disk_drops_frames_from_the_recording_without_blocking(tmp_path, ca
     """A burst far faster than PNG writing: the bounded queue overflows and drops; every
     publish returns, and what was written is complete and consistent."""
     caplog.set_level(logging.WARNING, logger="sonotrack.recorder")
-    rec = Recorder(tmp_path / "rec", max_queue_frames=3)
+    rec = Recorder(tmp_path / "rec", max_queue_frames=3, fmt="png")
     rec.start(None)
     frames = _frames(200)
     for fr in frames:
@@ -149,7 +149,7 @@ def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog
     with _tiny_filesystem(tmp_path / "disk") as disk:
         filler = disk / "filler.bin"
         filler.write_bytes(os.urandom(700 * 1024))  # leaves room for one or two frames
-        rec = Recorder(disk / "rec", max_queue_frames=50)
+        rec = Recorder(disk / "rec", max_queue_frames=50, fmt="png")
         rec.start(None)
         frames = _frames(12)
         for fr in frames:  # paced so the queue never fills: drops come from the disk
@@ -186,7 +186,7 @@ def test_full_disk_drops_frames_and_recovers_when_space_returns(tmp_path, caplog
 def test_unwritable_directory_is_one_clear_error(tmp_path):
     blocker = tmp_path / "not-a-dir"
     blocker.write_text("x")
-    rec = Recorder(blocker / "rec", max_queue_frames=5)
+    rec = Recorder(blocker / "rec", max_queue_frames=5, fmt="png")
     with pytest.raises(OutputError) as err:
         rec.start(None)
     msg = str(err.value)
@@ -199,7 +199,7 @@ def test_enospc_on_the_index_drops_the_frames_it_would_orphan(tmp_path):
     d = tmp_path / "rec"
     d.mkdir()
     (d / INDEX_NAME).symlink_to("/dev/full")
-    rec = Recorder(d, max_queue_frames=50)
+    rec = Recorder(d, max_queue_frames=50, fmt="png")
     rec.start(None)
     for fr in _frames(4):
         rec.publish_frame(fr, make_fv(fr.seq))

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -478,8 +479,13 @@ class MultiTracker:
         )
 
     # ------------------------------------------------------------------ tracking
-    def step(self, frame: np.ndarray, deadline_s: float | None = None) -> list[TargetResult]:
-        """Track every target through one frame. Raises FrameShapeError for a bad frame."""
+    def step(self, frame: np.ndarray, deadline_s: float | None = None,
+             iteration_limits: Mapping[int, int] | None = None) -> list[TargetResult]:
+        """Track every target through one frame. Raises FrameShapeError for a bad frame.
+
+        ``iteration_limits`` (target id -> iterations): those targets stop after that many
+        iterations in all (``stop = "budget"``) instead of at the deadline, as a live run's
+        budget cut them: a replay of a recording gives the same contours."""
         check_frame(frame)
         self.timings = Timings()
         roi = self.roi(frame)
@@ -488,10 +494,11 @@ class MultiTracker:
         for i, tid in enumerate(sorted(self._targets)):
             # share what is left of the budget among the targets still to do
             dl = None
-            if deadline_s is not None:
+            limit = None if iteration_limits is None else iteration_limits.get(tid)
+            if deadline_s is not None and limit is None:
                 now = time.perf_counter()
                 dl = now + (deadline_s - now) / (n - i)
-            out.append(self._step_one(self._targets[tid], frame, roi, dl))
+            out.append(self._step_one(self._targets[tid], frame, roi, dl, limit))
         return out
 
     def _window(
@@ -530,7 +537,8 @@ class MultiTracker:
         return bool(depth[(y0 + y1) // 2, (x0 + x1) // 2] > reach)
 
     def _step_one(
-        self, t: _Target, frame: np.ndarray, roi: np.ndarray, deadline_s: float | None
+        self, t: _Target, frame: np.ndarray, roi: np.ndarray, deadline_s: float | None,
+        limit: int | None = None,
     ) -> TargetResult:
         p = self.params
         if t.status == STATUS_LOST:
@@ -558,6 +566,7 @@ class MultiTracker:
         q_placed, area_placed = q, t.area
         iters = p.first_frame_iterations if t.fresh else p.max_iterations
         t_pre = 0.0
+        total = 0  # iterations over the rounds (what ``iterations`` reports)
         for k in range(rounds):
             ta = time.perf_counter()
             if k:
@@ -584,16 +593,20 @@ class MultiTracker:
                 q,
                 field,
                 p.design,
-                max_iterations=iters,
+                max_iterations=iters if limit is None else min(iters, limit - total),
                 tolerance_px=p.tolerance_px,
                 window=p.window,
                 deadline_s=deadline_s,
                 ops=self._ops,
                 relevel_px=None if t.fresh else p.relevel_px,
             )
+            total += res.iterations
+            if limit is not None and total >= limit and res.stop != STOP_CONVERGED:
+                res = replace(res, stop=STOP_BUDGET)  # cut where the recorded budget cut it
             q = res.q
             if res.stop == STOP_BUDGET or not np.isfinite(q).all():
                 break
+        res = replace(res, iterations=total)
         if t.fresh and t.seeded and np.isfinite(q).all():
             # a region found in the image lies on its edges already: a refinement that grows
             # it much has spilled into a touching dark neighbour; keep the region as found
