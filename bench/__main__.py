@@ -20,6 +20,7 @@ BENCHES = {
     "modbus": "bench.modbus_load",
     "viewer": "bench.viewer",
     "stall": "bench.loop_stall",
+    "record": "bench.record_drops",
 }
 
 

@@ -8,13 +8,13 @@ import re
 import subprocess
 import sys
 
-import cv2
 import numpy as np
 from conftest import DaemonProcess
 from http_support import REPO
 
 from daemon.drivers.phantom import render, sequence_length
 from daemon.drivers.recorder import INDEX_NAME, META_NAME
+from daemon.playback import FrameReader
 
 SEQUENCE = "distractor"
 
@@ -26,7 +26,7 @@ def _framed_lines(index) -> int:
     n = 0
     for s in index.read_text().splitlines():
         try:
-            n += bool(json.loads(s)["file"])
+            n += bool(json.loads(s).get("file"))
         except (json.JSONDecodeError, KeyError):
             continue
     return n
@@ -60,13 +60,15 @@ def test_run_records_losslessly_and_replay_reproduces_the_tracking(tmp_path):
     assert re.search(r"recording .*closed: \d+ frames written, 0 dropped", err), err[-2000:]
 
     lines = [json.loads(s) for s in (rec / INDEX_NAME).read_text().splitlines()]
-    framed = [ln for ln in lines if ln["file"]]
+    framed = [ln for ln in lines if ln.get("file")]
     assert len(framed) >= 40  # the run above lasted until 60 were recorded
     meta = json.loads((rec / META_NAME).read_text())
     assert meta["frames_written"] == len(framed) and meta["frames_dropped"] == 0
     n = sequence_length(SEQUENCE)
+    assert meta["frame_format"] == "ffv1" and {ln["file"] for ln in framed} == {"frames_000.mkv"}
+    reader = FrameReader(rec)
     for ln in framed[:: max(len(framed) // 8, 1)]:  # the phantom's frame, bit for bit
-        img = cv2.imread(str(rec / ln["file"]), cv2.IMREAD_UNCHANGED)
+        img = reader.image(ln["file"], ln["index"])
         assert img.dtype == np.uint8 and img.ndim == 2
         assert np.array_equal(img, render(SEQUENCE, ln["seq"] % n, 1)[0]), ln["file"]
 
@@ -97,3 +99,12 @@ def test_run_records_losslessly_and_replay_reproduces_the_tracking(tmp_path):
         )
         compared += 1
     assert compared >= 20
+
+    # replay the recording as the daemon ran it: the same numbers, bit for bit
+    same = tmp_path / "same.jsonl"
+    res = subprocess.run([sys.executable, "-m", "daemon", "replay", str(rec), "--out", str(same)],
+                         cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    res = subprocess.run([sys.executable, "-m", "daemon", "compare", str(rec), str(same)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr

@@ -63,6 +63,8 @@ RETRY_AFTER_ERROR_S = 1.0
 DROP_LOG_EVERY_S = 5.0
 #: the container's nominal frame rate (timing is in the index; the video is just frames)
 VIDEO_FPS = 25.0
+#: frame write times kept for the statistics in recording.json (an hour at 25 fps)
+MAX_TIMINGS = 90_000
 
 _STOP = object()
 
@@ -211,6 +213,7 @@ class Recorder(OutputBase):
         self._events: list[tuple[str, dict[str, Any], str]] = []
         self._tick: dict[str, Any] | None = None
         self._last_seq: int | None = None
+        self._encode_ms: list[float] = []  # per frame, for recording.json (bench/record_drops)
 
     # ------------------------------------------------------------------ Output interface
     def start(self, commands: CommandQueue | None = None) -> None:
@@ -366,8 +369,11 @@ class Recorder(OutputBase):
         seq = frame.seq
         self._flush_events(seq)
         assert self._store is not None
+        t0 = time.perf_counter()
         try:
             name, index = self._store.write(frame.image)
+            if len(self._encode_ms) < MAX_TIMINGS:
+                self._encode_ms.append((time.perf_counter() - t0) * 1e3)
         except OSError as err:
             self._store.broken()
             self.dropped_write_error += 1
@@ -473,6 +479,7 @@ class Recorder(OutputBase):
                 dropped_queue_full=self.dropped_queue_full,
                 dropped_write_error=self.dropped_write_error,
                 events_written=self.events_written,
+                write_ms=_quantiles(self._encode_ms),
             )
         if self.settings is not None:
             meta["settings"] = self.settings
@@ -484,6 +491,15 @@ class Recorder(OutputBase):
         except OSError as err:
             _unlink(tmp)
             log.warning("recording: cannot write %s: %s", path, err.strerror or err)
+
+
+def _quantiles(ms: list[float]) -> dict[str, float] | None:
+    """Median, p99 and max of the frame write times (encoding and writing), in ms."""
+    if not ms:
+        return None
+    v = np.sort(np.asarray(ms))
+    return {"median": float(np.median(v)), "p99": float(v[min(int(0.99 * len(v)), len(v) - 1)]),
+            "max": float(v[-1])}
 
 
 def _finite(obj: Any) -> Any:
