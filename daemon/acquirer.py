@@ -98,6 +98,8 @@ class Acquisitions:
         #: told ``(event, fields)`` of every job submitted, taken, dropped (a recording's
         #: journal, ``daemon.journal``, so a replay adopts each result at the same frame)
         self.on_event: Callable[[str, dict[str, Any]], None] | None = None
+        #: an automatic acquisition is moot once this many targets are tracked
+        self.auto_targets = 1
         self._jobs = 0
 
     # ------------------------------------------------------------------ the worker
@@ -209,8 +211,8 @@ class Acquisitions:
             log.error("%s acquisition failed in the worker: %s: %s", p.what,
                       type(err).__name__, err)
             return
-        if p.what == "auto" and list(self.pipeline.targets):
-            return  # a target was acquired meanwhile (a seed): the search is moot
+        if p.what == "auto" and len(list(self.pipeline.targets)) >= self.auto_targets:
+            return  # targets were acquired meanwhile (a seed): the search is moot
         try:
             r = self.pipeline.adopt(p.job, out)
         except (SonotrackError, ValueError) as err:

@@ -48,6 +48,7 @@ class AutoAcquirer:
         self.pipeline = pipeline
         self.acquisitions = acquisitions
         self.enabled = True
+        self.wanted = 1  # targets to find (``tracking.auto_targets``)
         self._next_s = 0.0
         #: told ``("auto_in_loop", {})`` of a search run right here (the recording's journal)
         self.on_event: Callable[[str, dict[str, Any]], None] | None = None
@@ -59,8 +60,10 @@ class AutoAcquirer:
         """Search on ``image`` if due and no target is tracked (``in_loop``: right here)."""
         if not self.enabled or now_s < self._next_s or self.busy():
             return
-        if list(getattr(self.pipeline, "targets", [])):
+        if len(list(getattr(self.pipeline, "targets", []))) >= self.wanted:
             return
+        if self.acquisitions is not None and self.acquisitions.busy():
+            return  # a seed or a re-acquisition is under way: its region is not yet known
         self._next_s = now_s + AUTO_ACQUIRE_INTERVAL_S
         if in_loop or self.acquisitions is None:
             self._acquire(image)

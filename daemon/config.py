@@ -166,6 +166,47 @@ class TargetConfig(_Section):
     polarity: Literal["dark", "bright"] = "dark"
 
 
+class InitialTarget(_Section):
+    """``[[tracking.initial_targets]]``: a target to acquire on the first frame, given by one
+    of a seed point inside it, an ellipse or a polygon (frame px); its ``name`` is logged
+    with the target id it gets (the ids follow the list's order)."""
+
+    name: str = ""
+    seed: tuple[float, float] | None = None
+    ellipse: tuple[float, float, float, float, float] | None = Field(
+        None, description="centre x, y, semi-axes a, b (px), angle (deg, CCW on screen)")
+    polygon: list[tuple[float, float]] | None = None
+
+    @field_validator("seed", "ellipse", mode="before")
+    @classmethod
+    def _array_as_tuple(cls, value: Any) -> Any:
+        """TOML gives an array; strict validation wants a tuple."""
+        return tuple(value) if isinstance(value, list) else value
+
+    @field_validator("polygon", mode="before")
+    @classmethod
+    def _vertices_as_pairs(cls, value: Any) -> Any:
+        if isinstance(value, list):
+            return [tuple(v) if isinstance(v, list) else v for v in value]
+        return value
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> InitialTarget:
+        given = [k for k in ("seed", "ellipse", "polygon") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of seed, ellipse or polygon"
+                             + (f" (have {', '.join(given)})" if given else ""))
+        if self.ellipse is not None and not (self.ellipse[2] > 0 and self.ellipse[3] > 0):
+            raise ValueError("ellipse: the semi-axes a and b must be above 0 px")
+        if self.polygon is not None and len(self.polygon) < 3:
+            raise ValueError("polygon: at least 3 points")
+        for x, y in ([self.seed] if self.seed else []) + list(self.polygon or []) + (
+                [self.ellipse[:2]] if self.ellipse else []):
+            if x < 0 or y < 0:
+                raise ValueError(f"({x:g}, {y:g}): frame coordinates are 0 or more")
+        return self
+
+
 class TrackingConfig(_Section):
     """Frame-to-frame tracking and loss detection."""
 
@@ -180,6 +221,20 @@ class TrackingConfig(_Section):
     min_quality: float = Field(
         0.5, ge=0, le=1, description="a converged contour is valid only at this quality (0..1)"
     )
+    auto_targets: int = Field(
+        1, ge=1, le=8, description="automatic acquisition finds up to this many targets")
+    initial_targets: list[InitialTarget] = Field(
+        default_factory=list, description="targets acquired on the first frame")
+
+    @model_validator(mode="after")
+    def _targets_fit(self) -> TrackingConfig:
+        if self.auto_targets > self.max_targets:
+            raise ValueError(f"auto_targets = {self.auto_targets}: more than max_targets = "
+                             f"{self.max_targets}")
+        if len(self.initial_targets) > self.max_targets:
+            raise ValueError(f"initial_targets: {len(self.initial_targets)} targets, more than "
+                             f"max_targets = {self.max_targets}")
+        return self
 
 
 # --------------------------------------------------------------------------- daemon sections

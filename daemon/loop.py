@@ -23,6 +23,7 @@ from daemon.errors import SonotrackError
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
 from daemon.feed import Feed
 from daemon.frames import Frame
+from daemon.initialtargets import InitialTargets
 from daemon.journal import Journal
 from daemon.notify import Notifier
 from daemon.outputs import Fanout
@@ -77,6 +78,9 @@ class RealTimeLoop:
         self.journal = Journal(control)  # what a replay of a recording needs to know
         control.journal = self.journal
         self.acquisitions.on_event = self.auto.on_event = self.journal.note
+        self.initial = InitialTargets(list(settings.tracking.initial_targets), pipeline,
+                                      self.acquisitions, self.journal)
+        self._auto_targets(settings)
         self.auto.enabled = settings.loop.auto_acquire
         self.simulated = simulated(settings)  # the source driver's own declaration
         self.reload_failed = False
@@ -100,6 +104,7 @@ class RealTimeLoop:
         the old ones (their mm values may use another calibration): they go not valid."""
         self.settings = settings
         self.auto.enabled = settings.loop.auto_acquire
+        self._auto_targets(settings)
         self.simulated = simulated(settings)
         if self.last_fv is not None:
             self.last_fv = dataclasses.replace(
@@ -156,6 +161,8 @@ class RealTimeLoop:
         if self.control.paused:
             return self._idle_targets(), ""
         in_loop = self.feed.lossless  # no clock to keep: acquire right here, reproducibly
+        if self.initial.pending:
+            self.initial.apply(frame.image)
         self.auto.maybe_start(frame.image, t_start_s, in_loop=in_loop)
         if self.auto.busy() and not list(getattr(self.pipeline, "targets", [])):
             self.journal.tick(False, not in_loop)
@@ -222,6 +229,10 @@ class RealTimeLoop:
             self._was_stale = stale
 
     # ------------------------------------------------------------------ helpers
+    def _auto_targets(self, settings: Settings) -> None:
+        """Automatic acquisition looks for up to ``tracking.auto_targets`` targets."""
+        self.auto.wanted = self.acquisitions.auto_targets = settings.tracking.auto_targets
+
     def _budget_for(self, frame: Frame) -> float:
         """The tracker budget, shortened for a frame that already waited, so that its result
         still comes out within one period of its capture."""

@@ -158,8 +158,9 @@ def frame_of(e: Entry, reader: FrameReader) -> Frame:
 class Follower:
     """Applies a recording's journal to ``pipeline`` frame by frame, as the live loop did."""
 
-    def __init__(self, pipeline: Any) -> None:
+    def __init__(self, pipeline: Any, auto_targets: int = 1) -> None:
         self.pipeline = pipeline
+        self.auto_targets = auto_targets
         self.paused = False
         self.last_image: np.ndarray | None = None
         self._jobs: dict[int, tuple[str, Any, Any]] = {}
@@ -210,6 +211,10 @@ class Follower:
                 self._jobs.pop(int(ev["job"]), None)
             elif kind == "auto_in_loop":
                 self.pipeline.auto_acquire(image)
+            elif kind == "initial_ellipse":
+                self.pipeline.acquire_ellipse(image, *ev["ellipse"], int(ev["target_id"]))
+            elif kind == "initial_polygon":
+                self.pipeline.acquire_polygon(np.asarray(ev["polygon"]), int(ev["target_id"]))
             elif kind == "reload":
                 self.warn("the configuration was reloaded during the recording: the replay "
                           "keeps the settings it started with")
@@ -238,6 +243,8 @@ class Follower:
             job = self.pipeline.seed_job(self.last_image, seed, tid)
         elif what == "auto":
             job = self.pipeline.seed_job(image, None)
+        elif what == "initial":  # on the frame at hand (daemon.initialtargets)
+            job = self.pipeline.seed_job(image, seed, tid)
         else:
             job = self.pipeline.reacquire_job(int(tid), image)
         if job is not None:
@@ -250,7 +257,7 @@ class Follower:
             self.warn(f"acquisition job {job_id} was submitted before the recording began")
             return
         what, job, out = got
-        if what == "auto" and list(self.pipeline.targets):
+        if what == "auto" and len(list(self.pipeline.targets)) >= self.auto_targets:
             return
         with contextlib.suppress(SonotrackError, ValueError):  # refused live too
             self.pipeline.adopt(job, out)
@@ -268,7 +275,7 @@ def follow(directory: str | Path, pipeline: Any, contour: bool = False,
     """Each recorded frame and the targets the replay gives for it; ``warn(text)`` is told
     once of each thing that keeps the replay from the live numbers."""
     reader = FrameReader(directory)
-    f = Follower(pipeline)
+    f = Follower(pipeline, pipeline.settings.tracking.auto_targets)
     n = 0
     try:
         for e in entries(directory):

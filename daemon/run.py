@@ -12,7 +12,9 @@ import signal
 from pathlib import Path
 from typing import Any
 
+from daemon.argtypes import floats
 from daemon.config import REPO_DEFAULT_PATH, load_settings
+from daemon.initialtargets import with_seeds
 from daemon.logsetup import setup_logging
 
 log = logging.getLogger("sonotrack.service")
@@ -26,6 +28,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--record", metavar="DIR", help="record the frames and features into DIR from the start"
     )
+    parser.add_argument(
+        "--seed", action="append", metavar="X,Y", type=floats(2, "--seed"),
+        help="acquire a target at this point (frame px) on the first frame; repeat for "
+             "several (they replace [[tracking.initial_targets]])",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.config) if args.config else (
         REPO_DEFAULT_PATH if REPO_DEFAULT_PATH.exists() else None
     )
-    settings = load_settings(path)
+    settings = with_seeds(load_settings(path), getattr(args, "seed", None))
     setup_logging(settings.logging.level)
     service = Service(settings, config_path=path, record_dir=args.record)
 

@@ -167,6 +167,12 @@ class TrackingPipeline:
         tid = self.tracker.acquire_ellipse(cx_px, cy_px, a_px, b_px, theta_deg, target_id)
         return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
 
+    def acquire_polygon(self, polygon: np.ndarray, target_id: int | None = None
+                        ) -> TargetFeatures:
+        """A target from a polygon (frame px), e.g. a configured initial target."""
+        tid = self.tracker.acquire_polygon(polygon, target_id)
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
+
     def auto_acquire(self, image: np.ndarray) -> TargetFeatures | None:
         """The darkest plausible region nearest the image centre; None when none is found."""
         tid, acq = self.tracker.acquire_seed(image, None)
