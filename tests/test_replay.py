@@ -144,3 +144,12 @@ def test_check_config_prints_derived_parameters_and_poles() -> None:
     assert r.returncode == 0, r.stderr
     for word in ("gamma", "k1", "k2", "k3", "dt", "poles", "alpha = 0.0027"):
         assert word in r.stdout
+
+
+def test_a_seed_outside_the_image_area_is_an_input_error() -> None:
+    r = sonotrackd("replay", "phantom:lateral", "--max-frames", "3", "--seed", "10,10")
+    assert r.returncode == 2 and r.stdout == ""
+    (line,) = r.stderr.strip().splitlines()
+    assert "--seed 10,10" in line and "outside the image area" in line
+    r = sonotrackd("replay", "phantom:lateral", "--max-frames", "3", "--seed", "320,240")
+    assert r.returncode == 0, r.stderr

@@ -1,4 +1,5 @@
-"""A live run recorded with acquisitions (automatic, seeds, an ellipse), releases, a pause and
+"""A live run recorded with acquisitions (initial targets, automatic ones up to
+``tracking.auto_targets``, seeds, an ellipse), releases, a pause and
 budget cut-offs replays to the same features, bit for bit (``sonotrackd replay DIR`` then
 ``sonotrackd compare``), and ``compare`` says where two runs differ."""
 
@@ -44,6 +45,9 @@ def record_live_run(directory: Path, fmt: str) -> list[dict]:
         "feature_log": {"enabled": False}, "http": {"enabled": False},
         "modbus": {"tcp": {"enabled": False}}, "record": {"format": fmt},
         "source": {"phantom": {"sequence": "distractor"}}, "loop": {"budget_ms": 2.0},
+        "tracking": {"auto_targets": 2, "initial_targets": [
+            {"name": "seeded", "seed": [235.0, 235.0]},
+            {"name": "drawn", "polygon": [[362, 210], [422, 210], [422, 260], [362, 260]]}]},
     }, "test")
     svc = Service(s, record_dir=str(directory))
     plan = dict(PLAN)
@@ -70,7 +74,8 @@ def test_a_recorded_run_replays_to_the_same_numbers_bit_for_bit(tmp_path: Path, 
     framed = [ln for ln in lines if ln.get("file")]
     assert len(framed) >= FRAMES - 5
     kinds = {(e["event"], e.get("what") or e.get("type")) for e in events}
-    assert {("acquire_submit", "auto"), ("acquire_taken", "auto"), ("acquire_submit", "seed"),
+    assert {("acquire_submit", "initial"), ("initial_polygon", None),
+            ("acquire_submit", "auto"), ("acquire_taken", "auto"), ("acquire_submit", "seed"),
             ("command", "Release"), ("command", "Pause"), ("command", "AcquireEllipse")} <= kinds
     # results are taken between ticks, after the frame they were asked on
     submitted = {e["job"]: e["frame"] for e in events if e["event"] == "acquire_submit"}
