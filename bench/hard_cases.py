@@ -19,18 +19,18 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from bench.samples import pymust_dir
 from daemon.config import Settings
 from daemon.drivers.phantom import HARD_CASES, render, sequence_length
 from daemon.features import TargetStatus
 from daemon.frames import Frame
 from daemon.tracking import TrackingPipeline
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLES = pymust_dir()
 # the pymust samples, one target at a time: label -> (sample, target index)
 SAMPLE_CASES = {
     "sample01_irregular": ("sample01_irregular", 0),

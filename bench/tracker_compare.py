@@ -13,11 +13,11 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from bench.samples import pymust_dir
 from daemon.config import Settings
 from daemon.drivers.phantom import render, sequence_length
 from daemon.frames import Frame
@@ -25,7 +25,7 @@ from daemon.tracker.descriptors import to_points
 from daemon.tracking import TrackingPipeline
 
 PHANTOM = ("lateral", "tilt", "contraction", "distractor")
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLES = pymust_dir()
 
 Truth = tuple[float, float, float, np.ndarray]  # cx_px, cy_px, area_px, boundary (M, 2)
 Outline = tuple[float, float, float, np.ndarray]  # area_px, cx_px, cy_px, contour (N, 2)

@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from conftest import wait_until
+from sample_data import PYMUST
 
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
 from daemon.frames import Frame
@@ -37,7 +38,7 @@ SAMPLE = "sample02_two_targets"
 
 
 def sample_dir() -> Path:
-    return shared_dir() / "data" / "pymust_sample" / SAMPLE
+    return PYMUST / SAMPLE  # the shared copy, or the trimmed one in tests/data
 
 
 def sample_image() -> np.ndarray:

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.config import Settings
 from daemon.drivers import phantom as ph
@@ -27,7 +27,7 @@ from daemon.tracker.imagearea import fill_holes, image_area
 from daemon.tracker.moments import features
 from daemon.tracking import TrackingPipeline, track_params
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLES = PYMUST
 PARAMS = track_params(Settings())
 
 

@@ -15,13 +15,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.cli import main
 from daemon.config import REPO_DEFAULT_PATH, load_settings
 from tools.nwire_phantom import PhantomSpec, render
 
 ROOT = Path(__file__).resolve().parent.parent
-PYMUST_FRAME = Path("/work/shared/data/pymust_sample/sample02_two_targets/frame_0000.png")
+PYMUST_FRAME = PYMUST / "sample02_two_targets" / "frame_0000.png"
 JSON_KEYS = {
     "sx_mm_per_px", "sy_mm_per_px", "sx_sigma", "sy_sigma", "dots_used", "dots_rejected",
     "distances_used", "distances_rejected", "written",

@@ -5,11 +5,11 @@ from __future__ import annotations
 import itertools
 import json
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.errors import CalibrationError
 from tools.nwire import (
@@ -25,7 +25,6 @@ from tools.nwire import (
 )
 from tools.nwire_phantom import PhantomSpec, render
 
-PYMUST = Path("/work/shared/data/pymust_sample")
 ACCURACY = {"horizontal": 0.01, "vertical": 0.01, "diagonal": 0.02}
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import threading
@@ -11,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import wait_until
+from sample_data import PYMUST
 
 from daemon.capture import CaptureThread, LatestFrameSlot, SourceState
 from daemon.drivers.phantom import PhantomSource
 from daemon.drivers.video import VideoSource
 from daemon.frames import Frame
 
-SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample" / \
-    "sample01_irregular.avi"
+SAMPLE = PYMUST / "sample01_irregular.avi"
 
 
 def frame(seq: int) -> Frame:
@@ -91,7 +92,8 @@ def test_lossless_capture_delivers_every_frame_of_a_file() -> None:
             continue
         seqs.append(f.seq)
         time.sleep(0.005)
-    assert seqs == list(range(28)) and slot.dropped == 0
+    n = json.loads((PYMUST / "sample01_irregular" / "truth.json").read_text())["n_frames"]
+    assert seqs == list(range(n)) and slot.dropped == 0
     assert cap.stop(1.0)
 
 

@@ -6,18 +6,18 @@ import dataclasses
 import json
 import math
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.drivers import phantom as ph
 from daemon.drivers.phantom import PhantomSource, TargetTruth, render, sequence_length
 from daemon.errors import SourceError
 from daemon.frames import Frame
 
-SAMPLE_DIR = Path("/work/shared/data/pymust_sample")
+SAMPLE_DIR = PYMUST
 BOX = (ph.BMODE_X0_PX, ph.BMODE_Y0_PX, ph.BMODE_X1_PX, ph.BMODE_Y1_PX)
 ALL = list(ph.SEQUENCES)
 

@@ -10,11 +10,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.drivers.phantom import render
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLES = REPO.parent / "shared" / "data" / "pymust_sample"
+SAMPLES = PYMUST
 KEYS = {
     "frame",
     "target",

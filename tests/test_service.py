@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon import commands as cmd
 from daemon.config import Settings, settings_from_dict
@@ -26,7 +27,7 @@ from daemon.outputs import OutputBase, _load, build_outputs
 from daemon.service import Service, build_source
 from daemon.tracking import TrackingPipeline
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLES = PYMUST
 PERIOD_MS = 40.0
 
 

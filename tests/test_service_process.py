@@ -16,9 +16,10 @@ from pathlib import Path
 
 import pytest
 from conftest import START_TIMEOUT_S, DaemonProcess, wait_until
+from sample_data import PYMUST
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLE = REPO.parent / "shared" / "data" / "pymust_sample" / "sample01_irregular.avi"
+SAMPLE = PYMUST / "sample01_irregular.avi"
 
 
 PHANTOM = '[source.phantom]\nsequence = "lateral"\n'

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.config import Settings
 from daemon.drivers.phantom import SEQUENCES, render, sequence_length
@@ -15,7 +15,7 @@ from daemon.features import TargetStatus
 from daemon.frames import Frame
 from daemon.tracking import TrackingPipeline
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
+SAMPLES = PYMUST
 
 
 def angle_diff(a: float, b: float) -> float:

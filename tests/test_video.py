@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from sample_data import PYMUST
 
 from daemon.drivers.video import VideoSource
 from daemon.errors import SourceError
 
-SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "pymust_sample"
-N_FRAMES = 28
+SAMPLES = PYMUST
+N_FRAMES = json.loads((SAMPLES / "sample01_irregular" / "truth.json").read_text())["n_frames"]
 
 
 @pytest.fixture(scope="module")
