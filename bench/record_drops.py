@@ -56,7 +56,7 @@ def record(work: Path, fmt: str) -> dict:
     proc.wait(60)
     meta = json.loads((rec / "recording.json").read_text())
     lines = [json.loads(s) for s in index.read_text().splitlines() if s.strip()]
-    framed = [ln for ln in lines if ln.get("file")]
+    framed = [ln for ln in lines if "features" in ln and ln.get("file")]
     published = sum(1 for ln in lines if "features" in ln and ln["features"]["proc_ms"] > 0)
     size = sum(p.stat().st_size for p in rec.iterdir() if p.name.startswith("frame"))
     return {

@@ -9,11 +9,17 @@ running recording (an output with ``record_event``), which writes them with the 
 applied to (``daemon.drivers.recorder``); ``daemon.playback`` replays them.
 
 Nothing is noted while no recording runs (a note costs one attribute look-up then).
+
+A recording started while targets are tracked (the page's button, the StartRecording
+command) begins with a ``state`` note: the tracker's state, the pause and profile, and the
+acquisition jobs under way, pickled (``snapshot``); the replay restores it with an unpickler
+that admits only the tracker's own classes and numpy arrays (``daemon.playback``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from typing import Any
 
 from daemon import commands as cmd
@@ -52,8 +58,10 @@ class Journal:
             hook(event, fields)
 
     def command(self, c: cmd.Command) -> None:
-        """A command the loop has just applied."""
-        if self.active:
+        """A command the loop has just applied (a recording just started: its state)."""
+        if isinstance(c, cmd.StartRecording) and self.active:
+            self.note("state", {"blob": snapshot(self.control)})
+        elif self.active:
             self.note("command", command_fields(c))
 
     def tick(self, tracked: bool, deferred: bool) -> None:
@@ -61,3 +69,21 @@ class Journal:
         the worker (``deferred``) or in the step."""
         if self.active:
             self.note("tick", {"tracked": tracked, "deferred": deferred})
+
+
+def snapshot(control: Any) -> bytes:
+    """What the tracking holds now, for a replay of a recording that starts here."""
+    pipeline = control.pipeline
+    tracker = getattr(pipeline, "tracker", None)
+    acq = control.acquisitions
+    jobs = [(p.job_id, p.what, p.job) for p in getattr(acq, "_pending", [])]
+    state = {
+        "targets": getattr(tracker, "_targets", {}),
+        "roi": getattr(tracker, "_roi", None),
+        "reacquire_wanted": set(getattr(tracker, "reacquire_wanted", ())),
+        "image_origin": getattr(pipeline, "_image_origin", (0.0, 0.0)),
+        "profile": getattr(pipeline, "profile", None),
+        "paused": bool(control.paused),
+        "jobs": jobs,
+    }
+    return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)

@@ -8,15 +8,22 @@ journal is followed: a job is computed at once on the frame it was submitted wit
 adopted at the frame the live loop took its result; a target the live budget cut after N
 iterations is cut after N iterations again (``MultiTracker.step(iteration_limits=...)``).
 
+A recording started while targets were tracked begins with the tracker's state (a ``state``
+note and its pickle, ``daemon.journal.snapshot``), restored here with an unpickler that admits
+only the tracker's classes, numpy arrays and plain containers.
+
 What a replay cannot reproduce it says, once, on stderr: frames dropped from the recording,
-a recording begun with targets already tracked, a configuration reloaded during it.
+a recording begun with targets already tracked but no state saved, a configuration reloaded
+during it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import logging
+import pickle
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +38,7 @@ from daemon.features import StatusFlags, TargetFeatures, TargetStatus
 from daemon.frames import Frame
 from daemon.journal import command_from
 from daemon.status import invalid
-from daemon.tracker.tracker import compute_acquisition
+from daemon.tracker.tracker import area_depth, compute_acquisition
 
 log = logging.getLogger("sonotrack.replay")
 
@@ -158,8 +165,10 @@ def frame_of(e: Entry, reader: FrameReader) -> Frame:
 class Follower:
     """Applies a recording's journal to ``pipeline`` frame by frame, as the live loop did."""
 
-    def __init__(self, pipeline: Any, auto_targets: int = 1) -> None:
+    def __init__(self, pipeline: Any, auto_targets: int = 1,
+                 directory: str | Path = ".") -> None:
         self.pipeline = pipeline
+        self.directory = Path(directory)
         self.auto_targets = auto_targets
         self.paused = False
         self.last_image: np.ndarray | None = None
@@ -215,6 +224,10 @@ class Follower:
                 self.pipeline.acquire_ellipse(image, *ev["ellipse"], int(ev["target_id"]))
             elif kind == "initial_polygon":
                 self.pipeline.acquire_polygon(np.asarray(ev["polygon"]), int(ev["target_id"]))
+            elif kind == "state":
+                if not ev.get("file"):
+                    raise ValueError("the tracker's state was not saved")
+                restore(self, load_state(self.directory / ev["file"]))
             elif kind == "reload":
                 self.warn("the configuration was reloaded during the recording: the replay "
                           "keeps the settings it started with")
@@ -263,6 +276,54 @@ class Follower:
             self.pipeline.adopt(job, out)
 
 
+#: what a saved state may hold: the tracker's own classes, numpy arrays, plain containers
+_SAFE_MODULES = ("daemon.tracker.",)
+_SAFE_GLOBALS = {
+    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "slice"),
+    ("builtins", "complex"), ("copyreg", "_reconstructor"), ("copyreg", "__newobj__"),
+    ("builtins", "object"), ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
+}
+
+
+class _StateUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _SAFE_GLOBALS or module.startswith(_SAFE_MODULES):
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"{module}.{name} is not tracker state")
+
+
+def load_state(path: Path) -> dict[str, Any]:
+    """A saved tracker state (SourceError when unreadable or holding anything else)."""
+    try:
+        state = _StateUnpickler(io.BytesIO(path.read_bytes())).load()
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as err:
+        raise SourceError(f"{path}: not a tracker state: {err}") from None
+    if not isinstance(state, dict):
+        raise SourceError(f"{path}: not a tracker state")
+    return state
+
+
+def restore(follower: Follower, state: dict[str, Any]) -> None:
+    """Put the saved state into the follower's pipeline (as the live one was then)."""
+    p = follower.pipeline
+    t = p.tracker
+    t._targets = dict(state.get("targets") or {})
+    roi = state.get("roi")
+    if roi is not None:
+        t._roi, t._roi_depth, t._roi_shape = roi, area_depth(roi), roi.shape
+        p._roi_seen = roi
+    t.reacquire_wanted = set(state.get("reacquire_wanted") or ())
+    p._image_origin = tuple(state.get("image_origin") or (0.0, 0.0))
+    if state.get("profile"):
+        p.select_profile(state["profile"])
+    follower.paused = bool(state.get("paused"))
+    for job_id, what, job in state.get("jobs") or ():
+        follower._jobs[int(job_id)] = (what, job, compute_acquisition(job))
+
+
 def budget_limits(live: dict[str, Any]) -> dict[int, int]:
     """The targets the live budget cut, with the iterations they had: the replay's limits."""
     return {int(t["target_id"]): int(t.get("iterations") or 0)
@@ -275,7 +336,7 @@ def follow(directory: str | Path, pipeline: Any, contour: bool = False,
     """Each recorded frame and the targets the replay gives for it; ``warn(text)`` is told
     once of each thing that keeps the replay from the live numbers."""
     reader = FrameReader(directory)
-    f = Follower(pipeline, pipeline.settings.tracking.auto_targets)
+    f = Follower(pipeline, pipeline.settings.tracking.auto_targets, directory)
     n = 0
     try:
         for e in entries(directory):

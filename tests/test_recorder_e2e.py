@@ -60,7 +60,7 @@ def test_run_records_losslessly_and_replay_reproduces_the_tracking(tmp_path):
     assert re.search(r"recording .*closed: \d+ frames written, 0 dropped", err), err[-2000:]
 
     lines = [json.loads(s) for s in (rec / INDEX_NAME).read_text().splitlines()]
-    framed = [ln for ln in lines if ln.get("file")]
+    framed = [ln for ln in lines if "features" in ln and ln.get("file")]
     assert len(framed) >= 40  # the run above lasted until 60 were recorded
     meta = json.loads((rec / META_NAME).read_text())
     assert meta["frames_written"] == len(framed) and meta["frames_dropped"] == 0

@@ -38,9 +38,10 @@ def sonotrackd(*args: str) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=300, cwd=REPO)
 
 
-def record_live_run(directory: Path, fmt: str) -> list[dict]:
+def record_live_run(directory: Path, fmt: str, start_at: int = 0) -> list[dict]:
     """The real service on the phantom at 25 fps with a 2 ms tracker budget (fresh contours
-    are cut by it), recording from the start; the commands of PLAN at their frames."""
+    are cut by it), recording from the start (or from frame ``start_at``, by the command the
+    page's button sends); the commands of PLAN at their frames."""
     s = settings_from_dict({
         "feature_log": {"enabled": False}, "http": {"enabled": False},
         "modbus": {"tcp": {"enabled": False}}, "record": {"format": fmt},
@@ -49,14 +50,17 @@ def record_live_run(directory: Path, fmt: str) -> list[dict]:
             {"name": "seeded", "seed": [235.0, 235.0]},
             {"name": "drawn", "polygon": [[362, 210], [422, 210], [422, 260], [362, 260]]}]},
     }, "test")
-    svc = Service(s, record_dir=str(directory))
+    svc = Service(s, record_dir=None if start_at else str(directory))
     plan = dict(PLAN)
+    if start_at:
+        plan[start_at] = cmd.StartRecording(str(directory))
     svc.start()
     rec = svc.control.recorder
     try:
         t_end = time.monotonic() + 120.0
         while time.monotonic() < t_end and svc.watchdog.frames < FRAMES:
             svc.tick()
+            rec = rec or svc.control.recorder
             if svc.watchdog.frames in plan:
                 assert svc.commands.submit(plan.pop(svc.watchdog.frames))
     finally:
@@ -71,7 +75,7 @@ def test_a_recorded_run_replays_to_the_same_numbers_bit_for_bit(tmp_path: Path, 
     rec = tmp_path / "rec"
     lines = record_live_run(rec, fmt)
     events = [ln for ln in lines if "event" in ln]
-    framed = [ln for ln in lines if ln.get("file")]
+    framed = [ln for ln in lines if "features" in ln and ln.get("file")]
     assert len(framed) >= FRAMES - 5
     kinds = {(e["event"], e.get("what") or e.get("type")) for e in events}
     assert {("acquire_submit", "initial"), ("initial_polygon", None),
@@ -108,3 +112,21 @@ def test_a_recorded_run_replays_to_the_same_numbers_bit_for_bit(tmp_path: Path, 
     row = next(ln.split() for ln in c.stdout.splitlines() if ln.startswith("cx_px"))
     assert float(row[1]) == pytest.approx(1e-7, rel=1e-3) and row[3] == "1"
     assert sonotrackd("compare", str(rec), str(bent), "--tolerance", "cx_px=1e-6").returncode == 0
+
+
+def test_a_recording_started_while_tracking_replays_bit_for_bit(tmp_path: Path) -> None:
+    """Started by the StartRecording command (the page's button) at frame 25, with targets
+    tracked: the tracker's state comes first, and the replay starts from it."""
+    rec = tmp_path / "rec"
+    lines = record_live_run(rec, "ffv1", start_at=25)
+    first = next(ln for ln in lines if "features" in ln and ln.get("file"))
+    assert first["features"]["targets"], "no target was tracked when the recording began"
+    state = next(ln for ln in lines if ln.get("event") == "state")
+    assert (rec / state["file"]).is_file()
+    out = tmp_path / "replay.jsonl"
+    r = sonotrackd("replay", str(rec), "--out", str(out))
+    assert r.returncode == 0 and "not replayed" not in r.stderr, r.stderr[-2000:]
+    c = sonotrackd("compare", str(rec), str(out))
+    assert c.returncode == 0, c.stdout + c.stderr
+    framed = [ln for ln in lines if "features" in ln and ln.get("file")]
+    assert int(c.stdout.split()[0]) >= len(framed)

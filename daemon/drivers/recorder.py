@@ -339,6 +339,8 @@ class Recorder(OutputBase):
     def _handle(self, item: tuple[Any, Any]) -> None:
         head, body = item
         if isinstance(head, str):  # a journal note
+            if "blob" in body:  # bytes (the tracker's state): a file of their own
+                body = self._blob(head, body)
             if head == "tick":
                 self._tick = body
             else:
@@ -412,6 +414,17 @@ class Recorder(OutputBase):
         if not ok and frame is None:
             self.lines_lost += 1
         return ok
+
+    def _blob(self, name: str, body: dict[str, Any]) -> dict[str, Any]:
+        fields = {k: v for k, v in body.items() if k != "blob"}
+        path = self.directory / f"{name}-{self.events_written:06d}.pickle"
+        try:
+            path.write_bytes(body["blob"])
+            fields["file"] = path.name
+        except OSError as err:
+            self.last_error = f"{path.name}: {err.strerror or err}"
+            fields["file"] = None
+        return fields
 
     def _flush_events(self, seq: int | None) -> None:
         """Write the journal notes that applied to the frame ``seq`` (None: at the end)."""
