@@ -21,6 +21,7 @@ from daemon.drivers.recorder import INDEX_NAME, META_NAME, Recorder
 from daemon.drivers.video import VideoSource
 from daemon.errors import OutputError
 from daemon.frames import Frame
+from daemon.playback import FrameReader
 
 
 def _frames(n: int, seq0: int = 0, t0_s: float = 100.0) -> list[Frame]:
@@ -209,3 +210,54 @@ def test_enospc_on_the_index_drops_the_frames_it_would_orphan(tmp_path):
     assert rec.frames_written == 0 and rec.frames_dropped == 4
     assert "No space left on device" in rec.last_error
     assert not list(d.glob("frame_*")) and not list(d.glob("*.part"))
+
+
+def test_ffv1_segments_keep_every_frame_exactly_with_the_journal_at_its_frame(tmp_path):
+    rec = Recorder(tmp_path / "rec", max_queue_frames=50)  # the default format: FFV1
+    rec.start(None)
+    frames = _frames(4, seq0=10)
+    frames[2] = Frame(frames[2].image, seq=14, t_capture_s=frames[2].t_capture_s)  # 2 lost
+    frames[3] = Frame(frames[3].image[:240, :320].copy(), seq=15, t_capture_s=200.0)  # resized
+    targets = truth_targets(0)
+    rec.record_event("command", {"type": "Pause", "args": {}})
+    rec.publish_frame(frames[0], make_fv(frames[0].seq, targets))
+    rec.record_event("acquire_submit", {"job": 1, "what": "auto"})
+    rec.record_event("tick", {"tracked": True, "deferred": True})
+    rec.record_event("acquire_submit", {"job": 2, "what": "reacquire"})
+    for fr in frames[1:]:
+        rec.publish_frame(fr, make_fv(fr.seq, targets))
+    rec.record_event("acquire_taken", {"job": 1})  # after the last frame: frame null
+    rec.stop()
+    assert rec.join(10.0)
+
+    lines = _lines(rec.directory)
+    events = [(ln["event"], ln["frame"], ln["phase"]) for ln in lines if "event" in ln]
+    assert events == [("command", 10, "before"), ("acquire_submit", 11, "before"),
+                      ("acquire_submit", 11, "after"), ("acquire_taken", None, "before")]
+    framed = [ln for ln in lines if "features" in ln]
+    assert [(ln["file"], ln["index"]) for ln in framed] == [
+        ("frames_000.mkv", 0), ("frames_000.mkv", 1), ("frames_000.mkv", 2), ("frames_001.mkv", 0)]
+    assert [ln["gap"] for ln in framed] == [0, 0, 2, 0]
+    assert [ln["tick"] for ln in framed] == [None, {"tracked": True, "deferred": True}, None, None]
+    reader = FrameReader(rec.directory)
+    for ln, fr in zip(framed, frames, strict=True):  # bit for bit, through OpenCV's decoder
+        assert np.array_equal(reader.image(ln["file"], ln["index"]), fr.image)
+    reader.close()
+    meta = json.loads((rec.directory / META_NAME).read_text())
+    assert meta["frame_format"] == "ffv1" and meta["frames_written"] == 4
+    assert meta["events_written"] == 4 and meta["write_ms"]["median"] > 0
+
+
+def test_journal_events_are_never_dropped_when_frames_are(tmp_path):
+    rec = Recorder(tmp_path / "rec", max_queue_frames=1, fmt="png")
+    rec.start(None)
+    frames = _frames(30)
+    for i, fr in enumerate(frames):  # faster than PNG encoding: frames are dropped
+        rec.record_event("command", {"type": "Release", "args": {"target_id": i}})
+        rec.publish_frame(fr, make_fv(fr.seq, truth_targets(0)))
+    rec.stop()
+    assert rec.join(30.0)
+    lines = _lines(rec.directory)
+    released = [ln["args"]["target_id"] for ln in lines if ln.get("event") == "command"]
+    assert released == list(range(30))
+    assert rec.frames_dropped > 0 and rec.frames_written + rec.frames_dropped == 30

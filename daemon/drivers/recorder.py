@@ -65,6 +65,8 @@ DROP_LOG_EVERY_S = 5.0
 VIDEO_FPS = 25.0
 #: frame write times kept for the statistics in recording.json (an hour at 25 fps)
 MAX_TIMINGS = 90_000
+#: heartbeat lines that may wait per frame slot of the queue
+LINES_PER_FRAME_SLOT = 4
 
 _STOP = object()
 
@@ -192,6 +194,8 @@ class Recorder(OutputBase):
         self.format, self.container, self.settings = fmt, container, settings
         self._q: queue.Queue[Any] = queue.Queue()  # frames bounded by _slots, events never
         self._slots = threading.Semaphore(max_queue_frames)
+        #: heartbeat lines waiting at most (a hung disk must not grow the queue for ever)
+        self._line_slots = threading.Semaphore(LINES_PER_FRAME_SLOT * max_queue_frames)
         self._store: PngStore | VideoStore | None = None
         self._thread: threading.Thread | None = None
         self._active = False
@@ -202,6 +206,7 @@ class Recorder(OutputBase):
         self.dropped_write_error = 0  # counted by the writer thread only
         self.lines_written = 0
         self.lines_lost = 0
+        self.lines_dropped_queue_full = 0  # heartbeat lines, counted by the loop's thread
         self.events_written = 0
         self.last_error = ""
         self._last_drop_log_s = 0.0
@@ -259,8 +264,12 @@ class Recorder(OutputBase):
         if fv is self._last_fv:
             return
         self._last_fv = fv
-        if self._active:
-            self._q.put_nowait((None, fv))
+        if not self._active:
+            return
+        if not self._line_slots.acquire(blocking=False):
+            self.lines_dropped_queue_full += 1
+            return
+        self._q.put_nowait((None, fv))
 
     def record_event(self, name: str, fields: dict[str, Any]) -> None:
         """A journal note (``daemon.journal``), written with the frame it applies to."""
@@ -353,8 +362,7 @@ class Recorder(OutputBase):
             self.last_error = f"{type(err).__name__}: {err}"
             log.exception("recording: frame not written")
         finally:
-            if head is not None:
-                self._slots.release()
+            (self._slots if head is not None else self._line_slots).release()
 
     def _write(self, frame: Frame | None, fv: FeatureVector) -> None:
         now = time.monotonic()
@@ -492,6 +500,7 @@ class Recorder(OutputBase):
                 dropped_queue_full=self.dropped_queue_full,
                 dropped_write_error=self.dropped_write_error,
                 events_written=self.events_written,
+                lines_dropped=self.lines_lost + self.lines_dropped_queue_full,
                 write_ms=_quantiles(self._encode_ms),
             )
         if self.settings is not None:
