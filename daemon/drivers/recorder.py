@@ -276,6 +276,11 @@ class Recorder(OutputBase):
         if self._active:
             self._q.put_nowait((name, dict(fields)))
 
+    def event(self, name: str, fields: dict[str, Any]) -> None:
+        """A reload during the recording is noted: its replay keeps the first settings."""
+        if name == "reload":
+            self.record_event("reload", fields)
+
     def stop(self) -> None:
         """Stop taking frames; the writer finishes what is queued in the background (use
         ``join`` to wait). Idempotent; never blocks the caller."""
