@@ -189,9 +189,10 @@ def test_replay_option_values(args: list[str], needle: str) -> None:
 
 
 def test_replay_seed_that_finds_nothing_is_said_once(tmp_path: Path) -> None:
-    r = sonotrackd("replay", "phantom:lateral", "--seed", "3,3", "--max-frames", "4")
+    # inside the scan (a seed outside it is an input error: test_replay.py)
+    r = sonotrackd("replay", "phantom:lateral", "--seed", "200,400", "--max-frames", "4")
     assert r.returncode == 0, r.stderr
-    said = [ln for ln in r.stderr.splitlines() if "seed (3, 3)" in ln]
+    said = [ln for ln in r.stderr.splitlines() if "seed (200, 400)" in ln]
     assert len(said) == 1 and "not acquired" in said[0], r.stderr
     assert len(r.stdout.splitlines()) == 4  # the frames are still reported
 
