@@ -72,7 +72,7 @@ def daemon(tmp_path):
         "[http]\nport = 0\n"
         "[modbus.tcp]\nenabled = false\n"
         f'[feature_log]\ndirectory = "{tmp_path / "features"}"\n'
-        f'[record]\ndirectory = "{tmp_path / "recordings"}"\n'
+        f'[record]\nformat = "png"\ndirectory = "{tmp_path / "recordings"}"\n'
     )
     d = Daemon(cfg)
     d.record_dir = tmp_path / "recordings"
