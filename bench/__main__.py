@@ -23,6 +23,7 @@ BENCHES = {
     "stall": "bench.loop_stall",
     "v4l2": "bench.v4l2_latency",
     "servo": "bench.servo",
+    "record": "bench.record_drops",
 }
 
 

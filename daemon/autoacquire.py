@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from daemon.errors import SonotrackError
@@ -47,7 +48,10 @@ class AutoAcquirer:
         self.pipeline = pipeline
         self.acquisitions = acquisitions
         self.enabled = True
+        self.wanted = 1  # targets to find (``tracking.auto_targets``)
         self._next_s = 0.0
+        #: told ``("auto_in_loop", {})`` of a search run right here (the recording's journal)
+        self.on_event: Callable[[str, dict[str, Any]], None] | None = None
 
     def busy(self) -> bool:
         return self.acquisitions is not None and self.acquisitions.busy("auto")
@@ -56,8 +60,10 @@ class AutoAcquirer:
         """Search on ``image`` if due and no target is tracked (``in_loop``: right here)."""
         if not self.enabled or now_s < self._next_s or self.busy():
             return
-        if list(getattr(self.pipeline, "targets", [])):
+        if len(list(getattr(self.pipeline, "targets", []))) >= self.wanted:
             return
+        if self.acquisitions is not None and self.acquisitions.busy():
+            return  # a seed or a re-acquisition is under way: its region is not yet known
         self._next_s = now_s + AUTO_ACQUIRE_INTERVAL_S
         if in_loop or self.acquisitions is None:
             self._acquire(image)
@@ -71,6 +77,8 @@ class AutoAcquirer:
         """Kept for callers of the thread this used to run (the worker is closed elsewhere)."""
 
     def _acquire(self, image: Any) -> None:
+        if self.on_event is not None:
+            self.on_event("auto_in_loop", {})
         try:
             found = self.pipeline.auto_acquire(image)
         except (SonotrackError, ValueError) as err:

@@ -88,6 +88,8 @@ class Control:
         #: the acquisition worker (``daemon.acquirer.Acquisitions``); None: acquire right here
         self.acquisitions: Any = None
         self._pending: list[_PendingSeed] = []
+        #: told every command applied (``daemon.journal.Journal``: the recording's journal)
+        self.journal: Any = None
 
     def handle(self, image: Any, now_s: float | None = None) -> None:
         """Apply every queued command (``image``: the last good frame's, for acquisitions)
@@ -102,6 +104,9 @@ class Control:
             except (SonotrackError, ValueError, TypeError) as err:
                 log.warning("command %s refused: %s", type(c).__name__, err)
                 outcome = Outcome(False, _failure(err), str(err))
+            else:
+                if self.journal is not None:
+                    self.journal.command(c)
             if outcome is not None:
                 item.report(outcome)
 

@@ -167,6 +167,12 @@ class TrackingPipeline:
         tid = self.tracker.acquire_ellipse(cx_px, cy_px, a_px, b_px, theta_deg, target_id)
         return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
 
+    def acquire_polygon(self, polygon: np.ndarray, target_id: int | None = None
+                        ) -> TargetFeatures:
+        """A target from a polygon (frame px), e.g. a configured initial target."""
+        tid = self.tracker.acquire_polygon(polygon, target_id)
+        return TargetFeatures(tid, TargetStatus.ACQUIRING, False, reason="acquired")
+
     def auto_acquire(self, image: np.ndarray) -> TargetFeatures | None:
         """The darkest plausible region nearest the image centre; None when none is found."""
         tid, acq = self.tracker.acquire_seed(image, None)
@@ -215,12 +221,15 @@ class TrackingPipeline:
 
     # ---------------------------------------------------------------- frames
     def process(
-        self, frame: Frame, budget_s: float | None = None, with_contour: bool = True
+        self, frame: Frame, budget_s: float | None = None, with_contour: bool = True,
+        iteration_limits: dict[int, int] | None = None,
     ) -> tuple[TargetFeatures, ...]:
-        """Track every target in the frame. A bad frame gives invalid targets, never raises."""
+        """Track every target in the frame. A bad frame gives invalid targets, never raises.
+        ``iteration_limits``: targets cut after that many iterations (a replay of a recorded
+        budget cut, see ``MultiTracker.step``)."""
         deadline = None if budget_s is None else time.perf_counter() + budget_s
         try:
-            results = self.tracker.step(frame.image, deadline)
+            results = self.tracker.step(frame.image, deadline, iteration_limits)
         except FrameShapeError as err:
             return tuple(
                 TargetFeatures(tid, TargetStatus.LOST, False, reason=f"bad frame: {err}")
