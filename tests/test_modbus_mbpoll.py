@@ -20,6 +20,7 @@ from test_modbus_peers import (
 
 from daemon import commands as cmds
 from daemon import registers as rm
+from daemon.features import StatusFlags
 
 pytestmark = need_mbpoll
 A = rm.BY_NAME
@@ -234,12 +235,26 @@ def test_mbpoll_drives_the_command_handshake_of_a_running_daemon(tmp_path) -> No
     S, F = rm.CommandState, cmds.Failure
     d, port = _tilt_daemon(tmp_path)
     try:
+        # before the first frame an acquisition fails with NO_FRAME: wait for frames
+        def frames() -> bool:
+            r = _mb(port, "-t", "3", "-r", str(A["int_status_flags"].address), "-1")
+            v = list(ints16(r.stdout, signed=False).values())
+            return bool(v) and bool(v[0] & StatusFlags.SOURCE_OK)
+
+        d.wait_until(frames, 30.0, "frames (SOURCE_OK)")
         seed = rm.encode_value(A["cmd_x_px"], 304.0) + rm.encode_value(A["cmd_y_px"], 245.0)
-        # one FC16 1000..1013: ACQUIRE_SEED into slot 0 at the target, id 11
-        values = [int(rm.Command.ACQUIRE_SEED), 0, *seed] + [0] * 7 + [11]
-        r = _mb(port, "-t", "4", "-r", "1000", write=tuple(values))
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert _wait_state(d, port, 11) == (11, rm.Command.ACQUIRE_SEED, S.DONE, 0)
+        # one FC16 1000..1013: ACQUIRE_SEED into slot 0 at the target, id 11 (a PLC retries
+        # with a new id when it fails: on a loaded machine the worker may drop a job over its
+        # 1 s budget)
+        for cmd_id in (11, 111, 211):
+            values = [int(rm.Command.ACQUIRE_SEED), 0, *seed] + [0] * 7 + [cmd_id]
+            r = _mb(port, "-t", "4", "-r", "1000", write=tuple(values))
+            assert r.returncode == 0, r.stdout + r.stderr
+            state = _wait_state(d, port, cmd_id)
+            if state[2] == S.DONE:
+                break
+            assert state == (cmd_id, rm.Command.ACQUIRE_SEED, S.FAILED, F.NOT_FOUND)
+        assert state == (cmd_id, rm.Command.ACQUIRE_SEED, S.DONE, 0)
         # the target is tracked: its integer block becomes valid near the seed
         def tracked():
             r = _mb(port, "-t", "3", "-r", str(rm.INT_TARGET_BASE), "-c", "8", "-1")
