@@ -18,6 +18,7 @@ from daemon.features import FEATURES, TargetFeatures, TargetStatus
 from daemon.frames import Frame
 from daemon.tracker.acquire import AcquireParams
 from daemon.tracker.dynamics import SnakeDesign, design_snake
+from daemon.tracker.imagearea import area_origin
 from daemon.tracker.moments import to_mm
 from daemon.tracker.potentials import PotentialParams
 from daemon.tracker.tracker import (
@@ -235,8 +236,10 @@ class TrackingPipeline:
         t0 = time.perf_counter()
         roi = self.tracker.roi(frame.image)
         if roi is not self._roi_seen:  # found again (new size, new acquisition): new origin
-            ys, xs = np.nonzero(roi)
-            self._image_origin = (float(xs.min()), float(ys.min())) if xs.size else (0.0, 0.0)
+            margin = 0 if self.tracker.params.roi_polygon is not None else (
+                self.tracker.params.roi_margin_px
+            )
+            self._image_origin = area_origin(frame.image, roi, margin)
             self._roi_seen = roi
         out = tuple(self._to_features(r, with_contour) for r in results)
         self.timings_ms["features"] += (time.perf_counter() - t0) * 1e3

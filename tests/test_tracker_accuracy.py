@@ -356,3 +356,30 @@ def test_a_dark_neighbour_sliding_into_the_edge_is_never_taken_for_the_target() 
         assert e <= 3.0 and a <= 0.15, (i, e, a, r.quality)
         valid_ok += 1
     assert valid_ok >= n // 2, valid_ok  # and held in most frames, not merely invalid
+
+
+@pytest.mark.parametrize("source", ["phantom", "sample01_irregular"])
+def test_mm_are_measured_from_the_image_areas_edge(source: str) -> None:
+    """x_mm = sx (x - x0): (x0, y0) is the top-left corner of the B-mode area (its first
+    pixel's outer edge, 111.5, 47.5), not the first pixel's centre nor the eroded area's; the
+    pymust truth gives the centre in mm from that edge."""
+    if source == "phantom":
+        img, truths = render("lateral", 0, seed=1)
+        seed = (truths[0].cx_px, truths[0].cy_px)
+        mm_truth = None
+    else:
+        frames, truth = load_sample(source)
+        img, t = frames[0], truth["frames"][0]["target"]
+        seed = (t["cx"], t["cy"])
+        mm_truth = (t["centre_mm_from_bmode_left"], t["centre_depth_mm_from_bmode_top"], t)
+    pipe = TrackingPipeline(Settings())
+    assert pipe.acquire_seed(img, *seed).target_id == 0
+    (f,) = pipe.process(Frame(img, 0, 0.0), None)
+    assert f.valid, f.reason
+    assert f.cx_px - f.cx_mm / 0.1 == pytest.approx(111.5, abs=1e-6)
+    assert f.cy_px - f.cy_mm / 0.1 == pytest.approx(47.5, abs=1e-6)
+    if mm_truth is not None:
+        x_mm, y_mm, t = mm_truth
+        # the mm error is the px error scaled: no offset of its own
+        assert f.cx_mm - x_mm == pytest.approx(0.1 * (f.cx_px - t["cx"]), abs=1e-3)
+        assert f.cy_mm - y_mm == pytest.approx(0.1 * (f.cy_px - t["cy"]), abs=1e-3)

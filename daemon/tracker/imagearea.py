@@ -75,3 +75,40 @@ def image_area(frame: np.ndarray, margin_px: int = 4, threshold: int = BLACK_LEV
     if margin_px > 0:
         region = cv2.erode(region, disk(margin_px), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return region
+
+
+def area_origin(frame: np.ndarray, roi: np.ndarray, margin_px: int) -> tuple[float, float]:
+    """The top-left corner (px, x right, y down, pixel centres at integers) of the image area
+    that ``roi`` (found by ``image_area`` with ``margin_px``, or a configured polygon with
+    0) was taken from: where millimetres start, so ``cx_mm`` is lateral from the image's left
+    edge and ``cy_mm`` the depth from its top. The erosion's margin is undone, the half
+    resolution's rounding refined on the frame itself (the first column and row, near the
+    area's own, mostly above half the area's mean level: the grabber's blur spreads the
+    edge into the black by a pixel), and the half pixel from the first pixel's centre
+    to its edge taken off. (0, 0) for an empty area."""
+    bx, by, bw, bh = cv2.boundingRect(roi)  # of the nonzero pixels: fast, on the loop
+    if bw == 0 or bh == 0:
+        return 0.0, 0.0
+    x_lo, x_hi = bx - margin_px, bx + bw - 1 + margin_px
+    y_lo, y_hi = by - margin_px, by + bh - 1 + margin_px
+    if margin_px > 0:  # found in the frame: refine the edges the half resolution rounded
+        h, w = frame.shape
+        level = max(cv2.mean(frame, roi)[0] / 2.0, BLACK_LEVEL)
+        rows = frame[max(y_lo, 0) : y_hi + 1]
+        cols = frame[:, max(x_lo, 0) : x_hi + 1]
+        x_lo = _first_lit(rows, x_lo, w, 0, level)
+        y_lo = _first_lit(cols, y_lo, h, 1, level)
+    return x_lo - 0.5, y_lo - 0.5
+
+
+def _first_lit(
+    band: np.ndarray, start: int, size: int, axis: int, level: float, reach: int = 2
+) -> int:
+    """The first index within ``reach`` of ``start`` (columns of a band of rows with axis 0,
+    rows of a band of columns with axis 1) whose pixels are mostly above ``level``."""
+    lo, hi = max(start - reach, 0), min(start + reach, size - 1)
+    for i in range(lo, hi + 1):
+        line = band[:, i] if axis == 0 else band[i, :]
+        if line.size and np.count_nonzero(line > level) * 2 > line.size:
+            return i
+    return max(start, 0)
