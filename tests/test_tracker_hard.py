@@ -25,6 +25,7 @@ from bench.hard_cases import (  # noqa: E402
     track,
 )
 from daemon.drivers.phantom import HARD_CASES  # noqa: E402
+from daemon.drivers.phantom.cases import DIAGONAL_CASES  # noqa: E402
 
 # whole simulated sequences through the tracker (tens of seconds of CPU): integration
 pytestmark = pytest.mark.integration
@@ -32,6 +33,9 @@ pytestmark = pytest.mark.integration
 DIRECTIONS = ("up", "down", "left", "right")
 UP_TO_8 = [f"move_{d}_{v}" for d in DIRECTIONS for v in (2, 5, 8)]
 AT_12 = [f"move_{d}_12" for d in DIRECTIONS]
+# the oblique cases (across and in depth at once), by their speed
+UP_TO_8 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v <= 8]
+AT_12 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v == 12]
 
 # Cases beyond reach by design (excluded from the 90 % bound, never from "no wrong-valid";
 # they keep a floor against regressions). The neighbour is a dark disc as dark as the target
@@ -41,6 +45,11 @@ AT_12 = [f"move_{d}_12" for d in DIRECTIONS]
 BEYOND_REACH: dict[str, tuple[float, str]] = {
     "neighbour_overlap": (0.5, "58 % valid and within bounds, 2 frames lost, 0 wrong-valid"),
     "neighbour_below": (0.7, "80 % valid and within bounds, 1 frame lost, 0 wrong-valid"),
+    # a 15 px target at -8 dB (contrast-to-noise 6-11 on the smoothed image, frame by frame):
+    # its area errs up to 16 % in frames whose evidence is clean, so only the frames of the
+    # better contrast-to-noise go valid (the quality's size factor; 45 %, 0 wrong-valid)
+    "combo_radius_15_m8_down_left_5": (
+        0.3, "42 % valid and within bounds, 0 wrong-valid (area up to 15.7 % off)"),
 }
 
 # Bounds that do not hold yet at the last commit, with the figure measured then.
@@ -48,17 +57,28 @@ NOT_YET: dict[str, str] = {
     "radius_10": "area 8.9 % small (median; per frame -17 .. +5 %) with the blur-inset "
     "correction (edgebias; 14.9 % median, 23.2 % max without): 0 % valid, the quality's size "
     "factor refuses a radius under ~12 px (a 1 px edge error is 20 % of the area; the "
-    "speckle's scatter alone spans +-8 %), no wrong-valid frame",
+    "speckle's scatter alone spans +-8 %), no wrong-valid frame. The residual is a straight-"
+    "edge inset (0.3-0.45 px, the same at radii 10-40 in a speckle model too, so 2 d / r of "
+    "the area) that the level crossing of log-compressed speckle puts there and that differs "
+    "between renderers (about 0 on the pymust samples), plus a slowly wandering speckle "
+    "error of 6-8 % (sd) that no frame's evidence shows: fewer harmonics (3, 4), less "
+    "smoothing or other levels do not narrow it",
     "radius_10_still": "as radius_10: area 7.8 % small (per frame -19 .. +20 %), 0 % valid",
 }
 NOT_YET_WRONG: dict[str, str] = {}
 NOT_YET_LOOPS: dict[str, str] = {}
 # The pymust samples' speckle is frozen (one realisation, moved rigidly), so an error set by
-# it is the same in every frame. Fitting the true polygon itself (shift only, blurred, two
-# levels, least squares on the edge band) to the frames puts the dark region (-1.0, +0.5) px
-# from the truth in sample01 and (+0.25, -1.0) px in sample02 target 1 (sample02 target 0:
-# (-0.5, 0.0)); the tracker finds (-0.65, +0.97), (+0.09, -0.57) and (-0.25, +0.38): it
-# follows what the image shows, and no edge placement removes an offset of the image itself.
+# it is the same in every frame. Checked against the conventions: the truth's centroid is the
+# polygon's area centroid (shoelace, to 4e-4 px), integer canvas coordinates are pixel
+# centres in the truth as in the tracker (OpenCV sampling), pymust itself places a point
+# scatterer at its exact depth and lateral position on that grid (envelope peak within
+# 0.002 mm: no axial or half-pixel offset), and the error does not move with the filters
+# (Gaussian 1.5-3 px, median 2-3 px, local levels on or off: sample01 1.12-1.29 px).
+# sample01's shape simulated again with pymust 0.1.9 as the README describes, with fresh
+# scatterers (two seeds), is tracked to 0.30 and 0.50 px (area -1.4 %, -0.4 %); the same
+# polygons in twelve realisations of a simpler speckle model: median 0.20-0.28 px, bias at
+# most 0.23 px. The offsets of the two targets of sample02 point different ways in one field.
+# So the samples' figures are those of their own speckle realisation, not of a convention.
 NOT_YET_SAMPLES: dict[str, str] = {
     "sample01_irregular": "centroid median 1.16 px (lag -0.96 px), max 1.29 px",
     "sample02_two_targets[1]": "centroid median 0.58 px, max 0.59 px",

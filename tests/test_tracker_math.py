@@ -208,3 +208,21 @@ def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
     ):
         assert quality(worse) < 0.5, worse
     assert 0.5 <= quality(replace(good, miss_px=40.0)) < 1.0  # a miss alone halves it
+
+
+def test_quality_size_needs_more_of_a_faint_target_and_ignores_growth() -> None:
+    """A radius of 15 px is enough at the reference contrast-to-noise, not at a third less
+    (the edge is placed that much less well); a contour grown from radius 15 to 30 px since
+    the last valid frame is judged at 15."""
+    from dataclasses import replace
+
+    from daemon.tracker.quality import CNR_REF, Evidence, quality
+
+    r15 = Evidence(1.0, 0.05, 0.1, 0.5, 15.0 * math.sqrt(math.pi), 0.01, 1.0)
+    assert quality(r15) >= 0.7
+    assert quality(replace(r15, cnr=2.0 * CNR_REF)) == quality(r15)  # no trust beyond 1 px
+    faint = replace(r15, cnr=0.66 * CNR_REF)
+    assert quality(faint) < 0.5
+    grown = replace(faint, size_px=30.0 * math.sqrt(math.pi), size_ref_px=r15.size_px)
+    assert quality(replace(grown, size_ref_px=math.inf)) >= 0.9
+    assert quality(grown) == quality(faint)

@@ -34,7 +34,8 @@ def edge_sigma_px(g: np.ndarray, points: np.ndarray, normals: np.ndarray) -> flo
     filtered image ``g``, outward unit ``normals``): from the mean profile's step height
     (medians of its 4 outer samples each side) and its greatest slope. NaN when the profile
     has no step."""
-    pts = _offsets() * normals.astype(np.float32) + points.astype(np.float32)
+    # every other point: the mean profile of 128 normals is as good, at half the sampling
+    pts = _offsets() * normals[::2].astype(np.float32) + points[::2].astype(np.float32)
     prof = cv2.remap(g, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     mean = (np.add.reduce(prof, axis=1, dtype=np.float64) / prof.shape[1]).tolist()
     lo, hi = sorted(mean[:4]), sorted(mean[-4:])
@@ -59,10 +60,20 @@ def corrected_contour(
     derivative come from central differences (the contour is smooth: h << N)."""
     n = points.shape[0]
     du = 2.0 * math.pi / n
-    dd = (np.roll(points, -1, axis=0) - 2.0 * points + np.roll(points, 1, axis=0)) / (du * du)
+    dd = (_next(points) - 2.0 * points + _prev(points)) * (1.0 / (du * du))
     # the outward normal is (dy/du, -dx/du) / speed, so dx/du = -n_y speed, dy/du = n_x speed
     kappa = (-normals[:, 1] * dd[:, 1] - normals[:, 0] * dd[:, 0]) / (speed * speed)
     shift = np.clip(0.5 * sigma_px * sigma_px * kappa, -MAX_SHIFT_PX, MAX_SHIFT_PX)
     move = normals * shift[:, None]
     my = move[:, 1]
-    return points + move, dy_du + (np.roll(my, -1) - np.roll(my, 1)) / (2.0 * du)
+    return points + move, dy_du + (_next(my) - _prev(my)) * (0.5 / du)
+
+
+def _next(a: np.ndarray) -> np.ndarray:
+    """a[i + 1] at i, cyclically (np.roll(a, -1, axis=0) at a fraction of its overhead)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
+def _prev(a: np.ndarray) -> np.ndarray:
+    """a[i - 1] at i, cyclically."""
+    return np.concatenate((a[-1:], a[:-1]))

@@ -22,6 +22,11 @@ STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
 ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region force's bound
+# beyond the window: no image force and an intensity far brighter than any level, so the
+# region force points inward there: a contour that reaches the window's edge (a bad start, a
+# faint small target whose levels say dark all round) stops at it instead of running off on
+# the replicated border pixels
+WALL = (0.0, 0.0, 1.0e6, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,12 +143,14 @@ def evolve(
     ring: list[np.ndarray] = [q] * wn  # the point vectors of the last window + 1 iterations
     disp = float("inf")
     stack = field.stack
-    # region force, along the normal: clip(offset - gain g, -bound, bound) times the rotated
-    # tangent, whose length the field's gains divide out (measured where the frame began:
-    # the contour moves a fraction of a pixel in a frame)
+    # region force, along the unit normal: w_region clip(o - u g, -1, 1), with o and u the
+    # field's offset and gain over its bound (1 / |dC/du| where the levels were taken cancels)
+    # and the normal taken at each iteration: a force scaled by the frame start's |dC/du|
+    # grows with the contour, and a contour wholly on the dark side (a bad start, a faint
+    # small target) then inflates without end
     region = field.w_region > 0
-    gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
-    lo = -hi
+    w_region = np.float32(field.w_region)
+    unit_gain, unit_offset = _unit_terms(field) if region else (None, None)
     n2 = 2 * N
     ref: np.ndarray | None = None
     if relevel_px is not None and region and field.smoothed is not None:
@@ -155,6 +162,8 @@ def evolve(
     rot0 = v0[n2:].reshape(N, 2)
     n0 = rot0 / (np.hypot(rot0[:, 0], rot0[:, 1])[:, None] + np.float32(1e-12))
     relevels = 0
+    eps = np.float32(1e-12)
+    F = np.empty(n2, np.float32)  # the point forces along the rotated tangents, interleaved
     stop = STOP_MAX_ITER
     it = 0
     # a diverging contour (a bad start) overflows float32 quietly: the caller judges it
@@ -171,35 +180,49 @@ def evolve(
                 if not disp < 1e6:  # diverged (or not finite): no use going on
                     break
             ring[it % wn] = v
-            if ref is not None and relevels < 8:
+            if ref is not None and relevels < 8 and it % 2:  # every other iteration: cheap
                 d = v[:n2] - ref
                 if float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) > relevel_px * N:
                     field.relevel(v[:n2].reshape(N, 2), v[n2:].reshape(N, 2))
-                    gain, offset, hi = field.region_gain, field.region_offset, field.region_bound
-                    lo = -hi
+                    unit_gain, unit_offset = _unit_terms(field)
                     anchor = field.anchor
                     ref = v[:n2]
                     relevels += 1
             s = cv2.remap(
                 stack, v[:n2].reshape(1, N, 2), None, cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_REPLICATE,
+                borderMode=cv2.BORDER_CONSTANT, borderValue=WALL,
             )[0]  # fmt: skip  (N, 3): fx, fy, g
-            if region:
-                w = np.minimum(np.maximum(offset - gain * s[:, 2], lo), hi)
-                if anchor is not None:
-                    d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
-                    hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0) * hi
-                    w = np.where(anchor, hold, w)
-            else:
-                w = 0.0
             # only the image force's normal component: a tangential one slides the points
             # along the contour (bunching them until a small contour folds), never moves it
-            rot = v[n2:].reshape(N, 2)
-            fn = np.add.reduce(s[:, :2] * rot, axis=1)
-            fn /= np.add.reduce(rot * rot, axis=1) + np.float32(1e-12)
-            F = np.multiply(rot, (fn + w)[:, None]).ravel()
+            # (1-D strided views of the interleaved vectors: cheaper than (N, 2) reductions)
+            rx, ry = v[n2::2], v[n2 + 1 :: 2]
+            inv_sp2 = rx * rx
+            inv_sp2 += ry * ry
+            inv_sp2 += eps
+            np.reciprocal(inv_sp2, out=inv_sp2)
+            tot = s[:, 0] * rx
+            tot += s[:, 1] * ry
+            tot *= inv_sp2
+            if region:
+                w = np.minimum(np.maximum(unit_offset - unit_gain * s[:, 2], -1.0), 1.0)
+                if anchor is not None:
+                    d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
+                    hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0)
+                    w = np.where(anchor, hold, w)
+                w *= w_region
+                w *= np.sqrt(inv_sp2)  # along the unit normal: rot / |rot|
+                tot += w
+            np.multiply(rx, tot, out=F[0::2])
+            np.multiply(ry, tot, out=F[1::2])
             q = A32 @ q + bjt @ F
             if deadline_s is not None and clock() >= deadline_s:
                 stop = STOP_BUDGET
                 break
     return EvolveResult(q.astype(float) + shift, it, stop, disp)
+
+
+def _unit_terms(field: ForceField) -> tuple[np.ndarray, np.ndarray]:
+    """The region term's gain and offset per point over its bound: r = clip(o - u g, -1, 1)
+    is the region force in units of w_region along the unit normal (float32)."""
+    inv = np.float32(1.0) / field.region_bound
+    return field.region_gain * inv, field.region_offset * inv

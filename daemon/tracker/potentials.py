@@ -310,3 +310,15 @@ def force_field(
         stack, origin_px, delta, p.w_region, gain, offset, scale, g, p, ring_px, local, rise,
         rise_floor, anchors(rise, m_in, m_out),
     )  # fmt: skip
+
+
+def ring_noise(g: np.ndarray, contour: np.ndarray, normals: np.ndarray, ring_px: int) -> float:
+    """The standard deviation of the smoothed image along the outward normals, 3 .. ring_px
+    out, about each normal's own mean (so the depth trend and the structures along the
+    contour do not count), on every fourth normal: the speckle the edge is placed in."""
+    n_in, offsets = _level_offsets(ring_px)
+    pts = offsets[n_in:] * normals[::4].astype(np.float32)
+    pts += contour[::4].astype(np.float32)
+    vals = cv2.remap(g, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    dev = vals - np.add.reduce(vals, axis=0) * (1.0 / vals.shape[0])
+    return math.sqrt(float(np.add.reduce(dev * dev, axis=None)) / dev.size)

@@ -16,7 +16,12 @@ dark neighbour, converges too). What does:
   without an edge across it): a contour creeping into the neighbour grows, the target
   alone seldom does at that moment;
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
-  of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says.
+  of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says; in
+  fainter or grainier speckle (contrast-to-noise below CNR_REF, measured on the smoothed
+  image) the edge is placed that much less well (the precision of a level crossing is the
+  blur over the contrast-to-noise ratio), and the size needed grows with it. The size is the
+  smaller of this frame's and the last valid frame's: a contour does not earn trust by
+  growing.
 
 Each gives a factor in 0..1 and the quality is their product: any one piece of evidence
 against the contour is enough to lower it (fail safe).
@@ -35,6 +40,10 @@ SUPPORT_FULL = 0.85  # edge support at which the support factor reaches 1
 SUPPORT_NONE = 0.45  # ... and 0
 EDGE_PRECISION_PX = 1.0  # how well the filtered image places an edge (bias included)
 MIN_STEP_FRACTION = 0.3  # a crossing needs a step of this part of the reference contrast
+# contrast-to-noise (smoothed image: contrast over the speckle's spread along the normals) at
+# which an edge is placed within EDGE_PRECISION_PX: the phantom's -14 dB targets measure
+# 11.5-13, its -8 dB ones 9, the pymust samples' (grainier speckle) 8.5-9
+CNR_REF = 10.0
 
 
 @lru_cache(maxsize=4)
@@ -79,6 +88,8 @@ class Evidence:
     # area now / area when a dark neighbour began to touch (points with no contrast across
     # them appeared); 1.0 while nothing touches
     touch_growth: float = 1.0
+    cnr: float = CNR_REF  # contrast over the speckle's spread (smoothed image)
+    size_ref_px: float = math.inf  # sqrt(area) of the last valid frame (inf: none yet)
 
 
 def _ramp(x: float, zero: float, one: float) -> float:
@@ -96,9 +107,10 @@ def quality(e: Evidence) -> float:
     f_miss = 1.0 - 0.5 * _ramp(e.miss_px, 3.0 + 0.1 * e.size_px, 3.0 + 0.4 * e.size_px)
     f_area = _ramp(e.area_rate, 0.25, 0.08)
     f_contrast = _ramp(e.contrast_ratio, 0.35, 0.6)
-    # relative area precision of a ~1 px edge placement on a disc of the same area
-    radius_px = e.size_px / math.sqrt(math.pi)
-    f_size = _ramp(2.0 * EDGE_PRECISION_PX / max(radius_px, 1e-9), 0.17, 0.12)
+    # relative area precision of the edge placement on a disc of the same area
+    radius_px = min(e.size_px, e.size_ref_px) / math.sqrt(math.pi)
+    precision_px = EDGE_PRECISION_PX * max(1.0, CNR_REF / max(e.cnr, 1e-9))
+    f_size = _ramp(2.0 * precision_px / max(radius_px, 1e-9), 0.17, 0.12)
     # area rising while part of the contour has no edge across it: spilling into the neighbour
     f_touch = _ramp(e.touch_growth, 1.07, 1.03)
     return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch

@@ -50,7 +50,13 @@ from daemon.tracker.moments import (
     features_from_moments,
     sampled_moments,
 )
-from daemon.tracker.potentials import RISE_FLOOR, ForceField, PotentialParams, force_field
+from daemon.tracker.potentials import (
+    RISE_FLOOR,
+    ForceField,
+    PotentialParams,
+    force_field,
+    ring_noise,
+)
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import Evidence, edge_support, quality
 
@@ -630,6 +636,9 @@ class MultiTracker:
             contrast if t.fresh else t.contrast_ref,
         )
         support = float(np.count_nonzero(supported)) / supported.shape[0]
+        # the speckle's spread outside the contour where it settled: with the contrast, how
+        # well this image places an edge (the quality's size factor)
+        noise = ring_noise(field.smoothed, geom.points - (ox, oy), geom.normals, field.ring_px)
         speed = geom.speed
         resampled = False
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
@@ -713,6 +722,8 @@ class MultiTracker:
                 else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
                 contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
                 touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
+                cnr=contrast / max(noise, 1e-9),
+                size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
             )
         )
         converged = res.stop == STOP_CONVERGED

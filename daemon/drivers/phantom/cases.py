@@ -5,7 +5,9 @@ name like the six base sequences (``render("move_up_8", i)``, ``[source.phantom]
 * ``move_{up,down,left,right}_{2,5,8,12,20}``: target and tissue translate (frozen speckle)
   at 2-20 px a frame: still for 3 frames, a 4-frame smooth ramp up, constant speed, a ramp
   down, still for 2 frames (the probe starts and stops); the speckle decorrelates by 5 % a
-  frame (complex correlation 0.95), 2 % a frame in the slower cases;
+  frame (complex correlation 0.95), 2 % a frame in the slower cases; ``move_up_left_8``,
+  ``move_down_right_8``, ``move_up_right_12``, ``move_down_left_12``: the same along a
+  diagonal (across and in depth at once);
 * ``neighbour_touch``, ``neighbour_overlap``, ``neighbour_below``: a dark disc (radius 24 px)
   touching the target's edge, or overlapping it by 8 px (0.8 mm) beside or below it, the
   tissue drifting slowly; ``neighbour_approach``: the disc slides from 25 px away to 8 px
@@ -17,7 +19,9 @@ name like the six base sequences (``render("move_up_8", i)``, ``[source.phantom]
 * ``radius_10`` .. ``radius_60``: circular targets of radius 10-60 px, drifting slowly
   (``radius_10_still`` does not move);
 * ``combo_sector_m8_down_8`` (a sector, -8 dB, moving down at 8 px a frame) and
-  ``combo_radius_15_right_8`` (radius 15 px moving right at 8 px a frame): hard things together;
+  ``combo_radius_15_right_8`` (radius 15 px moving right at 8 px a frame),
+  ``combo_radius_15_m8_down_left_5`` (radius 15 px at -8 dB moving obliquely at 5 px a
+  frame): hard things together;
 * ``scanner_linear``, ``scanner_sector``, ``scanner_sector_axial``: a scanner's layout, the
   depth ruler, annotations and the orientation mark touching the image (or a curvilinear
   sector with black beside it), so a blurred threshold and its hull take in the ruler and
@@ -43,6 +47,11 @@ from daemon.drivers.phantom.sequences import (
 # motion cases: the target and the ramps of the velocity profile
 MOTION_SPEEDS_PX = (2, 5, 8, 12, 20)
 MOTION_DIRECTIONS = {"up": (0, -1), "down": (0, 1), "left": (-1, 0), "right": (1, 0)}
+_D = math.sqrt(0.5)
+# oblique motion (a probe swept across and in depth at once): the same speed along a diagonal
+DIAGONAL_DIRECTIONS = {"up_left": (-_D, -_D), "up_right": (_D, -_D), "down_left": (-_D, _D),
+                       "down_right": (_D, _D)}
+DIAGONAL_CASES = (("up_left", 8), ("down_right", 8), ("up_right", 12), ("down_left", 12))
 _HOLD_START = 3
 _HOLD_END = 2
 _RAMP = 4
@@ -103,7 +112,7 @@ def _motion_case(
         _MOTION_A_PX, _MOTION_B_PX), contrast_db: float | None = None, layout: str = "linear",
     travel_max_px: float = _TRAVEL_MAX_PX,
 ) -> SequenceSpec:
-    ux, uy = MOTION_DIRECTIONS[direction]
+    ux, uy = MOTION_DIRECTIONS.get(direction) or DIAGONAL_DIRECTIONS[direction]
     travel = min(travel_max_px, max(60.0, 30.0 * speed_px))
     path = motion_profile(float(speed_px), travel)
     span = float(path[-1])
@@ -232,6 +241,7 @@ def _scanner_case(name: str, layout: str, axial: bool = False) -> SequenceSpec:
 
 def _cases() -> list[SequenceSpec]:
     out = [_motion_case(d, v) for d in MOTION_DIRECTIONS for v in MOTION_SPEEDS_PX]
+    out += [_motion_case(d, v) for d, v in DIAGONAL_CASES]
     out += [
         _neighbour_case("neighbour_touch", 0.0, below=False),
         _neighbour_case("neighbour_overlap", -8.0, below=False),
@@ -246,6 +256,8 @@ def _cases() -> list[SequenceSpec]:
         _motion_case("down", 8, "combo_sector_m8_down_8", contrast_db=-8, layout="sector",
                      travel_max_px=160.0),
         _motion_case("right", 8, "combo_radius_15_right_8", size_px=(15.0, 15.0)),
+        _motion_case("down_left", 5, "combo_radius_15_m8_down_left_5", size_px=(15.0, 15.0),
+                     contrast_db=-8),
     ]
     out += [
         _scanner_case("scanner_linear", "scanner"),
