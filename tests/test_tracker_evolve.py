@@ -263,3 +263,25 @@ def test_depth_gain_does_not_shift_the_centroid() -> None:
     assert f.valid
     assert abs(f.cy_px - 240.0) < 0.2 and abs(f.cx_px - 320.0) < 0.2
     assert f.area_px == pytest.approx(math.pi * 45.0**2, rel=0.03)
+
+
+@pytest.mark.parametrize("relevel_px", [None, 1.0])
+def test_a_contour_dark_all_round_stops_at_the_window_edge(relevel_px: float | None) -> None:
+    """Levels that say "dark" on both sides of every point push the contour outward
+    everywhere: the region force (unit normal, w_region at most) and the wall beyond the
+    window stop it at the window's edge, long before the cap, instead of inflating without
+    end on the replicated border."""
+    img = _disk_image(160.0, 120.0, 40.0)
+    q0 = D.ellipse_descriptors(160.0, 120.0, 36.0, 36.0, 0.0, 6)
+    field, params, ops = _field_for(img, q0)
+    field.stack[..., 2] = 10.0  # darker than any level: outward force all round
+    field.smoothed[:] = 10.0  # ... also where the levels are re-taken
+    res = evolve(
+        q0, field, params.design, max_iterations=600, tolerance_px=0.1, window=4, ops=ops,
+        relevel_px=relevel_px,
+    )  # fmt: skip
+    pts = D.to_points(res.q, 128)
+    h, w = field.stack.shape[:2]
+    assert np.all(np.isfinite(pts))
+    assert pts.min() >= -2.0 and pts[:, 0].max() <= w + 1.0 and pts[:, 1].max() <= h + 1.0
+    assert res.iterations < 600

@@ -45,11 +45,12 @@ AT_12 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v == 12]
 BEYOND_REACH: dict[str, tuple[float, str]] = {
     "neighbour_overlap": (0.5, "58 % valid and within bounds, 2 frames lost, 0 wrong-valid"),
     "neighbour_below": (0.7, "80 % valid and within bounds, 1 frame lost, 0 wrong-valid"),
-    # a 15 px target at -8 dB (contrast-to-noise 6-11 on the smoothed image, frame by frame):
+    # a 15 px target at -8 dB (contrast-to-noise 6-13 on the smoothed image, frame by frame):
     # its area errs up to 16 % in frames whose evidence is clean, so only the frames of the
-    # better contrast-to-noise go valid (the quality's size factor; 45 %, 0 wrong-valid)
+    # better contrast-to-noise go valid (the quality's size factor), and the first tracked
+    # frame runs away (a loop forms on a dark speckle beside it): lost and re-acquired
     "combo_radius_15_m8_down_left_5": (
-        0.3, "42 % valid and within bounds, 0 wrong-valid (area up to 15.7 % off)"),
+        0.3, "39 % valid and within bounds, 1 frame lost, 0 wrong-valid (area up to 16 % off)"),
 }
 
 # Bounds that do not hold yet at the last commit, with the figure measured then.

@@ -27,6 +27,10 @@ ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region f
 # faint small target whose levels say dark all round) stops at it instead of running off on
 # the replicated border pixels
 WALL = (0.0, 0.0, 1.0e6, 0.0)
+# a contour whose points have moved relevel_px on average this many times over in one frame
+# has run away (a prediction's miss is a few px): it stops there, not settled, instead of
+# iterating to the cap
+MAX_RELEVELS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,9 +184,11 @@ def evolve(
                 if not disp < 1e6:  # diverged (or not finite): no use going on
                     break
             ring[it % wn] = v
-            if ref is not None and relevels < 8 and it % 2:  # every other iteration: cheap
+            if ref is not None and it % 2:  # every other iteration: cheap
                 d = v[:n2] - ref
                 if float(np.add.reduce(np.hypot(d[0::2], d[1::2]))) > relevel_px * N:
+                    if relevels >= MAX_RELEVELS:
+                        break  # ran away (a loop turned inside out, a faint target): not settled
                     field.relevel(v[:n2].reshape(N, 2), v[n2:].reshape(N, 2))
                     unit_gain, unit_offset = _unit_terms(field)
                     anchor = field.anchor
