@@ -75,8 +75,10 @@ NOT_YET_LOOPS: dict[str, str] = {}
 # scatterer at its exact depth and lateral position on that grid (envelope peak within
 # 0.002 mm: no axial or half-pixel offset), and the error does not move with the filters
 # (Gaussian 1.5-3 px, median 2-3 px, local levels on or off: sample01 1.12-1.29 px).
-# sample01's shape simulated again with pymust 0.1.9 as the README describes, with fresh
-# scatterers (two seeds), is tracked to 0.30 and 0.50 px (area -1.4 %, -0.4 %); the same
+# sample01's shape simulated again with pymust 0.1.9 as the README describes (a 12 mm patch,
+# one global gain), with fresh scatterers (three seeds), is tracked to 0.30, 0.50 and 0.40 px
+# (area -1.4, -0.4, -1.3 %), each about 0.4 px deeper than the truth (not explained; a point
+# scatterer is placed exactly, so perhaps the depth gain this patch lacks); the same
 # polygons in twelve realisations of a simpler speckle model: median 0.20-0.28 px, bias at
 # most 0.23 px. The offsets of the two targets of sample02 point different ways in one field.
 # So the samples' figures are those of their own speckle realisation, not of a convention.
