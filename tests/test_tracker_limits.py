@@ -30,7 +30,7 @@ def test_recorded_limits_reproduce_deadline_cuts_exactly() -> None:
     cut = 0
     for k, f in enumerate(frames):
         # a deadline that cuts the first (fresh, several rounds) frame, and every other
-        budget_s = 0.004 if k % 2 == 0 else None
+        budget_s = 0.0003 if k % 2 == 0 else None
         (r,) = live.step(f, None if budget_s is None else time.perf_counter() + budget_s)
         limits = {r.target_id: r.iterations} if r.stop == "budget" else None
         cut += limits is not None
