@@ -28,6 +28,9 @@ from daemon.drivers.http import HttpConfig, StatusServer
 from daemon.drivers.serial import SerialOutput, SerialStreamConfig, Telegram, read_binary
 from daemon.features import FEATURE_FIELDS, FeatureVector, StatusFlags
 
+#: the Modbus server's and the serial writer's child processes, socat pty pairs, real sockets
+pytestmark = pytest.mark.integration
+
 VALID = StatusFlags.FEATURES_VALID
 
 

@@ -14,12 +14,15 @@ import os
 import signal
 import time
 
+import pytest
 from expiry_support import Poller, assert_age_register_is_the_age_at_the_read, worst_valid_age_ms
 from test_modbus_e2e import START_TIMEOUT_S, Daemon
 
 from daemon.features import StatusFlags
 
 log = logging.getLogger(__name__)
+
+pytestmark = pytest.mark.integration  # the daemon process, its Modbus server, a real client
 
 FREEZE_S = 1.0
 EXPIRY_MS = 120  # loop.stale_periods 3 at loop.fps 25 (the defaults the daemon runs with)
