@@ -527,6 +527,15 @@ def _fmt(x: float | None, nd: int = 0) -> str:
     return "-" if x is None or x != x else f"{x:.{nd}f}"
 
 
+def _spread(xs: list[float]) -> str:
+    """median / p99 / worst of ``xs`` (ms), or "not available"."""
+    if not xs:
+        return "not available"
+    v = sorted(xs)
+    return (f"{v[len(v) // 2]:.1f} / {v[min(int(len(v) * 0.99), len(v) - 1)]:.1f} / "
+            f"{v[-1]:.1f}")
+
+
 def _rss_line(series: list, name: str, skip_s: float = 10.0) -> str:
     if not series:
         return f"| RSS {name} | not available | |"
@@ -592,6 +601,9 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
     past = sum(k.past_expiry for k in figs.kinds.values())
     worst_age = max((k.worst_valid_age_ms for k in figs.kinds.values()
                      if k.worst_valid_age_ms == k.worst_valid_age_ms), default=float("nan"))
+    worst_sent = max((k.worst_valid_age_sent_ms for k in figs.kinds.values()
+                      if k.worst_valid_age_sent_ms == k.worst_valid_age_sent_ms),
+                     default=float("nan"))
     polls = sum(k.polls for k in figs.kinds.values())
     failed_polls = sum(k.polls_failed for k in figs.kinds.values())
     acq_stall = max((figs.kinds[k].worst_stall_ms for k in ("acquire", "reload_good",
@@ -622,6 +634,14 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         f"| client polls (failed) / VALID; rate | {polls} ({failed_polls}) / {valid}; "
         f"{polls / max(s.duration_s, 1e-9):.0f} Hz | 200 Hz |",
         f"| worst age of a VALID value read (ms) | {_fmt(worst_age)} | <= {EXPIRY_MS:.0f} |",
+        f"| worst age of a VALID value when the answer reached the client's socket (ms; the "
+        f"kernel's receive stamp, the client's own scheduling apart) | "
+        f"{_fmt(worst_sent) if figs.client_delays_ms else 'not available'} | "
+        f"<= {EXPIRY_MS:.0f} |",
+        f"| the client's own delay, answer at its socket to decoded (ms): median / p99 / worst "
+        f"| {_spread(figs.client_delays_ms)} | |",
+        f"| the server's delay, its read (age register) to the answer at the client's socket "
+        f"(ms): median / p99 / worst | {_spread(figs.server_delays_ms)} | |",
         f"| VALID polls past expiry | {past} | 0 |",
         f"| age register (worst while VALID, ms) | "
         f"{_fmt(figs.age_register_worst_ms) if age_field() is not None else 'not available'} "
@@ -648,14 +668,15 @@ def report(s: Soak, schedule: list[Episode], samples: list[tuple], rc: int | Non
         "the loop stall is the longest gap between two published frames less one period, "
         "in a stall, hang or freeze the fault itself):",
         "",
-        "| fault | episodes | polls (failed) | VALID polls | worst VALID age ms | past expiry "
-        "| deadline misses | dropped | worst loop stall ms |",
+        "| fault | episodes | polls (failed) | VALID polls | worst VALID age ms (at the "
+        "client's socket) | past expiry | deadline misses | dropped | worst loop stall ms |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for kind in kinds_in_order(figs, faults.KINDS):
         k = figs.kinds[kind]
         lines.append(f"| {kind} | {k.episodes} | {k.polls} ({k.polls_failed}) | "
-                     f"{k.valid_polls} | {_fmt(k.worst_valid_age_ms)} | {k.past_expiry} | "
+                     f"{k.valid_polls} | {_fmt(k.worst_valid_age_ms)} "
+                     f"({_fmt(k.worst_valid_age_sent_ms)}) | {k.past_expiry} | "
                      f"{k.deadline_misses} | {k.dropped_frames} | {_fmt(k.worst_stall_ms)} |")
     lines += ["", *flag_lines(samples, schedule)]
     failures = list(s.failures)

@@ -26,6 +26,9 @@ class KindStats:
     worst_valid_age_ms: float = float("nan")
     past_expiry: int = 0
     worst_past_expiry_ms: float = float("nan")
+    #: the worst age of a VALID value when the answer reached the client's socket (the kernel's
+    #: receive stamp: the server's write on loopback), before the client's own scheduling delay
+    worst_valid_age_sent_ms: float = float("nan")
     deadline_misses: int = 0
     dropped_frames: int = 0
     worst_stall_ms: float = float("nan")
@@ -38,6 +41,11 @@ class Figures:
     deadline_misses: int = 0
     dropped_frames: int = 0
     age_register_worst_ms: float = float("nan")
+    #: ms from the answer reaching the client's socket to the client having decoded it (the
+    #: client's own scheduling), every answered poll
+    client_delays_ms: list[float] = field(default_factory=list)
+    #: ms from the server's read (the age register) to the answer reaching the client's socket
+    server_delays_ms: list[float] = field(default_factory=list)
 
 
 def _nanmax(a: float, b: float) -> float:
@@ -77,16 +85,24 @@ def poll_figures(samples: list[tuple], attr: Attributor, expiry_ms: float,
     """VALID ages seen by the client, per kind. A VALID answer whose value was already older
     than ``expiry_ms`` when the request was sent is past its expiry for certain (it was
     served later still); the worst age is taken at the answer (what the PLC acts on)."""
-    for t_req, t_resp, ok, flags, cap_ms, _seq, _t0f, _cks, age_reg in samples:
+    for sample in samples:
+        t_req, t_resp, ok, flags, cap_ms, _seq, _t0f, _cks, age_reg = sample[:9]
+        t_arr = float(sample[9]) if len(sample) > 9 else 0.0  # an older poller: no stamp
         k = out.kinds.setdefault(attr.kind(t_resp), KindStats())
         k.polls += 1
         if not ok:
             k.polls_failed += 1
             continue
+        if t_arr > 0:
+            out.client_delays_ms.append((t_resp - t_arr) * 1e3)
+            if age_reg >= 0:
+                out.server_delays_ms.append(age_ms(t_arr, cap_ms) - age_reg)
         if not flags & FEATURES_VALID:
             continue
         k.valid_polls += 1
         k.worst_valid_age_ms = _nanmax(k.worst_valid_age_ms, age_ms(t_resp, cap_ms))
+        if t_arr > 0:
+            k.worst_valid_age_sent_ms = _nanmax(k.worst_valid_age_sent_ms, age_ms(t_arr, cap_ms))
         if age_reg >= 0:
             out.age_register_worst_ms = _nanmax(out.age_register_worst_ms, float(age_reg))
         at_req = age_ms(t_req, cap_ms)

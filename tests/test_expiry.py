@@ -20,7 +20,14 @@ import serial
 from conftest import wait_until
 from expiry_support import Poller, assert_age_register_is_the_age_at_the_read
 from http_support import make_frame, make_fv, truth_targets
-from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
+from test_modbus_peers import (
+    IDENTITY,
+    need_socat,
+    pty_pair,
+    publish_and_wait,
+    running_modbus,
+    truth_fv,
+)
 
 from daemon import registers as rm
 from daemon.commands import CommandQueue
@@ -158,6 +165,35 @@ def test_the_holding_mirror_expires_and_ages_alike(holding: bool) -> None:
     assert not d["status_flags"] & VALID and d["t0_flags"] & 1 == 0
     assert all(d[f"t0_{f}"] == 0.0 for f in FEATURE_FIELDS)
     assert d["data_age_ms"] >= 100 and d["expiry_ms"] == 100
+
+
+def test_an_answer_whose_values_expire_after_its_read_goes_out_expired() -> None:
+    """The server (at a low priority) can be preempted between a read and its answer leaving:
+    the answer is checked again as it is sent, on the server's clock."""
+    from pymodbus.pdu.register_message import ReadInputRegistersResponse
+
+    from daemon.drivers.modbus.config import ModbusConfig
+    from daemon.drivers.modbus.server import ModbusServer
+
+    server = ModbusServer(ModbusConfig(), IDENTITY, channel=None)  # type: ignore[arg-type]
+    start, count = rm.STATUS_BASE, rm.TARGET_BASE + rm.TARGET_STRIDE - rm.STATUS_BASE
+
+    def answer(fv: FeatureVector) -> dict:
+        """``fv`` read (valid, before its expiry), then its answer sent now."""
+        server._shown, server._expires_s = fv, fv.t_expiry_s
+        block = rm.encode_read_block(server._context(fv))
+        server._read_from, server._read_expiry_s = (start, count), fv.t_expiry_s
+        pdu = ReadInputRegistersResponse(registers=block[start:start + count])
+        return rm.decode_block(server._trace_pdu_tcp(True, pdu).registers, start)
+
+    fresh = answer(expiring_fv(31, 10.0))
+    assert fresh["status_flags"] & VALID and fresh["t0_flags"] & 1 and fresh["t0_cx_px"] != 0
+    assert server.expired_answers == 0
+    late = answer(expiring_fv(32, 0.12, age_s=0.125))  # expired 5 ms ago, after its read
+    assert not late["status_flags"] & VALID and late["t0_flags"] & 1 == 0
+    assert late["status_flags"] & StatusFlags.DATA_STALE and late["t0_cx_px"] == 0.0
+    assert late["frame_seq"] == 32 and late["data_age_ms"] >= 125  # the age as it left
+    assert server.expired_answers == 1
 
 
 # --------------------------------------------------------------------------- serial stream

@@ -123,6 +123,8 @@ class ModbusServer:
         self._last_fv: FeatureVector | None = None
         self._shown: FeatureVector | None = None  # what the block says now
         self._expires_s = math.inf  # when the block must be rewritten as expired
+        self._read_from: tuple[int, int] | None = None  # the newest read's (address, count)
+        self._read_expiry_s = math.inf  # the expiry of the values that read served
         self._last_publish_s = 0.0
         self._stale_written = True
         self._internal = False
@@ -137,6 +139,7 @@ class ModbusServer:
         self.writes_refused = 0
         self.frames_written = 0
         self.expired_blocks = 0
+        self.expired_answers = 0  # answers whose values expired between their read and send
 
     # ------------------------------------------------------------------ from the daemon
 
@@ -216,10 +219,26 @@ class ModbusServer:
         return pdu
 
     def _trace_pdu_tcp(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU | None:
-        return pdu if sending else self._screen(pdu, rtu=False)
+        return self._as_sent(pdu) if sending else self._screen(pdu, rtu=False)
 
     def _trace_pdu_rtu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU | None:
-        return pdu if sending else self._screen(pdu, rtu=True)
+        return self._as_sent(pdu) if sending else self._screen(pdu, rtu=True)
+
+    def _as_sent(self, pdu: ModbusPDU) -> ModbusPDU:
+        """An answer as it leaves, on this process's clock: read-block values that expired
+        since their read (this low-priority process preempted in between) go out expired."""
+        read, self._read_from = self._read_from, None
+        fv, regs = self._shown, getattr(pdu, "registers", None)
+        if read is None or fv is None or not regs or time.monotonic() < self._read_expiry_s:
+            return pdu
+        address, count = read
+        if len(regs) != count or address >= rm.READ_BLOCK_COUNT:
+            return pdu
+        block = rm.encode_read_block(self._context(fv.as_expired()))
+        end = min(address + count, rm.READ_BLOCK_COUNT)
+        pdu.registers = block[address:end] + list(regs[end - address:])  # type: ignore[attr-defined]
+        self.expired_answers += 1
+        return pdu
 
     def _trace_rtu_connect(self, connected: bool) -> None:
         self._rtu_connected = connected
@@ -428,6 +447,7 @@ class ModbusServer:
         now = time.monotonic()
         if now >= self._expires_s:
             await self._expire()
+        self._read_from, self._read_expiry_s = (address, count), self._expires_s
         if address <= _AGE_ADDRESS < address + count:
             registers[_AGE_ADDRESS - start_address] = rm.data_age_ms(self._shown, now)
 
