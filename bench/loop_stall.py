@@ -5,7 +5,9 @@ not-valid heartbeat comes after the data's expiry when the source goes silent.
 
 ``Service.run`` in a thread on the phantom (25 fps, the "distractor" sequence), the status
 page and the Modbus TCP server (child process) on loopback. ``SONOTRACK_STALL_N`` sets the
-repetitions (default 5).
+repetitions (default 5); ``SONOTRACK_STALL_LOAD`` starts that many CPU-bound processes (one per
+core is "loaded": what the suite must pass under) for the whole run; ``SONOTRACK_STALL_ONLY=
+acquire`` runs the acquisition cases alone. The stall of a case is its gap less one period.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from __future__ import annotations
 import functools
 import os
 import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -21,11 +25,16 @@ from pathlib import Path
 import numpy as np
 
 from daemon import commands as cmd
+from daemon.acquirer import WORKER_KIND
 from daemon.config import load_settings
 from daemon.outputs import OutputBase
 from daemon.service import Service
 
 N = int(os.environ.get("SONOTRACK_STALL_N", "5"))
+LOAD = int(os.environ.get("SONOTRACK_STALL_LOAD", "0"))
+ONLY = os.environ.get("SONOTRACK_STALL_ONLY", "")
+#: acquisitions not adopted (over their budget on a loaded machine), per case
+DROPPED: dict[str, int] = {}
 
 
 class _Watch(OutputBase):
@@ -73,10 +82,12 @@ def _write(cfg: Path, http: int, modbus: int) -> None:
     )
 
 
-def _start(cfg: Path, kind: str):
+def _start(cfg: Path, kind: str, nice: int | None = None):
     w = _Watch()
     svc = Service(load_settings(cfg), config_path=cfg)
     svc.acquisitions.kind = kind
+    if nice is not None:
+        svc.acquisitions.nice = nice
     svc.fanout.outputs.append(w)
     svc.start()
     th = threading.Thread(target=svc.run, daemon=True)
@@ -95,14 +106,17 @@ def _adopted_more(svc: Service, n: int) -> bool:
     return svc.acquisitions.adopted > n
 
 
-def _acquisitions(kind: str) -> list[tuple[float, float]]:
+def _acquisitions(kind: str, n: int = N) -> list[tuple[float, float]]:
     """Worst gap and latency around each whole-frame acquisition (the costliest kind: the
     automatic search) while target 0 is tracked; ``kind`` "loop": computed on the loop's
     thread between two ticks (as before), "none": no acquisition (the baseline)."""
     with tempfile.TemporaryDirectory() as d:
         cfg = Path(d) / "c.toml"
         _write(cfg, 0, _port())
-        svc, w, th = _start(cfg, "thread" if kind in ("loop", "none") else kind)
+        worker = "thread" if kind in ("loop", "none") else kind.rstrip("0123456789")
+        # "process10": the worker process at that nice value
+        nice = int(kind.removeprefix(worker)) if kind != worker and worker == "process" else None
+        svc, w, th = _start(cfg, worker, nice)
         t = next(t for t in w.frame.truth if t.kind == "target")
         svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 0))
         w.wait(lambda: 0 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
@@ -111,7 +125,7 @@ def _acquisitions(kind: str) -> list[tuple[float, float]]:
         w.wait(lambda: warm is not None and warm.done(), 60.0)  # the worker (process) runs
         out = []
         try:
-            for _ in range(N):
+            for _ in range(n):
                 img = w.frame.image
                 t0 = time.monotonic()
                 done = threading.Event()
@@ -128,7 +142,8 @@ def _acquisitions(kind: str) -> list[tuple[float, float]]:
                     n = svc.acquisitions.adopted
                     svc.acquisitions.submit(svc.pipeline.seed_job(img, None, 7), "seed")
                     cond = functools.partial(_adopted_more, svc, n)
-                w.wait(cond, 5.0)
+                if not w.wait(cond, 5.0):
+                    DROPPED[kind] = DROPPED.get(kind, 0) + 1  # over budget: not adopted
                 k = len(w.ts)
                 w.wait(lambda k=k: len(w.ts) > k + 5, 5.0)
                 out.append(w.gap_ms(t0, time.monotonic()))
@@ -147,7 +162,7 @@ def _reloads(how: str, same_port: bool, section: str) -> list[tuple[float, float
         cfg = Path(d) / "c.toml"
         ports = {"http": _port(), "modbus": _port()}
         _write(cfg, ports["http"], ports["modbus"])
-        svc, w, th = _start(cfg, "thread")
+        svc, w, th = _start(cfg, WORKER_KIND)
         gaps = []
         try:
             for _ in range(N):
@@ -187,7 +202,7 @@ def _stale_late() -> list[float]:
         with tempfile.TemporaryDirectory() as d:
             cfg = Path(d) / "c.toml"
             _write(cfg, 0, _port())
-            svc, w, th = _start(cfg, "thread")
+            svc, w, th = _start(cfg, WORKER_KIND)
             try:
                 svc.feed.capture.stop(2.0)
                 expiry = svc.watchdog.expiry_s()
@@ -205,16 +220,49 @@ def _row(name: str, v: list) -> str:
     return f"| {name} | {len(a)} | {cells} |"
 
 
+def _load_avg() -> str:
+    with open("/proc/loadavg") as f:
+        return " ".join(f.read().split()[:3])
+
+
 def run() -> str:
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(LOAD)]
+    try:
+        return _run()
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+
+
+def _run() -> str:
     lines = ["## loop stall (ms; period 40 ms: a gap of 40 is no stall)", "",
+             f"{LOAD} CPU-bound processes beside it on {os.cpu_count()} cores; load average "
+             f"{_load_avg()} at the start.", "",
              "gap: the worst gap between two publications around the event; latency: the worst "
              "capture-to-publish latency of a frame then (a deadline miss is over 40)", "",
              "| case | n | gap median | gap worst | latency median | latency worst |",
              "|---|---|---|---|---|---|"]
-    lines.append(_row("no acquisition (baseline)", _acquisitions("none")))
-    lines.append(_row("acquisition on the loop (before)", _acquisitions("loop")))
-    lines.append(_row("acquisition in a worker thread", _acquisitions("thread")))
-    lines.append(_row("acquisition in a worker process", _acquisitions("process")))
+    # side by side, interleaved: each repetition runs every case once, so a change of the
+    # machine's load meanwhile falls on all of them
+    cases = {"none": "no acquisition (baseline)", "loop": "acquisition on the loop (before)",
+             "thread": "acquisition in a worker thread",
+             "process": "acquisition in a worker process (nice 5, the default)",
+             **({"process10": "acquisition in a worker process at nice 10"}
+                if os.environ.get("SONOTRACK_STALL_NICE10") else {})}
+    got: dict[str, list] = {k: [] for k in cases}
+    for _ in range(max(N // 3, 1)):
+        for k in cases:
+            got[k] += _acquisitions(k, n=3 if N >= 3 else N)
+    lines += [_row(name, got[k]) for k, name in cases.items()]
+    lines += ["", "every gap (ms), sorted; acquisitions not adopted within their budget:"]
+    lines += [f"- {k}: {sorted(round(g) for g, _lat in got[k])}; {DROPPED.get(k, 0)}"
+              for k in cases]
+    lines.append(f"\nload average at the end of the acquisitions: {_load_avg()}")
+    if ONLY == "acquire":
+        return "\n".join(lines)
+    lines += ["", "| case | n | gap median | gap worst | latency median | latency worst |",
+              "|---|---|---|---|---|---|"]
     for section in ("modbus", "http"):
         for same in (False, True):
             port = "same port" if same else "new port"

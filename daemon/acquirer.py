@@ -7,28 +7,37 @@ region does not lie on a target acquired or moved meanwhile). The loop goes on t
 other targets at its rate while a job runs. Each job has its own budget
 (``ACQUIRE_BUDGET_S``): a result that comes later is dropped with one WARNING.
 
-The worker is a thread by default (``WORKER_KIND``; its work is mostly OpenCV and numpy,
-which release the interpreter); ``"process"`` runs the same jobs in a process of its own (a
-thread takes them until it runs). ``bench/loop_stall.py`` measures both beside acquisitions on
-the loop, whole-frame acquisitions (about 28 ms of CPU) while a target is tracked: on a loaded
-2-core machine (load average 22-27) the median gap between publications around an
-acquisition was 48 ms with the thread, 51 with the process, 95 on the loop (40 is one period,
-the baseline without acquisitions 48), the worst frame latency 61, 18 and 60 ms. The process
-holds the tail better, but in ``tests/test_loop_deadline.py`` it came with 100-230 ms loop
-gaps around reloads in 2 of 4 runs under that load (0 of 4 with the thread; 0 of 3 for
-either on a quiet machine, where the medians were 40.6 thread, 43.4 process, 46.0 on the
-loop, baseline 41.9): the thread stays the default. A job costs the loop about 0.4 ms to
-pickle for the process (the frame, 320 kB); the answer (1.5 MB with the image area) is
-unpickled by the pool's own thread.
+The worker is a process by default (``WORKER_KIND``; ``"thread"`` runs the same jobs in a
+thread of the daemon; a thread takes them until the process runs, which takes seconds on a
+loaded machine). ``bench/loop_stall.py`` measures both side by side (interleaved, one run),
+with acquisitions on the loop as before and a baseline without: whole-frame acquisitions
+(40-60 ms of CPU) while a target is tracked, with a CPU-bound process per core beside it. The
+worst gap between publications around an acquisition, median over 9-12 (40 ms is one period;
+the machine's other users made the load average 7-21): baseline 70 / 60 / 73 ms, on the loop
+198 / 226 / 214, thread 88 / 144 / 126, process 72 / 94 / 134; the worst frame latency, median,
+thread 59 / 71 / 115, process 40 / 52 / 71 ms (on a quieter machine, load 3-4: gap 41 baseline,
+47 loop, 44 thread, 43 process). Why the thread costs the loop: its numpy and Python hold the
+interpreter lock, and at its lower priority it is preempted while holding it, so the loop waits
+for a thread that does not run; the process shares only the CPU (nice ``WORKER_NICE`` 5: at 10
+more jobs missed their budget under that load, and the gaps were no better). What the loop still
+pays: pickling the job (the frame, 311 kB; the pool's feeder thread, 0.2 ms), unpickling the
+answer (10 kB: an image area equal to the one the tracker holds is not sent back,
+``compute_in_worker``; 1.5 MB otherwise, up to 12 ms when its pages are fresh), the adopt
+(0.2 ms) and, in the next tick, the new target's first refinement (three rounds in a wider
+window: 12-16 ms of CPU whatever the budget; the tracker's).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import logging
 import time
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from daemon.childproc import lower_priority, mp_context, stop_signals_blocked
 from daemon.errors import SonotrackError
@@ -37,7 +46,7 @@ from daemon.tracker.tracker import AcquireJob, AcquireOutcome, compute_acquisiti
 log = logging.getLogger("sonotrack.service")
 
 #: "thread" or "process" (measured in bench/loop_stall.py: see the module docstring)
-WORKER_KIND = "thread"
+WORKER_KIND = "process"
 #: the worker process's nice value (the loop's own stays as it is)
 WORKER_NICE = 5
 #: seconds a job may take, from its submission to its adoption; later results are dropped
@@ -53,7 +62,7 @@ def _thread_init() -> None:
     yield_to_the_loop()
 
 
-def _process_init() -> None:
+def _process_init(nice: int = WORKER_NICE) -> None:
     """Run in the worker process: stop signals ignored (the daemon stops it; a Ctrl-C or
     systemd's SIGTERM to the whole group must not print a traceback from it), low priority,
     OpenCV on one thread."""
@@ -63,8 +72,26 @@ def _process_init() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    lower_priority(WORKER_NICE)
+    lower_priority(nice)
     cv2.setNumThreads(1)
+
+
+def area_digest(roi: np.ndarray) -> bytes:
+    """A digest of an image area (shape, type and pixels): equal areas, equal digests."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr((roi.shape, roi.dtype.str)).encode())
+    h.update(np.ascontiguousarray(roi).data)
+    return h.digest()
+
+
+def compute_in_worker(job: AcquireJob, known_area: bytes | None = None) -> AcquireOutcome:
+    """(in the worker process) ``compute_acquisition``; an image area equal to the one the
+    tracker holds (``known_area``, its digest) is not sent back: 1.5 MB less to pickle and for
+    the daemon to unpickle, and the tracker keeps its own (equal) arrays."""
+    out = compute_acquisition(job)
+    if known_area is not None and out.roi is not None and area_digest(out.roi) == known_area:
+        return dataclasses.replace(out, roi=None, roi_depth=None)
+    return out
 
 
 def _warm() -> bool:
@@ -87,12 +114,15 @@ class Acquisitions:
         self.pipeline = pipeline
         self.kind = kind
         self.budget_s = budget_s
+        self.nice = WORKER_NICE
         self.adopted = 0
         self.dropped = 0
         self._executor: Executor | None = None
         self._thread_pool: Executor | None = None  # meanwhile the process starts
         self._warm: Future[bool] | None = None
         self._pending: list[_Pending] = []
+        self._area_of: Any = None  # the tracker's image area whose digest is kept
+        self._area_digest: bytes | None = None
 
     # ------------------------------------------------------------------ the worker
     def _pool(self) -> Executor:
@@ -100,7 +130,8 @@ class Acquisitions:
             if self.kind == "process":
                 ctx = mp_context(["daemon.tracker.tracker"])
                 self._executor = ProcessPoolExecutor(1, mp_context=ctx,
-                                                     initializer=_process_init)
+                                                     initializer=_process_init,
+                                                     initargs=(self.nice,))
             else:
                 self._executor = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
         return self._executor
@@ -145,10 +176,24 @@ class Acquisitions:
             log.warning("acquisition refused: %d already under way", len(self._pending))
             return False
         with stop_signals_blocked():  # a worker process (re)started here inherits the mask
-            fut = self._ready_pool().submit(compute_acquisition, job)
+            pool = self._ready_pool()
+            if isinstance(pool, ProcessPoolExecutor):
+                fut = pool.submit(compute_in_worker, job, self._known_area())
+            else:
+                fut = pool.submit(compute_acquisition, job)
         self._pending.append(_Pending(fut, job, what, time.monotonic() if now_s is None
                                       else now_s))
         return True
+
+    def _known_area(self) -> bytes | None:
+        """The digest of the image area the tracker holds (kept while it holds the same
+        array: computed about once per area, 0.1 ms)."""
+        area = getattr(getattr(self.pipeline, "tracker", None), "_roi", None)
+        if not isinstance(area, np.ndarray):
+            return None
+        if area is not self._area_of:
+            self._area_of, self._area_digest = area, area_digest(area)
+        return self._area_digest
 
     def cancel(self, target_id: int | None) -> None:
         """Forget the jobs for ``target_id`` (None: all): it was released meanwhile."""

@@ -4,7 +4,9 @@ the port cannot keep up; the adapter disappearing and coming back."""
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import time
 from pathlib import Path
 
@@ -249,3 +251,44 @@ def test_adapter_that_disappears_is_reopened_when_it_returns(tmp_path) -> None:
         assert out.stats()["opens"] == 2 and out.stats()["dropped"] >= dropped
     finally:
         out.stop()
+
+
+@need_socat
+def test_a_stopped_writer_process_never_blocks_publish(tmp_path) -> None:
+    """The writer is a child process: frozen (SIGSTOP), its pipe fills, and ``publish`` still
+    returns at once (the daemon's queue drops and counts); thawed, it streams again."""
+    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
+    proc = start_socat(a, b)
+    reader = Reader(str(b), "binary")
+    out = SerialOutput(_cfg(str(a), queue_size=4))
+    seq = [0]
+    try:
+        out.start()
+        _publish_until(out, seq, lambda: reader.poll(0.02), lambda: reader.seqs,
+                       "telegrams before the freeze")
+        pid = out.writer_pid
+        assert pid is not None and pid != os.getpid()
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            n = 3000  # far more than the pipe holds
+            t0 = time.monotonic()
+            for _ in range(n):
+                seq[0] += 1
+                out.publish(truth_fv(seq[0]))
+            publish_s = time.monotonic() - t0
+            frozen = out.stats()
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert frozen["dropped"] > 0, frozen  # the daemon's own queue dropped, counted
+        assert publish_s < 10.0  # publish returned; it never waited for the frozen writer
+        _publish_until(out, seq, lambda: reader.poll(0.02), lambda: seq[0] in reader.seqs,
+                       "telegrams after the freeze")
+        assert reader.seqs == sorted(reader.seqs)
+        total = seq[0]
+        wait_until(lambda: (s := out.stats())["sent"] + s["dropped"] + s["queued"] == total,
+                   20.0, what="every telegram accounted for")
+    finally:
+        out.stop()
+        reader.close()
+        stop_socat(proc)
+    assert reader.bad == 0

@@ -17,7 +17,9 @@ Every vector carries its expiry (``FeatureVector.t_expiry_s``, on the monotonic 
 is one clock for every process of the machine), and this process enforces it on its own clock,
 whatever the daemon does (frozen, starved, busy): a timer rewrites the block at the expiry with
 FEATURES_VALID, SOURCE_OK and every target's VALID bit cleared, DATA_STALE set and the values 0,
-and every read checks the expiry first (a late timer cannot let one VALID read through). Every
+and every read checks the expiry first (a late timer cannot let one VALID read through), and
+its answer again as it leaves (``_as_sent``: this process runs at a low priority and can be
+preempted between the two; values expired meanwhile go out expired). Every
 read that covers ``data_age_ms`` gets the age of the data at that read. When no FeatureVector
 arrives for ``stale_after_s`` the block is rewritten once more with RUNNING cleared too (the
 publisher stopped); a daemon that dies takes the server with it (the pipe closes).
