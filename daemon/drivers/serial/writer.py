@@ -58,7 +58,9 @@ class SerialWriter:
         self._port: serial.Serial | None = None
         self._vouching: FeatureVector | None = None  # newest sent, while its expiry is to come
         self._warned = False
+        #: the writer thread's own counters (written by it alone)
         self.counts = {"sent": 0, "dropped": 0, "expired": 0, "opens": 0}
+        self._dropped_queued = 0  # dropped from the queue (under the condition's lock)
         self.connected = False
         self._reported: dict[str, Any] = {}
         self._next_stats_s = 0.0
@@ -69,7 +71,7 @@ class SerialWriter:
         with self._cond:
             if len(self._queue) >= self.cfg.queue_size:
                 self._queue.popleft()
-                self.counts["dropped"] += 1
+                self._dropped_queued += 1
             self._queue.append(fv)
             self._cond.notify()
 
@@ -80,7 +82,8 @@ class SerialWriter:
 
     def stats(self) -> dict[str, Any]:
         with self._cond:
-            return {**self.counts, "connected": self.connected, "queued": len(self._queue)}
+            return {**self.counts, "dropped": self.counts["dropped"] + self._dropped_queued,
+                    "connected": self.connected, "queued": len(self._queue)}
 
     # ------------------------------------------------------------------ the writer
     def run(self) -> None:
@@ -109,9 +112,8 @@ class SerialWriter:
     def _idle_without_port(self, next_open: float) -> bool:
         """No port: drop what waits, sleep until the next try; True when stopping."""
         with self._cond:
-            self.counts["dropped"] += len(self._queue)
+            self._dropped_queued += len(self._queue)
             self._queue.clear()
-            self._vouching = None  # nothing can be sent: the reader sees the line go quiet
             if self._stopping:
                 return True
             self._cond.wait(timeout=min(max(0.01, next_open - time.monotonic()), _IDLE_WAIT_S))
