@@ -107,3 +107,25 @@ def test_processed_frames_from_the_stop_record_else_from_seq_and_drops() -> None
               for s, d in ((10, 0), (11, 0), (15, 2))]
     assert processed_frames(frames, frames) == (4, "estimated from seq and drops (no stop record)")
     assert processed_frames([*frames, {"event": "stop", "frames": 9}], frames)[0] == 9
+
+
+@pytest.mark.unit
+def test_the_age_at_the_client_socket_puts_the_clients_own_delay_apart() -> None:
+    from bench.soak_analysis import Attributor, Figures, poll_figures
+
+    valid = 1 << 3
+    cap_ms = 100_000  # captured at t = 100.0 s
+    samples = [  # ..., age register, t_arrived (the kernel's stamp of the answer)
+        # read at 100 ms, left the server at 101 ms, decoded by a starved client at 190 ms
+        (100.095, 100.190, 1, valid, cap_ms, 1, 1, 0, 100, 100.101),
+        (100.050, 100.060, 1, valid, cap_ms, 1, 1, 0, 52, 100.056),  # no delay to speak of
+        (100.070, 100.080, 1, valid, cap_ms, 1, 1, 0, 75, 0.0),  # no stamp: not counted
+    ]
+    figs = Figures()
+    poll_figures(samples, Attributor([]), 120.0, figs)
+    k = figs.kinds["none"]
+    assert k.worst_valid_age_ms == 190.0  # what the client decoded
+    assert k.worst_valid_age_sent_ms == 101.0  # when it reached the client's socket
+    assert k.past_expiry == 0  # asked at 95 ms: in time
+    assert [round(d) for d in figs.client_delays_ms] == [89, 4]
+    assert [round(d) for d in figs.server_delays_ms] == [1, 4]
