@@ -95,10 +95,10 @@ def poll_figures(samples: list[tuple], attr: Attributor, expiry_ms: float,
             continue
         if t_arr > 0:
             out.client_delays_ms.append((t_resp - t_arr) * 1e3)
-            if age_reg >= 0:
-                out.server_delays_ms.append(age_ms(t_arr, cap_ms) - age_reg)
         if not flags & FEATURES_VALID:
             continue
+        if t_arr > 0 and age_reg >= 0:  # (VALID: the block holds data, the age is real)
+            out.server_delays_ms.append(age_ms(t_arr, cap_ms) - age_reg)
         k.valid_polls += 1
         k.worst_valid_age_ms = _nanmax(k.worst_valid_age_ms, age_ms(t_resp, cap_ms))
         if t_arr > 0:

@@ -27,6 +27,14 @@ from daemon.outputs import OutputBase
 log = logging.getLogger("sonotrack.modbus")
 
 _START_TIMEOUT_S = 20.0
+#: the server process's nice value. Low enough that it yields the CPU to the loop, not so low
+#: that it starves: at 19, a server preempted between a read's expiry check and its send waited
+#: up to 333 ms on a busy core (4 of 205 405 VALID answers of a 30-minute soak reached the
+#: client past their expiry; the scheduler makes a nice-19 task wait about 70 times its slice).
+#: bench/modbus_load.py, 8 clients x 100 Hz, the loop's p99 processing change: nice 19 -5 %,
+#: 5 -10 %, 0 +18 % (one run each, load average 2-4); soak 60 s, the server's worst delay from
+#: its read to the client's socket: 9, 5 and 2 ms.
+SERVER_NICE = 5
 
 
 def _slim(fv: FeatureVector) -> FeatureVector:
@@ -94,7 +102,7 @@ class ModbusOutput(OutputBase):
             "modbus", serve, lambda: (self.cfg.model_dump(mode="json"), self.identity),
             on_message=self._on_message, on_started=self._on_started, role="server",
             down_note="Modbus is not served", logger=log, preload=["daemon.drivers.modbus"],
-            start_timeout_s=_START_TIMEOUT_S,
+            nice=SERVER_NICE, start_timeout_s=_START_TIMEOUT_S,
         )
         proc.start()
         self._proc = proc

@@ -203,6 +203,7 @@ class ModbusServer:
             "commands_accepted": self.commands_accepted,
             "writes_refused": self.writes_refused,
             "expired_blocks": self.expired_blocks,
+            "expired_answers": self.expired_answers,
             "refused_connections": self._tcp.refused_connections if self._tcp else 0,
         }
 
