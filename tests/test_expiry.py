@@ -20,13 +20,22 @@ import serial
 from conftest import wait_until
 from expiry_support import Poller, assert_age_register_is_the_age_at_the_read
 from http_support import make_frame, make_fv, truth_targets
-from test_modbus_peers import need_socat, pty_pair, publish_and_wait, running_modbus, truth_fv
+from test_modbus_peers import (
+    need_socat,
+    pty_pair,
+    publish_and_wait,
+    running_modbus,
+    truth_fv,
+)
 
 from daemon import registers as rm
 from daemon.commands import CommandQueue
 from daemon.drivers.http import HttpConfig, StatusServer
 from daemon.drivers.serial import SerialOutput, SerialStreamConfig, Telegram, read_binary
 from daemon.features import FEATURE_FIELDS, FeatureVector, StatusFlags
+
+#: the Modbus server's and the serial writer's child processes, socat pty pairs, real sockets
+pytestmark = pytest.mark.integration
 
 VALID = StatusFlags.FEATURES_VALID
 

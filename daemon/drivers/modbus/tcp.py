@@ -174,12 +174,13 @@ class TcpServer:
             adus, error = framer.feed(data)
             if adus:
                 last_request_s = loop.time()
-                replies = []
                 for adu in adus:
                     pdu = await self.answer(adu.unit, adu.pdu)
                     if pdu is not None:
-                        replies.append(mbap(type(adu)(adu.transaction, adu.unit, pdu)))
-                writer.write(b"".join(replies))
+                        # each answer leaves as soon as it is made, with no await between
+                        # its read and its write: a read is never held back behind a later
+                        # request of the same segment (a command awaits the daemon's reply)
+                        writer.write(mbap(type(adu)(adu.transaction, adu.unit, pdu)))
                 async with asyncio.timeout_at(last_request_s + idle_s):
                     await writer.drain()  # a peer that does not read: closed when idle
             if error is not None:
