@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import os
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -63,10 +64,10 @@ def _thread_init() -> None:
     yield_to_the_loop()
 
 
-def _process_init(nice: int = WORKER_NICE) -> None:
+def _process_init(nice: int = WORKER_NICE, daemon_pid: int | None = None) -> None:
     """Run in the worker process: stop signals ignored (the daemon stops it; a Ctrl-C or
     systemd's SIGTERM to the whole group must not print a traceback from it), low priority,
-    OpenCV on one thread."""
+    OpenCV on one thread, and an end when the daemon ends."""
     import signal
 
     import cv2
@@ -75,6 +76,47 @@ def _process_init(nice: int = WORKER_NICE) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     lower_priority(nice)
     cv2.setNumThreads(1)
+    if daemon_pid is not None:
+        _exit_with(daemon_pid)
+
+
+def _exit_with(daemon_pid: int) -> None:
+    """End this worker when the daemon ends, however it ends: a daemon killed with SIGKILL
+    cannot shut its pool down, and an orphaned worker would wait on its queue for ever
+    (holding the daemon's stderr and the forkserver). A thread waits on a pidfd of the
+    daemon (no polling; the daemon's pid cannot be reused under it)."""
+    import os
+    import select
+    import threading
+
+    try:
+        pidfd = os.pidfd_open(daemon_pid)
+    except OSError:  # already gone, or a kernel without pidfds
+        pidfd = None
+        if not _alive(daemon_pid):
+            os._exit(0)
+
+    def watch() -> None:
+        if pidfd is not None:
+            select.select([pidfd], [], [])
+        else:
+            while _alive(daemon_pid):
+                time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="daemon-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def area_digest(roi: np.ndarray) -> bytes:
@@ -139,7 +181,7 @@ class Acquisitions:
                 ctx = mp_context(["daemon.tracker.tracker"])
                 self._executor = ProcessPoolExecutor(1, mp_context=ctx,
                                                      initializer=_process_init,
-                                                     initargs=(self.nice,))
+                                                     initargs=(self.nice, os.getpid()))
             else:
                 self._executor = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
         return self._executor

@@ -389,7 +389,9 @@ class DaemonProcess:
         """Kill it if still running, release the reader and the notify socket; idempotent."""
         self._kill()
         self._reader.join(5.0)
-        if self.proc.stderr is not None:
+        # a reader still blocked means something the daemon left behind holds its stderr
+        # open: closing the pipe under the blocked read would hang here
+        if self.proc.stderr is not None and not self._reader.is_alive():
             self.proc.stderr.close()
         if self.notify is not None:
             self.notify.close()
