@@ -72,6 +72,13 @@ class StopRecording:
     pass
 
 
+@dataclass(frozen=True, slots=True)
+class SetServo:
+    """Enable or disable the servo law (``daemon.servo``; the SERVO_ACTIVE bit)."""
+
+    enabled: bool
+
+
 Command = Union[  # noqa: UP007
     AcquireSeed,
     AcquireEllipse,
@@ -82,6 +89,7 @@ Command = Union[  # noqa: UP007
     Resume,
     StartRecording,
     StopRecording,
+    SetServo,
 ]
 
 

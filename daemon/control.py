@@ -90,6 +90,8 @@ class Control:
         self._pending: list[_PendingSeed] = []
         #: told every command applied (``daemon.journal.Journal``: the recording's journal)
         self.journal: Any = None
+        #: the loop's servo law (``daemon.servo.ServoLaw``), which SetServo switches
+        self.servo: Any = None
 
     def handle(self, image: Any, now_s: float | None = None) -> None:
         """Apply every queued command (``image``: the last good frame's, for acquisitions)
@@ -133,6 +135,8 @@ class Control:
                 raise CommandFailedError(Failure.UNAVAILABLE, "recording is not available")
         elif isinstance(c, cmd.StopRecording):
             self.stop_recording()
+        elif isinstance(c, cmd.SetServo):
+            self._set_servo(c.enabled)
         else:
             raise ValueError(f"unknown command {c!r}")
         return DONE
@@ -218,6 +222,14 @@ class Control:
         else:
             self.desired.pop(c.target_id, None)
         log.info("desired features of target %d: %s", c.target_id, values)
+
+    def _set_servo(self, on: bool) -> None:
+        if self.servo is None:
+            raise CommandFailedError(Failure.UNAVAILABLE, "no servo law in this daemon")
+        was = self.servo.enabled
+        self.servo.set_enabled(on)
+        if was != on:
+            log.warning("servo %s by command", "ENABLED" if on else "disabled")
 
     # ------------------------------------------------------------------ recording
     def start_recording(self, directory: str | None) -> bool:

@@ -46,6 +46,9 @@ class StatusFlags(IntFlag):
     SIMULATED = 1 << 10
     #: the feature log lost a line in the last few seconds, or cannot write now
     LOG_FAILED = 1 << 11
+    #: the servo law is enabled (``[servo] enabled``, or a command): the vector carries a
+    #: command (``FeatureVector.servo``), valid or not
+    SERVO_ACTIVE = 1 << 12
 
 
 class ErrorCode:
@@ -249,7 +252,8 @@ class FeatureVector:
             StatusFlags.DATA_STALE)
         targets = tuple(dataclasses.replace(t, valid=False, reason="expired") if t.valid else t
                         for t in self.targets)
-        return dataclasses.replace(self, flags=StatusFlags(flags), targets=targets)
+        servo = self.servo.live(math.inf) if self.servo is not None else None  # zero, not valid
+        return dataclasses.replace(self, flags=StatusFlags(flags), targets=targets, servo=servo)
 
     @property
     def vouches(self) -> bool:
@@ -259,8 +263,22 @@ class FeatureVector:
             self.flags & StatusFlags.DATA_STALE)
 
     def live(self, now_s: float) -> FeatureVector:
-        """This vector as valid at ``now_s``: itself before its expiry, ``as_expired`` after."""
-        return self.as_expired() if self.vouches and self.expired(now_s) else self
+        """This vector as valid at ``now_s``: itself before its expiry, ``as_expired`` after;
+        its servo command zero past the command's own expiry (it may come first)."""
+        if self.vouches and self.expired(now_s):
+            return self.as_expired()
+        if self.servo is not None and self.servo.valid and self.servo.expired(now_s):
+            return dataclasses.replace(self, servo=self.servo.live(now_s))
+        return self
+
+    def takeback_s(self) -> float:
+        """When an output must next rewrite what this vector says (time.monotonic()): its
+        expiry if it vouches, or its servo command's if that is valid and sooner; infinity:
+        never."""
+        t = self.t_expiry_s if self.vouches else math.inf
+        if self.servo is not None and self.servo.valid:
+            t = min(t, self.servo.t_expiry_s)
+        return t
 
     def to_json_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (finite floats only; flags as int and names)."""

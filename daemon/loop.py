@@ -85,6 +85,7 @@ class RealTimeLoop:
         self.auto.enabled = settings.loop.auto_acquire
         self.simulated = simulated(settings)  # the source driver's own declaration
         self.servo = ServoLaw(settings.servo, 1.0 / settings.loop.fps)
+        control.servo = self.servo  # SetServo switches it
         self.reload_failed = False
         self.heartbeat = 0
         self.ready = False
@@ -220,7 +221,10 @@ class RealTimeLoop:
             t_expiry_s=t_capture_s + self.watchdog.stale_after_s,  # outputs enforce it
         )
         # the servo command rides on the vector it was computed from (None: disabled)
-        return dataclasses.replace(fv, servo=self.servo.step(fv)) if self.servo.enabled else fv
+        if not self.servo.enabled:
+            return fv
+        return dataclasses.replace(fv, flags=fv.flags | StatusFlags.SERVO_ACTIVE,
+                                   servo=self.servo.step(fv))
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:
         self.fanout.publish(fv, frame, heartbeat=heartbeat)

@@ -91,9 +91,27 @@ def _md_codes(title: str, codes: dict[int, str], key: str) -> list[str]:
     return [*out, ""]
 
 
+def _md_servo(by_group: dict[str, list[rm.Field]]) -> list[str]:
+    return [
+        "## Servo command (floats)",
+        "",
+        "The servo law's probe velocity (`daemon.servo`, docs/servo.md: frames, signs, limits), "
+        "in the probe frame. It is 0 with VALID (bit 0 of `servo_flags`) clear unless the "
+        "servo is enabled (`[servo] enabled`, `cmd_code` 9 / 10, coils 5 / 6, the page), the "
+        "frame and the servoed targets are valid and an s* is set; the server zeroes it at the "
+        "command's own expiry (its capture + `servo.timeout_s`, or the frame's expiry if "
+        "sooner) on its own clock, like every value. The same command as scaled integers is "
+        f"at {rm.INT_SERVO_BASE}.",
+        "",
+        *_md_table(by_group["servo"]),
+        "",
+        *_md_codes("`servo_flags` bits", rm.BY_NAME["servo_flags"].bits, "bit"),
+    ]
+
+
 def _md_integer_block(by_group: dict[str, list[rm.Field]]) -> list[str]:
     bf = rm.BY_NAME
-    n_int = rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE
+    n_int = rm.INT_BLOCK_END - rm.INT_STATUS_BASE
     scales = ", ".join(f"{u or 'no unit'} as {sc.type} in {sc.unit}"
                        for u, sc in rm.INT_SCALES.items())
     t0 = by_group["integer target 0"]
@@ -102,7 +120,7 @@ def _md_integer_block(by_group: dict[str, list[rm.Field]]) -> list[str]:
         "",
         "For controllers whose Modbus handles 16-bit integers only (a UR-class robot "
         "controller, a small PLC), the same values as scaled integers: "
-        f"input registers {rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1} ({n_int} registers, "
+        f"input registers {rm.INT_STATUS_BASE}..{rm.INT_BLOCK_END - 1} ({n_int} registers, "
         "one read), mirrored in holding registers like the rest. `value = register * scale`; "
         f"the scale follows the unit of the feature: {scales}. The times are uint16 in "
         f"{rm.INT_MS_SCALE:g} ms, saturating at 65535. Every value is rounded to the nearest "
@@ -119,6 +137,11 @@ def _md_integer_block(by_group: dict[str, list[rm.Field]]) -> list[str]:
         "",
         *_md_table(by_group["integer status"] + by_group["command handshake"]),
         "",
+        "### Integer servo command",
+        "",
+        *_md_table(by_group["integer servo"]),
+        "",
+        *_md_codes("`int_servo_flags` bits", bf["int_servo_flags"].bits, "bit"),
         *_md_codes("`cmd_state` values", bf["cmd_state"].values, "code"),
         *_md_codes("`cmd_reason` values", bf["cmd_reason"].values, "code"),
         f"### Integer targets (block n at {rm.INT_TARGET_BASE} + {rm.INT_TARGET_STRIDE} n, "
@@ -180,8 +203,8 @@ def _md_worked_example() -> list[str]:
         "",
         "A controller that reads each register as an unsigned 16-bit number (0..65535), as a "
         "UR-class robot's Modbus client does, polls registers "
-        f"{rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1} (one FC03 or FC04 read of "
-        f"{rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE} registers where it can; else one signal "
+        f"{rm.INT_STATUS_BASE}..{rm.INT_BLOCK_END - 1} (one FC03 or FC04 read of "
+        f"{rm.INT_BLOCK_END - rm.INT_STATUS_BASE} registers where it can; else one signal "
         "per register). A frame with target 0 at (31.22, 18.85) mm, an area of 47.12 mm2, "
         "-12.5 deg, and s* = 32.47 mm set for cx_mm, after command 17 (ACQUIRE_SEED) is done, "
         "reads (ABCD):",
@@ -302,7 +325,8 @@ def as_markdown() -> str:
         f"({rm.TARGET_BASE + 2 * rm.TARGET_STRIDE}..{rm.INT_STATUS_BASE - 1}) need a second "
         "read: every target block starts with its own copy of `frame_seq`, so compare it with "
         "the first read's to know whether both reads come from the same frame. The integer "
-        f"block ({rm.INT_STATUS_BASE}..{rm.READ_BLOCK_COUNT - 1}) is one read of its own.",
+        f"block ({rm.INT_STATUS_BASE}..{rm.INT_BLOCK_END - 1}) is one read of its own, the "
+        f"servo command ({rm.SERVO_BASE}..{rm.READ_BLOCK_COUNT - 1}) another.",
         "- **Valid bit**: `status_flags` bit 3 (FEATURES_VALID) and each target's "
         "`t<n>_flags` bit 0 (VALID). When the frame is not valid, or a target is not valid "
         "(not tracking, not converged, a value not finite), that target's VALID bit is clear "
@@ -352,6 +376,7 @@ def as_markdown() -> str:
         *_md_codes("`t<n>_flags` bits", bf["t0_flags"].bits, "bit"),
         *_md_codes("`t<n>_state` values", bf["t0_state"].values, "code"),
         *_md_integer_block(by_group),
+        *_md_servo(by_group),
         "## Holding registers (read-write)",
         "",
         f"Writes anywhere else (the mirror 0..{rm.READ_BLOCK_COUNT - 1}, unmapped addresses) "

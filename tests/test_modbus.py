@@ -30,6 +30,7 @@ from daemon.commands import CommandQueue
 from daemon.drivers.modbus import ModbusConfig, ModbusOutput
 from daemon.errors import OutputError
 from daemon.features import FEATURE_FIELDS, StatusFlags
+from daemon.registers import bits
 
 DT = ModbusTcpClient.DATATYPE
 A = rm.BY_NAME  # name -> field
@@ -164,7 +165,7 @@ def test_illegal_function_address_and_value_exceptions() -> None:
             # 01: function codes we do not serve
             # (coils and discrete inputs are served since issue 12: outside the bit map -> 02)
             assert _exc(c.read_coils(16, count=1)) == 2
-            assert _exc(c.read_discrete_inputs(48, count=1)) == 2
+            assert _exc(c.read_discrete_inputs(bits.DISCRETE_INPUT_COUNT, count=1)) == 2
             assert _exc(c.write_coil(15, True)) == 2
             assert _exc(c.readwrite_registers(read_address=0, read_count=1, write_address=1000,
                                               values=[4])) == 1
@@ -525,7 +526,7 @@ def test_integer_block_over_tcp_matches_the_floats_and_goes_down_with_them() -> 
         c = _client(out)
         try:
             publish_and_wait(out, truth_fv(77))
-            n_int = rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE
+            n_int = rm.INT_BLOCK_END - rm.INT_STATUS_BASE
             ints = _read(c, rm.INT_STATUS_BASE, n_int)  # the whole integer block, one read
             held = rm.decode_block(c.read_holding_registers(rm.INT_STATUS_BASE, count=n_int)
                                    .registers, rm.INT_STATUS_BASE)

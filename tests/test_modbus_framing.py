@@ -174,7 +174,7 @@ def test_coil_writes_decide_one_command() -> None:
     assert d.command == cmds.Release(None) and d.command_code == rm.Command.RELEASE
     assert bits.decide_coil_write(0, [0, 0]) == rm.WriteDecision()  # nothing ON: nothing
     assert bits.decide_coil_write(0, [1, 1]).refusal == rm.Refusal.ILLEGAL_VALUE
-    assert bits.decide_coil_write(4, [0, 0]).refusal == rm.Refusal.ILLEGAL_ADDRESS
+    assert bits.decide_coil_write(len(bits.COILS) - 1, [0, 0]).refusal == rm.Refusal.ILLEGAL_ADDRESS
     assert bits.decide_coil_write(0, [1], read_only=True).refusal == rm.Refusal.ILLEGAL_ADDRESS
     assert bits.check_bit_read(0, 0, 16) == rm.Refusal.ILLEGAL_VALUE
     assert bits.check_bit_read(10, 7, 16) == rm.Refusal.ILLEGAL_ADDRESS

@@ -40,7 +40,7 @@ def test_no_field_overlaps_another_and_blocks_fit_reads() -> None:
     # the whole integer block (status, handshake, every target) in a third
     assert rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE <= rm.MAX_READ_COUNT
     assert rm.INT_STATUS_BASE - (rm.TARGET_BASE + 2 * rm.TARGET_STRIDE) <= rm.MAX_READ_COUNT
-    assert rm.READ_BLOCK_COUNT - rm.INT_STATUS_BASE <= rm.MAX_READ_COUNT
+    assert rm.INT_BLOCK_END - rm.INT_STATUS_BASE <= rm.MAX_READ_COUNT
     # the writable runs never touch the mirror
     assert all(lo >= rm.READ_BLOCK_COUNT for lo, _ in rm.holding_ranges())
 

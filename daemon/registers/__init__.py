@@ -35,9 +35,11 @@ from daemon.registers.table import (
     FLOAT_CHECK_VALUE,
     HANDSHAKE_BASE,
     IDENTITY_BASE,
+    INT_BLOCK_END,
     INT_MS_SCALE,
     INT_RANGES,
     INT_SCALES,
+    INT_SERVO_BASE,
     INT_STATUS_BASE,
     INT_TARGET_BASE,
     INT_TARGET_SCALES,
@@ -50,6 +52,12 @@ from daemon.registers.table import (
     PRODUCT,
     READ_BLOCK_COUNT,
     READ_FIELDS,
+    SERVO_AXES,
+    SERVO_BASE,
+    SERVO_FLAG_ACTIVE,
+    SERVO_FLAG_LIMITED,
+    SERVO_FLAG_OVERRANGE,
+    SERVO_FLAG_VALID,
     STATUS_BASE,
     SUPPORTED_FUNCTION_CODES,
     TARGET_BASE,
@@ -75,6 +83,7 @@ from daemon.registers.table import (
     profile_numbers,
     profile_table,
     scale_to_int,
+    servo_values,
 )
 from daemon.registers.writes import (
     WRITE_FUNCTION_CODES,
@@ -87,6 +96,8 @@ from daemon.registers.writes import (
 )
 
 __all__ = [
+    "INT_BLOCK_END", "INT_SERVO_BASE", "SERVO_AXES", "SERVO_BASE", "SERVO_FLAG_ACTIVE",
+    "SERVO_FLAG_LIMITED", "SERVO_FLAG_OVERRANGE", "SERVO_FLAG_VALID", "servo_values",
     "HANDSHAKE_BASE", "INT_MS_SCALE", "INT_RANGES", "INT_SCALES", "INT_STATUS_BASE",
     "INT_TARGET_BASE", "INT_TARGET_SCALES", "INT_TARGET_STRIDE", "TARGET_FLAG_ANGLE_UNDEFINED",
     "TARGET_FLAG_OVERRANGE", "CommandState", "CommandStatus", "Handshake", "IntScale",

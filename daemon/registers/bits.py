@@ -27,6 +27,7 @@ from daemon.features import StatusFlags
 from daemon.registers.table import (
     BY_NAME,
     MAX_TARGETS,
+    SERVO_FLAG_VALID,
     TARGET_FLAG_DESIRED_SET,
     TARGET_FLAG_VALID,
     Command,
@@ -39,6 +40,7 @@ BIT_FUNCTION_CODES: tuple[int, ...] = (1, 2, 5, 15)
 DI_STATUS_BASE = 0  #: discrete input 0 + b: bit b of status_flags
 DI_VALID_BASE = 16  #: discrete input 16 + n: VALID of target n
 DI_DESIRED_BASE = 32  #: discrete input 32 + n: DESIRED_SET of target n
+DI_SERVO_VALID = 48  #: discrete input 48: VALID of the servo command (servo_flags bit 0)
 assert MAX_TARGETS <= 16
 
 
@@ -78,12 +80,15 @@ def _discrete_inputs() -> tuple[DiscreteInput, ...]:
         out.append(DiscreteInput(DI_DESIRED_BASE + n, f"T{n}_DESIRED_SET", f"t{n}_flags",
                                  TARGET_FLAG_DESIRED_SET.bit_length() - 1,
                                  f"target {n}: desired features s* are set (t{n}_flags bit 1)"))
+    out.append(DiscreteInput(DI_SERVO_VALID, "SERVO_VALID", "servo_flags",
+                             SERVO_FLAG_VALID.bit_length() - 1,
+                             "the servo velocity is valid (servo_flags bit 0)"))
     return tuple(sorted(out, key=lambda d: d.address))
 
 
 DISCRETE_INPUTS: tuple[DiscreteInput, ...] = _discrete_inputs()
 #: discrete inputs 0 .. DISCRETE_INPUT_COUNT-1 are readable (unassigned ones read 0)
-DISCRETE_INPUT_COUNT = DI_DESIRED_BASE + 16
+DISCRETE_INPUT_COUNT = DI_SERVO_VALID + 16
 
 COILS: tuple[Coil, ...] = (
     Coil(0, "PAUSE", Command.PAUSE, cmds.Pause(), "pause tracking (as cmd_code 4)"),
@@ -94,6 +99,10 @@ COILS: tuple[Coil, ...] = (
          "start recording frames (as cmd_code 7)"),
     Coil(4, "STOP_RECORDING", Command.STOP_RECORDING, cmds.StopRecording(),
          "stop recording frames (as cmd_code 8)"),
+    Coil(5, "SERVO_ENABLE", Command.SERVO_ENABLE, cmds.SetServo(True),
+         "enable the servo law (as cmd_code 9)"),
+    Coil(6, "SERVO_DISABLE", Command.SERVO_DISABLE, cmds.SetServo(False),
+         "disable the servo law (as cmd_code 10)"),
 )
 #: coils 0 .. COIL_COUNT-1 are addressable (reads give OFF; writes of unassigned ones: 02)
 COIL_COUNT = 16
@@ -143,7 +152,8 @@ def markdown() -> str:
     lines = [
         "## Discrete inputs (FC02)",
         "",
-        "Read-only bits mirroring `status_flags` and every target's `t<n>_flags`, taken from the "
+        "Read-only bits mirroring `status_flags`, every target's `t<n>_flags` and "
+        "`servo_flags`' VALID, taken from the "
         "same frame as the registers (one read never mixes two frames). Unassigned inputs "
         f"below {DISCRETE_INPUT_COUNT} read 0.",
         "",

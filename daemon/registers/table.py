@@ -7,12 +7,13 @@ zero-based protocol addresses. The per-target feature fields follow ``features.F
 
 Layout (MAP_VERSION 1):
 
-- input registers 0..323 (FC04), mirrored read-only in holding registers 0..323 (FC03):
+- input registers 0..333 (FC04), mirrored read-only in holding registers 0..333 (FC03):
   identity 0..15, status 16..39 (``data_age_ms`` at 37 is computed at each read), target n
   (0..3) at 40 + 40 n .. 79 + 40 n (float32); the integer block for controllers without
-  floats: integer status 200..209, the command handshake 210..213, integer target n at
-  220 + 26 n .. 245 + 26 n (int16 / int32, fixed scale by unit: ``INT_SCALES``), one read
-  (200..323, 124 registers) for all of it;
+  floats: integer status 200..209, the command handshake 210..213, the integer servo command
+  214..217, integer target n at 220 + 26 n .. 245 + 26 n (int16 / int32, fixed scale by unit:
+  ``INT_SCALES``), one read (200..323, 124 registers) for all of it; the servo command in
+  floats 324..333 (``daemon.servo``: its velocity, its VALID bit, zero past its expiry);
 - holding registers 1000..1013: the command word, its arguments and its id (FC06/FC16);
 - holding registers 1100 + 10 n .. 1108 + 10 n: the desired features s* of target n.
 
@@ -56,7 +57,12 @@ INT_STATUS_BASE = 200  #: the integer block: status (16-bit copies and scaled va
 HANDSHAKE_BASE = 210  #: the command handshake (the command's id, state and reason)
 INT_TARGET_BASE = 220  #: integer target n at INT_TARGET_BASE + INT_TARGET_STRIDE n
 INT_TARGET_STRIDE = 26
-READ_BLOCK_COUNT = INT_TARGET_BASE + MAX_TARGETS * INT_TARGET_STRIDE  # 324 registers
+INT_SERVO_BASE = 214  #: the integer servo command (flags, vx, vy, wz), after the handshake
+#: one past the integer block (200..323: one read)
+INT_BLOCK_END = INT_TARGET_BASE + MAX_TARGETS * INT_TARGET_STRIDE
+SERVO_BASE = INT_BLOCK_END  #: the servo command in floats (324..333), after the integer block
+SERVO_COUNT = 10
+READ_BLOCK_COUNT = SERVO_BASE + SERVO_COUNT  # 334 registers
 COMMAND_BASE = 1000
 DESIRED_BASE = 1100
 DESIRED_STRIDE = 10
@@ -115,6 +121,8 @@ INT_SCALES: dict[str, IntScale] = {
     "": IntScale(RegType.INT16, 0.0001, "1/10000"),  # eccentricity 0..1
     "mm": IntScale(RegType.INT16, 0.01, "0.01 mm"),  # +-327.67 mm
     "mm2": IntScale(RegType.INT32, 0.01, "0.01 mm2"),  # +-21 474 836.47 mm2
+    "mm/s": IntScale(RegType.INT16, 0.01, "0.01 mm/s"),  # +-327.67 mm/s (the servo's vx, vy)
+    "deg/s": IntScale(RegType.INT16, 0.01, "0.01 deg/s"),  # +-327.67 deg/s (the servo's wz)
 }
 #: scale of the integer status block's times (proc_ms, latency_ms): 0.1 ms, saturating
 INT_MS_SCALE = 0.1
@@ -132,6 +140,8 @@ class Command(IntEnum):
     SELECT_PROFILE = 6
     START_RECORDING = 7
     STOP_RECORDING = 8
+    SERVO_ENABLE = 9
+    SERVO_DISABLE = 10
 
 
 COMMAND_HELP: dict[Command, str] = {
@@ -145,6 +155,8 @@ COMMAND_HELP: dict[Command, str] = {
     Command.SELECT_PROFILE: "select calibration (depth) profile number cmd_profile",
     Command.START_RECORDING: "start recording frames",
     Command.STOP_RECORDING: "stop recording frames",
+    Command.SERVO_ENABLE: "enable the servo law (SERVO_ACTIVE; docs/servo.md)",
+    Command.SERVO_DISABLE: "disable the servo law (its command goes to 0, not valid)",
 }
 
 #: target_state codes
@@ -192,6 +204,31 @@ COMMAND_STATE_HELP: dict[CommandState, str] = {
     CommandState.DONE: "carried out",
     CommandState.FAILED: "failed; cmd_reason says why",
 }
+#: bits of servo_flags (and int_servo_flags)
+SERVO_FLAG_VALID = 1 << 0
+SERVO_FLAG_ACTIVE = 1 << 1
+SERVO_FLAG_LIMITED = 1 << 2
+#: int_servo_flags only: a velocity does not fit its int16 (the integer values are then 0 and
+#: VALID clear; the float block still has them)
+SERVO_FLAG_OVERRANGE = 1 << 3
+SERVO_FLAG_HELP: dict[int, str] = {
+    0: "VALID: the velocity is valid (else 0): the servo is enabled, its features valid and "
+    "not expired, an s* is set; past the command's expiry it is 0 and VALID clear",
+    1: "ACTIVE: the servo law is enabled (as SERVO_ACTIVE in status_flags)",
+    2: "LIMITED: the saturation or the acceleration limit cut the velocity",
+}
+INT_SERVO_FLAG_HELP: dict[int, str] = {
+    **SERVO_FLAG_HELP,
+    3: "OVERRANGE: a velocity does not fit its integer (this block's values are then 0 and "
+    "VALID clear; the float block still has them)",
+}
+#: the servo velocity: (name, unit, meaning), in the registers' order
+SERVO_AXES: tuple[tuple[str, str, str], ...] = (
+    ("vx_mm_s", "mm/s", "commanded probe velocity along x_P (docs/servo.md)"),
+    ("vy_mm_s", "mm/s", "commanded probe velocity along y_P (the beam, into the tissue)"),
+    ("wz_deg_s", "deg/s", "commanded probe turn rate about z_P (positive: clockwise on screen)"),
+)
+
 #: ``cmd_reason`` codes (``daemon.commands.Failure``)
 COMMAND_REASON_HELP: dict[int, str] = {int(k): f"{k.name}: {v}" for k, v in FAILURE_HELP.items()}
 
@@ -209,6 +246,8 @@ _STATUS_BIT_HELP: dict[StatusFlags, str] = {
     StatusFlags.SIMULATED: "the frames come from the built-in simulator (phantom), not a scanner",
     StatusFlags.LOG_FAILED: "the feature log cannot write, or lost lines in the last 5 s "
     "(lines are counted; tracking goes on)",
+    StatusFlags.SERVO_ACTIVE: "the servo law is enabled (by [servo] enabled or a command): "
+    "servo_flags says whether its command is valid",
 }
 
 _ERROR_CODE_HELP: dict[int, str] = {
@@ -251,8 +290,14 @@ class Context:
     int_ok: list[bool] = field(init=False)  #: the integer block's VALID per slot
     overrange: list[bool] = field(init=False)
     ints: list[tuple[int, ...]] = field(init=False)  #: features then errors, scaled
+    servo: tuple[float, float, float] = field(init=False)  #: the live velocity (0: not valid)
+    servo_bits: int = field(init=False)  #: servo_flags
+    int_servo: tuple[int, int, int] = field(init=False)  #: the velocity in counts
+    int_servo_bits: int = field(init=False)  #: int_servo_flags
 
     def __post_init__(self) -> None:
+        self.servo, self.servo_bits = servo_values(self.fv, self.now_s)
+        self.int_servo, self.int_servo_bits = _servo_ints(self.servo, self.servo_bits)
         self.slots = _slot_targets(self.fv)
         self.ok = [target_publishable(self.fv, t) for t in self.slots]
         zeros_v = (0.0,) * len(FEATURES)
@@ -409,6 +454,34 @@ def _scaled_target(vals: tuple[float, ...], errs: tuple[float, ...]) -> tuple[in
     return tuple(out)
 
 
+def servo_values(fv: FeatureVector | None, now_s: float
+                 ) -> tuple[tuple[float, float, float], int]:
+    """The servo velocity as published at ``now_s`` and its servo_flags: zero and VALID
+    clear unless the vector is valid and its command valid and not expired
+    (``ServoCommand.live``; ``now_s`` 0: no clock, as for vectors built in tests)."""
+    cmd = fv.servo if fv is not None else None
+    if cmd is None:
+        return (0.0, 0.0, 0.0), 0
+    live = cmd.live(now_s) if now_s > 0.0 else cmd
+    bits = SERVO_FLAG_ACTIVE if cmd.active else 0
+    v = live.velocity
+    if not (fv is not None and fv.valid and live.valid and all(finite32(x) for x in v)):
+        return (0.0, 0.0, 0.0), bits
+    bits |= SERVO_FLAG_VALID | (SERVO_FLAG_LIMITED if live.limited else 0)
+    return v, bits
+
+
+def _servo_ints(v: tuple[float, float, float], bits: int) -> tuple[tuple[int, int, int], int]:
+    if not bits & SERVO_FLAG_VALID:
+        return (0, 0, 0), bits
+    scales = [INT_SCALES[unit] for _, unit, _ in SERVO_AXES]
+    raw = tuple(round(x / sc.scale) for x, sc in zip(v, scales, strict=True))
+    lo, hi = INT_RANGES[RegType.INT16]
+    if not all(lo <= r <= hi for r in raw):
+        return (0, 0, 0), (bits & ~SERVO_FLAG_VALID) | SERVO_FLAG_OVERRANGE
+    return (raw[0], raw[1], raw[2]), bits
+
+
 def _target_flags(ctx: Context, n: int, integer: bool = False) -> int:
     valid = ctx.int_ok[n] if integer else ctx.ok[n]
     flags = TARGET_FLAG_VALID if valid else 0
@@ -529,8 +602,29 @@ def _add_integer_block(add: Callable[..., None], earlier: dict[str, Field]) -> N
     add("cmd_reason", I, a + 3, U16, "", "why it failed (FAILED), else 0", g,
         values=dict(COMMAND_REASON_HELP), get=lambda c: c.handshake[3])
 
+    a, g = INT_SERVO_BASE, "integer servo"
+    add("int_servo_flags", I, a, U16, "", "servo bits of this block", g,
+        bits=dict(INT_SERVO_FLAG_HELP), get=lambda c: c.int_servo_bits)
+    for i, (name, unit, desc) in enumerate(SERVO_AXES):
+        sc = INT_SCALES[unit]
+        add(f"int_servo_{name}", I, a + 1 + i, sc.type, sc.unit, desc, g, scale=sc.scale,
+            get=lambda c, i=i: c.int_servo[i])
+
     for n in range(MAX_TARGETS):
         _add_integer_target(add, n)
+
+
+def _add_servo_block(add: Callable[..., None]) -> None:
+    """The servo command in floats, SERVO_BASE.. (docs/servo.md)."""
+    I, a, g = Table.INPUT, SERVO_BASE, "servo"
+    add("servo_frame_seq", I, a, RegType.UINT32, "",
+        "frame_seq of the frame this command belongs to (for reads of this block alone)", g,
+        get=_fv("seq", _u32))
+    add("servo_flags", I, a + 2, RegType.UINT16, "", "servo bits", g,
+        bits=dict(SERVO_FLAG_HELP), get=lambda c: c.servo_bits)
+    for i, (name, unit, desc) in enumerate(SERVO_AXES):
+        add(f"servo_{name}", I, a + 4 + 2 * i, RegType.FLOAT32, unit, desc, g,
+            get=lambda c, i=i: c.servo[i])
 
 
 def _add_integer_target(add: Callable[..., None], n: int) -> None:
@@ -665,6 +759,7 @@ def _build_fields() -> tuple[Field, ...]:
                 get=lambda c, n=n, i=i: c.errs[n][i])
 
     _add_integer_block(add, {f.name: f for f in fs})
+    _add_servo_block(add)
 
     # command block (writable)
     a = COMMAND_BASE

@@ -177,4 +177,6 @@ def decode_command(a: dict[str, Any], profiles: Mapping[int, str] | Sequence[str
         return cmds.SelectProfile(name=name)
     if code == Command.START_RECORDING:
         return cmds.StartRecording()
+    if code in (Command.SERVO_ENABLE, Command.SERVO_DISABLE):
+        return cmds.SetServo(code == Command.SERVO_ENABLE)
     return cmds.StopRecording()

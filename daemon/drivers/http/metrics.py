@@ -140,6 +140,19 @@ class Metrics:
         self.last_publish = Gauge(
             "sonotrack_last_publish_timestamp_seconds", "wall time of the last publish", registry=r
         )
+        self.servo_valid = Gauge(
+            "sonotrack_servo_valid", "1 when the servo command is valid (0 past its expiry)",
+            registry=r,
+        )
+        self.servo_velocity = Gauge(
+            "sonotrack_servo_velocity_mm_per_second",
+            "commanded probe velocity in the probe frame (0 when not valid)", ["axis"],
+            registry=r,
+        )
+        self.servo_turn = Gauge(
+            "sonotrack_servo_turn_rate_deg_per_second",
+            "commanded probe turn rate wz, clockwise on screen (0 when not valid)", registry=r,
+        )
         self.viewers = Gauge("sonotrack_http_viewers", "open MJPEG streams", registry=r)
         self.stream_frames = Counter(
             "sonotrack_http_stream_frames", "JPEG frames sent to viewers", registry=r
@@ -186,6 +199,13 @@ class Metrics:
             self.flag.labels(flag=f.name).set(1.0 if f in flags else 0.0)
         self.error_code.set(fv.error_code)
         self.last_publish.set(fv.wall_time_s)
+        cmd = fv.servo
+        valid = cmd is not None and cmd.valid and fv.valid
+        vx, vy, wz = cmd.velocity if valid and cmd is not None else (0.0, 0.0, 0.0)
+        self.servo_valid.set(1.0 if valid else 0.0)
+        self.servo_velocity.labels(axis="vx").set(vx)
+        self.servo_velocity.labels(axis="vy").set(vy)
+        self.servo_turn.set(wz)
         present = set()
         for t in fv.targets:
             label = str(t.target_id)
@@ -234,6 +254,7 @@ class Metrics:
         """The text exposition format, for GET /metrics; the newest vector's gauges as they
         stand at the scrape (past its expiry: not valid, stale), like every other output."""
         last = self._last
-        if last is not None and last.vouches and last.expired(time.monotonic()):
-            self._show(last.as_expired())
+        live = last.live(time.monotonic()) if last is not None else None
+        if live is not None and live is not last:  # expired, or its servo command
+            self._show(live)
         return generate_latest(self.registry)

@@ -33,6 +33,12 @@ STATE_COLOURS: dict[str, tuple[int, int, int]] = {
     "NOT VALID": (70, 70, 255),
 }
 SIMULATED_COLOUR = (255, 90, 200)  # violet
+SERVO_COLOUR = (255, 255, 0)  # cyan: the commanded probe velocity
+#: the servo gauge (top left): its size, and px of arrow per mm/s (the arrow is clipped)
+SERVO_BOX_PX = 112
+SERVO_PX_PER_MM_S = 4.0
+#: degrees of arc per deg/s of wz (clipped to 300 degrees)
+SERVO_ARC_PER_DEG_S = 9.0
 DASH_PX, GAP_PX = 8.0, 6.0
 Contour = tuple[tuple[float, float], ...]
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -222,6 +228,9 @@ def draw_overlay(
         for t in fv.targets:
             draw_target(img, t, last_contours.get(t.target_id))
         taken = [b for b in (_box(t, last_contours.get(t.target_id)) for t in fv.targets) if b]
+        gauge = draw_servo(img, fv)
+        if gauge is not None:
+            taken.append(gauge)  # labels keep clear of it
         for t in fv.targets:
             draw_label(img, t, taken, last_contours.get(t.target_id))
     line = state_of(fv)
@@ -239,6 +248,45 @@ def draw_overlay(
         cv2.rectangle(img, (x0, 0), (img.shape[1], sh + 14), (0, 0, 0), -1)
         _text(img, "SIMULATED", x0 + 8, sh + 6, SIMULATED_COLOUR, 0.5)
     return img
+
+
+def draw_servo(img: np.ndarray, fv: FeatureVector) -> Box | None:
+    """The commanded probe velocity as a gauge in the top left corner: an arrow for (vx, vy)
+    in the probe frame's axes (x_P right, y_P down, as on screen without ``servo.flip_x``)
+    and an arc for wz (clockwise positive, as z_P points into the screen); "NOT VALID" in
+    red when the servo is enabled but its command is not valid. Nothing while disabled."""
+    cmd = fv.servo
+    if cmd is None or not fv.flags & StatusFlags.SERVO_ACTIVE:
+        return None
+    n = SERVO_BOX_PX
+    cv2.rectangle(img, (0, 0), (n, n + 18), (0, 0, 0), -1)
+    if not (fv.valid and cmd.valid):
+        _text(img, "SERVO", 8, 20, STATE_COLOURS["NOT VALID"])
+        _text(img, "NOT VALID", 8, 40, STATE_COLOURS["NOT VALID"])
+        return (0, 0, n, n + 18)
+    vx, vy, wz = cmd.velocity
+    cx = cy = n / 2.0
+    r = n / 2.0 - 10.0
+    cv2.circle(img, _pt(cx, cy), 3, SERVO_COLOUR, -1, cv2.LINE_AA, _SHIFT)
+    if wz:
+        sweep = max(min(wz * SERVO_ARC_PER_DEG_S, 300.0), -300.0)  # clockwise on screen
+        start = -90.0
+        cv2.ellipse(img, _pt(cx, cy), (int(r * _ONE), int(r * _ONE)), 0.0, start,
+                    start + sweep, SERVO_COLOUR, 1, cv2.LINE_AA, _SHIFT)
+        end = math.radians(start + sweep)
+        tip = (cx + r * math.cos(end), cy + r * math.sin(end))
+        back = math.radians(start + sweep - math.copysign(12.0, sweep))
+        tail = (cx + r * math.cos(back), cy + r * math.sin(back))
+        cv2.arrowedLine(img, _pt(*tail), _pt(*tip), SERVO_COLOUR, 1, cv2.LINE_AA, _SHIFT, 0.6)
+    speed = math.hypot(vx, vy)
+    if speed > 0.0:
+        length = min(speed * SERVO_PX_PER_MM_S, r)
+        tip = (cx + vx / speed * length, cy + vy / speed * length)
+        cv2.arrowedLine(img, _pt(cx, cy), _pt(*tip), SERVO_COLOUR, 2, cv2.LINE_AA, _SHIFT,
+                        0.25)
+    _text(img, f"V {vx:+.1f} {vy:+.1f} mm/s", 4, n + 4, SERVO_COLOUR, 0.35)
+    _text(img, f"wz {wz:+.1f} deg/s", 4, n + 15, SERVO_COLOUR, 0.35)
+    return (0, 0, n, n + 18)
 
 
 def encode_jpeg(bgr: np.ndarray, quality: int = 80) -> bytes:

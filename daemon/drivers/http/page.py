@@ -167,6 +167,10 @@ setting (sonotrackd calibrate ... --activate)">UNCALIBRATED</span>
         <button id="btn-rec-start">Start recording</button>
         <button id="btn-rec-stop">Stop recording</button>
       </div>
+      <div class="buttons" style="margin-top:8px">
+        <button id="btn-servo-on" title="enable the servo law: the robot may move">Servo on</button>
+        <button id="btn-servo-off">Servo off</button>
+      </div>
       <div id="msg"></div>
     </section>
     <section>
@@ -181,6 +185,7 @@ setting (sonotrackd calibrate ... --activate)">UNCALIBRATED</span>
         <tr><td>error code</td><td id="error">-</td></tr>
         <tr><td>flags</td><td id="flags">-</td></tr>
         <tr><td>recording</td><td id="recording">off</td></tr>
+        <tr><td>servo</td><td id="servo">-</td></tr>
         <tr><td>feature log</td><td id="featurelog">-</td></tr>
         <tr><td>viewers</td><td id="viewers">-</td></tr>
       </table>
@@ -321,6 +326,13 @@ function recordingText(r) {
   return (r.active ? "on, " : "off, ") + r.frames_written + " written, " + r.frames_dropped +
       " dropped" + (r.last_error ? " (" + r.last_error + ")" : "");
 }
+function servoText(v) {
+  if (!v) return "-";
+  if (!v.active) return "off";
+  if (!v.valid) return "on, not valid" + (v.reason ? " (" + v.reason + ")" : "");
+  return "on, " + fmt(v.vx_mm_s, 2) + ", " + fmt(v.vy_mm_s, 2) + " mm/s, " +
+      fmt(v.wz_deg_s, 2) + " \u00b0/s" + (v.limited ? " (limited)" : "");
+}
 function render(s) {
   last = s;
   readsNeedToken = !!(s.auth && s.auth.reads);
@@ -351,11 +363,15 @@ function render(s) {
       (id.config_checksum !== undefined ? ", configuration " +
        (id.config_checksum >>> 0).toString(16).padStart(8, "0") : "");
   $("recording").textContent = recordingText(s.recording);
+  $("servo").textContent = s.have_data ? servoText(s.servo) : "-";
   const ro = !s.allow_writes;
   renderTargets(s.targets || [], ro);
   renderSlots(Math.max(4, (s.targets || []).length));
   for (const id of ["btn-pause", "btn-resume", "btn-release", "btn-rec-start", "btn-rec-stop",
                     "slot"]) { $(id).disabled = ro; }
+  const servoOn = !!(s.servo && s.servo.active);
+  $("btn-servo-on").disabled = ro || servoOn;
+  $("btn-servo-off").disabled = ro || !servoOn;
   $("btn-pause").disabled = ro || !!s.paused;
   $("btn-resume").disabled = ro || !s.paused;
   $("btn-token").style.visibility = s.auth && (s.auth.writes || s.auth.reads) ? "visible"
@@ -432,6 +448,8 @@ $("btn-resume").onclick = () => post("/api/resume");
 $("btn-release").onclick = () => post("/api/release");
 $("btn-rec-start").onclick = () => post("/api/record", { action: "start" });
 $("btn-rec-stop").onclick = () => post("/api/record", { action: "stop" });
+$("btn-servo-on").onclick = () => post("/api/servo", { action: "enable" });
+$("btn-servo-off").onclick = () => post("/api/servo", { action: "disable" });
 $("btn-token").onclick = () => askToken("the token this tab sends (kept until the tab closes)");
 
 function startStream() {

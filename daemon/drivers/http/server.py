@@ -15,6 +15,7 @@ Endpoints:
     POST /api/acquire      {"x_px": float, "y_px": float[, "target_id": int]}
     POST /api/release      {[target_id: int]}
     POST /api/pause, /api/resume, /api/record {"action": "start"|"stop"}
+    POST /api/servo        {"action": "enable"|"disable"}: the servo law (docs/servo.md)
 
 Writes are JSON only (``Content-Type: application/json``; a cross-site form cannot send it
 without a CORS preflight, which is never granted), refused with 403 when
@@ -257,11 +258,13 @@ class StatusServer(OutputBase):
         frame has come for STALE_REDRAW_S (redrawn at most once a second), or at once when
         the newest vector has expired."""
         snap, fv = self._snap, self._fv
-        if snap is not None and fv is not None and fv.vouches and fv.expired(time.monotonic()):
+        live = fv.live(time.monotonic()) if fv is not None else None
+        if snap is not None and fv is not None and live is not fv:  # expired, or its servo
             old = self._stale
-            if old is not None and old.frame is snap.frame and old.fv.heartbeat == fv.heartbeat:
+            if (old is not None and old.frame is snap.frame and old.fv.heartbeat == fv.heartbeat
+                    and old.fv.valid == live.valid):
                 return old
-            self._stale = _Snapshot(snap.frame, fv.as_expired(), snap.last)
+            self._stale = _Snapshot(snap.frame, live, snap.last)
             return self._stale
         if snap is None or fv is None or fv is snap.fv:
             return snap
@@ -333,6 +336,7 @@ class StatusServer(OutputBase):
                     "lost_lines": fv.feature_log_lost_lines,
                 },
                 "valid": fv.valid,
+                "servo": _servo_status(fv),
                 "error_code": fv.error_code,
                 "fps": self._rate.fps,
                 "proc_ms": fv.proc_ms,
@@ -396,6 +400,13 @@ class StatusServer(OutputBase):
         if path == "/api/resume":
             _only(body, set(), path)
             return cmd.Resume()
+        if path == "/api/servo":
+            _only(body, {"action"}, path)
+            action = body.get("action")
+            if action in ("enable", "disable"):
+                return cmd.SetServo(action == "enable")
+            raise RequestError(HTTPStatus.BAD_REQUEST,
+                               f"{path}: action = {action!r}: must be 'enable' or 'disable'")
         if path == "/api/record":
             _only(body, {"action"}, path)
             action = body.get("action")
@@ -437,6 +448,17 @@ class StatusServer(OutputBase):
         with self._viewers_lock:
             self._viewers -= 1
             self.metrics.viewers.set(self._viewers)
+
+
+def _servo_status(fv: FeatureVector) -> dict[str, Any]:
+    """The servo law's state and command as published (``fv`` already live): zeros unless
+    valid; ``active`` is the SERVO_ACTIVE bit."""
+    c = fv.servo
+    v = c.velocity if c is not None else (0.0, 0.0, 0.0)
+    return {"active": bool(fv.flags & StatusFlags.SERVO_ACTIVE),
+            "valid": bool(c is not None and c.valid), "vx_mm_s": v[0], "vy_mm_s": v[1],
+            "wz_deg_s": v[2], "limited": bool(c is not None and c.valid and c.limited),
+            "reason": c.reason if c is not None else ""}
 
 
 # ---------------------------------------------------------------------- validation helpers

@@ -19,7 +19,8 @@ CommandQueue (the answer, taken or full, comes back before the client is answere
 Every vector carries its expiry (``FeatureVector.t_expiry_s``, on the monotonic clock, which
 is one clock for every process of the machine), and this process enforces it on its own clock,
 whatever the daemon does (frozen, starved, busy): a timer rewrites the block at the expiry with
-FEATURES_VALID, SOURCE_OK and every target's VALID bit cleared, DATA_STALE set and the values 0,
+FEATURES_VALID, SOURCE_OK and every target's VALID bit cleared, DATA_STALE set and the values 0
+(and at the servo command's own expiry, if sooner, with its velocity 0 and VALID clear),
 and every read checks the expiry first (a late timer cannot let one VALID read through). Every
 read that covers ``data_age_ms`` gets the age of the data at that read. When no FeatureVector
 arrives for ``stale_after_s`` the block is rewritten once more with RUNNING cleared too (the
@@ -294,11 +295,14 @@ class ModbusServer:
     def _write_frame(self, fv: FeatureVector | None) -> None:
         """One frame's block into the store, in one step (a vector already past its expiry
         goes in as expired)."""
-        if fv is not None and fv.vouches and fv.expired(time.monotonic()):
-            fv = fv.as_expired()
-            self.expired_blocks += 1
+        if fv is not None:
+            now = time.monotonic()
+            if fv.vouches and fv.expired(now):
+                self.expired_blocks += 1
+            fv = fv.live(now)  # expired, or its servo command zero past the command's expiry
         self._shown = fv
-        self._expires_s = fv.t_expiry_s if fv is not None and fv.vouches else math.inf
+        # the next rewrite: the values' expiry, or the servo command's if that comes first
+        self._expires_s = fv.takeback_s() if fv is not None else math.inf
         self.store.set_block(rm.encode_read_block(self._context(fv)))
         self.frames_written += 1
         self._send_stats()
