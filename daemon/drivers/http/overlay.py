@@ -259,12 +259,15 @@ def draw_servo(img: np.ndarray, fv: FeatureVector) -> Box | None:
     if cmd is None or not fv.flags & StatusFlags.SERVO_ACTIVE:
         return None
     n = SERVO_BOX_PX
-    cv2.rectangle(img, (0, 0), (n, n + 18), (0, 0, 0), -1)
     if not (fv.valid and cmd.valid):
+        cv2.rectangle(img, (0, 0), (n, 48), (0, 0, 0), -1)
         _text(img, "SERVO", 8, 20, STATE_COLOURS["NOT VALID"])
         _text(img, "NOT VALID", 8, 40, STATE_COLOURS["NOT VALID"])
-        return (0, 0, n, n + 18)
+        return (0, 0, n, 48)
     vx, vy, wz = cmd.velocity
+    lines = (f"V {vx:+.1f} {vy:+.1f} mm/s", f"wz {wz:+.1f} deg/s")
+    w = max(n, *(cv2.getTextSize(t, _FONT, 0.35, 1)[0][0] + 10 for t in lines))
+    cv2.rectangle(img, (0, 0), (w, n + 20), (0, 0, 0), -1)
     cx = cy = n / 2.0
     r = n / 2.0 - 10.0
     cv2.circle(img, _pt(cx, cy), 3, SERVO_COLOUR, -1, cv2.LINE_AA, _SHIFT)
@@ -284,9 +287,9 @@ def draw_servo(img: np.ndarray, fv: FeatureVector) -> Box | None:
         tip = (cx + vx / speed * length, cy + vy / speed * length)
         cv2.arrowedLine(img, _pt(cx, cy), _pt(*tip), SERVO_COLOUR, 2, cv2.LINE_AA, _SHIFT,
                         0.25)
-    _text(img, f"V {vx:+.1f} {vy:+.1f} mm/s", 4, n + 4, SERVO_COLOUR, 0.35)
-    _text(img, f"wz {wz:+.1f} deg/s", 4, n + 15, SERVO_COLOUR, 0.35)
-    return (0, 0, n, n + 18)
+    _text(img, lines[0], 4, n + 4, SERVO_COLOUR, 0.35)
+    _text(img, lines[1], 4, n + 16, SERVO_COLOUR, 0.35)
+    return (0, 0, w, n + 20)
 
 
 def encode_jpeg(bgr: np.ndarray, quality: int = 80) -> bytes:
