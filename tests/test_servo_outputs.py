@@ -202,3 +202,27 @@ def test_the_overlay_draws_the_commanded_velocity_as_arrows() -> None:
     assert _cyan(stale[:box, :box]) == 0
     off = dataclasses.replace(servo_fv(), servo=None, flags=VALID)
     assert (overlay.draw_overlay(image, off, 25.0)[:box, :box] == 60).all()
+
+
+def test_the_feature_log_line_carries_the_command() -> None:
+    import json
+
+    from daemon.drivers.featurelog import vector_line
+
+    line = json.loads(vector_line(servo_fv()))
+    assert line["servo"]["valid"] is True and line["servo"]["active"] is True
+    assert (line["servo"]["vx_mm_s"], line["servo"]["wz_deg_s"]) == (1.25, 3.75)
+    assert "SERVO_ACTIVE" in line["flag_names"]
+    assert json.loads(vector_line(servo_fv().live(6.0)))["servo"]["vx_mm_s"] == 0.0
+
+
+def test_the_page_api_builds_the_servo_command() -> None:
+    from daemon.drivers.http import HttpConfig, StatusServer
+    from daemon.drivers.http.guard import RequestError
+
+    srv = StatusServer(HttpConfig(port=0))
+    assert srv.command_for("/api/servo", {"action": "enable"}) == cmds.SetServo(True)
+    assert srv.command_for("/api/servo", {"action": "disable"}) == cmds.SetServo(False)
+    for body in ({"action": "on"}, {}, {"action": "enable", "gain": 2}):
+        with pytest.raises(RequestError):
+            srv.command_for("/api/servo", body)
