@@ -82,3 +82,24 @@ def test_the_worked_example_is_what_the_law_computes() -> None:
 def test_the_igtl_page_names_the_devices() -> None:
     for dev in ("", "/target0", "/contour0", "/servo", "/image"):
         assert f"`{DEVICE_PREFIX}{dev}`" in IGTL
+
+
+def test_the_switches_and_registers_on_the_page_are_the_codes() -> None:
+    from daemon import registers as rm
+    from daemon.registers import bits
+
+    block = section(SERVO, "Switching it on and off")
+    rows = dict(re.findall(r"^\| Modbus (`cmd_code`|coil)[^|]*\| (\d+ \| \d+) \|$", block, re.M))
+    coils = {c.name: c.address for c in bits.COILS}
+    assert rows == {"`cmd_code`": f"{int(rm.Command.SERVO_ENABLE)} | "
+                                  f"{int(rm.Command.SERVO_DISABLE)}",
+                    "coil": f"{coils['SERVO_ENABLE']} | {coils['SERVO_DISABLE']}"}
+    assert f"bit {StatusFlags.SERVO_ACTIVE.bit_length() - 1} of `status_flags`" in block
+    out = section(SERVO, "Where the command goes")
+    table = re.findall(r"^\| `(\w+)` \| (\d+) \| (\w+) \| ([^|]*)\|$", out, re.M)
+    assert {name for name, *_ in table} == {f.name for f in rm.FIELDS if "servo" in f.group}
+    for name, address, type_, unit in table:
+        f = rm.BY_NAME[name]
+        assert (int(address), type_, unit.strip()) == (f.address, str(f.type), f.unit), name
+    assert f"Discrete input {bits.DI_SERVO_VALID} is VALID" in out
+    assert f"at {rm.SERVO_BASE}..{rm.READ_BLOCK_COUNT - 1}" in out
