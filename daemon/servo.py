@@ -58,7 +58,7 @@ class ServoCommand:
     t_s: float = 0.0
     #: from this time.monotonic() on the command is zero (features' expiry or t_s + timeout)
     t_expiry_s: float = math.inf
-    #: the servo is enabled (the SERVO_ACTIVE bit of a later merge)
+    #: the servo is enabled (the loop sets SERVO_ACTIVE in the vector's flags beside it)
     active: bool = False
     #: the features used, "target:feature", in the rows' order
     used: tuple[str, ...] = ()
