@@ -77,10 +77,19 @@ NOT_YET_LOOPS: dict[str, str] = {}
 # (Gaussian 1.5-3 px, median 2-3 px, local levels on or off: sample01 1.12-1.29 px).
 # sample01's shape simulated again with pymust 0.1.9 as the README describes (a 12 mm patch,
 # one global gain), with fresh scatterers (three seeds), is tracked to 0.30, 0.50 and 0.40 px
-# (area -1.4, -0.4, -1.3 %), each about 0.4 px deeper than the truth (not explained; a point
-# scatterer is placed exactly, so perhaps the depth gain this patch lacks); the same
+# (area -1.4, -0.4, -1.3 %), each about 0.4 px deeper than the truth; the same
 # polygons in twelve realisations of a simpler speckle model: median 0.20-0.28 px, bias at
 # most 0.23 px. The offsets of the two targets of sample02 point different ways in one field.
+# The depth bias is not the depth gain (a gain per row from the background median leaves it
+# at +0.28, +0.46, +0.33 px) nor the blur inset (curvature ~0.02 / px all round: < 0.1 px).
+# pymust's compounded PSF (7 plane waves, -9..+9 deg) has a far axial tail: 1.3 % of a
+# scatterer's energy lies 0.5-6 mm below it, 0.09 % above. Under the top edge it lights the
+# target's inside (local inside level ~41 grey vs ~5 under the bottom edge), and the region
+# level (one inside level plus the outside's depth trend) then sits high at the top, low at
+# the bottom. Convolving fresh speckle with that PSF moves the centroid 0.18 px deeper than
+# with the tail cut (six paired seeds, every one deeper); inside levels taken along each
+# normal remove that shift there, but on the pymust realisations they overshoot (-0.16 ..
+# -0.53 px) and make sample02's target 1 worse, so they are not used.
 # So the samples' figures are those of their own speckle realisation, not of a convention.
 NOT_YET_SAMPLES: dict[str, str] = {
     "sample01_irregular": "centroid median 1.16 px (lag -0.96 px), max 1.29 px",
