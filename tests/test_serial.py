@@ -233,6 +233,8 @@ def test_adapter_that_disappears_is_reopened_when_it_returns(tmp_path) -> None:
         _publish_until(out, seq, lambda: reader.poll(0.05), lambda: reader.seqs,
                        "telegrams after the adapter appeared")
         assert reader.seqs, "never reopened after the adapter appeared"
+        # the writer process's counters reach this side after its telegrams may: waited for
+        wait_until(lambda: out.stats()["opens"] >= 1, 10.0, 0.01, "the open counted")
         assert out.stats()["opens"] == 1
         reader.close()
         stop_socat(proc)  # pulled out
