@@ -28,6 +28,7 @@ from daemon.drivers.serial import (
     telegram_from,
 )
 from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
+from daemon.servo import ServoCommand
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -37,9 +38,12 @@ def worked_example() -> FeatureVector:
                        cy_px=241.25, theta_deg=12.5, semi_major_px=30.0, semi_minor_px=20.0,
                        eccentricity=0.745356, area_mm2=18.84956, cx_mm=32.25, cy_mm=24.125,
                        theta_mm_deg=12.5, semi_major_mm=3.0, semi_minor_mm=2.0, iterations=7)
+    servo = ServoCommand(valid=True, vx_mm_s=0.25, vy_mm_s=0.125, wz_deg_s=-1.5, t_s=0.0,
+                         t_expiry_s=0.12, active=True)
     return FeatureVector(seq=1000, heartbeat=1000, t_capture_s=0.0, t_publish_s=0.0,
-                         wall_time_s=0.0, flags=StatusFlags(0x8F), proc_ms=4.25, latency_ms=9.5,
-                         targets=(t,), desired={0: {"cx_mm": 32.0, "cy_mm": 24.0}})
+                         wall_time_s=0.0, flags=StatusFlags(0x108F), proc_ms=4.25,
+                         latency_ms=9.5, targets=(t,), desired={0: {"cx_mm": 32.0, "cy_mm": 24.0}},
+                         servo=servo)
 
 
 def test_crc_is_ccitt_false() -> None:
@@ -52,7 +56,7 @@ def test_docs_worked_example_is_what_is_sent() -> None:
     assert encode_binary(tg).hex(" ") in doc
     assert encode_ascii(tg).decode().rstrip("\r\n") in doc
     # the per-field dump adds up to the same bytes
-    dump = doc.split("Binary, 96 bytes:")[1].split("```text")[1].split("```")[0]
+    dump = doc.split("Binary, 109 bytes:")[1].split("```text")[1].split("```")[0]
     hexes = "".join(re.match(r"^((?:[0-9a-f]{2} )+)", ln + " ").group(1)
                     for ln in dump.strip().splitlines())
     assert bytes.fromhex(hexes) == encode_binary(tg)

@@ -1,7 +1,8 @@
 """The serial feature stream: one telegram per published FeatureVector on a serial port.
 
 - ``telegram``: the two formats (binary with a CRC, NMEA-style ASCII), their encoding, decoding
-  and the reader's resynchronisation; the layout is in docs/serial.md;
+  and the reader's resynchronisation (the servo velocity with its own VALID bit rides at the
+  end of each telegram); the layout is in docs/serial.md;
 - ``config``: the ``[serial]`` configuration model;
 - ``output``: ``SerialOutput``, the daemon side (a bounded queue, the child process);
 - ``writer``: the writer in its child process (the port, the queue, the expiry on its own
@@ -16,6 +17,9 @@ from daemon.drivers.serial.telegram import (
     ASCII_TALKER,
     FORMAT_VERSION,
     MAX_TELEGRAM_TARGETS,
+    SERVO_ACTIVE,
+    SERVO_LIMITED,
+    SERVO_VALID,
     SYNC,
     TARGET_DESIRED_SET,
     TARGET_VALID,
@@ -34,7 +38,8 @@ from daemon.drivers.serial.telegram import (
 from daemon.registry import OutputContext, OutputDriver
 
 __all__ = [
-    "ASCII_TALKER", "DRIVER", "FORMAT_VERSION", "MAX_TELEGRAM_TARGETS", "SYNC",
+    "ASCII_TALKER", "DRIVER", "FORMAT_VERSION", "MAX_TELEGRAM_TARGETS", "SERVO_ACTIVE",
+    "SERVO_LIMITED", "SERVO_VALID", "SYNC",
     "TARGET_DESIRED_SET", "TARGET_VALID", "SerialOutput", "SerialStreamConfig", "TargetRecord",
     "Telegram", "TelegramError", "crc16", "decode_ascii", "decode_binary", "encode_ascii",
     "encode_binary", "nmea_checksum", "read_binary", "telegram_from",

@@ -13,7 +13,11 @@ busy): a vector past its ``t_expiry_s`` when its telegram is encoded goes out ex
 newest telegram sent vouched for something and its expiry comes with no successor queued, it is
 sent once more, expired: the same seq and heartbeat (nothing new was published), the not-valid
 status. So a reader never gets a valid telegram past the expiry, and learns of the expiry even
-while the daemon's main process is stopped. The process runs at the daemon's priority (not
+while the daemon's main process is stopped. The servo command in the telegram (its velocity
+and VALID bit) has its own expiry, which may come first: the writer schedules by
+``FeatureVector.takeback_s`` (as the Modbus server does), so at the command's expiry the same
+telegram goes out once more with the servo zero and not valid, and at the features' expiry
+once more again, expired. The process runs at the daemon's priority (not
 lowered like the Modbus server's): its work is a few telegrams a second, and a starved writer
 would send the expiry telegram late.
 
@@ -56,7 +60,8 @@ class SerialWriter:
         self._cond = threading.Condition()
         self._stopping = False
         self._port: serial.Serial | None = None
-        self._vouching: FeatureVector | None = None  # newest sent, while its expiry is to come
+        #: newest sent, while something it says is to be taken back (``takeback_s``)
+        self._vouching: FeatureVector | None = None
         self._warned = False
         #: the writer thread's own counters (written by it alone)
         self.counts = {"sent": 0, "dropped": 0, "expired": 0, "opens": 0}
@@ -121,10 +126,11 @@ class SerialWriter:
 
     def _next(self) -> FeatureVector | None | bool:
         """The next vector to send: the oldest queued, or the newest sent once more when its
-        expiry comes first; False after a wait with nothing to send; None when stopping."""
+        expiry (or its servo command's) comes first; False after a wait with nothing to
+        send; None when stopping."""
         with self._cond:
             if not self._queue and not self._stopping:
-                due_s = self._vouching.t_expiry_s if self._vouching is not None else math.inf
+                due_s = self._vouching.takeback_s() if self._vouching is not None else math.inf
                 left_s = due_s - time.monotonic()
                 if left_s <= 0:
                     fv, self._vouching = self._vouching, None
@@ -138,10 +144,11 @@ class SerialWriter:
 
     def _send(self, fv: FeatureVector) -> None:
         """Encode at the last moment, on this process's clock: past its expiry, expired."""
-        out = fv.live(time.monotonic())
-        if out is not fv:
+        now = time.monotonic()
+        out = fv.live(now)  # expired, or its servo command zero past the command's expiry
+        if fv.vouches and fv.expired(now):
             self.counts["expired"] += 1
-        self._vouching = out if out.vouches else None
+        self._vouching = out if math.isfinite(out.takeback_s()) else None
         self._write(self._encode(telegram_from(out)))
 
     def _write(self, data: bytes) -> None:
