@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import wait_until
 
 from daemon import commands as cmds
 from daemon import registers as rm
@@ -164,14 +165,17 @@ def _sample(text: str, name: str, labels: str = "") -> float:
 def test_metrics_carry_the_command_and_apply_its_expiry_at_the_scrape() -> None:
     m = Metrics()
     now = time.monotonic()
-    fv = servo_fv(t_s=now, servo_expiry_s=0.05, fv_expiry_s=60.0)
+    fv = servo_fv(t_s=now, servo_expiry_s=1.0, fv_expiry_s=60.0)
     m.observe(fv)
     text = m.render().decode()
     assert _sample(text, "sonotrack_servo_valid") == 1.0
     assert _sample(text, "sonotrack_servo_velocity_mm_per_second", 'axis="vy"') == -2.5
     assert _sample(text, "sonotrack_servo_turn_rate_deg_per_second") == 3.75
-    while time.monotonic() < now + 0.05:  # the command's own expiry (the frame's is later)
-        time.sleep(0.005)
+    # nothing observed since: the command's own expiry (the frame's is later) is applied
+    # by a later scrape alone, waited for with a bound instead of paced on the clock
+    wait_until(lambda: _sample(m.render().decode(), "sonotrack_servo_valid") == 0.0, 10.0,
+               0.01, "the command's expiry at the scrape")
+    assert time.monotonic() >= now + 1.0
     text = m.render().decode()
     assert _sample(text, "sonotrack_servo_valid") == 0.0
     assert _sample(text, "sonotrack_servo_velocity_mm_per_second", 'axis="vy"') == 0.0
