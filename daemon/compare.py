@@ -11,7 +11,6 @@ numbers bit for bit), or when a frame or target is in one file only.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -21,6 +20,7 @@ from typing import Any
 
 from daemon.errors import SourceError, UsageError
 from daemon.features import FEATURE_FIELDS
+from daemon.journal import json_lines
 
 #: the fields compared, numbers first; valid as 0/1; status and stop as same/different
 NUMERIC = (*FEATURE_FIELDS, "quality", "iterations")
@@ -42,18 +42,8 @@ def load(path: str | Path) -> dict[Key, dict[str, Any]]:
     p = Path(path)
     if p.is_dir():
         p = p / "frames.jsonl"
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise SourceError(f"{p}: cannot read: {err.strerror}") from None
     out: dict[Key, dict[str, Any]] = {}
-    for n, raw in enumerate(text.splitlines(), 1):
-        if not raw.strip():
-            continue
-        try:
-            line = json.loads(raw)
-        except ValueError:
-            raise SourceError(f"{p}:{n}: not a JSON line") from None
+    for n, line in json_lines(p):
         if "event" in line:
             continue
         if "features" in line:  # a recording's index: frames only (heartbeats repeat them)

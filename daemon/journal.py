@@ -19,10 +19,14 @@ that admits only the tracker's own classes and numpy arrays (``daemon.playback``
 from __future__ import annotations
 
 import dataclasses
+import json
 import pickle
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 from daemon import commands as cmd
+from daemon.errors import SourceError
 
 
 def command_fields(c: cmd.Command) -> dict[str, Any]:
@@ -87,3 +91,21 @@ def snapshot(control: Any) -> bytes:
         "jobs": jobs,
     }
     return pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def json_lines(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
+    """(line number, record) for each JSON line of a ``.jsonl`` file (a recording's index, a
+    replay's output), blank lines skipped; a file that cannot be read or a line that is not
+    JSON is a SourceError naming the file (and the line)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise SourceError(f"{path}: cannot read: {err.strerror}") from None
+    for n, raw in enumerate(text.splitlines(), 1):
+        if not raw.strip():
+            continue
+        try:
+            record = json.loads(raw)
+        except ValueError:
+            raise SourceError(f"{path}:{n}: not a JSON line") from None
+        yield n, record

@@ -36,7 +36,7 @@ from daemon import commands as cmd
 from daemon.errors import SonotrackError, SourceError
 from daemon.features import StatusFlags, TargetFeatures, TargetStatus
 from daemon.frames import Frame
-from daemon.journal import command_from
+from daemon.journal import command_from, json_lines
 from daemon.status import invalid
 from daemon.tracker.tracker import area_depth, compute_acquisition
 
@@ -72,18 +72,8 @@ class Entry:
 def entries(path: str | Path) -> Iterator[Entry]:
     """The recorded frames in order, each with its events (heartbeat lines are skipped)."""
     index = Path(path) / INDEX_NAME
-    try:
-        text = index.read_text(encoding="utf-8")
-    except OSError as err:
-        raise SourceError(f"{index}: cannot read: {err.strerror}") from None
     pending: list[dict[str, Any]] = []
-    for n, raw in enumerate(text.splitlines(), 1):
-        if not raw.strip():
-            continue
-        try:
-            line = json.loads(raw)
-        except ValueError:
-            raise SourceError(f"{index}:{n}: not a JSON line") from None
+    for _n, line in json_lines(index):
         if "event" in line:
             pending.append(line)
         elif line.get("file"):
