@@ -99,8 +99,9 @@ def test_horizontal_then_vertical_into_one_profile_via_the_real_cli(tmp_path, co
     assert all(ln.startswith("+ ") for ln in added), added  # nothing of the old file changed
     bodies = [ln[2:] for ln in added if ln[2:]]
     assert bodies[0] == "[calibration.profiles.depth_75mm]"
-    assert sorted(b.split(" = ")[0] for b in bodies[1:]) == sorted(CAL_KEYS)
+    assert sorted(b.split(" = ")[0] for b in bodies[1:]) == sorted(("id", *CAL_KEYS))
     prof = load_settings(config).calibration.profiles["depth_75mm"]
+    assert prof.id is not None  # selectable by number beside the default's id
     assert prof.sx_mm_per_px == pytest.approx(0.24, rel=0.01)
     assert prof.sy_mm_per_px == pytest.approx(0.23, rel=0.01)
     assert prof.depth_mm == 75.0 and prof.sx_sigma > 0 and prof.sy_sigma > 0

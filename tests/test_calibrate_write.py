@@ -16,7 +16,7 @@ from daemon.config import REPO_DEFAULT_PATH, load_settings
 from daemon.errors import CalibrationError
 from tools.config_write import updated_text, write_profile
 
-CAL_LINE = re.compile(r"^(sx_mm_per_px|sy_mm_per_px|sx_sigma|sy_sigma|depth_mm) = [0-9.e-]+$")
+CAL_LINE = re.compile(r"^(id|sx_mm_per_px|sy_mm_per_px|sx_sigma|sy_sigma|depth_mm) = [0-9.e-]+$")
 
 
 def digest(path: Path) -> str:
@@ -199,3 +199,28 @@ def test_activate_makes_the_new_profile_the_active_one(config) -> None:
     # without --activate the active profile stays
     write_profile(config, "depth_75mm", {"sx_mm_per_px": 0.24})
     assert load_settings(config).calibration.active == "depth_100mm"
+
+
+def test_new_profile_gets_the_next_stable_id(config) -> None:
+    """A created profile is given an id above every one in use, so the PLC can select it by
+    number (cmd_profile) beside the profiles that have ids; rewriting it keeps that id."""
+    res = write_profile(config, "depth_100mm", {"sx_mm_per_px": 0.31})
+    cal = load_settings(config).calibration
+    used = [p.id for n, p in cal.profiles.items() if n != "depth_100mm"]
+    assert res.new_id == max(used) + 1 == cal.profiles["depth_100mm"].id
+    assert cal.profile_numbers()["depth_100mm"] == res.new_id
+    again = write_profile(config, "depth_100mm", {"sy_mm_per_px": 0.3})
+    assert again.new_id is None
+    assert load_settings(config).calibration.profiles["depth_100mm"].id == res.new_id
+    second = write_profile(config, "depth_130mm", {"sx_mm_per_px": 0.39})
+    assert second.new_id == res.new_id + 1
+
+
+def test_profiles_without_ids_stay_without(tmp_path) -> None:
+    """Where no profile has an id (numbered by sorted name), a new one gets none either."""
+    p = tmp_path / "legacy.toml"
+    p.write_text('[calibration]\nactive = "a"\n[calibration.profiles.a]\nsx_mm_per_px = 0.2\n')
+    res = write_profile(p, "b", {"sx_mm_per_px": 0.3})
+    cal = load_settings(p).calibration
+    assert res.new_id is None and cal.profiles["b"].id is None
+    assert cal.profile_numbers() == {"a": 0, "b": 1}

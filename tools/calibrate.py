@@ -197,6 +197,9 @@ def run(args: argparse.Namespace) -> int:
         )
         out.written, out.backup = True, str(res.backup)
         out.created_profile = res.created_profile
+        if res.new_id is not None:
+            out.notes.append(f"new profile {profile!r}: id = {res.new_id} (its number in the "
+                             "registers' profile_index and cmd_profile)")
         out.active = res.activated or settings.calibration.active == profile
 
     if args.json:

@@ -26,7 +26,7 @@ from pathlib import Path
 import tomlkit
 from tomlkit.exceptions import TOMLKitError
 
-from daemon.config import load_settings
+from daemon.config import MAX_PROFILE_ID, CalibrationConfig, load_settings
 from daemon.errors import CalibrationError, ConfigError
 
 PROFILE_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -41,6 +41,23 @@ class WriteResult:
     created_profile: bool
     keys: tuple[str, ...]
     activated: bool = False  # calibration.active now names the profile
+    #: the stable id a new profile was given (None: an existing profile, or no profile has ids)
+    new_id: int | None = None
+
+
+def next_profile_id(cal: CalibrationConfig) -> int | None:
+    """The id for a profile being created: one above the largest in use (an id a PLC may still
+    hold for a removed profile is not handed out again), else the smallest free one. None when
+    no profile has an id (the registers number profiles by sorted name then)."""
+    used = {p.id for p in cal.profiles.values() if p.id is not None}
+    if not used:
+        return None
+    if max(used) < MAX_PROFILE_ID:
+        return max(used) + 1
+    free = next((i for i in range(MAX_PROFILE_ID + 1) if i not in used), None)
+    if free is None:
+        raise CalibrationError("calibration.profiles: every profile id is taken")
+    return free
 
 
 def check_writable(path: str | Path) -> Path:
@@ -70,10 +87,12 @@ def updated_text(
     values: dict[str, float],
     implicit_profiles: dict[str, dict[str, float]] | None = None,
     activate: bool = False,
+    new_id: int | None = None,
 ) -> tuple[str, bool]:
     """The file's text with ``values`` set in ``[calibration.profiles.<profile>]``, and whether
     the profile had to be created. Other keys, comments and layout are kept. ``activate``:
-    ``calibration.active`` is set to the profile too.
+    ``calibration.active`` is set to the profile too; ``new_id``: the ``id`` a created profile
+    gets (an existing profile keeps its own).
 
     A file without a ``calibration.profiles`` table runs on the built-in profiles; a new table
     would replace them, so ``implicit_profiles`` (name -> keys) are written out with it and the
@@ -108,6 +127,9 @@ def updated_text(
     created = profile not in profiles
     if created:
         table = tomlkit.table()
+        if new_id is not None:
+            table.add("id", new_id)
+            values = {"id": new_id, **values}
         for k in PROFILE_KEYS:
             if k in values:
                 table.add(k, values[k])
@@ -183,7 +205,9 @@ def write_profile(
         name: p.model_dump(exclude_none=True)
         for name, p in current.calibration.profiles.items()
     }
-    new_text, created = updated_text(text, profile, values, implicit, activate)
+    new_id = (next_profile_id(current.calibration)
+              if profile not in current.calibration.profiles else None)
+    new_text, created = updated_text(text, profile, values, implicit, activate, new_id)
     st = real.stat()
     mode = stat.S_IMODE(st.st_mode)
     tmp = _write_temp(real, new_text.encode("utf-8"), mode)
@@ -209,7 +233,7 @@ def write_profile(
             tmp.unlink()
     _fsync_dir(real.parent)
     keys = tuple(k for k in PROFILE_KEYS if k in values)
-    return WriteResult(real, backup, created, keys, activate)
+    return WriteResult(real, backup, created, keys, activate, new_id if created else None)
 
 
 def _write_temp(real: Path, data: bytes, mode: int) -> Path:
