@@ -121,6 +121,32 @@ def test_writes_from_a_foreign_origin_are_refused_even_with_the_token(server):
     assert q.drain() == [cmd.Pause()]
 
 
+def test_behind_a_tls_proxy_the_configured_origin_may_write(server):
+    """A reverse proxy serves the page as https://cart-7.example.org: the browser's Origin is
+    that, not http://<Host>. Named in http.allowed_origins it may write; nothing else more."""
+    srv, q = server(host="0.0.0.0", token=TOKEN,
+                    allowed_origins=["https://Cart-7.example.org"])
+    code, reply, _ = post(srv, "/api/pause", Authorization=bearer(),
+                          Origin="https://cart-7.example.org")
+    assert code == 202, reply
+    assert q.drain() == [cmd.Pause()]
+    for origin in ("http://cart-7.example.org", "https://cart-7.example.org:8443",
+                   "https://evil.example", "https://cart-7.example.org.evil.example"):
+        code, reply, _ = post(srv, "/api/pause", Authorization=bearer(), Origin=origin)
+        assert code == 403 and "origin" in reply["error"], origin
+    code, reply, _ = post(srv, "/api/pause", Origin="https://cart-7.example.org")
+    assert code == 401  # the origin is no credential: the token is still needed
+    assert q.drain() == []
+
+
+@pytest.mark.parametrize("origin", ["cart-7.example.org", "https://cart-7/page",
+                                    "ftp://cart-7", "https://*.example.org", "https://x:99999"])
+def test_allowed_origins_are_plain_origins(origin):
+    with pytest.raises(ConfigError) as err:
+        settings_from_dict({"http": {"allowed_origins": [origin]}})
+    assert "scheme://host[:port]" in str(err.value) and "\n" not in str(err.value)
+
+
 def test_a_loopback_page_refuses_foreign_origins_too(server):
     srv, q = server()
     code, reply, _ = post(srv, "/api/release", Origin="http://evil.example")

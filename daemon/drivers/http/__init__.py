@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ipaddress
 from typing import TYPE_CHECKING, Any
+from urllib.parse import urlsplit
 
 from pydantic import Field, field_validator, model_validator
 
@@ -42,7 +43,9 @@ class HttpConfig(Section):
     Beyond loopback (``host`` not 127.0.0.1/::1) a ``token`` is required: writes then need
     ``Authorization: Bearer <token>`` (and, from a browser, an Origin equal to the page's), and
     with ``read_token_required`` reads too. ``allowed_hosts``: the names the page may be reached
-    by beyond loopback (besides IP addresses and loopback names; DNS rebinding needs a name)."""
+    by beyond loopback (besides IP addresses and loopback names; DNS rebinding needs a name).
+    ``allowed_origins``: the page's address as a browser sees it when a reverse proxy serves it
+    (``https://cart-7.example.org``): browsers send that Origin, which is not ``http://<Host>``."""
 
     enabled: bool = True
     host: str = "127.0.0.1"
@@ -56,6 +59,29 @@ class HttpConfig(Section):
     allowed_hosts: list[str] = Field(
         default_factory=list, description="host names answered beyond loopback (e.g. cart-7.local)"
     )
+
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="extra Origins writes may come from (a TLS reverse proxy's https://name)")
+
+    @field_validator("allowed_origins")
+    @classmethod
+    def _origins_plain(cls, v: list[str]) -> list[str]:
+        out = []
+        for origin in v:
+            try:
+                parts = urlsplit(origin)
+                parts.port  # noqa: B018 (raises on a bad port)
+            except ValueError:
+                parts = None
+            if (parts is None or parts.scheme not in ("http", "https") or not parts.hostname
+                    or parts.path not in ("", "/") or parts.query or parts.username
+                    or "*" in origin):
+                raise ValueError(
+                    f"{origin!r}: give an origin as scheme://host[:port] (e.g. "
+                    "https://cart-7.example.org), no path or wildcard")
+            out.append(f"{parts.scheme}://{parts.netloc.lower()}")
+        return out
 
     @field_validator("token")
     @classmethod

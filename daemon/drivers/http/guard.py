@@ -5,8 +5,9 @@ Pure functions of the request's headers and body, used by the server's handler t
 * Host: on a loopback server only loopback names (a web page cannot rebind a name to it);
   beyond loopback also IP addresses (rebinding needs a name) and ``http.allowed_hosts``.
 * Origin: a browser sends one with every write; it must be the page's own
-  (``http://<Host>``). A request without one is not from a browser page (curl, a PLC
-  gateway), and the token (when set) is what authenticates it.
+  (``http://<Host>``, or one of ``http.allowed_origins`` behind a TLS reverse proxy). A
+  request without one is not from a browser page (curl, a PLC gateway), and the token (when
+  set) is what authenticates it.
 * Token: ``Authorization: Bearer <token>`` for writes whenever ``http.token`` is set, and for
   reads with ``http.read_token_required`` (reads also take ``?access_token=`` because an
   ``<img>`` cannot send a header). Compared in constant time.
@@ -83,17 +84,22 @@ def _origin_key(scheme: str, netloc: str) -> tuple[str, str, int] | None:
     return (scheme, (parts.hostname or "").lower(), port)
 
 
-def check_origin(origin: str | None, host_header: str | None) -> None:
-    """A browser's write must come from the page itself: Origin == http://<Host>."""
+def check_origin(origin: str | None, host_header: str | None,
+                 allowed: list[str] | tuple[str, ...] = ()) -> None:
+    """A browser's write must come from the page itself: Origin == http://<Host>, or an
+    Origin the configuration names (the page's https:// address behind a proxy)."""
     if origin is None:
         return
     try:
         o = urlsplit(origin.strip())
     except ValueError:
         o = None
-    mine = _origin_key("http", (host_header or "").strip())
     theirs = _origin_key(o.scheme, o.netloc) if o is not None and o.scheme else None
-    if theirs is None or mine is None or theirs != mine:
+    mine = {_origin_key("http", (host_header or "").strip())}
+    for a in allowed:
+        scheme, _, netloc = a.partition("://")
+        mine.add(_origin_key(scheme, netloc))
+    if theirs is None or theirs not in mine:
         raise RequestError(
             HTTPStatus.FORBIDDEN,
             f"origin {origin.strip()[:80]!r} not allowed: writes only from this server's page",

@@ -641,7 +641,8 @@ class _Handler(BaseHTTPRequestHandler):
         st = self.status
         try:
             guard.check_host(st.cfg, self.headers.get("Host"))
-            guard.check_origin(self.headers.get("Origin"), self.headers.get("Host"))
+            guard.check_origin(self.headers.get("Origin"), self.headers.get("Host"),
+                               st.cfg.allowed_origins)
             guard.check_write_token(st.cfg, self.headers.get("Authorization"))
             if not st.cfg.allow_writes:
                 raise RequestError(
