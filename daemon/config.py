@@ -588,9 +588,24 @@ def changed_while_read(before: os.stat_result, after_fd: os.stat_result,
     return ""
 
 
+def _without_secrets(model: BaseModel) -> dict[str, Any]:
+    """The model as JSON data with each secret (a field declared ``repr=False``, such as
+    ``http.token``) replaced by whether it is set: a published checksum must not be a hash an
+    attacker could test guesses of the secret against."""
+    out = model.model_dump(mode="json")
+    for name, info in type(model).model_fields.items():
+        value = getattr(model, name)
+        if not info.repr:
+            out[name] = bool(value)
+        elif isinstance(value, BaseModel):
+            out[name] = _without_secrets(value)
+    return out
+
+
 def settings_checksum(settings: SettingsBase) -> int:
-    """A 32-bit checksum of the effective configuration (published to PLCs). Keys sorted: the
-    order in which the drivers' sections were assembled does not change it."""
-    blob = json.dumps(settings.model_dump(mode="json"), sort_keys=True,
+    """A 32-bit checksum of the effective configuration (published to PLCs), secrets left
+    out (whether one is set counts). Keys sorted: the order in which the drivers' sections
+    were assembled does not change it."""
+    blob = json.dumps(_without_secrets(settings), sort_keys=True,
                       separators=(",", ":")).encode()
     return int.from_bytes(hashlib.sha256(blob).digest()[:4], "big")

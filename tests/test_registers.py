@@ -409,3 +409,16 @@ def test_max_targets_beyond_the_maps_target_blocks_is_refused(tmp_path: Path) ->
     assert r.returncode != 0
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "tracking.max_targets = 8" in lines[0], r.stderr
+
+
+def test_the_published_checksum_leaves_the_page_token_out():
+    """The checksum is readable by anyone on the network: it changes with every setting but
+    is not a hash of the secret (two tokens give the same checksum; having one counts)."""
+    from daemon.config import settings_from_dict
+
+    a = settings_from_dict({"http": {"token": "0123456789abcdef-one"}})
+    b = settings_from_dict({"http": {"token": "fedcba9876543210-two"}})
+    none = settings_from_dict({})
+    assert settings_checksum(a) == settings_checksum(b) != settings_checksum(none)
+    moved = settings_from_dict({"http": {"token": "0123456789abcdef-one", "port": 8081}})
+    assert settings_checksum(moved) != settings_checksum(a)

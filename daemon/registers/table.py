@@ -675,7 +675,8 @@ def _build_fields() -> tuple[Field, ...]:
     add("map_version", I, a + 9, U16, "", "version of this register map", "identity",
         get=lambda c: _u16(c.identity.get("map_version", MAP_VERSION)))
     add("config_checksum", I, a + 10, U32, "",
-        "checksum of the effective configuration (changes when any setting changes)",
+        "checksum of the effective configuration (changes with any setting; a secret "
+        "counts as set or not)",
         "identity", get=lambda c: _u32(c.identity.get("config_checksum", 0)))
     add("max_targets", I, a + 12, U16, "", "target blocks in this map", "identity",
         get=lambda c: MAX_TARGETS)
