@@ -171,6 +171,13 @@ class CalibrationConfig(_Section):
         return {n: i for i, n in enumerate(sorted(self.profiles))}
 
 
+def _vertex_pairs(value: Any) -> Any:
+    """TOML gives each [x, y] vertex as an array; strict validation wants a pair."""
+    if isinstance(value, list):
+        return [tuple(v) if isinstance(v, list) else v for v in value]
+    return value
+
+
 class RoiConfig(_Section):
     """The scanner's image area: found automatically in the frame, or a given polygon."""
 
@@ -178,13 +185,7 @@ class RoiConfig(_Section):
     polygon: list[tuple[float, float]] | None = None
     margin_px: int = Field(4, ge=0, le=64, description="erosion of the found area")
 
-    @field_validator("polygon", mode="before")
-    @classmethod
-    def _vertices_as_pairs(cls, value: Any) -> Any:
-        """TOML gives each [x, y] vertex as an array; strict validation wants a pair."""
-        if isinstance(value, list):
-            return [tuple(v) if isinstance(v, list) else v for v in value]
-        return value
+    _vertices_as_pairs = field_validator("polygon", mode="before")(_vertex_pairs)
 
     @model_validator(mode="after")
     def _polygon_needed(self) -> RoiConfig:
@@ -214,12 +215,7 @@ class InitialTarget(_Section):
         """TOML gives an array; strict validation wants a tuple."""
         return tuple(value) if isinstance(value, list) else value
 
-    @field_validator("polygon", mode="before")
-    @classmethod
-    def _vertices_as_pairs(cls, value: Any) -> Any:
-        if isinstance(value, list):
-            return [tuple(v) if isinstance(v, list) else v for v in value]
-        return value
+    _vertices_as_pairs = field_validator("polygon", mode="before")(_vertex_pairs)
 
     @model_validator(mode="after")
     def _one_shape(self) -> InitialTarget:
