@@ -316,6 +316,13 @@ class ServoConfig(_Section):
     gain_vx_per_s: float = Field(1.0, gt=0, le=50, description="lambda of vx")
     gain_vy_per_s: float = Field(1.0, gt=0, le=50, description="lambda of vy")
     gain_wz_per_s: float = Field(1.0, gt=0, le=50, description="lambda of wz")
+    gain: Literal["constant", "adaptive"] = Field(
+        "constant", description="the gains as they are, or adaptive: from each gain_*_per_s "
+        "far from s* up to gain_at_zero_per_s at s* (ViSP's vpAdaptiveGain)")
+    gain_at_zero_per_s: float = Field(
+        3.0, gt=0, le=50, description="adaptive: lambda at e = 0 (l0)")
+    gain_slope_per_s_mm: float = Field(
+        1.0, gt=0, description="adaptive: -d lambda / d|e| at e = 0 (l0'), 1/s per mm or deg")
     deadband_mm: float = Field(0.05, ge=0, description="|e| below this: 0 (cx, cy)")
     deadband_deg: float = Field(0.1, ge=0, description="|e| below this: 0 (theta)")
     max_v_mm_s: float = Field(10.0, gt=0, description="saturation of vx and vy")
@@ -334,6 +341,10 @@ class ServoConfig(_Section):
             values = getattr(self, key)
             if len(set(values)) != len(values):
                 raise ValueError(f"servo.{key} = {values}: an entry is repeated")
+        far = max(self.gain_vx_per_s, self.gain_vy_per_s, self.gain_wz_per_s)
+        if self.gain == "adaptive" and self.gain_at_zero_per_s < far:
+            raise ValueError(f"servo.gain_at_zero_per_s = {self.gain_at_zero_per_s:g}: below "
+                             f"a gain far from s* ({far:g}); the adaptive gain only rises")
         return self
 
 

@@ -228,6 +228,9 @@ class RealTimeLoop:
 
     def publish(self, fv: FeatureVector, frame: Frame | None, heartbeat: bool) -> None:
         self.fanout.publish(fv, frame, heartbeat=heartbeat)
+        actuate = getattr(self.feed.source, "actuate", None)  # a closed-loop simulator's robot
+        if actuate is not None:  # takes the published vector as an output does
+            actuate(fv)
         self.last_fv = fv
         stale = bool(fv.flags & StatusFlags.DATA_STALE)
         if stale != self._was_stale:

@@ -2,8 +2,10 @@
 
 Pure (no I/O, no clock of its own): ``ServoLaw.step(fv)`` turns one FeatureVector into one
 ``ServoCommand``, V = -Lambda L+ e (thesis eq. 3.5; with ``interaction = "mean"``,
-L = (L + L*)/2, eq. 3.6), then a deadband on e, a saturation and an acceleration limit on V.
-The state it keeps is the previous command (for the acceleration limit) and nothing else.
+L = (L + L*)/2, eq. 3.6; Lambda constant, or with ``gain = "adaptive"`` rising from the
+configured gains far from s* to ``gain_at_zero_per_s`` at s*: ``adaptive_gain``), then a
+deadband on e, a saturation and an acceleration limit on V. The state it keeps is the
+previous command (for the acceleration limit) and nothing else.
 
 Frames (docs/servo.md says it with figures):
 
@@ -102,6 +104,17 @@ def interaction_rows(feature: str, x_p_mm: float, y_p_mm: float) -> tuple[float,
     if feature == "theta_mm_deg":
         return (0.0, 0.0, 1.0)
     raise ValueError(f"feature {feature!r} has no in-plane interaction row")
+
+
+def adaptive_gain(norm: float, at_zero_per_s: float, far_per_s: float,
+                  slope_per_s: float) -> float:
+    """lambda(|e|) = (l0 - linf) exp(-l0' |e| / (l0 - linf)) + linf (ViSP's vpAdaptiveGain):
+    ``far_per_s`` (linf) far from s*, rising to ``at_zero_per_s`` (l0) at e = 0 with slope
+    -``slope_per_s`` there. With l0 <= linf it is linf: a constant gain."""
+    a = at_zero_per_s - far_per_s
+    if a <= 0.0:
+        return far_per_s
+    return a * math.exp(-slope_per_s * abs(norm) / a) + far_per_s
 
 
 def wrap_axis_deg(angle_deg: float) -> float:
@@ -215,10 +228,20 @@ class ServoLaw:
         v = np.zeros(3)
         if np.any(e):
             v[cols] = -np.linalg.pinv(L[:, cols], rcond=1e-9) @ e
-        gains = np.array([self.cfg.gain_vx_per_s, self.cfg.gain_vy_per_s,
-                          self.cfg.gain_wz_per_s])
-        out = gains * v
+        out = self.gains(e) * v
         return (float(out[0]), float(out[1]), float(out[2]))
+
+    def gains(self, e: np.ndarray) -> np.ndarray:
+        """Lambda per axis (vx, vy, wz): the configured gains, or with ``gain = "adaptive"``
+        each one lambda(|e|) from it (far from s*) to ``gain_at_zero_per_s`` (at s*); |e| is
+        the largest error after the deadband (mm or deg, ViSP's infinity norm)."""
+        cfg = self.cfg
+        far = (cfg.gain_vx_per_s, cfg.gain_vy_per_s, cfg.gain_wz_per_s)
+        if cfg.gain != "adaptive":
+            return np.array(far)
+        norm = float(np.max(np.abs(e))) if e.size else 0.0
+        return np.array([adaptive_gain(norm, cfg.gain_at_zero_per_s, g,
+                                       cfg.gain_slope_per_s_mm) for g in far])
 
     def _limit(self, v: tuple[float, float, float], t_s: float
                ) -> tuple[tuple[float, float, float], bool]:

@@ -412,6 +412,9 @@ def configure(p: Any) -> None:
     p.add_argument("--noise-deg-s", type=float, default=0.1, help="angular velocity noise")
     p.add_argument("--lambda", dest="gain", type=float, metavar="PER_S",
                    help="lambda of every axis (default: [servo] gains)")
+    p.add_argument("--gain", choices=("constant", "adaptive"),
+                   help="the gain law (default: [servo] gain); adaptive: --lambda far from "
+                   "s*, [servo] gain_at_zero_per_s at s*")
     p.add_argument("--lose-at", type=count, metavar="FRAME", help="the target vanishes here")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--png", metavar="FILE", help="draw the convergence here")
@@ -429,6 +432,12 @@ def run(args: Any) -> int:
         servo = servo.model_copy(update={"gain_vx_per_s": args.gain,
                                          "gain_vy_per_s": args.gain,
                                          "gain_wz_per_s": args.gain})
+    if args.gain is not None:
+        servo = servo.model_copy(update={"gain": args.gain})
+    far = max(servo.gain_vx_per_s, servo.gain_vy_per_s, servo.gain_wz_per_s)
+    if servo.gain == "adaptive" and servo.gain_at_zero_per_s < far:
+        raise UsageError(f"--lambda {far:g}: above [servo] gain_at_zero_per_s = "
+                         f"{servo.gain_at_zero_per_s:g} (the adaptive gain only rises)")
     for name in ("dx_mm", "dy_mm", "dtheta_deg", "noise_mm_s", "noise_deg_s"):
         v = getattr(args, name)
         if not math.isfinite(v) or (name.startswith("noise") and v < 0):
@@ -444,7 +453,7 @@ def run(args: Any) -> int:
     if args.png:
         try:
             plot_png(result, args.png, f"servo-sim: start ({sim.dx_mm:g} mm, {sim.dy_mm:g} mm, "
-                     f"{sim.dtheta_deg:g} deg), lag {sim.lag_frames} frames")
+                     f"{sim.dtheta_deg:g} deg), lag {sim.lag_frames} frames, {servo.gain} gain")
         except OSError as err:
             raise UsageError(f"--png {args.png}: cannot write: {err.strerror or err}") from None
         print(f"plot: {args.png}")

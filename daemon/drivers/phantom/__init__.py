@@ -4,6 +4,8 @@
   sequences of the thesis's test routine;
 - ``cases``: the hard cases (motion 2-20 px a frame in four directions, touching and
   overlapping neighbours, bright structures, contrast, size, scanner layouts).
+- ``closedloop``: ``scene = "servo"``, servo-sim's scene seen from a probe moved by the
+  daemon's own published servo command (a closed loop inside ``sonotrackd run``).
 
 Every public name of ``sequences`` is importable from here (``from daemon.drivers.phantom
 import render``); this module adds the driver declaration.
@@ -11,7 +13,9 @@ import render``); this module adds the driver declaration.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
+
+from pydantic import Field
 
 from daemon.config import Section as _Section
 from daemon.drivers.phantom import sequences as _sequences
@@ -35,12 +39,23 @@ class PhantomSourceConfig(_Section):
     seed: int = 1
     loop: bool = True
     realtime: bool = True
+    scene: Literal["sequence", "servo"] = Field(
+        "sequence", description="play `sequence`, or \"servo\": a probe moved by the "
+        "daemon's own servo command (closed loop; docs/servo.md)")
+    start_dx_mm: float = Field(10.0, ge=-13, le=13, description="servo scene: start offset of cx")
+    start_dy_mm: float = Field(-8.0, ge=-13, le=13, description="servo scene: of cy")
+    start_dtheta_deg: float = Field(20.0, ge=-30, le=30, description="servo scene: of theta")
+    robot_lag_frames: int = Field(2, ge=0, le=3, description="servo scene: the robot's lag")
+    robot_noise_mm_s: float = Field(0.1, ge=0, le=10, description="servo scene: velocity noise")
+    robot_noise_deg_s: float = Field(0.1, ge=0, le=10, description="servo scene: turn noise")
 
 
-def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[PhantomSource, dict]:
+def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[Any, dict]:
     from daemon.errors import ConfigError
 
     realtime = cfg.realtime and req.paced
+    if cfg.scene == "servo":
+        return _build_closed_loop(cfg, req, realtime)
     try:
         source = PhantomSource(
             cfg.sequence, seed=cfg.seed, loop=cfg.loop and not req.finite, realtime=realtime,
@@ -52,7 +67,25 @@ def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[Phantom
     return source, {"lossless": not realtime}
 
 
+def _build_closed_loop(cfg: PhantomSourceConfig, req: SourceRequest, realtime: bool
+                       ) -> tuple[Any, dict]:
+    from daemon.drivers.phantom.closedloop import ClosedLoopSource
+    from daemon.errors import ConfigError
+
+    if req.finite:
+        raise ConfigError(f"{req.where()}source.phantom.scene = \"servo\": a closed loop has no "
+                          "end and needs the running daemon's command; replay a recording")
+    source = ClosedLoopSource(
+        (cfg.start_dx_mm, cfg.start_dy_mm, cfg.start_dtheta_deg), cfg.robot_lag_frames,
+        cfg.robot_noise_mm_s, cfg.robot_noise_deg_s, seed=cfg.seed, realtime=realtime,
+        fps=req.fps)
+    return source, {"lossless": not realtime}
+
+
 def _describe(cfg: PhantomSourceConfig) -> str:
+    if cfg.scene == "servo":
+        return (f"phantom closed-loop servo scene (start {cfg.start_dx_mm:g} mm, "
+                f"{cfg.start_dy_mm:g} mm, {cfg.start_dtheta_deg:g} deg; seed {cfg.seed})")
     return f"phantom {cfg.sequence!r} (seed {cfg.seed})"
 
 
