@@ -412,7 +412,7 @@ def configure(p: Any) -> None:
     p.add_argument("--noise-deg-s", type=float, default=0.1, help="angular velocity noise")
     p.add_argument("--lambda", dest="gain", type=float, metavar="PER_S",
                    help="lambda of every axis (default: [servo] gains)")
-    p.add_argument("--gain", choices=("constant", "adaptive"),
+    p.add_argument("--gain", dest="gain_law", choices=("constant", "adaptive"),
                    help="the gain law (default: [servo] gain); adaptive: --lambda far from "
                    "s*, [servo] gain_at_zero_per_s at s*")
     p.add_argument("--lose-at", type=count, metavar="FRAME", help="the target vanishes here")
@@ -432,8 +432,8 @@ def run(args: Any) -> int:
         servo = servo.model_copy(update={"gain_vx_per_s": args.gain,
                                          "gain_vy_per_s": args.gain,
                                          "gain_wz_per_s": args.gain})
-    if args.gain is not None:
-        servo = servo.model_copy(update={"gain": args.gain})
+    if args.gain_law is not None:
+        servo = servo.model_copy(update={"gain": args.gain_law})
     far = max(servo.gain_vx_per_s, servo.gain_vy_per_s, servo.gain_wz_per_s)
     if servo.gain == "adaptive" and servo.gain_at_zero_per_s < far:
         raise UsageError(f"--lambda {far:g}: above [servo] gain_at_zero_per_s = "

@@ -177,3 +177,43 @@ def test_a_heartbeat_that_is_no_longer_valid_or_has_a_new_s_star_is_recomputed()
     assert not lw.step(vector(t=10.0, valid=False)).valid
     moved = lw.step(vector(t=10.0, desired={0: {**DESIRED, "cx_mm": 10.0}}))
     assert moved.valid and moved.velocity != a.velocity
+
+
+# --------------------------------------------------------------------------- the adaptive gain
+def test_the_adaptive_gain_is_l0_at_zero_linf_far_and_has_the_slope_l0p() -> None:
+    from daemon.servo import adaptive_gain
+
+    assert adaptive_gain(0.0, 3.0, 1.0, 1.0) == pytest.approx(3.0)
+    assert adaptive_gain(40.0, 3.0, 1.0, 1.0) == pytest.approx(1.0, abs=1e-6)
+    h = 1e-6
+    slope = (adaptive_gain(h, 3.0, 1.0, 0.7) - adaptive_gain(0.0, 3.0, 1.0, 0.7)) / h
+    assert slope == pytest.approx(-0.7, rel=1e-4)
+    values = [adaptive_gain(x, 3.0, 1.0, 1.0) for x in (0.0, 0.2, 2.0, 10.0, 20.0)]
+    assert values == sorted(values, reverse=True)  # it falls with |e|
+    assert adaptive_gain(5.0, 1.0, 1.0, 1.0) == 1.0  # l0 = linf: constant
+
+
+def test_the_adaptive_law_scales_the_constant_one_by_lambda_of_the_largest_error() -> None:
+    from daemon.servo import adaptive_gain
+
+    fv = vector(target(cx=21.0, cy=20.5, theta=19.0))  # e = (1.8 mm, -1.5 mm, 4 deg)
+    const = law().step(fv)
+    adapt = law(gain="adaptive", gain_at_zero_per_s=4.0, gain_slope_per_s_mm=0.5).step(fv)
+    lam = adaptive_gain(4.0, 4.0, 1.0, 0.5)  # |e|: the largest, theta's 4 deg
+    assert 1.0 < lam < 4.0
+    assert adapt.velocity == pytest.approx(tuple(lam * v for v in const.velocity))
+    # per-axis gains: each axis from its own gain far from s* to the same l0
+    lw = law(gain="adaptive", gain_vx_per_s=2.0, gain_at_zero_per_s=4.0,
+             gain_slope_per_s_mm=0.5)
+    assert lw.gains(np.array([1.8, -1.5, 4.0])) == pytest.approx(
+        [adaptive_gain(4.0, 4.0, 2.0, 0.5), lam, lam])
+    # the limits still apply after it
+    lim = law(gain="adaptive", max_wz_deg_s=1.0).step(fv)
+    assert lim.limited and abs(lim.wz_deg_s) == pytest.approx(1.0)
+
+
+def test_config_refuses_an_adaptive_gain_that_would_fall() -> None:
+    with pytest.raises(ConfigError, match="servo.gain_at_zero_per_s = 1.5: below"):
+        settings_from_dict({"servo": {"gain": "adaptive", "gain_wz_per_s": 2.0,
+                                      "gain_at_zero_per_s": 1.5}})
+    settings_from_dict({"servo": {"gain_wz_per_s": 5.0}})  # constant: l0 is not used

@@ -4,7 +4,9 @@ Targets of issue 13: e below 0.2 mm and 0.5 deg within 100 frames (4 s) with lam
 overshoot beyond 10 %, and a target lost mid-run stops the probe within one period. With a
 constant lambda the error decays as exp(-lambda t), so from e0 it takes ln(e0 / 0.2 mm) / lambda
 seconds: within 100 frames for starts up to about 10 mm and 27 deg; the larger starts are
-held to that bound instead (docs/servo.md).
+held to that bound instead (docs/servo.md). The adaptive gain (``gain = "adaptive"``: lambda
+= 1/s far from s*, rising to 3/s at s*) meets the targets from every start, 20 mm and 30 deg
+included.
 """
 
 from __future__ import annotations
@@ -96,3 +98,43 @@ def test_the_command_line_prints_and_plots(tmp_path, capsys) -> None:
     assert img is not None and img.shape[1] > 1000 and img.shape[0] >= 440
     assert main(["servo-sim", "--lambda", "-1"]) == 2
     assert "--lambda -1.0: must be in (0, 50]" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("dx", "dy", "dth", "lag", "interaction"), [
+    (14.2, -14.2, 30.0, 3, "current"),  # 20 mm and 30 deg, the largest lag
+    (-13.0, 8.8, -30.0, 1, "current"),
+    (12.0, 5.0, 0.0, 2, "mean"),
+])
+def test_the_adaptive_gain_converges_from_20_mm_and_30_deg_within_100_frames(
+        settings, dx, dy, dth, lag, interaction) -> None:
+    servo = ServoConfig(**SIM_SERVO, interaction=interaction, gain="adaptive")
+    assert servo.gain_vx_per_s == servo.gain_wz_per_s == 1.0  # lambda = 1/s far from s*
+    result = simulate(settings, servo, SimConfig(dx_mm=dx, dy_mm=dy, dtheta_deg=dth,
+                                                 frames=100, lag_frames=lag, seed=7))
+    s = summarise(result)
+    assert math.hypot(dx, dy) > 12.0 and s.invalid_frames == 0
+    assert s.converged_frame is not None and s.converged_frame < 100, s
+    assert max(s.overshoot) <= 0.10, s
+    assert s.final_truth_error[0] < 0.6 and s.final_truth_error[1] < 0.6
+    assert s.final_truth_error[2] < 2.0
+
+
+def test_with_the_adaptive_gain_a_lost_target_stops_the_probe_within_one_period(
+        settings) -> None:
+    servo = ServoConfig(**SIM_SERVO, gain="adaptive")
+    lag = 3
+    result = simulate(settings, servo, SimConfig(frames=45, lose_at=25, lag_frames=lag))
+    recs = result.records
+    assert all(r.command.valid for r in recs[:25])
+    assert any(abs(v) > 0.5 for v in recs[24].command.velocity)
+    for r in recs[25:]:
+        assert not r.command.valid and r.command.velocity == (0.0, 0.0, 0.0)
+    poses = [r.pose for r in recs[25 + lag + 1:]]
+    assert all(p == poses[0] for p in poses)
+
+
+def test_the_command_line_takes_the_adaptive_gain(capsys) -> None:
+    assert main(["servo-sim", "--gain", "adaptive", "--frames", "20", "--dx-mm", "4"]) == 0
+    assert "converged" in capsys.readouterr().out
+    assert main(["servo-sim", "--gain", "adaptive", "--lambda", "5"]) == 2
+    assert "--lambda 5: above [servo] gain_at_zero_per_s = 3" in capsys.readouterr().err
