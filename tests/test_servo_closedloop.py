@@ -19,7 +19,6 @@ from pymodbus.client import ModbusTcpClient
 
 from daemon import registers as rm
 from daemon.config import settings_from_dict
-from daemon.errors import ConfigError
 from daemon.features import FeatureVector, StatusFlags
 from daemon.journal import json_lines
 from daemon.servo import ServoCommand
@@ -80,14 +79,15 @@ def test_the_probe_moves_by_the_live_command_after_its_lag_and_stops_without_one
 
 
 @pytest.mark.unit
-def test_the_scene_is_simulated_and_not_replayed() -> None:
+def test_the_scene_is_simulated_and_replay_plays_the_sequence() -> None:
     from daemon.sources import simulated
 
     settings = settings_from_dict(SCENE)
     assert simulated(settings)
     assert "closed-loop servo scene" in describe_source(settings)
-    with pytest.raises(ConfigError, match='scene = "servo": a closed loop has no end'):
-        build_source(settings, "my.toml", paced=False, finite=True)
+    # replay (finite) plays the sequence it names: a closed loop has no end and no daemon
+    source, _ = build_source(settings, "my.toml", paced=False, finite=True)
+    assert source.name == "phantom:lateral"
 
 
 # --------------------------------------------------------------------------- the daemon

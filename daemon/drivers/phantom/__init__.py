@@ -54,7 +54,7 @@ def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[Any, di
     from daemon.errors import ConfigError
 
     realtime = cfg.realtime and req.paced
-    if cfg.scene == "servo":
+    if cfg.scene == "servo" and not req.finite:  # replay plays the sequence it names
         return _build_closed_loop(cfg, req, realtime)
     try:
         source = PhantomSource(
@@ -70,11 +70,7 @@ def _build_source(cfg: PhantomSourceConfig, req: SourceRequest) -> tuple[Any, di
 def _build_closed_loop(cfg: PhantomSourceConfig, req: SourceRequest, realtime: bool
                        ) -> tuple[Any, dict]:
     from daemon.drivers.phantom.closedloop import ClosedLoopSource
-    from daemon.errors import ConfigError
 
-    if req.finite:
-        raise ConfigError(f"{req.where()}source.phantom.scene = \"servo\": a closed loop has no "
-                          "end and needs the running daemon's command; replay a recording")
     source = ClosedLoopSource(
         (cfg.start_dx_mm, cfg.start_dy_mm, cfg.start_dtheta_deg), cfg.robot_lag_frames,
         cfg.robot_noise_mm_s, cfg.robot_noise_deg_s, seed=cfg.seed, realtime=realtime,
