@@ -24,12 +24,21 @@ BENCHES = {
     "v4l2": "bench.v4l2_latency",
     "servo": "bench.servo",
     "record": "bench.record_drops",
+    "pymust_eval": "bench.pymust_eval",
 }
+# benches that take arguments: ``python -m bench pymust_eval DIR`` passes DIR to its run()
+TAKES_ARGS = {"pymust_eval"}
 
 
 def main(argv: list[str]) -> int:
     cv2.setNumThreads(1)
-    names = argv or list(BENCHES)
+    names = [a for a in argv if a in BENCHES]
+    extra = [a for a in argv if a not in BENCHES]
+    if extra and not TAKES_ARGS.intersection(names):
+        print(f"bench: unknown benchmark {extra[0]!r}; known: {', '.join(BENCHES)}",
+              file=sys.stderr)
+        return 2
+    names = names or list(BENCHES)
     print(
         f"# sonotrack benchmarks\n\nmachine: {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores; OpenCV {cv2.__version__} on 1 thread, BLAS on "
@@ -44,7 +53,7 @@ def main(argv: list[str]) -> int:
             print(f"## {name}\n\nnot available: {err}\n")
             status = 1
             continue
-        print(mod.run())
+        print(mod.run(*extra) if name in TAKES_ARGS else mod.run())
         print()
         sys.stdout.flush()
     return status

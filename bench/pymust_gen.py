@@ -1,0 +1,461 @@
+"""Held-out pymust-simulated sequences, harder than the shipped samples, in their exact format.
+
+    /work/pmenv/bin/python bench/pymust_gen.py [--out DIR] [CASE ...]
+
+An offline tool: it runs only where pymust (LGPL) is installed, in its own venv, never as a
+dependency of the product or of its test/bench extras. Writes, per case, into DIR
+(default /work/pymust_eval): ``NN_name.avi`` (FFV1, gray, 25 fps), ``NN_name/truth.json``
+(per-frame polygons, area, centroid, moments, ellipse, as ``pymust_sample``) and
+``NN_name/frame_0000.png``.
+
+Image formation. The compounded point-spread function is pymust's own: SIMUS (2-D, L11-5v
+type array widened to 192 elements, 7.6 MHz) for one scatterer at each of several depths,
+7 plane waves -9..+9 deg, delay-and-sum with ``pymust.dasmtx`` (f-number 1.2) onto a
+0.05 mm grid, coherently compounded. The field's IQ image is the scatterer map (22 / mm^2,
+Gaussian reflection coefficients, x0.05 inside the targets, masked with the exact curves)
+convolved with that PSF, blended linearly between the simulated depths. SIMUS is linear in
+the scatterers, so this is exact up to the PSF's lateral shift-variance (the shipped samples
+ran SIMUS on every scatterer: ~100 s per sequence on an idle core; on this shared machine one
+plane wave over 2200 scatterers took 46 s, so a full field would take hours). Then, as the
+samples: envelope, depth gain from the background median, 45 dB log compression, paste
+onto the 640x480 canvas (B-mode region 384x400 at x0=112, y0=48), the shipped sample's
+scanner overlays, grabber blur (sigma 0.7 x, 0.3 y), +2 pedestal, noise sigma 1.5.
+
+Frozen speckle: each sequence is one field, cropped at integer-pixel offsets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+OUT = Path("/work/pymust_eval")
+SAMPLE_FRAME = Path("/work/shared/data/pymust_sample/sample01_irregular/frame_0000.png")
+W, H = 640, 480
+X0, Y0, BW, BH = 112, 48, 384, 400
+PX_MM = 0.1
+FINE = 2  # scatterer grid: 0.05 mm
+DENSITY_PER_MM2 = 22.0
+RC_INSIDE = 0.05
+DR_DB = 45.0
+BG_GRAY = 113.0  # the shipped samples' background median grey
+ANGLES_DEG = (-9, -6, -3, 0, 3, 6, 9)
+PSF_DEPTHS_MM = (4.0, 12.0, 24.0, 36.0, 48.0, 62.0)
+PSF_LAT_MM, PSF_UP_MM, PSF_DOWN_MM = 2.5, 1.5, 7.0
+SEED = 20261216
+N_POLY = 512
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A region of the field (field mm, x right, z down): an ellipse or a star curve."""
+
+    x_mm: float
+    z_mm: float
+    a_mm: float
+    b_mm: float
+    angle_deg: float = 0.0  # CCW on screen
+    rc: float = RC_INSIDE  # reflectivity factor inside
+    kind: str = "target"  # target / neighbour / bright
+    lobes: tuple[float, ...] = ()  # star: r(phi) = a (1 + sum c_k cos(k phi)), k = 1..
+
+    def radius_mm(self, phi: np.ndarray) -> np.ndarray:
+        """Polar radius of the curve at angle phi (shape frame)."""
+        if self.lobes:
+            r = np.ones_like(phi)
+            for k, c in enumerate(self.lobes, start=1):
+                r = r + c * np.cos(k * phi)
+            return self.a_mm * r
+        return self.a_mm * self.b_mm / np.hypot(self.b_mm * np.cos(phi), self.a_mm * np.sin(phi))
+
+    def inside(self, x_mm: np.ndarray, z_mm: np.ndarray) -> np.ndarray:
+        t = math.radians(self.angle_deg)
+        dx, dz = x_mm - self.x_mm, z_mm - self.z_mm
+        u = dx * math.cos(t) - dz * math.sin(t)  # along the a-axis (CCW on screen: up)
+        v = -dx * math.sin(t) - dz * math.cos(t)
+        return np.hypot(u, v) <= self.radius_mm(np.arctan2(v, u))
+
+    def outline_mm(self, n: int = 8192) -> np.ndarray:
+        phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        r = self.radius_mm(phi)
+        u, v = r * np.cos(phi), r * np.sin(phi)
+        t = math.radians(self.angle_deg)
+        x = self.x_mm + u * math.cos(t) - v * math.sin(t)
+        z = self.z_mm - u * math.sin(t) - v * math.cos(t)
+        return np.stack([x, z], axis=1)
+
+
+@dataclass(frozen=True)
+class Case:
+    """One sequence: shapes in a field, and the screen motion of the whole field per frame."""
+
+    name: str
+    description: str
+    shapes: tuple[Shape, ...]
+    frames: int = 32
+    motion: str = "cycle"  # cycle: raised cosine there and back; ramp: raised cosine one way;
+    # constant: constant velocity from the first frame
+    peak_px: float = 0.0  # peak speed, px per frame
+    direction: tuple[float, float] = (0.0, 1.0)  # screen (dx, dy), first leg
+    start_px: tuple[float, float] = (0.0, 0.0)  # target 0's screen offset from the centre
+    extras: dict = field(default_factory=dict)
+
+
+def _target(a: float, b: float | None = None, **kw) -> Shape:
+    return Shape(0.0, 0.0, a, a if b is None else b, **kw)
+
+
+DEPTH = "in depth, down then back up (raised-cosine cycle)"
+CASES: dict[str, Case] = {c.name: c for c in (
+    Case("depth_8", f"round target r 3.5 mm moving {DEPTH}, peak 8 px/frame",
+         (_target(3.5),), 36, "cycle", 8.0, (0, 1), (0, -50)),
+    Case("depth_12", f"round target r 3.5 mm moving {DEPTH}, peak 12 px/frame",
+         (_target(3.5),), 36, "cycle", 12.0, (0, 1), (0, -70)),
+    Case("neighbour_overlap", "round target r 3.5 mm; a dark disc r 2.5 mm (x0.05) "
+         "overlapping its right edge by 0.8 mm; slow depth motion (cycle, peak 3 px/frame)",
+         (_target(3.5), Shape(5.2, 0.0, 2.5, 2.5, kind="neighbour")), 32, "cycle", 3.0,
+         (0, 1), (0, -20)),
+    Case("contrast_0.2", "round target r 3.5 mm, inside reflectivity x0.2 (about -8 dB "
+         "after the PSF); depth cycle, peak 5 px/frame", (_target(3.5, rc=0.2),), 32,
+         "cycle", 5.0, (0, 1), (0, -35)),
+    Case("radius_1.0", "small round target r 1.0 mm; lateral cycle, peak 3 px/frame",
+         (_target(1.0),), 32, "cycle", 3.0, (1, 0), (-20, 0)),
+    Case("depth_5", f"round target r 3.5 mm moving {DEPTH}, peak 5 px/frame",
+         (_target(3.5),), 36, "cycle", 5.0, (0, 1), (0, -35)),
+    Case("lateral_8", "round target r 3.5 mm moving right then back left (raised-cosine "
+         "cycle), peak 8 px/frame", (_target(3.5),), 36, "cycle", 8.0, (1, 0), (-50, 0)),
+    Case("oblique_6", "ellipse 4 x 3 mm tilted 20 deg, constant velocity 6 px/frame down "
+         "and to the left (45 deg) from the first frame", (_target(4.0, 3.0, angle_deg=20),),
+         30, "constant", 6.0, (-0.7071, 0.7071), (60, -60)),
+    Case("neighbour_touch", "round target r 3.5 mm; a dark disc r 2.5 mm (x0.05) touching "
+         "its lower-left edge; depth cycle, peak 3 px/frame",
+         (_target(3.5), Shape(-4.243, 4.243, 2.5, 2.5, kind="neighbour")), 32, "cycle", 3.0,
+         (0, 1), (0, -20)),
+    Case("bright_edge", "round target r 3.5 mm; a bright band (x4 reflectivity, 1.2 x 6 mm, "
+         "tilted 60 deg) over its upper-right edge; depth cycle, peak 3 px/frame",
+         (_target(3.5), Shape(2.5, -2.5, 3.0, 0.6, angle_deg=-45, rc=4.0, kind="bright")),
+         32, "cycle", 3.0, (0, 1), (0, -20)),
+    Case("contrast_0.35", "round target r 3.5 mm, inside reflectivity x0.35 (about -5 dB "
+         "after the PSF); depth cycle, peak 3 px/frame", (_target(3.5, rc=0.35),), 32,
+         "cycle", 3.0, (0, 1), (0, -20)),
+    Case("radius_1.5", "small round target r 1.5 mm; depth cycle, peak 3 px/frame",
+         (_target(1.5),), 32, "cycle", 3.0, (0, 1), (0, -20)),
+    Case("vessel", "elongated ellipse 6 x 1.6 mm (vessel-like), tilted 8 deg; lateral "
+         "cycle, peak 5 px/frame", (_target(6.0, 1.6, angle_deg=8),), 32, "cycle", 5.0,
+         (1, 0), (-35, 0)),
+    Case("two_close", "two round targets r 3.0 mm and 2.5 mm side by side, edges 1.2 mm "
+         "apart (both tracked: targets 0 and 1); depth cycle, peak 4 px/frame",
+         (_target(3.0), Shape(6.7, 0.4, 2.5, 2.5)), 32, "cycle", 4.0, (0, 1), (-30, -25)),
+)}
+
+
+def motion_px(case: Case) -> np.ndarray:
+    """Screen displacement of the field per frame (frames x 2, px), from 0."""
+    k = np.arange(case.frames, dtype=float)
+    n = case.frames - 1
+    if case.motion == "cycle":  # s = D/2 (1 - cos 2 pi k/n): peak speed D pi / n
+        s = case.peak_px * n / np.pi / 2 * (1 - np.cos(2 * np.pi * k / n))
+    elif case.motion == "ramp":  # s = D/2 (1 - cos pi k/n): peak speed D pi / (2 n)
+        s = case.peak_px * n / np.pi * (1 - np.cos(np.pi * k / n))
+    else:
+        s = case.peak_px * k
+    d = np.asarray(case.direction, float)
+    return s[:, None] * d[None, :]
+
+
+def compute_psfs(cache: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The compounded IQ point-spread function at each of PSF_DEPTHS_MM (depths x rows x
+    cols, 0.05 mm grid; the scatterer at row PSF_UP_MM/0.05, centre column), simulated once
+    with pymust and cached."""
+    if cache.exists():
+        z = np.load(cache)
+        return z["depths_mm"], z["psf"]
+    import pymust  # the offline tool's one dependency: checked in main()
+
+    p = pymust.getparam("L11-5v")
+    p.Nelements = 192
+    p.fnumber = 1.2
+    opt = pymust.utils.Options()
+    opt.ParPool = False
+    step_m = PX_MM / FINE * 1e-3
+    lat = np.arange(-round(PSF_LAT_MM / 0.05), round(PSF_LAT_MM / 0.05) + 1) * step_m
+    ax = np.arange(-round(PSF_UP_MM / 0.05), round(PSF_DOWN_MM / 0.05) + 1) * step_m
+    out = []
+    for d_mm in PSF_DEPTHS_MM:
+        xg, zg = np.meshgrid(lat, ax + d_mm * 1e-3)
+        acc = np.zeros(xg.shape, complex)
+        for a in ANGLES_DEG:
+            tx = pymust.txdelay(p, math.radians(a))
+            rf, _ = pymust.simus(np.array([[0.0]]), np.array([[d_mm * 1e-3]]),
+                                 np.array([[1.0]]), tx, p, opt)
+            iq = pymust.rf2iq(rf, p)
+            m = pymust.dasmtx(1j * np.ones_like(iq), xg, zg, tx, p)
+            acc += (m @ iq.flatten(order="F")).reshape(xg.shape, order="F")
+        out.append(acc)
+        print(f"psf at {d_mm:g} mm done", file=sys.stderr, flush=True)
+    depths, psf = np.asarray(PSF_DEPTHS_MM), np.stack(out).astype(np.complex64)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(cache, depths_mm=depths, psf=psf)
+    return depths, psf
+
+
+@dataclass
+class Field:
+    """One simulated field (0.1 mm px) and where target 0 and the window sit in it."""
+
+    gray: np.ndarray  # uint8 log-compressed B-mode of the whole field
+    offsets: np.ndarray  # frames x 2 (ox, oy) window offsets, int
+    target_px: tuple[float, float]  # target 0's centre, field px
+
+
+def layout(case: Case) -> tuple[np.ndarray, tuple[int, int], tuple[float, float]]:
+    """Window offsets per frame, field size (w, h) px and target 0's field position."""
+    m = np.round(motion_px(case)).astype(int)
+    offsets = m.max(axis=0)[None, :] - m  # screen motion +m = window moving -m
+    fw = BW + int(offsets[:, 0].max())
+    fh = BH + int(offsets[:, 1].max())
+    sx = (BW - 1) / 2 + case.start_px[0] + offsets[0, 0]
+    sy = (BH - 1) / 2 + case.start_px[1] + offsets[0, 1]
+    return offsets, (fw, fh), (float(sx), float(sy))
+
+
+def scatterer_map(case: Case, size: tuple[int, int], t_px: tuple[float, float],
+                  rng: np.random.Generator) -> np.ndarray:
+    """Reflection coefficients on the 0.05 mm grid: Poisson counts of Gaussian scatterers
+    (summed per cell), scaled inside each shape (exact curves at the cell centres)."""
+    fw, fh = size
+    n_x, n_z = fw * FINE, fh * FINE
+    lam = DENSITY_PER_MM2 * (PX_MM / FINE) ** 2
+    counts = rng.poisson(lam, (n_z, n_x))
+    rc = np.sqrt(counts) * rng.standard_normal((n_z, n_x))
+    x_mm = (np.arange(n_x) / FINE - t_px[0]) * PX_MM
+    z_mm = (np.arange(n_z) / FINE - t_px[1]) * PX_MM
+    xx, zz = np.meshgrid(x_mm, z_mm)
+    for s in case.shapes:
+        rc[s.inside(xx, zz)] *= s.rc
+    return rc.astype(np.float32)
+
+
+def _fft_conv(a: np.ndarray, k: np.ndarray, row0: int, col0: int) -> np.ndarray:
+    """Complex 'same' convolution of a with kernel k whose origin is k[row0, col0]."""
+    sh = (a.shape[0] + k.shape[0], a.shape[1] + k.shape[1])
+    f = np.fft.ifft2(np.fft.fft2(a, sh) * np.fft.fft2(k, sh))
+    return f[row0:row0 + a.shape[0], col0:col0 + a.shape[1]]
+
+
+def envelope(rc: np.ndarray, depths_mm: np.ndarray, psf: np.ndarray,
+             depth0_mm: float) -> np.ndarray:
+    """|IQ| of the field on the 0.1 mm grid: the scatterers convolved with each depth's PSF,
+    blended linearly in depth (row r of the fine grid lies at depth0 + r * 0.05 mm)."""
+    row0, col0 = round(PSF_UP_MM / 0.05), psf.shape[2] // 2
+    z = depth0_mm + np.arange(rc.shape[0]) * PX_MM / FINE
+    z = np.clip(z, depths_mm[0], depths_mm[-1])
+    iq = np.zeros(rc.shape, np.complex64)
+    for i in range(len(depths_mm)):
+        w = np.interp(z, depths_mm, np.eye(len(depths_mm))[i])
+        if not w.any():
+            continue
+        iq += (w[:, None] * _fft_conv(rc, psf[i], row0, col0)).astype(np.complex64)
+    return np.abs(iq[::FINE, ::FINE])
+
+
+def log_compress(env: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Depth gain from the background median per row (smoothed over 4 mm), then 45 dB log
+    compression with the background median at the samples' grey."""
+    med = np.array([np.median(r[b]) if b.any() else np.median(r)
+                    for r, b in zip(env, background, strict=True)])
+    k = 41
+    pad = np.pad(med, k // 2, mode="edge")
+    gain = np.convolve(pad, np.ones(k) / k, mode="valid")
+    db = 20 * np.log10(env / gain[:, None] + 1e-12)
+    top_db = DR_DB * (1 - BG_GRAY / 255)  # the median sits this far under the top
+    g = (db - top_db + DR_DB) / DR_DB * 255
+    return np.clip(np.round(g), 0, 255).astype(np.uint8)
+
+
+def simulate(case: Case, depths_mm: np.ndarray, psf: np.ndarray, seed: int) -> Field:
+    offsets, size, t_px = layout(case)
+    rng = np.random.default_rng([seed, 1])
+    rc = scatterer_map(case, size, t_px, rng)
+    mid_oy = int(offsets[len(offsets) // 2, 1])
+    env = envelope(rc, depths_mm, psf, depth0_mm=-mid_oy * PX_MM)
+    xx, zz = np.meshgrid((np.arange(size[0]) - t_px[0]) * PX_MM,
+                         (np.arange(size[1]) - t_px[1]) * PX_MM)
+    near = np.zeros(env.shape, bool)
+    for s in case.shapes:
+        grown = Shape(s.x_mm, s.z_mm, s.a_mm + 1.0, s.b_mm + 1.0, s.angle_deg, lobes=s.lobes)
+        near |= grown.inside(xx, zz)
+    return Field(log_compress(env, ~near), offsets, t_px)
+
+
+def polygon_record(s: Shape, shift_px: tuple[float, float], ident: int) -> dict:
+    """The truth of one shape on screen: 512 vertices equally spaced in arc length, CCW on
+    screen, rounded to 0.001 px; area, centroid, moments and ellipse from the rounded list."""
+    o = s.outline_mm() / PX_MM + np.asarray(shift_px)[None, :]
+    seg = np.hypot(*np.diff(np.vstack([o, o[:1]]), axis=0).T)
+    s_cum = np.concatenate([[0], np.cumsum(seg)])
+    t = np.linspace(0, s_cum[-1], N_POLY, endpoint=False)
+    closed = np.vstack([o, o[:1]])
+    poly = np.stack([np.interp(t, s_cum, closed[:, 0]), np.interp(t, s_cum, closed[:, 1])], 1)
+    x, y = poly[:, 0], poly[:, 1]
+    if np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0:  # y down: CCW on screen is < 0
+        poly = poly[::-1]
+    poly = np.round(poly, 3)
+    x, y = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cr = x * y1 - x1 * y
+    a2 = cr.sum() / 2  # signed, negative
+    cx = np.sum((x + x1) * cr) / (6 * a2)
+    cy = np.sum((y + y1) * cr) / (6 * a2)
+    m20 = np.sum((x * x + x * x1 + x1 * x1) * cr) / (12 * a2) - cx * cx
+    m02 = np.sum((y * y + y * y1 + y1 * y1) * cr) / (12 * a2) - cy * cy
+    m11 = np.sum((x * y1 + 2 * x * y + 2 * x1 * y1 + x1 * y) * cr) / (24 * a2) - cx * cy
+    root = math.sqrt((m20 - m02) ** 2 + 4 * m11 ** 2)
+    ea, eb = math.sqrt(2 * (m20 + m02 + root)), math.sqrt(max(2 * (m20 + m02 - root), 0.0))
+    ang = 0.0 if s.a_mm == s.b_mm and not s.lobes else -0.5 * math.degrees(
+        math.atan2(2 * m11, m20 - m02))
+    ang = ang - 180 if ang > 90 else ang + 180 if ang <= -90 else ang
+    area = abs(a2)
+    return {
+        "kind": s.kind, "id": ident, "cx": round(cx, 3), "cy": round(cy, 3),
+        "a": round(ea, 3), "b": round(eb, 3), "angle_deg": round(ang, 2),
+        "angle_cv2_deg": round(-ang, 2), "area_px2": round(area, 2),
+        "area_mm2": round(area * PX_MM ** 2, 3), "a_mm": round(ea * PX_MM, 4),
+        "b_mm": round(eb * PX_MM, 4),
+        "centre_mm_from_bmode_left": round((cx - X0 + 0.5) * PX_MM, 4),
+        "centre_depth_mm_from_bmode_top": round((cy - Y0 + 0.5) * PX_MM, 4),
+        "ellipse_area_px2": round(math.pi * ea * eb, 2), "mu20": round(m20, 4),
+        "mu02": round(m02, 4), "mu11": round(m11, 4), "polygon_orientation": "ccw_on_screen",
+        "n_polygon_points": N_POLY, "polygon": poly.tolist(),
+    }
+
+
+def frame_truth(case: Case, fld: Field, k: int) -> dict:
+    ox, oy = (int(v) for v in fld.offsets[k])
+    shift = (fld.target_px[0] - ox + X0, fld.target_px[1] - oy + Y0)
+    targets, others = [], []
+    for s in case.shapes:
+        if s.kind == "target":
+            targets.append(polygon_record(s, shift, len(targets)))
+        else:
+            others.append(polygon_record(s, shift, len(others)))
+    rec = {"frame": k, "file": f"frame_{k:04d}.png", "target": targets[0]}
+    if len(targets) > 1:
+        rec["targets"] = targets
+    if others:
+        rec["structures"] = others  # neighbours / bright structures (not targets)
+    rec["window_offset_px"] = [ox, oy]
+    return rec
+
+
+def overlays() -> tuple[np.ndarray, np.ndarray]:
+    """The shipped sample's scanner overlays (text, logo, depth scale) outside the B-mode
+    region, as (grey, mask); none when the sample is not on this machine."""
+    img = cv2.imread(str(SAMPLE_FRAME), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        return np.zeros((H, W), np.uint8), np.zeros((H, W), bool)
+    mask = img > 20
+    mask[Y0 - 1:Y0 + BH + 1, X0 - 1:X0 + BW + 1] = False
+    return img, mask
+
+
+def render(fld: Field, k: int, over: tuple[np.ndarray, np.ndarray], seed: int) -> np.ndarray:
+    """Frame k: the window of the field on the canvas, grabber blur, pedestal, noise."""
+    ox, oy = (int(v) for v in fld.offsets[k])
+    canvas = np.zeros((H, W), np.float32)
+    canvas[Y0:Y0 + BH, X0:X0 + BW] = fld.gray[oy:oy + BH, ox:ox + BW]
+    canvas = cv2.GaussianBlur(canvas, (0, 0), sigmaX=0.7, sigmaY=0.3)
+    noise = np.random.default_rng([seed, 101, k]).normal(0.0, 1.5, canvas.shape)
+    out = canvas + 2.0 + noise
+    out[over[1]] = over[0][over[1]]
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def write_case(case: Case, index: int, out: Path, depths_mm: np.ndarray, psf: np.ndarray,
+               seed: int = SEED) -> Path:
+    t0 = time.perf_counter()
+    fld = simulate(case, depths_mm, psf, seed + index)
+    sim_s = time.perf_counter() - t0
+    name = f"{index:02d}_{case.name}"
+    (out / name).mkdir(parents=True, exist_ok=True)
+    avi = out / f"{name}.avi"
+    w = cv2.VideoWriter(str(avi), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), 25.0,
+                        (W, H), False)
+    over = overlays()
+    frames = [render(fld, k, over, seed + index) for k in range(case.frames)]
+    for img in frames:
+        w.write(img)
+    w.release()
+    cap = cv2.VideoCapture(str(avi))
+    for img in frames:  # lossless, or no sequence at all
+        ok, back = cap.read()
+        if not ok or not np.array_equal(back[:, :, 0], img):
+            raise RuntimeError(f"{avi}: FFV1 round trip is not bit-exact")
+    cap.release()
+    cv2.imwrite(str(out / name / "frame_0000.png"), frames[0])
+    truth = {
+        "sequence": name, "description": case.description, "n_frames": case.frames,
+        "fps": 25, "image_size": {"width": W, "height": H},
+        "pixel_spacing_mm": {"x": PX_MM, "y": PX_MM},
+        "bmode_bbox": {"x0": X0, "y0": Y0, "x1": X0 + BW - 1, "y1": Y0 + BH - 1,
+                       "width": BW, "height": BH, "width_mm": BW * PX_MM,
+                       "height_mm": BH * PX_MM},
+        "conventions": _conventions(),
+        "video": {"file": avi.name, "codec": "FFV1"},
+        "simulation": {
+            "kind": "frozen", "image_formation": "pymust PSF convolution (see README)",
+            "seconds_simulation_total": round(sim_s, 1),
+            "plane_wave_angles_deg": list(ANGLES_DEG), "f_number": 1.2,
+            "scatterer_density_per_mm2": DENSITY_PER_MM2,
+            "rc_factor_inside": [s.rc for s in case.shapes if s.kind == "target"][0],
+            "dynamic_range_db": DR_DB, "psf_depths_mm": list(PSF_DEPTHS_MM),
+            "motion": case.motion, "peak_px_per_frame": case.peak_px,
+            "direction": list(case.direction), "seed": seed + index,
+        },
+        "frames": [frame_truth(case, fld, k) for k in range(case.frames)],
+    }
+    (out / name / "truth.json").write_text(json.dumps(truth))
+    return avi
+
+
+def _conventions() -> dict:
+    src = SAMPLE_FRAME.parent / "truth.json"
+    if src.exists():
+        return json.loads(src.read_text())["conventions"]
+    return {"polygon": "512 [x, y] canvas px, equally spaced in arc length, CCW on screen"}
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cases", nargs="*", help=f"cases (default all): {', '.join(CASES)}")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    try:
+        import pymust  # noqa: F401
+    except ImportError:
+        print("pymust_gen: pymust is not installed here (an offline tool: run it with "
+              "/work/pmenv/bin/python, see its docstring)", file=sys.stderr)
+        return 2
+    unknown = [c for c in args.cases if c not in CASES]
+    if unknown:
+        print(f"pymust_gen: unknown case {unknown[0]!r}; known: {', '.join(CASES)}",
+              file=sys.stderr)
+        return 2
+    depths, psf = compute_psfs(args.out / ".psf_cache.npz")
+    order = list(CASES)
+    for name in args.cases or order:
+        avi = write_case(CASES[name], order.index(name) + 1, args.out, depths, psf)
+        print(f"wrote {avi}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
