@@ -77,10 +77,15 @@ def run_cases(root: Path, only: list[str] | None = None) -> list[CaseRun]:
 
 
 def bad_frames(r: CaseRun) -> list[int]:
-    """Wrong-valid frames first, then lost ones, at most PNGS_PER_CASE."""
-    wrong = np.flatnonzero(r.valid & ~r.within).tolist()
-    lost = np.flatnonzero(r.lost).tolist()
-    return (wrong + [i for i in lost if i not in wrong])[:PNGS_PER_CASE]
+    """Wrong-valid frames first, then lost ones, then not valid ones, at most
+    PNGS_PER_CASE (spread over the sequence)."""
+    picks: list[int] = []
+    for kind in (r.valid & ~r.within, r.lost, ~r.valid):
+        idx = np.flatnonzero(kind)
+        idx = idx[np.linspace(0, idx.size - 1, min(idx.size, PNGS_PER_CASE)).astype(int)] \
+            if idx.size else idx
+        picks += [int(i) for i in idx if int(i) not in picks]
+    return sorted(picks[:PNGS_PER_CASE])
 
 
 def save_pngs(root: Path, label: str, name: str, target: int, picks: list[int],

@@ -31,7 +31,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -51,6 +51,7 @@ ANGLES_DEG = (-9, -6, -3, 0, 3, 6, 9)
 PSF_DEPTHS_MM = (4.0, 12.0, 24.0, 36.0, 48.0, 62.0)
 PSF_LAT_MM, PSF_UP_MM, PSF_DOWN_MM = 2.5, 1.5, 7.0
 SEED = 20261216
+PAD = 16  # px of simulated field around every window (the PSF's reach)
 N_POLY = 512
 
 
@@ -66,6 +67,16 @@ class Shape:
     rc: float = RC_INSIDE  # reflectivity factor inside
     kind: str = "target"  # target / neighbour / bright
     lobes: tuple[float, ...] = ()  # star: r(phi) = a (1 + sum c_k cos(k phi)), k = 1..
+    drift_mm: tuple[float, float] = (0.0, 0.0)  # motion against target 0, mm per frame
+    pulse: float = 0.0  # relative amplitude of the b-axis' sine over the sequence
+
+    def at(self, k: int, n: int) -> Shape:
+        """The shape at frame k of n (its drift and pulsation applied)."""
+        if not self.pulse and self.drift_mm == (0.0, 0.0):
+            return self
+        b = self.b_mm * (1 + self.pulse * math.sin(2 * math.pi * k / max(n - 1, 1)))
+        return replace(self, x_mm=self.x_mm + k * self.drift_mm[0],
+                       z_mm=self.z_mm + k * self.drift_mm[1], b_mm=b)
 
     def radius_mm(self, phi: np.ndarray) -> np.ndarray:
         """Polar radius of the curve at angle phi (shape frame)."""
@@ -106,7 +117,16 @@ class Case:
     peak_px: float = 0.0  # peak speed, px per frame
     direction: tuple[float, float] = (0.0, 1.0)  # screen (dx, dy), first leg
     start_px: tuple[float, float] = (0.0, 0.0)  # target 0's screen offset from the centre
+    rho: float = 1.0  # speckle correlation from frame to frame (< 1: out-of-plane motion)
     extras: dict = field(default_factory=dict)
+
+    @property
+    def per_frame(self) -> bool:
+        """Each frame simulated on its own (decorrelating speckle or shapes that change)."""
+        return self.rho < 1.0 or any(s.pulse or s.drift_mm != (0.0, 0.0) for s in self.shapes)
+
+    def shapes_at(self, k: int) -> tuple[Shape, ...]:
+        return tuple(s.at(k, self.frames) for s in self.shapes)
 
 
 def _target(a: float, b: float | None = None, **kw) -> Shape:
@@ -154,6 +174,33 @@ CASES: dict[str, Case] = {c.name: c for c in (
     Case("two_close", "two round targets r 3.0 mm and 2.5 mm side by side, edges 1.2 mm "
          "apart (both tracked: targets 0 and 1); depth cycle, peak 4 px/frame",
          (_target(3.0), Shape(6.7, 0.4, 2.5, 2.5)), 32, "cycle", 4.0, (0, 1), (-30, -25)),
+    # each frame simulated on its own: speckle decorrelating (out-of-plane motion), shapes
+    # that move against each other or change
+    Case("decor_depth_8", f"as depth_8, speckle correlation 0.8 frame to frame; {DEPTH}",
+         (_target(3.5),), 36, "cycle", 8.0, (0, 1), (0, -50), rho=0.8),
+    Case("decor_lateral_8", "as lateral_8, speckle correlation 0.8 frame to frame",
+         (_target(3.5),), 36, "cycle", 8.0, (1, 0), (-50, 0), rho=0.8),
+    Case("decor_depth_12", f"as depth_12, speckle correlation 0.8 frame to frame; {DEPTH}",
+         (_target(3.5),), 36, "cycle", 12.0, (0, 1), (0, -70), rho=0.8),
+    Case("decor_still", "still round target r 3.5 mm, speckle correlation 0.5 frame to "
+         "frame (boiling speckle)", (_target(3.5),), 28, "constant", 0.0, rho=0.5),
+    Case("decor_contrast_0.2", "as contrast_0.2 (x0.2 inside), speckle correlation 0.8",
+         (_target(3.5, rc=0.2),), 32, "cycle", 5.0, (0, 1), (0, -35), rho=0.8),
+    Case("decor_radius_1.5", "as radius_1.5, speckle correlation 0.8",
+         (_target(1.5),), 32, "cycle", 3.0, (0, 1), (0, -20), rho=0.8),
+    Case("neighbour_approach", "round target r 3.5 mm; a dark disc r 3.5 mm starting 2 mm "
+         "right of its edge drifts left 0.1 mm/frame into a 1.1 mm overlap; slow depth "
+         "cycle (peak 2 px/frame), speckle correlation 0.9",
+         (_target(3.5), Shape(9.0, 0.0, 3.5, 3.5, kind="neighbour", drift_mm=(-0.1, 0.0))),
+         32, "cycle", 2.0, (0, 1), (-30, -15), rho=0.9),
+    Case("neighbour_overlap_big", "round target r 3.5 mm; a dark disc r 3.5 mm overlapping "
+         "its lower edge by 0.8 mm; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(0.0, 6.2, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (0, -60)),
+    Case("vessel_pulse", "vessel-like ellipse 6 x 1.8 mm whose diameter pulses +-20 % "
+         "(one sine over the sequence); lateral cycle, peak 3 px/frame, speckle "
+         "correlation 0.9", (_target(6.0, 1.8, pulse=0.2),), 32, "cycle", 3.0, (1, 0),
+         (-20, 0), rho=0.9),
 )}
 
 
@@ -214,34 +261,40 @@ class Field:
     gray: np.ndarray  # uint8 log-compressed B-mode of the whole field
     offsets: np.ndarray  # frames x 2 (ox, oy) window offsets, int
     target_px: tuple[float, float]  # target 0's centre, field px
+    windows: list[np.ndarray] = field(default_factory=list)  # per-frame windows, if any
 
 
 def layout(case: Case) -> tuple[np.ndarray, tuple[int, int], tuple[float, float]]:
     """Window offsets per frame, field size (w, h) px and target 0's field position."""
     m = np.round(motion_px(case)).astype(int)
-    offsets = m.max(axis=0)[None, :] - m  # screen motion +m = window moving -m
-    fw = BW + int(offsets[:, 0].max())
-    fh = BH + int(offsets[:, 1].max())
+    offsets = m.max(axis=0)[None, :] - m + PAD  # screen motion +m = window moving -m
+    fw = BW + int(offsets[:, 0].max()) + PAD
+    fh = BH + int(offsets[:, 1].max()) + PAD
     sx = (BW - 1) / 2 + case.start_px[0] + offsets[0, 0]
     sy = (BH - 1) / 2 + case.start_px[1] + offsets[0, 1]
     return offsets, (fw, fh), (float(sx), float(sy))
 
 
-def scatterer_map(case: Case, size: tuple[int, int], t_px: tuple[float, float],
-                  rng: np.random.Generator) -> np.ndarray:
-    """Reflection coefficients on the 0.05 mm grid: Poisson counts of Gaussian scatterers
-    (summed per cell), scaled inside each shape (exact curves at the cell centres)."""
-    fw, fh = size
-    n_x, n_z = fw * FINE, fh * FINE
+def scatterers(size: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """The 0.05 mm grid's scatterers: sqrt of Poisson counts per cell (22 / mm^2) and a unit
+    Gaussian per cell (their summed reflection coefficient is the product)."""
+    n_x, n_z = size[0] * FINE, size[1] * FINE
     lam = DENSITY_PER_MM2 * (PX_MM / FINE) ** 2
-    counts = rng.poisson(lam, (n_z, n_x))
-    rc = np.sqrt(counts) * rng.standard_normal((n_z, n_x))
-    x_mm = (np.arange(n_x) / FINE - t_px[0]) * PX_MM
-    z_mm = (np.arange(n_z) / FINE - t_px[1]) * PX_MM
+    amp = np.sqrt(rng.poisson(lam, (n_z, n_x))).astype(np.float32)
+    return amp, rng.standard_normal((n_z, n_x)).astype(np.float32)
+
+
+def masked(rc: np.ndarray, shapes: tuple[Shape, ...], t_px: tuple[float, float],
+           r0: int = 0, c0: int = 0) -> np.ndarray:
+    """rc (fine grid, its cell [0, 0] at fine cell [r0, c0] of the field) scaled inside each
+    shape, tested with the exact curves at the cell centres."""
+    x_mm = ((c0 + np.arange(rc.shape[1])) / FINE - t_px[0]) * PX_MM
+    z_mm = ((r0 + np.arange(rc.shape[0])) / FINE - t_px[1]) * PX_MM
     xx, zz = np.meshgrid(x_mm, z_mm)
-    for s in case.shapes:
+    rc = rc.copy()
+    for s in shapes:
         rc[s.inside(xx, zz)] *= s.rc
-    return rc.astype(np.float32)
+    return rc
 
 
 def _fft_conv(a: np.ndarray, k: np.ndarray, row0: int, col0: int) -> np.ndarray:
@@ -281,19 +334,49 @@ def log_compress(env: np.ndarray, background: np.ndarray) -> np.ndarray:
     return np.clip(np.round(g), 0, 255).astype(np.uint8)
 
 
+def background(shape: tuple[int, int], shapes: tuple[Shape, ...], t_px: tuple[float, float],
+               r0: int = 0, c0: int = 0) -> np.ndarray:
+    """Pixels (0.1 mm) farther than 1 mm from every shape, for the depth gain."""
+    xx, zz = np.meshgrid((c0 + np.arange(shape[1]) - t_px[0]) * PX_MM,
+                         (r0 + np.arange(shape[0]) - t_px[1]) * PX_MM)
+    near = np.zeros(shape, bool)
+    for s in shapes:
+        near |= replace(s, a_mm=s.a_mm + 1.0, b_mm=s.b_mm + 1.0).inside(xx, zz)
+    return ~near
+
+
 def simulate(case: Case, depths_mm: np.ndarray, psf: np.ndarray, seed: int) -> Field:
     offsets, size, t_px = layout(case)
-    rng = np.random.default_rng([seed, 1])
-    rc = scatterer_map(case, size, t_px, rng)
+    amp, g = scatterers(size, np.random.default_rng([seed, 1]))
+    if case.per_frame:
+        return simulate_frames(case, (amp, g), depths_mm, psf, seed)
+    rc = masked(amp * g, case.shapes, t_px)
     mid_oy = int(offsets[len(offsets) // 2, 1])
     env = envelope(rc, depths_mm, psf, depth0_mm=-mid_oy * PX_MM)
-    xx, zz = np.meshgrid((np.arange(size[0]) - t_px[0]) * PX_MM,
-                         (np.arange(size[1]) - t_px[1]) * PX_MM)
-    near = np.zeros(env.shape, bool)
-    for s in case.shapes:
-        grown = Shape(s.x_mm, s.z_mm, s.a_mm + 1.0, s.b_mm + 1.0, s.angle_deg, lobes=s.lobes)
-        near |= grown.inside(xx, zz)
-    return Field(log_compress(env, ~near), offsets, t_px)
+    return Field(log_compress(env, background(env.shape, case.shapes, t_px)), offsets, t_px)
+
+
+def simulate_frames(case: Case, scat: tuple[np.ndarray, np.ndarray], depths_mm: np.ndarray,
+                    psf: np.ndarray, seed: int) -> Field:
+    """Each frame on its own: the scatterers' Gaussians refreshed as an AR(1) process of
+    correlation rho (out-of-plane motion), the shapes at that frame, the window only (with
+    PAD px of field around it for the PSF's reach)."""
+    offsets, _, t_px = layout(case)
+    amp, g = scat
+    rng = np.random.default_rng([seed, 2])
+    fresh = math.sqrt(max(1.0 - case.rho ** 2, 0.0))
+    windows = []
+    for k in range(case.frames):
+        if k:
+            g = case.rho * g + fresh * rng.standard_normal(g.shape).astype(np.float32)
+        ox, oy = (int(v) for v in offsets[k])
+        r0, c0 = (oy - PAD) * FINE, (ox - PAD) * FINE
+        crop = (amp * g)[r0:r0 + (BH + 2 * PAD) * FINE, c0:c0 + (BW + 2 * PAD) * FINE]
+        rc = masked(crop, case.shapes_at(k), t_px, r0, c0)
+        env = envelope(rc, depths_mm, psf, depth0_mm=-PAD * PX_MM)
+        bg = background(env.shape, case.shapes_at(k), t_px, oy - PAD, ox - PAD)
+        windows.append(log_compress(env, bg)[PAD:PAD + BH, PAD:PAD + BW])
+    return Field(np.zeros((0, 0), np.uint8), offsets, t_px, windows)
 
 
 def polygon_record(s: Shape, shift_px: tuple[float, float], ident: int) -> dict:
@@ -342,7 +425,7 @@ def frame_truth(case: Case, fld: Field, k: int) -> dict:
     ox, oy = (int(v) for v in fld.offsets[k])
     shift = (fld.target_px[0] - ox + X0, fld.target_px[1] - oy + Y0)
     targets, others = [], []
-    for s in case.shapes:
+    for s in case.shapes_at(k):
         if s.kind == "target":
             targets.append(polygon_record(s, shift, len(targets)))
         else:
@@ -371,7 +454,8 @@ def render(fld: Field, k: int, over: tuple[np.ndarray, np.ndarray], seed: int) -
     """Frame k: the window of the field on the canvas, grabber blur, pedestal, noise."""
     ox, oy = (int(v) for v in fld.offsets[k])
     canvas = np.zeros((H, W), np.float32)
-    canvas[Y0:Y0 + BH, X0:X0 + BW] = fld.gray[oy:oy + BH, ox:ox + BW]
+    canvas[Y0:Y0 + BH, X0:X0 + BW] = (fld.windows[k] if fld.windows
+                                      else fld.gray[oy:oy + BH, ox:ox + BW])
     canvas = cv2.GaussianBlur(canvas, (0, 0), sigmaX=0.7, sigmaY=0.3)
     noise = np.random.default_rng([seed, 101, k]).normal(0.0, 1.5, canvas.shape)
     out = canvas + 2.0 + noise
