@@ -1,6 +1,7 @@
 """Held-out pymust-simulated sequences, harder than the shipped samples, in their exact format.
 
     /work/pmenv/bin/python bench/pymust_gen.py [--out DIR] [CASE ...]
+    python bench/pymust_gen.py [--out DIR] --trim NAME FIRST COUNT   (tests/data/pymust_eval)
 
 An offline tool: it runs only where pymust (LGPL) is installed, in its own venv, never as a
 dependency of the product or of its test/bench extras. Writes, per case, into DIR
@@ -34,8 +35,12 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import cv2
-import numpy as np
+try:
+    import cv2
+    import numpy as np
+except ImportError as _err:  # run outside its venv: one line, no traceback
+    sys.exit(f"pymust_gen: {_err.name} is not installed here (an offline tool: run it with "
+             "/work/pmenv/bin/python, see its docstring)")
 
 OUT = Path("/work/pymust_eval")
 SAMPLE_FRAME = Path("/work/shared/data/pymust_sample/sample01_irregular/frame_0000.png")
@@ -143,9 +148,9 @@ CASES: dict[str, Case] = {c.name: c for c in (
          "overlapping its right edge by 0.8 mm; slow depth motion (cycle, peak 3 px/frame)",
          (_target(3.5), Shape(5.2, 0.0, 2.5, 2.5, kind="neighbour")), 32, "cycle", 3.0,
          (0, 1), (0, -20)),
-    Case("contrast_0.2", "round target r 3.5 mm, inside reflectivity x0.2 (about -8 dB "
-         "after the PSF); depth cycle, peak 5 px/frame", (_target(3.5, rc=0.2),), 32,
-         "cycle", 5.0, (0, 1), (0, -35)),
+    Case("contrast_0.2", "round target r 3.5 mm, inside reflectivity x0.2 (grey contrast "
+         "about -12 dB, CNR 2.1, on frame 0); depth cycle, peak 5 px/frame",
+         (_target(3.5, rc=0.2),), 32, "cycle", 5.0, (0, 1), (0, -35)),
     Case("radius_1.0", "small round target r 1.0 mm; lateral cycle, peak 3 px/frame",
          (_target(1.0),), 32, "cycle", 3.0, (1, 0), (-20, 0)),
     Case("depth_5", f"round target r 3.5 mm moving {DEPTH}, peak 5 px/frame",
@@ -163,9 +168,9 @@ CASES: dict[str, Case] = {c.name: c for c in (
          "tilted 60 deg) over its upper-right edge; depth cycle, peak 3 px/frame",
          (_target(3.5), Shape(2.5, -2.5, 3.0, 0.6, angle_deg=-45, rc=4.0, kind="bright")),
          32, "cycle", 3.0, (0, 1), (0, -20)),
-    Case("contrast_0.35", "round target r 3.5 mm, inside reflectivity x0.35 (about -5 dB "
-         "after the PSF); depth cycle, peak 3 px/frame", (_target(3.5, rc=0.35),), 32,
-         "cycle", 3.0, (0, 1), (0, -20)),
+    Case("contrast_0.35", "round target r 3.5 mm, inside reflectivity x0.35 (grey contrast "
+         "about -9 dB, CNR 1.5, on frame 0); depth cycle, peak 3 px/frame",
+         (_target(3.5, rc=0.35),), 32, "cycle", 3.0, (0, 1), (0, -20)),
     Case("radius_1.5", "small round target r 1.5 mm; depth cycle, peak 3 px/frame",
          (_target(1.5),), 32, "cycle", 3.0, (0, 1), (0, -20)),
     Case("vessel", "elongated ellipse 6 x 1.6 mm (vessel-like), tilted 8 deg; lateral "
@@ -201,6 +206,30 @@ CASES: dict[str, Case] = {c.name: c for c in (
          "(one sine over the sequence); lateral cycle, peak 3 px/frame, speckle "
          "correlation 0.9", (_target(6.0, 1.8, pulse=0.2),), 32, "cycle", 3.0, (1, 0),
          (-20, 0), rho=0.9),
+    Case("neighbour_above_overlap", "round target r 3.5 mm; a dark disc r 3.5 mm overlapping "
+         "its upper edge by 0.8 mm; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(0.0, -6.2, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (0, 0)),
+    Case("neighbour_below_touch", "round target r 3.5 mm; a dark disc r 3.5 mm touching its "
+         "lower edge; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(0.0, 7.0, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (0, -60)),
+    Case("neighbour_side_overlap_big", "round target r 3.5 mm; a dark disc r 3.5 mm "
+         "overlapping its right edge by 0.8 mm; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(6.2, 0.0, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (-40, -35)),
+    Case("neighbour_above_touch", "round target r 3.5 mm; a dark disc r 3.5 mm touching its "
+         "upper edge; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(0.0, -7.0, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (0, 0)),
+    Case("neighbour_above_small", "round target r 3.5 mm; a dark disc r 2.5 mm overlapping "
+         "its upper edge by 0.8 mm; depth cycle, peak 5 px/frame",
+         (_target(3.5), Shape(0.0, -5.2, 2.5, 2.5, kind="neighbour")), 32, "cycle", 5.0,
+         (0, 1), (0, 0)),
+    Case("neighbour_upper_left_overlap", "round target r 3.5 mm; a dark disc r 3.5 mm "
+         "overlapping its upper-left edge (45 deg) by 0.8 mm; lateral cycle, peak 5 px/frame",
+         (_target(3.5), Shape(-4.384, -4.384, 3.5, 3.5, kind="neighbour")), 32, "cycle", 5.0,
+         (1, 0), (-20, 20)),
 )}
 
 
@@ -517,11 +546,49 @@ def _conventions() -> dict:
     return {"polygon": "512 [x, y] canvas px, equally spaced in arc length, CCW on screen"}
 
 
+def trim(src: Path, name: str, first: int, count: int, dest: Path) -> Path:
+    """Frames first..first+count-1 of sequence ``name`` in src, bit for bit, with their truth
+    records (renumbered from 0), into dest (for tests/data; needs no pymust). The truth keeps
+    the targets only and no frame_0000.png is written: tests/data's size budget."""
+    cap = cv2.VideoCapture(str(src / f"{name}.avi"))
+    kept = []
+    for i in range(first + count):
+        ok, img = cap.read()
+        if not ok:
+            raise RuntimeError(f"{src / name}.avi: no frame {i}")
+        if i >= first:
+            kept.append(np.ascontiguousarray(img[:, :, 0]))
+    cap.release()
+    (dest / name).mkdir(parents=True, exist_ok=True)
+    avi = dest / f"{name}.avi"
+    w = cv2.VideoWriter(str(avi), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), 25.0,
+                        (W, H), False)
+    for img in kept:
+        w.write(img)
+    w.release()
+    truth = json.loads((src / name / "truth.json").read_text())
+    recs = truth["frames"][first:first + count]
+    truth["frames"] = [{**{f: v for f, v in r.items() if f != "structures"}, "frame": k,
+                        "file": f"frame_{k:04d}.png"} for k, r in enumerate(recs)]
+    truth["trimmed"] = (f"frames {first}..{first + count - 1} of {truth['n_frames']}; the "
+                        "structures' polygons left out")
+    truth["n_frames"] = count
+    (dest / name / "truth.json").write_text(json.dumps(truth, separators=(",", ":")))
+    return avi  # no frame_0000.png: the video's first frame, 200 kB of the tests' budget
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help=f"cases (default all): {', '.join(CASES)}")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
+                    help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
     args = ap.parse_args(argv)
+    if args.trim:
+        name, first, count = args.trim[0], int(args.trim[1]), int(args.trim[2])
+        dest = Path(__file__).resolve().parents[1] / "tests" / "data" / "pymust_eval"
+        print(f"wrote {trim(args.out, name, first, count, dest)}")
+        return 0
     try:
         import pymust  # noqa: F401
     except ImportError:
