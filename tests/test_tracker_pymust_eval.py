@@ -1,0 +1,121 @@
+"""The tracker on a few held-out pymust-simulated sequences (``tests/data/pymust_eval``: frames
+trimmed from ``bench/pymust_gen.py``'s output, see its README), each target tracked from a
+seed at the first frame's true centre with no time budget (``bench.pymust_eval``, the same
+code as ``python -m bench pymust_eval``), compared with the exact truth.
+
+The product's promise first: no frame published valid with its centroid more than 3 px or its
+area more than 15 % off the truth. Then the issue's bounds where main meets them; where it
+does not, the case is xfail (not strict) with the figure measured on main.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # bench/ is not installed
+
+from bench.hard_cases import CaseRun  # noqa: E402
+from bench.pymust_eval import cases, frames, track  # noqa: E402
+
+pytestmark = pytest.mark.integration  # whole sequences through the tracker
+
+DATA = Path(__file__).resolve().parent / "data" / "pymust_eval"
+CASES = {label: (name, k) for label, name, k in cases(DATA)}
+
+# Bounds (the issue's): centroid median / max px, area max, least fraction of frames valid
+# and within 3 px / 15 % of the truth. None: only "never valid and wrong" is asserted.
+BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
+    # ~12 px a frame through speckle that decorrelates (rho 0.8): no loss, max <= 3 px
+    "17_decor_depth_12": (math.inf, 3.0, math.inf, 0.9),
+    # dark discs as dark as the target overlapping its edge by 0.8 mm (below, above): the
+    # boundary across the overlap is not in the image, so accuracy is beyond reach by design
+    # there; only the promise is asserted (valid means right)
+    "22_neighbour_overlap_big": None,
+    "24_neighbour_above_overlap": None,
+}
+# "Never valid and wrong" where main breaks it, with the figure measured on main.
+NOT_YET_WRONG: dict[str, str] = {
+    "22_neighbour_overlap_big": "main: frames 1 and 2 of 3 published valid with the centroid "
+    "3.20 and 3.57 px off (the contour pulled into the neighbour below, area +3.9 / +5.0 %); "
+    "over the whole 32-frame sequence from frame 0: 0 wrong-valid but 3.00 px valid at "
+    "frame 8, 47 % valid, lost once ('grown into a touching neighbour')",
+    "24_neighbour_above_overlap": "main: the seed's acquisition takes the target and the "
+    "neighbour above as one region, then both frames are published valid (quality 1.00) "
+    "with the centroid 30.9 px off and the area +93.5 %; the same in all 32 frames of the "
+    "whole sequence",
+}
+# Accuracy bounds main does not meet yet, with the figure measured on main.
+NOT_YET: dict[str, str] = {}
+
+
+@cache
+def run_case(label: str) -> CaseRun:
+    name, k = CASES[label]
+    return track(label, frames(DATA, name, k))
+
+
+def summary(r: CaseRun) -> str:
+    return (
+        f"{r.name}: lag {r.lag_px:+.2f}, centroid median {r.centroid_median_px:.2f} max "
+        f"{r.centroid_max_px:.2f} px, area max {100 * r.area_max:.1f} %, valid "
+        f"{100 * r.valid_fraction:.0f} %, ok {100 * r.ok_fraction:.0f} %, wrong-valid "
+        f"{r.wrong_valid}, lost {r.lost_frames}"
+    )
+
+
+def test_the_data_is_here() -> None:
+    assert sorted(CASES) == sorted(BOUNDS), "tests/data/pymust_eval and BOUNDS disagree"
+
+
+def _marked(labels: list[str], why: dict[str, str]) -> list:
+    return [pytest.param(n, marks=[pytest.mark.xfail(strict=False, reason=why[n])]
+                         if n in why else []) for n in labels]
+
+
+@pytest.mark.parametrize("label", _marked(sorted(BOUNDS), NOT_YET_WRONG))
+def test_never_valid_and_wrong(label: str) -> None:
+    r = run_case(label)
+    assert r.acquired, r.reason
+    assert r.frames >= 2
+    assert r.wrong_valid == 0, summary(r)
+
+
+@pytest.mark.parametrize(
+    "label", _marked([n for n in sorted(BOUNDS) if BOUNDS[n] is not None], NOT_YET))
+def test_accuracy_bounds(label: str) -> None:
+    med_px, max_px, area_max, ok = BOUNDS[label]  # type: ignore[misc]
+    r = run_case(label)
+    assert r.acquired, r.reason
+    assert r.lost_frames == 0, summary(r)
+    assert r.centroid_median_px <= med_px and r.centroid_max_px <= max_px, summary(r)
+    assert r.area_max <= area_max, summary(r)
+    assert r.ok_fraction >= ok, summary(r)
+
+
+@pytest.mark.parametrize("label", sorted(BOUNDS))
+def test_the_truth_is_in_the_samples_format(label: str) -> None:
+    """512 vertices counter-clockwise on screen (negative shoelace, y down), the stated area
+    and centroid those of the polygon, one record per decoded frame."""
+    name, k = CASES[label]
+    truth = json.loads((DATA / name / "truth.json").read_text())
+    seq = list(frames(DATA, name, k))
+    assert len(seq) == truth["n_frames"] == len(truth["frames"])
+    for rec in truth["frames"]:
+        t = rec.get("targets", [rec["target"]])[k]
+        p = np.asarray(t["polygon"])
+        assert p.shape == (512, 2)
+        x, y = p[:, 0], p[:, 1]
+        x1, y1 = np.roll(x, -1), np.roll(y, -1)
+        cross = x * y1 - x1 * y
+        area = cross.sum() / 2
+        assert area < 0
+        assert abs(abs(area) - t["area_px2"]) < 0.01
+        assert abs(np.sum((x + x1) * cross) / (6 * area) - t["cx"]) < 2e-3
+        assert abs(np.sum((y + y1) * cross) / (6 * area) - t["cy"]) < 2e-3
