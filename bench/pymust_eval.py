@@ -113,8 +113,9 @@ def save_pngs(root: Path, label: str, name: str, target: int, picks: list[int],
                           colour, 1)
         if f is not None:
             tag = f"{f.status} valid={int(f.valid)} q={f.quality:.2f} {f.reason or ''}"
-        cv2.putText(bgr, f"{label} frame {i}: {tag}", (8, 470), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4, (255, 255, 255), 1)
+        bgr = cv2.copyMakeBorder(bgr, 0, 22, 0, 0, cv2.BORDER_CONSTANT)  # a caption band
+        cv2.putText(bgr, f"{label} frame {i}: {tag}", (6, bgr.shape[0] - 7),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
         path = out / f"{label.replace('[', '_').replace(']', '')}_f{i:02d}.png"
         cv2.imwrite(str(path), bgr)
         written.append(path)
