@@ -2,6 +2,7 @@
 
     /work/pmenv/bin/python bench/pymust_gen.py [--out DIR] [CASE ...]
     python bench/pymust_gen.py [--out DIR] --trim NAME FIRST COUNT   (tests/data/pymust_eval)
+    /work/pmenv/bin/python bench/pymust_gen.py --check DEPTH_MM       (the model against SIMUS)
 
 An offline tool: it runs only where pymust (LGPL) is installed, in its own venv, never as a
 dependency of the product or of its test/bench extras. Writes, per case, into DIR
@@ -15,14 +16,20 @@ type array widened to 192 elements, 7.6 MHz) for one scatterer at each of severa
 0.05 mm grid, coherently compounded. The field's IQ image is the scatterer map (22 / mm^2,
 Gaussian reflection coefficients, x0.05 inside the targets, masked with the exact curves)
 convolved with that PSF, blended linearly between the simulated depths. SIMUS is linear in
-the scatterers, so this is exact up to the PSF's lateral shift-variance (the shipped samples
-ran SIMUS on every scatterer: ~100 s per sequence on an idle core; on this shared machine one
-plane wave over 2200 scatterers took 46 s, so a full field would take hours). Then, as the
-samples: envelope, depth gain from the background median, 45 dB log compression, paste
-onto the 640x480 canvas (B-mode region 384x400 at x0=112, y0=48), the shipped sample's
-scanner overlays, grabber blur (sigma 0.7 x, 0.3 y), +2 pedestal, noise sigma 1.5.
+the scatterers, so this is exact up to the PSF's shift-variance (``--check 20``: envelope
+correlation 0.994 with full SIMUS on a 4 x 4 mm patch at 20 mm, between the PSF depths 12 and
+24 mm; log-envelope 0.946; that SIMUS run took 380 s for 370 scatterers on the loaded
+machine). The shipped samples ran SIMUS on every scatterer (~100 s per sequence on an idle
+core); here one plane wave over 2200 scatterers took 46 s, so a full field would take hours,
+while the model takes seconds a field. Then, as the samples: envelope, depth gain from the
+background median, 45 dB log compression, paste onto the 640x480 canvas (B-mode region
+384x400 at x0=112, y0=48), the shipped sample's scanner overlays, grabber blur (sigma 0.7 x,
+0.3 y), +2 pedestal, noise sigma 1.5.
 
-Frozen speckle: each sequence is one field, cropped at integer-pixel offsets.
+Frozen speckle (as the samples): one field per sequence, cropped at integer-pixel offsets.
+Cases with ``rho < 1`` or drifting / pulsing shapes simulate every frame on its own: the
+scatterers' Gaussians an AR(1) process of correlation rho frame to frame (out-of-plane
+motion), the shapes where they are at that frame.
 """
 
 from __future__ import annotations
@@ -577,12 +584,47 @@ def trim(src: Path, name: str, first: int, count: int, dest: Path) -> Path:
     return avi  # no frame_0000.png: the video's first frame, 200 kB of the tests' budget
 
 
+def check_model(depths_mm: np.ndarray, psf: np.ndarray, z_mm: float, seed: int = 5) -> str:
+    """Full pymust SIMUS against this PSF-convolution model on a 4 x 4 mm patch of
+    scatterers at depth z_mm (on the 0.05 mm grid): the envelopes' correlation. Minutes."""
+    import pymust
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.poisson(DENSITY_PER_MM2 * 16))
+    ci, cj = rng.integers(-40, 41, n), rng.integers(-40, 41, n)  # fine cells from the centre
+    amp = rng.standard_normal(n)
+    p = pymust.getparam("L11-5v")
+    p.Nelements, p.fnumber = 192, 1.2
+    opt = pymust.utils.Options()
+    opt.ParPool = False
+    xg, zg = np.meshgrid(np.arange(-30, 31) * 1e-4, np.arange(-30, 41) * 1e-4 + z_mm * 1e-3)
+    x_m, z_m = cj * 5e-5, ci * 5e-5 + z_mm * 1e-3
+    t0, acc = time.perf_counter(), np.zeros(xg.shape, complex)
+    for a in ANGLES_DEG:
+        tx = pymust.txdelay(p, math.radians(a))
+        rf, _ = pymust.simus(x_m[None, :], z_m[None, :], amp[None, :], tx, p, opt)
+        iq = pymust.rf2iq(rf, p)
+        m = pymust.dasmtx(1j * np.ones_like(iq), xg, zg, tx, p)
+        acc += (m @ iq.flatten(order="F")).reshape(xg.shape, order="F")
+    sim_s = time.perf_counter() - t0
+    rc = np.zeros((2 * xg.shape[0], 2 * xg.shape[1]), np.float32)  # fine, from (-3, -3) mm
+    np.add.at(rc, (ci + 60, cj + 60), amp)
+    full = np.abs(acc)[15:55, 15:46]  # inside the patch
+    model = envelope(rc, depths_mm, psf, depth0_mm=z_mm - 3.0)[15:55, 15:46]
+    r = np.corrcoef(full.ravel(), model.ravel())[0, 1]
+    rl = np.corrcoef(np.log(full.ravel()), np.log(model.ravel()))[0, 1]
+    return (f"depth {z_mm:g} mm, {n} scatterers: SIMUS {sim_s:.0f} s; envelope correlation "
+            f"{r:.3f}, log-envelope {rl:.3f}")
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help=f"cases (default all): {', '.join(CASES)}")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
                     help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
+    ap.add_argument("--check", type=float, metavar="DEPTH_MM",
+                    help="compare full SIMUS with the PSF-convolution model at that depth")
     args = ap.parse_args(argv)
     if args.trim:
         name, first, count = args.trim[0], int(args.trim[1]), int(args.trim[2])
@@ -601,6 +643,9 @@ def main(argv: list[str]) -> int:
               file=sys.stderr)
         return 2
     depths, psf = compute_psfs(args.out / ".psf_cache.npz")
+    if args.check is not None:
+        print(check_model(depths, psf, args.check))
+        return 0
     order = list(CASES)
     for name in args.cases or order:
         avi = write_case(CASES[name], order.index(name) + 1, args.out, depths, psf)
