@@ -156,7 +156,7 @@ CASES: dict[str, Case] = {c.name: c for c in (
          (_target(3.5), Shape(5.2, 0.0, 2.5, 2.5, kind="neighbour")), 32, "cycle", 3.0,
          (0, 1), (0, -20)),
     Case("contrast_0.2", "round target r 3.5 mm, inside reflectivity x0.2 (grey contrast "
-         "about -12 dB, CNR 2.1, on frame 0); depth cycle, peak 5 px/frame",
+         "about -12 dB, CNR 2.0, on frame 0); depth cycle, peak 5 px/frame",
          (_target(3.5, rc=0.2),), 32, "cycle", 5.0, (0, 1), (0, -35)),
     Case("radius_1.0", "small round target r 1.0 mm; lateral cycle, peak 3 px/frame",
          (_target(1.0),), 32, "cycle", 3.0, (1, 0), (-20, 0)),
@@ -176,7 +176,7 @@ CASES: dict[str, Case] = {c.name: c for c in (
          (_target(3.5), Shape(2.5, -2.5, 3.0, 0.6, angle_deg=-45, rc=4.0, kind="bright")),
          32, "cycle", 3.0, (0, 1), (0, -20)),
     Case("contrast_0.35", "round target r 3.5 mm, inside reflectivity x0.35 (grey contrast "
-         "about -9 dB, CNR 1.5, on frame 0); depth cycle, peak 3 px/frame",
+         "about -9 dB, CNR 1.3, on frame 0); depth cycle, peak 3 px/frame",
          (_target(3.5, rc=0.35),), 32, "cycle", 3.0, (0, 1), (0, -20)),
     Case("radius_1.5", "small round target r 1.5 mm; depth cycle, peak 3 px/frame",
          (_target(1.5),), 32, "cycle", 3.0, (0, 1), (0, -20)),
