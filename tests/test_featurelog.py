@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -139,12 +140,16 @@ def _check_file(path: Path, written: int) -> list[int]:
     return seqs
 
 
-def test_a_full_disk_loses_lines_counted_and_says_so_once(tmpfs, caplog) -> None:
+@pytest.mark.parametrize("reserving", [True, False], ids=["reserved", "truncated"])
+def test_a_full_disk_loses_lines_counted_and_says_so_once(tmpfs, caplog, reserving) -> None:
+    """Both ways of keeping whole lines: the room reserved first, and (where the file system
+    cannot reserve: switched off here) a cut line truncated away."""
     caplog.set_level(logging.INFO, logger="daemon.drivers.featurelog")
     mnt = tmpfs("full", "size=128k")
     filler = mnt / "filler"
     filler.write_bytes(b"x" * (112 * 1024))  # about 16 kB left: some 25 lines of 600 B
     log = FeatureLog(FeatureLogConfig(directory=str(mnt / "features"), flush="every_frame"))
+    log._can_reserve = reserving
     log.start()
     try:
         for i in range(200):
@@ -309,3 +314,100 @@ def test_a_reload_swaps_the_log_only_once_the_new_one_is_open(tmp_path: Path) ->
         assert fanout.log_health().lost_lines == 3  # the old output's losses still count
     finally:
         fanout.stop()
+
+
+# A reader tailing the log (a log shipper, the soak's tailer) reads the file as it grows. It
+# must see what the file holds at rest: a byte written and then taken back (a line cut by a
+# full disk, truncated away) has been read by then, and the reader reads on past the cut into
+# the middle of the next line: one mixed line, one line missed, nothing counted. The probe
+# below is that reader at its worst moment: an audit hook reads the file just before any
+# ftruncate of it (in a process of its own: an audit hook cannot be removed).
+_READER_PROBE = r"""
+import json, os, sys, time
+from daemon.drivers.featurelog import FILE_NAME, FeatureLog, FeatureLogConfig
+from daemon.features import FeatureVector, StatusFlags, TargetFeatures, TargetStatus
+
+mnt = sys.argv[1]
+seen = {"fh": None, "rest": b"", "lines": [], "truncations": 0}
+
+def read():
+    data = seen["fh"].read() if seen["fh"] else b""
+    parts = (seen["rest"] + data).split(b"\n")
+    seen["rest"] = parts.pop()
+    seen["lines"] += parts
+
+def hook(event, args):
+    if event == "os.truncate":
+        seen["truncations"] += 1
+        read()
+
+sys.addaudithook(hook)
+
+def vector(seq):
+    t = TargetFeatures(0, TargetStatus.TRACKING, True, area_px=1000.0 + 7.25 * seq,
+                       cx_px=300.0 + seq, cy_px=200.0, theta_deg=float(seq % 90))
+    return FeatureVector(seq=seq, heartbeat=seq, t_capture_s=seq / 25.0,
+                         t_publish_s=seq / 25.0 + 0.004, wall_time_s=1e9 + seq,
+                         flags=StatusFlags.RUNNING, proc_ms=3.5, latency_ms=4.0,
+                         profile="default", targets=(t,))
+
+log = FeatureLog(FeatureLogConfig(directory=os.path.join(mnt, "features"),
+                                  flush="every_frame"))
+log.start()
+seen["fh"] = open(os.path.join(mnt, "features", FILE_NAME), "rb", buffering=0)
+n = 0
+
+def put(k):
+    global n
+    for _ in range(k):
+        log.append(vector(n))
+        n += 1
+    deadline = time.monotonic() + 20.0
+    while log.written_lines + log.lost_lines < n and time.monotonic() < deadline:
+        time.sleep(0.005)
+    read()
+
+filler = os.path.join(mnt, "filler")
+for _ in range(int(sys.argv[2])):
+    put(7)
+    with open(filler, "wb", buffering=0) as f:  # to the last byte: the log's page is left
+        for size in (65536, 512, 1):
+            try:
+                while f.write(b"\0" * size):
+                    pass
+            except OSError:
+                pass
+    put(5)
+    os.unlink(filler)
+put(3)
+log.close()
+read()
+with open(os.path.join(mnt, "features", FILE_NAME), "rb") as f:
+    at_rest = f.read().split(b"\n")
+print(json.dumps({"appended": n, "written": log.written_lines, "lost": log.lost_lines,
+                  "lost_frames": log.lost_frame_lines, "truncations": seen["truncations"],
+                  "seen": [x.decode(errors="replace") for x in seen["lines"]],
+                  "rest": seen["rest"].decode(errors="replace"),
+                  "at_rest": [x.decode(errors="replace") for x in at_rest]}))
+"""
+
+
+@pytest.mark.integration
+def test_a_reader_tailing_the_log_through_full_disks_sees_what_the_file_holds(tmpfs) -> None:
+    mnt = tmpfs("tail", "size=256k")
+    r = subprocess.run([sys.executable, "-c", _READER_PROBE, str(mnt), "12"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    at_rest = out["at_rest"]
+    assert at_rest[-1] == ""  # the file ends with a whole line
+    assert out["lost"] > 0 and out["written"] == len(at_rest) - 1  # the disk did fill
+    seqs = [json.loads(x)["seq"] for x in at_rest[:-1]]
+    assert seqs == sorted(set(seqs))
+    assert out["written"] + out["lost_frames"] == out["appended"]  # every frame: in, or counted
+    # what the reader saw as the file grew is what the file holds: no mixed line, none missed
+    assert out["rest"] == ""
+    assert out["seen"] == at_rest[:-1], (
+        f"{out['truncations']} truncations under the reader; first difference: "
+        + next((f"{a!r} / {b!r}" for a, b in zip(out["seen"], at_rest, strict=False) if a != b),
+               "lengths"))

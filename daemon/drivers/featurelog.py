@@ -25,7 +25,9 @@ daemon runs, flagged), a queue overflowing behind a slow disk: the loop goes on,
 counted (``lost_lines``; ``FeatureVector.feature_log_lost_lines``, the metric
 ``sonotrack_feature_log_lost_lines_total``), LOG_FAILED is up while it fails and for
 ``FAILED_HOLD_S`` after the last loss, one ERROR line says so and one INFO line says when
-writing resumes, with the count. A file whose path vanished is started again (the chunk
+writing resumes, with the count. Never a byte taken back from a reader tailing the file: the
+room for each chunk is reserved before it is written (``fallocate``), so a full disk writes the
+whole lines that fit and no part of the next. A file whose path vanished is started again (the chunk
 written again: nothing lost if the directory can be made again). A rotation that fails keeps
 the file growing past ``max_bytes`` (flagged), losing nothing. A reload keeps the old log
 until the new one is open; a reload in the same directory hands it over (the old one closed,
@@ -35,7 +37,10 @@ then the new one opened, the lines meanwhile queued in the new one): one writer 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
+import errno
+import itertools
 import json
 import logging
 import math
@@ -100,6 +105,38 @@ def _why(err: OSError) -> str:
     return err.strerror or str(err)
 
 
+#: fallocate(2)'s mode: reserve the blocks, leave the file's size (what a reader sees) alone
+_FALLOC_FL_KEEP_SIZE = 1
+#: a file system that cannot reserve (then a chunk cut by the disk is truncated away instead)
+_NO_RESERVE = frozenset({errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL})
+#: a file system that is full: reserve fewer lines
+_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def _libc_fallocate() -> Callable[[int, int, int, int], int] | None:
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).fallocate
+    except (OSError, AttributeError):  # not glibc/Linux: the truncating fallback only
+        return None
+    fn.argtypes = (ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64)
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_fallocate = _libc_fallocate()
+
+
+def reserve(fd: int, offset: int, length: int) -> None:
+    """Reserve ``length`` bytes of ``fd`` from ``offset`` without changing its size (Linux
+    ``fallocate(FALLOC_FL_KEEP_SIZE)``), so that writing them cannot fail for want of space.
+    Raises OSError (``EOPNOTSUPP`` where the file system or the platform cannot)."""
+    if _fallocate is None:
+        raise OSError(errno.EOPNOTSUPP, os.strerror(errno.EOPNOTSUPP))
+    if _fallocate(fd, _FALLOC_FL_KEEP_SIZE, offset, length) != 0:
+        e = ctypes.get_errno()
+        raise OSError(e, os.strerror(e))
+
+
 class FeatureLog:
     """Appends JSON lines to a size-rotated file through a writer thread.
 
@@ -108,7 +145,11 @@ class FeatureLog:
     the first loss of an outage is one ERROR line, the first line written again one INFO line
     with the count. A file whose path vanished is noticed after each write (the chunk is
     written again to a new file, so nothing is lost when the directory can be made again).
-    Whole lines only: a line cut by a full disk is truncated away.
+    Whole lines only, and never a byte taken back from a reader: the room for a chunk is
+    reserved before it is written (``reserve``), so a full disk writes the whole lines that
+    fit and nothing of the next. (Truncating a cut line away, the fallback where the file
+    system cannot reserve, is seen by a reader tailing the file: it has read the cut bytes and
+    reads on past them, into the middle of the next line — one mixed line, one line missed.)
     """
 
     def __init__(self, cfg: FeatureLogConfig) -> None:
@@ -131,6 +172,7 @@ class FeatureLog:
         self._last_loss_s = -math.inf
         self._rotation_failing = False
         self._cut = False  # a cut line could not be truncated away: start the next on its own
+        self._can_reserve = True  # False once the file system refused fallocate
         self._thread: threading.Thread | None = None
         self._started = False  # before ``start`` lines queue and the log is not failing
 
@@ -307,11 +349,17 @@ class FeatureLog:
         return lines[:n]
 
     def _write_chunk(self, chunk: list[tuple[bytes, bool]]) -> None:
-        """Write whole lines; on failure truncate a cut line away and raise _WriteFailedError."""
+        """Write whole lines: the room for them reserved first (on a full disk the lines that
+        fit, then _WriteFailedError); where it cannot be reserved, a cut line truncated away."""
         assert self._fd is not None
-        data = b"".join(line for line, _ in chunk)
-        if self._cut:
-            data = b"\n" + data
+        lead = b"\n" if self._cut else b""
+        fit = self._reserved(chunk, len(lead))
+        if fit is not None and fit[0] < len(chunk):
+            n, err = fit
+            if n:
+                self._write_chunk(chunk[:n])
+            raise _WriteFailedError(err, n)
+        data = lead + b"".join(line for line, _ in chunk)
         start, done = self._size, 0
         try:
             while done < len(data):
@@ -335,6 +383,43 @@ class FeatureLog:
             raise _WriteFailedError(err, whole) from None
         self._cut = False
         self._size = start + len(data)
+
+    def _reserved(self, chunk: list[tuple[bytes, bool]], lead: int
+                  ) -> tuple[int, OSError | None] | None:
+        """Reserve the room for the longest head of ``chunk`` that fits: (its lines, the error
+        that stopped the rest or None); None where the file system cannot reserve (or on an
+        error other than a full disk: the write then meets it and says so)."""
+        if not self._can_reserve:
+            return None
+        fd, size = self._fd, self._size
+        assert fd is not None
+        ends = list(itertools.accumulate((len(line) for line, _ in chunk), initial=lead))
+
+        def fits(n: int) -> OSError | None:
+            try:
+                reserve(fd, size, ends[n])
+            except OSError as err:
+                return err
+            return None
+
+        err = fits(len(chunk))
+        if err is None:
+            return len(chunk), None
+        if err.errno in _NO_RESERVE:
+            self._can_reserve = False
+            log.info("feature log: %s cannot reserve room (%s); a line cut by a full disk "
+                     "is truncated away", self.directory, _why(err))
+            return None
+        if err.errno not in _FULL:
+            return None
+        lo, hi = 0, len(chunk)  # lo lines fit, hi do not
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if fits(mid) is None:
+                lo = mid
+            else:
+                hi = mid
+        return lo, err
 
     def _wrote(self, chunk: list[tuple[bytes, bool]]) -> None:
         if not chunk:
