@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -411,3 +412,44 @@ def test_a_reader_tailing_the_log_through_full_disks_sees_what_the_file_holds(tm
         f"{out['truncations']} truncations under the reader; first difference: "
         + next((f"{a!r} / {b!r}" for a, b in zip(out["seen"], at_rest, strict=False) if a != b),
                "lengths"))
+
+
+def test_a_close_that_times_out_leaves_the_file_to_its_writer(tmp_path: Path) -> None:
+    """A writer stuck in a write (here a FIFO nobody reads: a stalled disk) when close()
+    gives up waiting: its descriptor stays its own until it is done, every line reaches the
+    file, nothing reaches the next file opened (here ``other``, a reload's new log, which a
+    descriptor number closed under the writer could go to)."""
+    path = tmp_path / FILE_NAME
+    os.mkfifo(path)
+    reader = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    log = FeatureLog(FeatureLogConfig(directory=str(tmp_path), flush="every_second"))
+    log.start()
+    for i in range(300):  # some 180 kB: the pipe holds 64 kB
+        log.append(fv(i, contour=False))
+    log.append_event("stop", counts=True)  # a line made at write time: a second write
+    for i in range(300, 310):
+        log.append(fv(i, contour=False))
+    writer = log._thread
+    assert writer is not None
+    log.close(timeout_s=0.3)
+    assert writer.is_alive()  # still in its first write
+    other = os.open(tmp_path / "other", os.O_WRONLY | os.O_CREAT, 0o644)
+    got = bytearray()
+
+    def drained() -> bool:
+        with contextlib.suppress(BlockingIOError):
+            while chunk := os.read(reader, 65536):
+                got.extend(chunk)
+        return not writer.is_alive()
+
+    try:
+        assert wait_until(drained, 20.0)
+        drained()
+    finally:
+        os.close(other)
+        os.close(reader)
+    assert (tmp_path / "other").stat().st_size == 0
+    recs = [json.loads(x) for x in bytes(got).splitlines()]
+    assert [r["seq"] for r in recs if "seq" in r] == list(range(310))
+    assert recs[300]["event"] == "stop" and recs[300]["log_lines_written"] == 300
+    assert log.written_lines == 311 and log.lost_lines == 0

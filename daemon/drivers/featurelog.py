@@ -108,7 +108,7 @@ def _why(err: OSError) -> str:
 #: fallocate(2)'s mode: reserve the blocks, leave the file's size (what a reader sees) alone
 _FALLOC_FL_KEEP_SIZE = 1
 #: a file system that cannot reserve (then a chunk cut by the disk is truncated away instead)
-_NO_RESERVE = frozenset({errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL})
+_NO_RESERVE = frozenset({errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL, errno.ESPIPE, errno.ENODEV})
 #: a file system that is full: reserve fewer lines
 _FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
 
@@ -197,13 +197,20 @@ class FeatureLog:
             log.info("feature log: %s (flush %s)", self.path, self.cfg.flush)
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Write everything queued, then close the file."""
+        """Write everything queued, then close the file. A writer still busy after
+        ``timeout_s`` (a stalled disk, a frozen process) closes the file itself once done:
+        a descriptor closed under it could be reused by the next open (a reload's new log)
+        and the old writer's lines would land in the new file."""
         with self._cond:
             self._closing = True
             self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            self._thread = None
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout_s)
+            if thread.is_alive():
+                log.warning("feature log: %s still writing after %.1f s; it closes the file "
+                            "when done", self.path, timeout_s)
+                return
         self._close_fd()
 
     def health(self) -> LogHealth:
@@ -279,6 +286,7 @@ class FeatureLog:
             if batch:
                 self._write(batch)
             if closing:
+                self._close_fd()
                 return
 
     def _serialise(self, items: list[_Item]
@@ -453,7 +461,7 @@ class FeatureLog:
     def _open(self) -> None:
         """Open (create) the file for appending; the directory's parents must exist once the
         daemon runs (a vanished mount is not made again on the disk beneath)."""
-        if self._thread is None:
+        if not self._started:
             self.directory.mkdir(parents=True, exist_ok=True)
         else:
             self.directory.mkdir(exist_ok=True)
@@ -462,7 +470,8 @@ class FeatureLog:
         self._fd, self._ident, self._size = fd, (st.st_dev, st.st_ino), st.st_size
 
     def _close_fd(self) -> None:
-        fd, self._fd = self._fd, None
+        with self._cond:  # the writer (at its end) and close() may both come here
+            fd, self._fd = self._fd, None
         if fd is not None:
             with contextlib.suppress(OSError):
                 os.close(fd)
