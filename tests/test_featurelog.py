@@ -453,3 +453,22 @@ def test_a_close_that_times_out_leaves_the_file_to_its_writer(tmp_path: Path) ->
     assert [r["seq"] for r in recs if "seq" in r] == list(range(310))
     assert recs[300]["event"] == "stop" and recs[300]["log_lines_written"] == 300
     assert log.written_lines == 311 and log.lost_lines == 0
+
+
+def test_the_room_reserved_is_whole_lines_and_shows_no_byte(tmpfs) -> None:
+    import errno
+
+    from daemon.drivers.featurelog import lines_that_fit
+
+    mnt = tmpfs("room", "size=64k")
+    (mnt / "filler").write_bytes(b"x" * (64 * 1024 - 3 * 4096))  # three pages left
+    fd = os.open(mnt / "log", os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        assert lines_that_fit(fd, 0, [1000] * 5) == (5, None)
+        n, err = lines_that_fit(fd, 0, [1000] * 20, lead=1)
+        assert 1 + 1000 * n <= 3 * 4096 < 1 + 1000 * (n + 1)
+        assert err is not None and err.errno == errno.ENOSPC
+        assert os.fstat(fd).st_size == 0  # reserved, nothing a reader could see
+        os.write(fd, b"y" * (1 + 1000 * n))  # what was reserved can be written
+    finally:
+        os.close(fd)

@@ -137,6 +137,38 @@ def reserve(fd: int, offset: int, length: int) -> None:
         raise OSError(e, os.strerror(e))
 
 
+def lines_that_fit(fd: int, offset: int, lengths: list[int], lead: int = 0
+                   ) -> tuple[int, OSError | None] | OSError | None:
+    """Reserve room at ``offset`` for the longest head of lines (``lengths``, after ``lead``
+    bytes) that fits: (its lines, the error that stopped the rest or None). The error itself
+    where the file system cannot reserve at all; None on another error (the write then meets
+    it and says so)."""
+    ends = list(itertools.accumulate(lengths, initial=lead))
+
+    def fits(n: int) -> OSError | None:
+        try:
+            reserve(fd, offset, ends[n])
+        except OSError as err:
+            return err
+        return None
+
+    err = fits(len(lengths))
+    if err is None:
+        return len(lengths), None
+    if err.errno in _NO_RESERVE:
+        return err
+    if err.errno not in _FULL:
+        return None
+    lo, hi = 0, len(lengths)  # lo lines fit, hi do not
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if fits(mid) is None:
+            lo = mid
+        else:
+            hi = mid
+    return lo, err
+
+
 class FeatureLog:
     """Appends JSON lines to a size-rotated file through a writer thread.
 
@@ -394,40 +426,17 @@ class FeatureLog:
 
     def _reserved(self, chunk: list[tuple[bytes, bool]], lead: int
                   ) -> tuple[int, OSError | None] | None:
-        """Reserve the room for the longest head of ``chunk`` that fits: (its lines, the error
-        that stopped the rest or None); None where the file system cannot reserve (or on an
-        error other than a full disk: the write then meets it and says so)."""
+        """``lines_that_fit`` at the file's end; None once the file system refused."""
         if not self._can_reserve:
             return None
-        fd, size = self._fd, self._size
-        assert fd is not None
-        ends = list(itertools.accumulate((len(line) for line, _ in chunk), initial=lead))
-
-        def fits(n: int) -> OSError | None:
-            try:
-                reserve(fd, size, ends[n])
-            except OSError as err:
-                return err
-            return None
-
-        err = fits(len(chunk))
-        if err is None:
-            return len(chunk), None
-        if err.errno in _NO_RESERVE:
+        assert self._fd is not None
+        fit = lines_that_fit(self._fd, self._size, [len(line) for line, _ in chunk], lead)
+        if isinstance(fit, OSError):
             self._can_reserve = False
             log.info("feature log: %s cannot reserve room (%s); a line cut by a full disk "
-                     "is truncated away", self.directory, _why(err))
+                     "is truncated away", self.directory, _why(fit))
             return None
-        if err.errno not in _FULL:
-            return None
-        lo, hi = 0, len(chunk)  # lo lines fit, hi do not
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if fits(mid) is None:
-                lo = mid
-            else:
-                hi = mid
-        return lo, err
+        return fit
 
     def _wrote(self, chunk: list[tuple[bytes, bool]]) -> None:
         if not chunk:
