@@ -33,7 +33,9 @@ def tmpfs(tmp_path: Path):
         if r.returncode != 0:
             pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()[:200]}")
         mounted.append(where)
-        (where / "filler").write_bytes(b"x" * (61 * 1024))  # some 3 kB left: a few lines
+        # tmpfs counts whole 4 kB pages: leave one (some 6 lines), not a fraction of one,
+        # which may round to none (then nothing is ever logged)
+        (where / "filler").write_bytes(b"x" * (64 * 1024 - 4096))
         return where
 
     yield mount
@@ -45,7 +47,8 @@ def _config(path: Path, log_dir: Path, flush: str) -> None:
     path.write_text(
         '[source.phantom]\nsequence = "lateral"\n'
         f'[feature_log]\ndirectory = "{log_dir}"\nflush = "{flush}"\nmax_bytes = 4096\n'
-        "backups = 1\n[modbus.tcp]\nenabled = false\n[http]\nenabled = false\n"
+        # enough backups that no rotation deletes a logged line the audit then misses
+        "backups = 10\n[modbus.tcp]\nenabled = false\n[http]\nenabled = false\n"
         "[serial]\nenabled = false\n"
     )
 
