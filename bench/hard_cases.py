@@ -149,6 +149,52 @@ def sample_frames(name: str, target: int = 0) -> Iterator[tuple[np.ndarray, Trut
         cap.release()
 
 
+# The pymust samples with a dark neighbour touching or overlapping the target (in the truth's
+# frame, moving with it as the frozen field does): label -> (sample, target, side, overlap px)
+NEIGHBOUR_SIDES = {"below": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
+SAMPLE_NEIGHBOUR_CASES = {
+    f"{s[:8]}[{k}]_nb_{side}_{ov}": (s, k, side, ov)
+    for s, k in SAMPLE_CASES.values()
+    for side in NEIGHBOUR_SIDES
+    for ov in (0, 4, 8)
+}
+NEIGHBOUR_RADIUS_PX = 30.0
+NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targets': -13..-14)
+GREY_PER_DB = 255.0 / 45.0  # the samples' log compression (45 dB dynamic range)
+
+
+def _region_fraction(polygon: np.ndarray, shape: tuple[int, int], ss: int = 4) -> np.ndarray:
+    """Per pixel, the part of it inside ``polygon`` (pixel-centre coordinates), float32."""
+    m = np.zeros((shape[0] * ss, shape[1] * ss), np.uint8)
+    cv2.fillPoly(m, [np.round((polygon + 0.5) * ss - 0.5).astype(np.int32)], 255)
+    m = cv2.resize(m.astype(np.float32) / 255.0, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return m
+
+
+def neighbour_frames(
+    name: str, target: int, side: str, overlap_px: float
+) -> Iterator[tuple[np.ndarray, Truth]]:
+    """A sample with a dark disc beside the target whose edge overlaps the target's by
+    ``overlap_px`` along ``side``. The samples are log-compressed, where a reflectivity factor
+    over a region is a grey shift (fully developed speckle keeps its spread in dB): the disc,
+    less the target, is shifted by NEIGHBOUR_DB, blurred like the PSF (sigma 2.5 px across,
+    0.9 px in depth). Not above the target: the PSF's axial tail lights the target's top from
+    the speckle above it, which a neighbour there would darken and this shift does not."""
+    truth = json.loads((SAMPLES / name / "truth.json").read_text())
+    dx, dy = NEIGHBOUR_SIDES[side]
+    u = np.linspace(0.0, 2.0 * np.pi, 256, endpoint=False)
+    disc = NEIGHBOUR_RADIUS_PX * np.stack([np.cos(u), np.sin(u)], 1)
+    for (img, t), rec in zip(sample_frames(name, target), truth["frames"], strict=False):
+        poly = np.asarray(rec.get("targets", [rec["target"]])[target]["polygon"], float)
+        extent = float(np.max((poly - t[:2]) @ np.array([dx, dy])))
+        reach = extent + NEIGHBOUR_RADIUS_PX - overlap_px
+        nb = _region_fraction(disc + (t[0] + dx * reach, t[1] + dy * reach), img.shape)
+        nb = np.clip(nb - _region_fraction(poly, img.shape), 0.0, 1.0)
+        nb = cv2.GaussianBlur(nb, (0, 0), sigmaX=2.5, sigmaY=0.9)
+        out = img.astype(np.float32) + (NEIGHBOUR_DB * GREY_PER_DB) * nb
+        yield np.clip(out, 0, 255).astype(np.uint8), t
+
+
 def track(
     name: str, frames: Iterator[tuple[np.ndarray, Truth]], settings: Settings | None = None
 ) -> CaseRun:
@@ -219,6 +265,8 @@ def run_all(names: list[str] | None = None) -> list[CaseRun]:
         for n in names:
             if n in SAMPLE_CASES:
                 runs.append(track(n, sample_frames(*SAMPLE_CASES[n])))
+            elif n in SAMPLE_NEIGHBOUR_CASES:
+                runs.append(track(n, neighbour_frames(*SAMPLE_NEIGHBOUR_CASES[n])))
     return runs
 
 
@@ -245,7 +293,7 @@ def table(runs: list[CaseRun]) -> list[str]:
 
 
 def run(names: list[str] | None = None) -> str:
-    cases = names or list(HARD_CASES) + list(SAMPLE_CASES)
+    cases = names or list(HARD_CASES) + list(SAMPLE_CASES) + list(SAMPLE_NEIGHBOUR_CASES)
     acquire_times_ms("lateral", 2)  # one-time set-up (operators, caches) out of the figures
     runs = run_all(cases)
     ok = [n for n in cases if n in HARD_CASES or (n in SAMPLE_CASES and SAMPLES.is_dir())]

@@ -20,10 +20,12 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    holes filled (the
    displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
    would take it small);
-4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
-   inscribed radius the region falls into cores, one per blob (a waist narrower than that
-   parts them), and each pixel goes to the nearest core, which cuts across the waist; then
-   a closing seals notches;
+4. split from a touching or overlapping dark neighbour: eroded by a growing part (0.35 to
+   0.9) of the target's inscribed radius the region falls, at the first depth deeper than the
+   waist, into cores, one per blob (a core counts when its own inscribed radius is at least
+   half the target's: one target, lobed or not, keeps a single core at every depth on the
+   phantom and the pymust samples), and each pixel goes to the nearest core, which cuts
+   across the waist; then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -84,7 +86,7 @@ class AcquireParams:
     extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
     min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
     min_region_contrast: float = 2.9  # surround ring - region, likewise
-    split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
+    split_fraction: float = 0.35  # of the inscribed radius: the shallowest disk that parts
     block_px: int = 48  # blocks of the window whose statistics give the surround
     level_fraction: float = 0.55  # the mask's level from the seed's (0) to the surround's (1)
     min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
@@ -165,6 +167,13 @@ def contour_from_boundary(
     return None
 
 
+# the deepest erosion tried to part a merged neighbour, as a fraction of the inscribed radius,
+# and the step from ``split_fraction`` up to it
+SPLIT_FRACTION_MAX = 0.9
+SPLIT_FRACTION_STEP = 0.05
+SPLIT_MIN_PEAK = 0.5  # a core counts when its inscribed radius is this part of the target's
+
+
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
     """Climb the distance map from (x, y) to its local maximum: (radius, x, y)."""
     h, w = dist.shape
@@ -180,20 +189,49 @@ def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int
     return float(dist[y, x]), x, y
 
 
+def _cores(
+    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float
+) -> tuple[int, np.ndarray, int] | None:
+    """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
+    radius up to SPLIT_FRACTION_MAX, that parts it in two or more: (count + 1, labels, the
+    seed's label), or None. One target, lobed or not, keeps one core at every depth (its
+    lobes are narrower than its body); a neighbour as large as the target merged with it
+    across a wide waist (overlapping discs) only parts once the erosion is deeper than that
+    waist's half width, which may be up to ~0.85 of the inscribed radius."""
+    f = fraction
+    while f <= SPLIT_FRACTION_MAX + 1e-9:
+        rho = int(f * r_in)
+        f += SPLIT_FRACTION_STEP
+        if rho < 2:
+            continue
+        core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
+        n, labels = cv2.connectedComponents(core, connectivity=8)
+        k = int(labels[cy, cx])
+        if k == 0:
+            return None
+        if n > 2:
+            # only cores of a blob comparable to the target's count (not a lobe's tip or a
+            # speckle bump on the boundary): the others' pixels go to the nearest that counts
+            for j in range(1, n):
+                if j != k and float(dist[labels == j].max()) < SPLIT_MIN_PEAK * r_in:
+                    labels[labels == j] = 0
+            kept = np.unique(labels)
+            if kept.size > 2:
+                return int(kept.max()) + 1, labels, k
+    return None
+
+
 def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
-    region eroded by ``fraction`` of the inscribed radius at the seed falls into cores, and
-    each pixel goes to the nearest core, which parts the region across the waist."""
+    region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
+    falls into cores, and each pixel goes to the nearest core, which parts the region across
+    the waist."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
-    rho = int(fraction * r_in)
-    if rho < 2:
-        return region
-    core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
-    n, labels = cv2.connectedComponents(core, connectivity=8)
-    k = labels[cy, cx]
-    if n <= 2 or k == 0:
-        return region  # one core: nothing to part
+    found = _cores(dist, r_in, cx, cy, fraction)
+    if found is None:
+        return region  # one core at every depth: nothing to part
+    n, labels, k = found
     # each pixel of the region goes to the nearest core: the cut runs across the waist
     nearest = np.full(region.shape, np.inf, np.float32)
     owner = np.zeros(region.shape, np.int32)
