@@ -18,8 +18,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.hard_cases import (  # noqa: E402
     SAMPLE_CASES,
+    SAMPLE_NEIGHBOUR_CASES,
     SAMPLES,
     CaseRun,
+    neighbour_frames,
     phantom_frames,
     sample_frames,
     track,
@@ -97,11 +99,22 @@ NOT_YET_SAMPLES: dict[str, str] = {
 }
 
 
+# The pymust samples with a dark disc touching or overlapping the target beside or below it
+# (bench/hard_cases.neighbour_frames), where the bound does not hold yet.
+NOT_YET_NEIGHBOURS: dict[str, str] = {
+    "sample01[0]_nb_below_4": "4 wrong-valid frames (1-4: centroid 3.1-3.7 px, area +7 to "
+    "+8 %): the first tracked frame bulges into the disc below by 10 % of the area, quality "
+    "0.89-1.0 (no anchored points: the disc's top is lit like the target's inside)",
+}
+
+
 @cache
 def run_case(name: str) -> CaseRun:
-    if name in SAMPLE_CASES:
+    if name in SAMPLE_CASES or name in SAMPLE_NEIGHBOUR_CASES:
         if not SAMPLES.is_dir():
             pytest.skip(f"shared sample data not found at {SAMPLES}")
+        if name in SAMPLE_NEIGHBOUR_CASES:
+            return track(name, neighbour_frames(*SAMPLE_NEIGHBOUR_CASES[name]))
         return track(name, sample_frames(*SAMPLE_CASES[name]))
     return track(name, phantom_frames(name))
 
@@ -170,3 +183,12 @@ def test_pymust_samples_from_a_seed(name: str) -> None:
     assert r.lost_frames == 0 and r.valid.all(), summary(r)
     assert r.centroid_median_px <= 0.5 and r.centroid_max_px <= 1.5, summary(r)
     assert r.area_median <= 0.025, summary(r)
+
+
+@pytest.mark.parametrize("name", xfail_for(list(SAMPLE_NEIGHBOUR_CASES), NOT_YET_NEIGHBOURS))
+def test_pymust_neighbours_never_valid_and_wrong(name: str) -> None:
+    """Physics-simulated speckle with a dark neighbour touching or overlapping the target
+    from the first frame (acquired together unless parted): never valid and wrong."""
+    r = run_case(name)
+    assert r.acquired, r.reason
+    assert r.wrong_valid == 0, summary(r)

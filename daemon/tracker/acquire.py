@@ -23,9 +23,9 @@ From a seed (thesis step 2, made automatic), in a window around it only:
 4. split from a touching or overlapping dark neighbour: eroded by a growing part (0.35 to
    0.9) of the target's inscribed radius the region falls, at the first depth deeper than the
    waist, into cores, one per blob (a core counts when its own inscribed radius is at least
-   half the target's: one target, lobed or not, keeps a single core at every depth on the
-   phantom and the pymust samples), and each pixel goes to the nearest core, which cuts
-   across the waist; then a closing seals notches;
+   half the target's and rises 2 px above the erosion: one target, lobed or elongated, keeps
+   a single core at every depth on the phantom and the pymust sets), and each pixel goes
+   to the nearest core, which cuts across the waist; then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -172,6 +172,7 @@ def contour_from_boundary(
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_FRACTION_STEP = 0.05
 SPLIT_MIN_PEAK = 0.5  # a core counts when its inscribed radius is this part of the target's
+SPLIT_MIN_DEPTH_PX = 2.0  # ... and stands this far above the erosion's depth
 
 
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
@@ -212,8 +213,11 @@ def _cores(
         if n > 2:
             # only cores of a blob comparable to the target's count (not a lobe's tip or a
             # speckle bump on the boundary): the others' pixels go to the nearest that counts
+            # nor a core that barely clears the erosion (a bump on an elongated target's
+            # ridge, whose height is the thresholded boundary's roughness)
+            least = max(SPLIT_MIN_PEAK * r_in, rho + SPLIT_MIN_DEPTH_PX)
             for j in range(1, n):
-                if j != k and float(dist[labels == j].max()) < SPLIT_MIN_PEAK * r_in:
+                if j != k and float(dist[labels == j].max()) < least:
                     labels[labels == j] = 0
             kept = np.unique(labels)
             if kept.size > 2:
