@@ -1,5 +1,6 @@
 """Hard cases: the phantom's fast motion, neighbours, bright edges, low contrast, sizes and
-scanner layouts, plus the pymust samples, each tracked from a seed at the truth's centre.
+scanner layouts, plus the pymust samples, alone and with a dark disc touching or overlapping
+the target (``neighbour_frames``), each tracked from a seed at the truth's centre.
 
 Per case: lag (mean signed centroid error along the motion, positive = trailing), centroid
 error median / max, area error max, the fraction of frames valid, the fraction valid and
