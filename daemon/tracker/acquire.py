@@ -20,12 +20,14 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    holes filled (the
    displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
    would take it small);
-4. split from a touching or overlapping dark neighbour: eroded by a growing part (0.35 to
-   0.9) of the target's inscribed radius the region falls, at the first depth deeper than the
-   waist, into cores, one per blob (a core counts when its own inscribed radius is at least
-   half the target's and rises 2 px above the erosion: one target, lobed or elongated, keeps
-   a single core at every depth on the phantom and the pymust sets), and each pixel goes
-   to the nearest core, which cuts across the waist; then a closing seals notches;
+4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
+   inscribed radius the region falls into cores (a region then still larger than any target
+   is refused, below); a bounded one is eroded again by a growing part (0.35 to 0.9) of it
+   and falls, at the first depth deeper than the waist, into cores, one per blob (a core
+   counts when its own inscribed radius is at least half the target's and rises 2 px above
+   the erosion: one target, lobed or elongated, keeps a single core at every depth on the
+   phantom and the pymust sets); each pixel goes to the nearest core, which cuts across the
+   waist; then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -86,7 +88,7 @@ class AcquireParams:
     extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
     min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
     min_region_contrast: float = 2.9  # surround ring - region, likewise
-    split_fraction: float = 0.35  # of the inscribed radius: the shallowest disk that parts
+    split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
     block_px: int = 48  # blocks of the window whose statistics give the surround
     level_fraction: float = 0.55  # the mask's level from the seed's (0) to the surround's (1)
     min_wavelength_px: float = 20.0  # the shortest boundary wavelength a harmonic may take
@@ -167,8 +169,9 @@ def contour_from_boundary(
     return None
 
 
-# the deepest erosion tried to part a merged neighbour, as a fraction of the inscribed radius,
-# and the step from ``split_fraction`` up to it
+# the erosions tried to part a merged neighbour from a bounded region (after the first at
+# ``split_fraction``), as fractions of the inscribed radius, shallowest first
+SPLIT_FRACTION_MIN = 0.35
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_FRACTION_STEP = 0.05
 SPLIT_MIN_PEAK = 0.5  # a core counts when its inscribed radius is this part of the target's
@@ -191,16 +194,16 @@ def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int
 
 
 def _cores(
-    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float
+    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float
 ) -> tuple[int, np.ndarray, int] | None:
     """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
-    radius up to SPLIT_FRACTION_MAX, that parts it in two or more: (count + 1, labels, the
+    radius up to ``max_fraction``, that parts it in two or more: (count + 1, labels, the
     seed's label), or None. One target, lobed or not, keeps one core at every depth (its
     lobes are narrower than its body); a neighbour as large as the target merged with it
     across a wide waist (overlapping discs) only parts once the erosion is deeper than that
     waist's half width, which may be up to ~0.85 of the inscribed radius."""
     f = fraction
-    while f <= SPLIT_FRACTION_MAX + 1e-9:
+    while f <= max_fraction + 1e-9:
         rho = int(f * r_in)
         f += SPLIT_FRACTION_STEP
         if rho < 2:
@@ -225,14 +228,28 @@ def _cores(
     return None
 
 
-def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
+def _sealed(
+    region: np.ndarray, on: np.ndarray, offset: tuple[int, int], seed: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The region closed (notches), its holes filled, on the image area, and its outer
+    boundary that holds the seed (window coordinates + ``offset``)."""
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on)
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
+    sx, sy = float(seed[0]), float(seed[1])
+    inside = [c for c in cnts if cv2.pointPolygonTest(c, (sx, sy), False) >= 0]
+    return region, max(inside or cnts, key=cv2.contourArea)
+
+
+def split_at_seed(
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None
+) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
     region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
     falls into cores, and each pixel goes to the nearest core, which parts the region across
     the waist."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
-    found = _cores(dist, r_in, cx, cy, fraction)
+    found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
     if found is None:
         return region  # one core at every depth: nothing to part
     n, labels, k = found
@@ -322,11 +339,7 @@ def acquire_from_seed(
     region = (labels[crop] == k).astype(np.uint8)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
     region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
-    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on[crop])
-    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
-                               offset=(cx0, cy0))
-    inside = [c for c in cnts if cv2.pointPolygonTest(c, (float(sx), float(sy)), False) >= 0]
-    c = max(inside or cnts, key=cv2.contourArea)
+    region, c = _sealed(region, on[crop], (cx0, cy0), (sx, sy))
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
         return Acquisition(
@@ -345,6 +358,12 @@ def acquire_from_seed(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
         )
+    # a bounded region (not one that leaks: plain speckle, a shadow) may still hold a
+    # neighbour joined across a waist wider than the first erosion parts: erode deeper
+    parted = split_at_seed(region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
+    if parted is not region:
+        region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
+        area = float(cv2.contourArea(c))
     contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
     if contrast < params.min_region_contrast:
         return Acquisition(
