@@ -22,9 +22,10 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
    inscribed radius the region falls into cores (a region then still larger than any target
-   is refused, below); a bounded one is eroded again by a growing part (0.35 to 0.9) of it
-   and falls, at the first depth deeper than the waist, into cores, one per blob (a core
-   counts when its own inscribed radius is at least half the target's and rises 2 px above
+   is refused, below); a bounded one not parted so is eroded again by a growing part (0.35
+   to 0.9) of it and falls, at the first depth deeper than the waist, into cores, one per
+   blob (a core counts when its own inscribed radius is at least half the target's and
+   rises 2 px above
    the erosion: one target, lobed or elongated, keeps a single core at every depth on the
    phantom and the pymust sets); each pixel goes to the nearest core, which cuts across the
    waist; then a closing seals notches;
@@ -338,8 +339,9 @@ def acquire_from_seed(
     crop = np.s_[cy0:cy1, cx0:cx1]
     region = (labels[crop] == k).astype(np.uint8)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
-    region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
-    region, c = _sealed(region, on[crop], (cx0, cy0), (sx, sy))
+    first = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
+    parted_first = first is not region
+    region, c = _sealed(first, on[crop], (cx0, cy0), (sx, sy))
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
         return Acquisition(
@@ -358,9 +360,11 @@ def acquire_from_seed(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
         )
-    # a bounded region (not one that leaks: plain speckle, a shadow) may still hold a
-    # neighbour joined across a waist wider than the first erosion parts: erode deeper
-    parted = split_at_seed(region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
+    # a bounded region (not one that leaks: plain speckle, a shadow) that the first erosion
+    # did not part may still hold a neighbour joined across a wider waist: erode deeper
+    parted = region if parted_first else split_at_seed(
+        region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX
+    )
     if parted is not region:
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))
