@@ -21,9 +21,14 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
    would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
-   inscribed radius the region falls into cores, one per blob (a waist narrower than that
-   parts them), and each pixel goes to the nearest core, which cuts across the waist; then
-   a closing seals notches;
+   inscribed radius the region falls into cores (a region then still larger than any target
+   is refused, below); a bounded one not parted so is eroded again by a growing part (0.35
+   to 0.9) of it and falls, at the first depth deeper than the waist, into cores, one per
+   blob (a core counts when its own inscribed radius is at least half the target's and
+   rises 2 px above
+   the erosion: one target, lobed or elongated, keeps a single core at every depth on the
+   phantom and the pymust sets); each pixel goes to the nearest core, which cuts across the
+   waist; then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -165,6 +170,15 @@ def contour_from_boundary(
     return None
 
 
+# the erosions tried to part a merged neighbour from a bounded region (after the first at
+# ``split_fraction``), as fractions of the inscribed radius, shallowest first
+SPLIT_FRACTION_MIN = 0.35
+SPLIT_FRACTION_MAX = 0.9
+SPLIT_FRACTION_STEP = 0.05
+SPLIT_MIN_PEAK = 0.5  # a core counts when its inscribed radius is this part of the target's
+SPLIT_MIN_DEPTH_PX = 2.0  # ... and stands this far above the erosion's depth
+
+
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
     """Climb the distance map from (x, y) to its local maximum: (radius, x, y)."""
     h, w = dist.shape
@@ -180,20 +194,66 @@ def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int
     return float(dist[y, x]), x, y
 
 
-def split_at_seed(region: np.ndarray, x: int, y: int, fraction: float) -> np.ndarray:
+def _cores(
+    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float
+) -> tuple[int, np.ndarray, int] | None:
+    """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
+    radius up to ``max_fraction``, that parts it in two or more: (count + 1, labels, the
+    seed's label), or None. One target, lobed or not, keeps one core at every depth (its
+    lobes are narrower than its body); a neighbour as large as the target merged with it
+    across a wide waist (overlapping discs) only parts once the erosion is deeper than that
+    waist's half width, which may be up to ~0.85 of the inscribed radius."""
+    f = fraction
+    while f <= max_fraction + 1e-9:
+        rho = int(f * r_in)
+        f += SPLIT_FRACTION_STEP
+        if rho < 2:
+            continue
+        core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
+        n, labels = cv2.connectedComponents(core, connectivity=8)
+        k = int(labels[cy, cx])
+        if k == 0:
+            return None
+        if n > 2:
+            # only cores of a blob comparable to the target's count (not a lobe's tip or a
+            # speckle bump on the boundary): the others' pixels go to the nearest that counts
+            # nor a core that barely clears the erosion (a bump on an elongated target's
+            # ridge, whose height is the thresholded boundary's roughness)
+            least = max(SPLIT_MIN_PEAK * r_in, rho + SPLIT_MIN_DEPTH_PX)
+            for j in range(1, n):
+                if j != k and float(dist[labels == j].max()) < least:
+                    labels[labels == j] = 0
+            kept = np.unique(labels)
+            if kept.size > 2:
+                return int(kept.max()) + 1, labels, k
+    return None
+
+
+def _sealed(
+    region: np.ndarray, on: np.ndarray, offset: tuple[int, int], seed: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The region closed (notches), its holes filled, on the image area, and its outer
+    boundary that holds the seed (window coordinates + ``offset``)."""
+    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on)
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=offset)
+    sx, sy = float(seed[0]), float(seed[1])
+    inside = [c for c in cnts if cv2.pointPolygonTest(c, (sx, sy), False) >= 0]
+    return region, max(inside or cnts, key=cv2.contourArea)
+
+
+def split_at_seed(
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None
+) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
-    region eroded by ``fraction`` of the inscribed radius at the seed falls into cores, and
-    each pixel goes to the nearest core, which parts the region across the waist."""
+    region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
+    falls into cores, and each pixel goes to the nearest core, which parts the region across
+    the waist."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
-    rho = int(fraction * r_in)
-    if rho < 2:
-        return region
-    core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
-    n, labels = cv2.connectedComponents(core, connectivity=8)
-    k = labels[cy, cx]
-    if n <= 2 or k == 0:
-        return region  # one core: nothing to part
+    found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
+    if found is None:
+        return region  # one core at every depth: nothing to part
+    n, labels, k = found
     # each pixel of the region goes to the nearest core: the cut runs across the waist
     nearest = np.full(region.shape, np.inf, np.float32)
     owner = np.zeros(region.shape, np.int32)
@@ -279,12 +339,9 @@ def acquire_from_seed(
     crop = np.s_[cy0:cy1, cx0:cx1]
     region = (labels[crop] == k).astype(np.uint8)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
-    region = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
-    region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)) & on[crop])
-    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
-                               offset=(cx0, cy0))
-    inside = [c for c in cnts if cv2.pointPolygonTest(c, (float(sx), float(sy)), False) >= 0]
-    c = max(inside or cnts, key=cv2.contourArea)
+    first = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
+    parted_first = first is not region
+    region, c = _sealed(first, on[crop], (cx0, cy0), (sx, sy))
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
         return Acquisition(
@@ -303,6 +360,14 @@ def acquire_from_seed(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
         )
+    # a bounded region (not one that leaks: plain speckle, a shadow) that the first erosion
+    # did not part may still hold a neighbour joined across a wider waist: erode deeper
+    parted = region if parted_first else split_at_seed(
+        region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX
+    )
+    if parted is not region:
+        region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
+        area = float(cv2.contourArea(c))
     contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
     if contrast < params.min_region_contrast:
         return Acquisition(
