@@ -46,10 +46,6 @@ NOT_YET_WRONG: dict[str, str] = {
     "3.20 and 3.57 px off (the contour pulled into the neighbour below, area +3.9 / +5.0 %); "
     "over the whole 32-frame sequence from frame 0: 0 wrong-valid but 3.00 px valid at "
     "frame 8, 47 % valid, lost once ('grown into a touching neighbour')",
-    "24_neighbour_above_overlap": "main: the seed's acquisition takes the target and the "
-    "neighbour above as one region, then both frames are published valid (quality 1.00) "
-    "with the centroid 30.9 px off and the area +93.5 %; the same in all 32 frames of the "
-    "whole sequence",
 }
 # Accuracy bounds main does not meet yet, with the figure measured on main.
 NOT_YET: dict[str, str] = {}
