@@ -173,6 +173,12 @@ class Acquisitions:
         self._jobs = 0
         self._area_of: Any = None  # the tracker's image area whose digest is kept
         self._area_digest: bytes | None = None
+        #: while True (the loop sets it for a tick, until its vector is out) submitted jobs
+        #: wait for ``flush``: the hand-off wakes the pool's two threads and the worker, and
+        #: on a busy core each wake-up can cost the loop the CPU for a round of its run queue
+        #: (a soak's trace: 10-130 ms inside the tick for 0.2 ms of the loop's own CPU)
+        self.hold = False
+        self._unsent: list[_Pending] = []
 
     # ------------------------------------------------------------------ the worker
     def _pool(self) -> Executor:
@@ -208,6 +214,7 @@ class Acquisitions:
         for p in self._pending:
             p.future.cancel()
         self._pending = []
+        self._unsent = []
         for pool in (self._executor, self._thread_pool):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
@@ -221,21 +228,40 @@ class Acquisitions:
         return any(p.job.target_id == target_id for p in self._pending)
 
     def submit(self, job: AcquireJob, what: str, now_s: float | None = None) -> bool:
-        """Hand ``job`` to the worker; False when too many are waiting."""
+        """Hand ``job`` to the worker (while ``hold``: at the next ``flush``); False when too
+        many are waiting."""
         if len(self._pending) >= MAX_PENDING:
             log.warning("acquisition refused: %d already under way", len(self._pending))
             return False
+        self._jobs += 1
+        p = _Pending(Future(), job, what, time.monotonic() if now_s is None else now_s,
+                     self._jobs)
+        self._pending.append(p)
+        self._tell("acquire_submit", p)
+        if self.hold:
+            self._unsent.append(p)
+        else:
+            self._send(p)
+        return True
+
+    def flush(self) -> None:
+        """Send the jobs held back during the loop's tick (called once its vector is out)."""
+        while self._unsent:
+            p = self._unsent.pop(0)
+            if not p.future.cancelled():
+                self._send(p)
+
+    def _send(self, p: _Pending) -> None:
+        """The hand-off proper: it wakes the pool's threads and the worker (see ``hold``)."""
         with stop_signals_blocked():  # a worker process (re)started here inherits the mask
             pool = self._ready_pool()
-            if isinstance(pool, ProcessPoolExecutor):
-                fut = pool.submit(compute_in_worker, job, self._known_area())
-            else:
-                fut = pool.submit(compute_acquisition, job)
-        self._jobs += 1
-        self._pending.append(_Pending(fut, job, what, time.monotonic() if now_s is None
-                                      else now_s, self._jobs))
-        self._tell("acquire_submit", self._pending[-1])
-        return True
+            try:
+                if isinstance(pool, ProcessPoolExecutor):
+                    p.future = pool.submit(compute_in_worker, p.job, self._known_area())
+                else:
+                    p.future = pool.submit(compute_acquisition, p.job)
+            except RuntimeError as err:  # a broken or shut pool: adopting it logs the error
+                p.future.set_exception(err)
 
     def _tell(self, event: str, p: _Pending) -> None:
         if self.on_event is not None:

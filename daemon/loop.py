@@ -11,6 +11,7 @@ data is older than ``loop.stale_periods`` periods every output is told "not vali
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import time
 from typing import TYPE_CHECKING, Any
@@ -53,6 +54,17 @@ HEARTBEAT_PERIODS = 1.25
 EXPIRY_SLACK_S = 0.0005
 
 
+def settle_heap() -> int:
+    """Collect once, then move every object alive into the collector's permanent generation
+    (``gc.freeze``): the start-up heap (modules, settings, the tracker's tables) is never
+    scanned again, so the loop's gen-2 collections walk only what came later (a soak's trace:
+    one gen-2 collection of the unfrozen heap took 28 ms of the loop's CPU, 108 ms of wall
+    time on a busy core). Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def calibration_loaded(settings: Settings, profile: str) -> bool:
     """True when the active profile is a configured one, not the built-in placeholder."""
     prof = settings.calibration.profiles.get(profile)
@@ -87,6 +99,9 @@ class RealTimeLoop:
         self.servo = ServoLaw(settings.servo, 1.0 / settings.loop.fps)
         control.servo = self.servo  # SetServo switches it
         self.reload_failed = False
+        #: freeze the heap once the first frame is out (``settle_heap``; the daemon sets it,
+        #: a loop inside another program, a test's, leaves that program's collector alone)
+        self.settle_heap_when_ready = False
         self.heartbeat = 0
         self.ready = False
         self.last_fv: FeatureVector | None = None
@@ -123,10 +138,15 @@ class RealTimeLoop:
         if stopping is not None and stopping():
             return None
         t_start_s = time.monotonic()
-        self.acquisitions.adopt_ready(t_start_s)
-        image = self.last_frame.image if self.last_frame is not None else None
-        self.control.handle(image)
-        fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
+        self.acquisitions.hold = True  # jobs submitted now go to the worker after the publish
+        try:
+            self.acquisitions.adopt_ready(t_start_s)
+            image = self.last_frame.image if self.last_frame is not None else None
+            self.control.handle(image)
+            fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
+        finally:
+            self.acquisitions.hold = False
+            self.acquisitions.flush()
         self.housekeeping(time.monotonic())
         return fv
 
@@ -158,6 +178,8 @@ class RealTimeLoop:
             self.ready = True
             self.notifier.ready(self.status_text(t_publish_s))
             log.info("ready: first frame processed (latency %.1f ms)", timing.latency_ms)
+            if self.settle_heap_when_ready:
+                log.debug("heap settled: %d objects frozen", settle_heap())
         return fv
 
     def _track(self, frame: Frame, t_start_s: float) -> tuple[tuple[TargetFeatures, ...], str]:

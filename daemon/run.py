@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     settings = with_seeds(load_settings(path), getattr(args, "seed", None))
     setup_logging(settings.logging.level)
     service = Service(settings, config_path=path, record_dir=args.record)
+    service.loop.settle_heap_when_ready = True  # the daemon's own heap: gc.freeze once running
     log.info("configuration: %s (%s)", path or "<built-in default>", origin)
 
     def on_stop(signum: int, _frame: Any) -> None:
