@@ -102,6 +102,9 @@ class RealTimeLoop:
         #: freeze the heap once the first frame is out (``settle_heap``; the daemon sets it,
         #: a loop inside another program, a test's, leaves that program's collector alone)
         self.settle_heap_when_ready = False
+        #: hold acquisition jobs submitted in a tick until its vector is out (``Acquisitions
+        #: .hold``); False only to measure the difference (bench/loop_stall.py)
+        self.hold_jobs = True
         self.heartbeat = 0
         self.ready = False
         self.last_fv: FeatureVector | None = None
@@ -138,7 +141,7 @@ class RealTimeLoop:
         if stopping is not None and stopping():
             return None
         t_start_s = time.monotonic()
-        self.acquisitions.hold = True  # jobs submitted now go to the worker after the publish
+        self.acquisitions.hold = self.hold_jobs  # jobs submitted now go out after the publish
         try:
             self.acquisitions.adopt_ready(t_start_s)
             image = self.last_frame.image if self.last_frame is not None else None
