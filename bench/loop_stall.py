@@ -7,7 +7,11 @@ not-valid heartbeat comes after the data's expiry when the source goes silent.
 page and the Modbus TCP server (child process) on loopback. ``SONOTRACK_STALL_N`` sets the
 repetitions (default 5); ``SONOTRACK_STALL_LOAD`` starts that many CPU-bound processes (one per
 core is "loaded": what the suite must pass under) for the whole run; ``SONOTRACK_STALL_ONLY=
-acquire`` runs the acquisition cases alone. The stall of a case is its gap less one period.
+acquire`` runs the acquisition cases alone, ``=seed`` the seed commands (the job handed to the
+worker after the tick's publish, and inside the tick as before: ``RealTimeLoop.hold_jobs``)
+beside the baseline, ``=flood`` stops after the Modbus flood (8 clients in another process,
+this process on one core as the soak pins the daemon, the server on it or off it with
+``modbus.server_cpus``). The stall of a case is its gap less one period.
 """
 
 from __future__ import annotations
@@ -113,10 +117,12 @@ def _acquisitions(kind: str, n: int = N) -> list[tuple[float, float]]:
     with tempfile.TemporaryDirectory() as d:
         cfg = Path(d) / "c.toml"
         _write(cfg, 0, _port())
-        worker = "thread" if kind in ("loop", "none") else kind.rstrip("0123456789")
+        worker = ("thread" if kind in ("loop", "none") else "process" if kind.startswith("seed")
+                  else kind.rstrip("0123456789"))
         # "process10": the worker process at that nice value
         nice = int(kind.removeprefix(worker)) if kind != worker and worker == "process" else None
         svc, w, th = _start(cfg, worker, nice)
+        svc.loop.hold_jobs = kind != "seed-nohold"
         t = next(t for t in w.frame.truth if t.kind == "target")
         svc.commands.submit(cmd.AcquireSeed(t.cx_px, t.cy_px, 0))
         w.wait(lambda: 0 in svc.pipeline.targets and len(w.ts) > 0, 5.0)
@@ -138,6 +144,11 @@ def _acquisitions(kind: str, n: int = N) -> list[tuple[float, float]]:
                 elif kind == "none":
                     done.set()
                     cond = done.is_set
+                elif kind.startswith("seed"):  # a seed command: submitted inside a tick
+                    d = next(t for t in w.frame.truth if t.kind == "distractor")
+                    n = svc.acquisitions.adopted
+                    svc.commands.submit(cmd.AcquireSeed(d.cx_px, d.cy_px, 7))
+                    cond = functools.partial(_adopted_more, svc, n)
                 else:
                     n = svc.acquisitions.adopted
                     svc.acquisitions.submit(svc.pipeline.seed_job(img, None, 7), "seed")
@@ -195,6 +206,54 @@ def _reloads(how: str, same_port: bool, section: str) -> list[tuple[float, float
         return gaps
 
 
+FLOOD_S = 3.0
+_FLOOD = ("import sys, time; from bench.faults import Flood; f = Flood(int(sys.argv[1])); "
+          "f.start(); time.sleep(float(sys.argv[2])); f.halt.set(); f.join(5)")
+
+
+def _floods(server_cpu: int | None) -> tuple[list, list]:
+    """Worst gap in a window of ``FLOOD_S`` with 8 Modbus clients (another process) reading
+    the block back to back, and in the same window just before (no flood); ``server_cpu``:
+    the Modbus server process kept there, off the loop's core (``modbus.server_cpus``)."""
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "c.toml"
+        port = _port()
+        _write(cfg, 0, port)
+        if server_cpu is not None:
+            cfg.write_text(cfg.read_text() + f"[modbus]\nserver_cpus = [{server_cpu}]\n")
+        svc, w, th = _start(cfg, WORKER_KIND)
+        quiet, flood = [], []
+        try:
+            for _ in range(N):
+                t0 = time.monotonic()
+                time.sleep(FLOOD_S)
+                quiet.append(w.gap_ms(t0, time.monotonic()))
+                t0 = time.monotonic()
+                subprocess.run([sys.executable, "-c", _FLOOD, str(port), str(FLOOD_S)],
+                               check=False, timeout=FLOOD_S + 30)
+                flood.append(w.gap_ms(t0, time.monotonic()))
+        finally:
+            _stop(svc, th)
+        return quiet, flood
+
+
+def _flood_rows() -> list[str]:
+    """Both cases with this process (the loop) on one core, as the soak pins the daemon."""
+    rows = []
+    old = os.sched_getaffinity(0)
+    other = max(old) if len(old) >= 2 else None
+    os.sched_setaffinity(0, {min(old)})
+    try:
+        got = {pinned: _floods(other if pinned else None) for pinned in (False, True)}
+    finally:
+        os.sched_setaffinity(0, old)
+    for pinned, (quiet, flood) in got.items():
+        where = "server off the loop's core" if pinned else "server inherits the affinity"
+        rows += [_row(f"no flood, the window before ({where})", quiet),
+                 _row(f"Modbus flood, 8 clients ({where})", flood)]
+    return rows
+
+
 def _stale_late() -> list[float]:
     """ms from the data's expiry to the first not-valid heartbeat, the source stopped."""
     out = []
@@ -249,7 +308,11 @@ def _run() -> str:
              "thread": "acquisition in a worker thread",
              "process": "acquisition in a worker process (nice 5, the default)",
              **({"process10": "acquisition in a worker process at nice 10"}
-                if os.environ.get("SONOTRACK_STALL_NICE10") else {})}
+                if os.environ.get("SONOTRACK_STALL_NICE10") else {}),
+             "seed": "seed command (worker process; the job sent after the tick's publish)",
+             "seed-nohold": "seed command, the job sent inside the tick (before)"}
+    if ONLY == "seed":
+        cases = {k: v for k, v in cases.items() if k in ("none", "seed", "seed-nohold")}
     got: dict[str, list] = {k: [] for k in cases}
     for _ in range(max(N // 3, 1)):
         for k in cases:
@@ -259,7 +322,11 @@ def _run() -> str:
     lines += [f"- {k}: {sorted(round(g) for g, _lat in got[k])}; {DROPPED.get(k, 0)}"
               for k in cases]
     lines.append(f"\nload average at the end of the acquisitions: {_load_avg()}")
-    if ONLY == "acquire":
+    if ONLY in ("acquire", "seed"):
+        return "\n".join(lines)
+    lines += ["", "| case | n | gap median | gap worst | latency median | latency worst |",
+              "|---|---|---|---|---|---|", *_flood_rows()]
+    if ONLY == "flood":
         return "\n".join(lines)
     lines += ["", "| case | n | gap median | gap worst | latency median | latency worst |",
               "|---|---|---|---|---|---|"]

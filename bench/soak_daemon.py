@@ -11,6 +11,9 @@ addition is a gate in front of ``PhantomSource.read``, driven over a UNIX datagr
 - ``hang D``: the next read blocks D seconds whatever its timeout, as a hung driver call does
   (the capture thread is stuck inside ``read``), then delivers a fresh frame.
 
+With ``$SONOTRACK_TICK_TRACE`` set, ``bench.tick_trace`` notes where each slow tick's time
+went; ``$SONOTRACK_SOAK_VARIANT=before`` runs the loop without the stall fixes (to compare).
+
 The capture thread is the only one that waits; the loop, the outputs and the Modbus child run
 on. The phantom cannot stall on its own (it renders on demand), hence the hook.
 """
@@ -26,6 +29,10 @@ import time
 from typing import Any
 
 GATE_ENV = "SONOTRACK_SOAK_GATE"
+TRACE_ENV = "SONOTRACK_TICK_TRACE"
+#: "before": the loop as it was before the stall fixes (acquisition jobs handed to the worker
+#: inside the tick, the heap not frozen), for a side-by-side measurement
+VARIANT_ENV = "SONOTRACK_SOAK_VARIANT"
 
 
 class Gate:
@@ -97,7 +104,28 @@ def main(argv: list[str]) -> int:
     path = os.environ.get(GATE_ENV)
     if path:
         install(path)
+    trace = os.environ.get(TRACE_ENV)
+    if trace:  # where a slow tick's time goes (bench.tick_trace)
+        from bench.tick_trace import install as install_trace
+
+        install_trace(trace)
+    if os.environ.get(VARIANT_ENV) == "before":
+        _as_before()
     return cli_main(argv)
+
+
+def _as_before() -> None:
+    """The loop without the stall fixes: jobs sent inside the tick, no ``gc.freeze``."""
+    from daemon import loop
+
+    init = loop.RealTimeLoop.__init__
+
+    def as_before(self: Any, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        self.hold_jobs = False
+
+    loop.RealTimeLoop.__init__ = as_before  # type: ignore[method-assign]
+    loop.settle_heap = lambda: 0
 
 
 if __name__ == "__main__":

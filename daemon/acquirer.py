@@ -25,6 +25,13 @@ answer (10 kB: an image area equal to the one the tracker holds is not sent back
 ``compute_in_worker``; 1.5 MB otherwise, up to 12 ms when its pages are fresh), the adopt
 (0.2 ms) and, in the next tick, the new target's first refinement (three rounds in a wider
 window: 12-16 ms of CPU whatever the budget; the tracker's).
+
+A job submitted during a tick (a seed command, an automatic search, a re-acquisition) goes to
+the worker only after that tick's vector is out (``hold``, ``flush``): the hand-off wakes the
+pool's manager and feeder threads and the worker process, and on a busy core each wake-up may
+cost the loop its CPU for a round of the run queue. A soak's per-tick trace (the loop thread's
+own CPU and run-queue wait from ``/proc/self/task/*/schedstat``) showed the re-acquisition
+hand-off taking 10-130 ms of a tick for 0.2 ms of the loop's CPU, inside the frame's latency.
 """
 
 from __future__ import annotations

@@ -6,6 +6,10 @@ than one period), apply queued commands, track within the tracker budget, derive
 deadline. When no frame comes the loop still ticks: the heartbeat keeps counting, and once the
 data is older than ``loop.stale_periods`` periods every output is told "not valid" (see
 ``daemon.watchdog`` for latency, misses and staleness).
+
+What the tick keeps off its own path: acquisition jobs submitted in it go to the worker after
+the publish (``Acquisitions.hold``); the daemon freezes its start-up heap once the first frame
+is out (``settle_heap``), so the cyclic collector's gen-2 passes skip it.
 """
 
 from __future__ import annotations
