@@ -7,11 +7,13 @@ not-valid heartbeat comes after the data's expiry when the source goes silent.
 page and the Modbus TCP server (child process) on loopback. ``SONOTRACK_STALL_N`` sets the
 repetitions (default 5); ``SONOTRACK_STALL_LOAD`` starts that many CPU-bound processes (one per
 core is "loaded": what the suite must pass under) for the whole run; ``SONOTRACK_STALL_ONLY=
-acquire`` runs the acquisition cases alone, ``=seed`` the seed commands (the job handed to the
-worker after the tick's publish, and inside the tick as before: ``RealTimeLoop.hold_jobs``)
-beside the baseline, ``=flood`` stops after the Modbus flood (8 clients in another process,
-this process on one core as the soak pins the daemon, the server on it or off it with
-``modbus.server_cpus``). The stall of a case is its gap less one period.
+acquire`` runs the acquisition cases alone, ``=seed`` the seed commands (the job handed to
+the worker after the tick's publish, and inside the tick as before:
+``RealTimeLoop.hold_jobs``) beside the baseline, ``=gc`` times a full collection of the
+cyclic collector in a running service's process before and after ``settle_heap`` (the
+daemon's ``gc.freeze``), ``=flood`` stops after the Modbus flood (8 clients in another
+process, this process on one core as the soak pins the daemon, the server on it or off it
+with ``modbus.server_cpus``). The stall of a case is its gap less one period.
 """
 
 from __future__ import annotations
@@ -254,6 +256,42 @@ def _flood_rows() -> list[str]:
     return rows
 
 
+def _gc_pass_ms() -> tuple[list[float], list[float], int]:
+    """A full collection's time (ms) in a running service's process, before and after
+    ``settle_heap`` (the daemon's ``gc.freeze`` once ready), and the objects frozen."""
+    import gc
+
+    from daemon.loop import settle_heap
+
+    def passes() -> list[float]:
+        out = []
+        for _ in range(max(N, 5)):
+            t0 = time.perf_counter()
+            gc.collect()
+            out.append((time.perf_counter() - t0) * 1e3)
+        return out
+
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "c.toml"
+        _write(cfg, 0, _port())
+        svc, _w, th = _start(cfg, WORKER_KIND)
+        try:
+            before = passes()
+            frozen = settle_heap()
+            after = passes()
+        finally:
+            gc.unfreeze()
+            _stop(svc, th)
+    return before, after, frozen
+
+
+def _gc_rows() -> list[str]:
+    before, after, frozen = _gc_pass_ms()
+    return ["", "| case | n | median | worst |", "|---|---|---|---|",
+            _row("full collection, heap not frozen (ms)", before),
+            _row(f"full collection after settle_heap ({frozen} objects frozen) (ms)", after)]
+
+
 def _stale_late() -> list[float]:
     """ms from the data's expiry to the first not-valid heartbeat, the source stopped."""
     out = []
@@ -311,6 +349,12 @@ def _run() -> str:
                 if os.environ.get("SONOTRACK_STALL_NICE10") else {}),
              "seed": "seed command (worker process; the job sent after the tick's publish)",
              "seed-nohold": "seed command, the job sent inside the tick (before)"}
+    if ONLY == "gc":
+        return "\n".join(lines[:3] + _gc_rows())
+    if ONLY == "flood":
+        return "\n".join(lines[:3] + ["| case | n | gap median | gap worst | latency median | "
+                                       "latency worst |", "|---|---|---|---|---|---|",
+                                       *_flood_rows()])
     if ONLY == "seed":
         cases = {k: v for k, v in cases.items() if k in ("none", "seed", "seed-nohold")}
     got: dict[str, list] = {k: [] for k in cases}
@@ -322,12 +366,11 @@ def _run() -> str:
     lines += [f"- {k}: {sorted(round(g) for g, _lat in got[k])}; {DROPPED.get(k, 0)}"
               for k in cases]
     lines.append(f"\nload average at the end of the acquisitions: {_load_avg()}")
+    lines += _gc_rows()
     if ONLY in ("acquire", "seed"):
         return "\n".join(lines)
     lines += ["", "| case | n | gap median | gap worst | latency median | latency worst |",
               "|---|---|---|---|---|---|", *_flood_rows()]
-    if ONLY == "flood":
-        return "\n".join(lines)
     lines += ["", "| case | n | gap median | gap worst | latency median | latency worst |",
               "|---|---|---|---|---|---|"]
     for section in ("modbus", "http"):
