@@ -116,7 +116,7 @@ def main(argv: list[str]) -> int:
 
 def _as_before() -> None:
     """The loop without the stall fixes: jobs sent inside the tick, no ``gc.freeze``."""
-    from daemon import loop
+    from daemon import loop, service
 
     init = loop.RealTimeLoop.__init__
 
@@ -125,7 +125,7 @@ def _as_before() -> None:
         self.hold_jobs = False
 
     loop.RealTimeLoop.__init__ = as_before  # type: ignore[method-assign]
-    loop.settle_heap = lambda: 0
+    service.settle_heap = lambda: 0
 
 
 if __name__ == "__main__":

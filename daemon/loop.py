@@ -8,8 +8,8 @@ data is older than ``loop.stale_periods`` periods every output is told "not vali
 ``daemon.watchdog`` for latency, misses and staleness).
 
 What the tick keeps off its own path: acquisition jobs submitted in it go to the worker after
-the publish (``Acquisitions.hold``); the daemon freezes its start-up heap once the first frame
-is out (``settle_heap``), so the cyclic collector's gen-2 passes skip it.
+the publish (``Acquisitions.hold``); the daemon freezes its start-up heap before the first
+frame (``settle_heap``, from ``Service.start``), so the cyclic collector's gen-2 passes skip it.
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ def settle_heap() -> int:
     (``gc.freeze``): the start-up heap (modules, settings, the tracker's tables) is never
     scanned again, so the loop's gen-2 collections walk only what came later (a soak's trace:
     one gen-2 collection of the unfrozen heap took 28 ms of the loop's CPU, 108 ms of wall
-    time on a busy core). Returns the number of objects frozen."""
+    time on a busy core). The collection itself is long (30-40 ms of CPU): it runs before the
+    first frame, never between two publications. Returns the number of objects frozen."""
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
@@ -103,9 +104,6 @@ class RealTimeLoop:
         self.servo = ServoLaw(settings.servo, 1.0 / settings.loop.fps)
         control.servo = self.servo  # SetServo switches it
         self.reload_failed = False
-        #: freeze the heap once the first frame is out (``settle_heap``; the daemon sets it,
-        #: a loop inside another program, a test's, leaves that program's collector alone)
-        self.settle_heap_when_ready = False
         #: hold acquisition jobs submitted in a tick until its vector is out (``Acquisitions
         #: .hold``); False only to measure the difference (bench/loop_stall.py)
         self.hold_jobs = True
@@ -185,8 +183,6 @@ class RealTimeLoop:
             self.ready = True
             self.notifier.ready(self.status_text(t_publish_s))
             log.info("ready: first frame processed (latency %.1f ms)", timing.latency_ms)
-            if self.settle_heap_when_ready:
-                log.debug("heap settled: %d objects frozen", settle_heap())
         return fv
 
     def _track(self, frame: Frame, t_start_s: float) -> tuple[tuple[TargetFeatures, ...], str]:

@@ -44,7 +44,6 @@ def run(args: argparse.Namespace) -> int:
     settings = with_seeds(load_settings(path), getattr(args, "seed", None))
     setup_logging(settings.logging.level)
     service = Service(settings, config_path=path, record_dir=args.record)
-    service.loop.settle_heap_when_ready = True  # the daemon's own heap: gc.freeze once running
     log.info("configuration: %s (%s)", path or "<built-in default>", origin)
 
     def on_stop(signum: int, _frame: Any) -> None:
@@ -59,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         for s, h in ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop), (signal.SIGHUP, on_hup))
     }
     try:
-        service.start()
+        service.start(freeze_heap=True)  # gc.freeze the start-up heap (the daemon's own process)
         service.run()
     finally:
         service.close()

@@ -27,7 +27,7 @@ from daemon.control import Control
 from daemon.features import FeatureVector
 from daemon.feed import Feed
 from daemon.frames import Frame, FrameSource
-from daemon.loop import RealTimeLoop
+from daemon.loop import RealTimeLoop, settle_heap
 from daemon.notify import Notifier, watchdog_interval_s
 from daemon.outputs import (
     Fanout,
@@ -130,8 +130,10 @@ class Service:
         return self._stop.is_set()
 
     # ------------------------------------------------------------------ life
-    def start(self) -> None:
-        """Start the outputs (the feature log first), the recording if asked, the capture."""
+    def start(self, freeze_heap: bool = False) -> None:
+        """Start the outputs (the feature log first), the recording if asked, the capture;
+        ``freeze_heap`` (the daemon's own process): ``gc.freeze`` what start-up built, before
+        the first frame (``daemon.loop.settle_heap``)."""
         log.info(
             "sonotrack %s starting: source %s, %g fps, tracker budget %g ms, config %s "
             "(checksum %08x)",
@@ -147,6 +149,8 @@ class Service:
             self.control.start_recording(self._record_dir)
         self.notifier.status("starting: waiting for the first frame")
         self.acquisitions.start()
+        if freeze_heap:
+            log.debug("heap settled: %d objects frozen", settle_heap())
         self.feed.start()
 
     def request_stop(self) -> None:

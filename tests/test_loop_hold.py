@@ -1,7 +1,7 @@
 """What the loop keeps off its tick: an acquisition job submitted during a tick reaches the
 worker only after that tick's vector is out (``Acquisitions.hold`` / ``flush``: the hand-off
 wakes the pool's threads and the worker), a job dropped before then is never sent, and the
-daemon's heap is frozen once running (``settle_heap``: gen-2 collections skip the start-up
+daemon's heap is frozen before its first frame (``settle_heap``: gen-2 collections skip the start-up
 heap). Real pools and the real phantom; no timing is asserted."""
 
 from __future__ import annotations
@@ -119,17 +119,12 @@ def test_settle_heap_freezes_what_is_alive() -> None:
         gc.unfreeze()
 
 
-def test_the_daemon_freezes_its_heap_once_ready_a_plain_loop_does_not() -> None:
+def test_a_service_started_for_the_daemon_freezes_its_heap_before_the_first_frame() -> None:
     for daemon in (False, True):
         svc = Service(_settings())
-        svc.loop.settle_heap_when_ready = daemon
-        svc.start()
         try:
-            for _ in range(200):
-                svc.tick()
-                if svc.loop.ready:
-                    break
-            assert svc.loop.ready
+            svc.start(freeze_heap=daemon)
+            assert svc.loop.last_fv is None  # before any frame
             assert (gc.get_freeze_count() > 0) is daemon
         finally:
             gc.unfreeze()
