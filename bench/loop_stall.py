@@ -122,7 +122,8 @@ def _acquisitions(kind: str, n: int = N) -> list[tuple[float, float]]:
         worker = ("thread" if kind in ("loop", "none") else "process" if kind.startswith("seed")
                   else kind.rstrip("0123456789"))
         # "process10": the worker process at that nice value
-        nice = int(kind.removeprefix(worker)) if kind != worker and worker == "process" else None
+        nice = (int(kind.removeprefix(worker)) if kind.startswith("process") and kind != worker
+                else None)
         svc, w, th = _start(cfg, worker, nice)
         svc.loop.hold_jobs = kind != "seed-nohold"
         t = next(t for t in w.frame.truth if t.kind == "target")
