@@ -28,10 +28,11 @@ window: 12-16 ms of CPU whatever the budget; the tracker's).
 
 A job submitted during a tick (a seed command, an automatic search, a re-acquisition) goes to
 the worker only after that tick's vector is out (``hold``, ``flush``): the hand-off wakes the
-pool's manager and feeder threads and the worker process, and on a busy core each wake-up may
-cost the loop its CPU for a round of the run queue. A soak's per-tick trace (the loop thread's
-own CPU and run-queue wait from ``/proc/self/task/*/schedstat``) showed the re-acquisition
-hand-off taking 10-130 ms of a tick for 0.2 ms of the loop's CPU, inside the frame's latency.
+pool's manager and feeder threads and the worker process, and a woken task may take the loop's
+core before the frame is published. A soak's per-tick trace (``bench/tick_trace.py``: the loop
+thread's CPU and run-queue wait) showed slow ticks made of 2-4 ms of the loop's own CPU and
+20-140 ms on the run queue, on a machine shared with other users (load 7-14); side by side on
+it (``bench/loop_stall.py``, seed commands) holding the jobs did not separate from the noise.
 """
 
 from __future__ import annotations
@@ -181,9 +182,8 @@ class Acquisitions:
         self._area_of: Any = None  # the tracker's image area whose digest is kept
         self._area_digest: bytes | None = None
         #: while True (the loop sets it for a tick, until its vector is out) submitted jobs
-        #: wait for ``flush``: the hand-off wakes the pool's two threads and the worker, and
-        #: on a busy core each wake-up can cost the loop the CPU for a round of its run queue
-        #: (a soak's trace: 10-130 ms inside the tick for 0.2 ms of the loop's own CPU)
+        #: wait for ``flush``: the hand-off wakes the pool's two threads and the worker, which
+        #: may take the loop's core before its frame is out
         self.hold = False
         self._unsent: list[_Pending] = []
 
