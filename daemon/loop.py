@@ -6,11 +6,16 @@ than one period), apply queued commands, track within the tracker budget, derive
 deadline. When no frame comes the loop still ticks: the heartbeat keeps counting, and once the
 data is older than ``loop.stale_periods`` periods every output is told "not valid" (see
 ``daemon.watchdog`` for latency, misses and staleness).
+
+What the tick keeps off its own path: acquisition jobs submitted in it go to the worker after
+the publish (``Acquisitions.hold``); the daemon freezes its start-up heap before the first
+frame (``settle_heap``, from ``Service.start``), so the cyclic collector's gen-2 passes skip it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import time
 from typing import TYPE_CHECKING, Any
@@ -53,6 +58,18 @@ HEARTBEAT_PERIODS = 1.25
 EXPIRY_SLACK_S = 0.0005
 
 
+def settle_heap() -> int:
+    """Collect once, then move every object alive into the collector's permanent generation
+    (``gc.freeze``): the start-up heap (modules, settings, the tracker's tables) is never
+    scanned again, so the loop's gen-2 collections walk only what came later (a soak's trace:
+    one gen-2 collection of the unfrozen heap took 28 ms of the loop's CPU, 108 ms of wall
+    time on a busy core). The collection itself is long (30-40 ms of CPU): it runs before the
+    first frame, never between two publications. Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def calibration_loaded(settings: Settings, profile: str) -> bool:
     """True when the active profile is a configured one, not the built-in placeholder."""
     prof = settings.calibration.profiles.get(profile)
@@ -87,6 +104,9 @@ class RealTimeLoop:
         self.servo = ServoLaw(settings.servo, 1.0 / settings.loop.fps)
         control.servo = self.servo  # SetServo switches it
         self.reload_failed = False
+        #: hold acquisition jobs submitted in a tick until its vector is out (``Acquisitions
+        #: .hold``); False only to measure the difference (bench/loop_stall.py)
+        self.hold_jobs = True
         self.heartbeat = 0
         self.ready = False
         self.last_fv: FeatureVector | None = None
@@ -123,10 +143,15 @@ class RealTimeLoop:
         if stopping is not None and stopping():
             return None
         t_start_s = time.monotonic()
-        self.acquisitions.adopt_ready(t_start_s)
-        image = self.last_frame.image if self.last_frame is not None else None
-        self.control.handle(image)
-        fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
+        self.acquisitions.hold = self.hold_jobs  # jobs submitted now go out after the publish
+        try:
+            self.acquisitions.adopt_ready(t_start_s)
+            image = self.last_frame.image if self.last_frame is not None else None
+            self.control.handle(image)
+            fv = self.process(frame, t_start_s) if frame is not None else self.heartbeat_tick()
+        finally:
+            self.acquisitions.hold = False
+            self.acquisitions.flush()
         self.housekeeping(time.monotonic())
         return fv
 

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         for s, h in ((signal.SIGTERM, on_stop), (signal.SIGINT, on_stop), (signal.SIGHUP, on_hup))
     }
     try:
-        service.start()
+        service.start(freeze_heap=True)  # gc.freeze the start-up heap (the daemon's own process)
         service.run()
     finally:
         service.close()
