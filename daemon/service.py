@@ -28,6 +28,7 @@ from daemon.features import FeatureVector
 from daemon.feed import Feed
 from daemon.frames import Frame, FrameSource
 from daemon.loop import RealTimeLoop, settle_heap
+from daemon.memtrim import MemoryTrimmer
 from daemon.notify import Notifier, watchdog_interval_s
 from daemon.outputs import (
     Fanout,
@@ -94,6 +95,7 @@ class Service:
         self._stop = threading.Event()
         self._reload = threading.Event()
         self._started = False
+        self._trimmer: MemoryTrimmer | None = None
         self.reloader = Reloader(self)
 
     # ------------------------------------------------------------------ the parts' state
@@ -151,6 +153,8 @@ class Service:
         self.acquisitions.start()
         if freeze_heap:
             log.debug("heap settled: %d objects frozen", settle_heap())
+            self._trimmer = MemoryTrimmer()  # the daemon's own process: give free memory back
+            self._trimmer.start()
         self.feed.start()
 
     def request_stop(self) -> None:
@@ -181,6 +185,8 @@ class Service:
         """Stop everything, in order: notify, capture, worker, outputs (feature log last)."""
         self.notifier.stopping()
         self._stop.set()
+        if self._trimmer is not None:
+            self._trimmer.stop()
         if not self.feed.stop(1.0):
             log.warning("capture thread did not stop within 1 s")
         self.acquisitions.close(1.0)
