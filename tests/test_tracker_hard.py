@@ -101,11 +101,7 @@ NOT_YET_SAMPLES: dict[str, str] = {
 
 # The pymust samples with a dark disc touching or overlapping the target beside or below it
 # (bench/hard_cases.neighbour_frames), where the bound does not hold yet.
-NOT_YET_NEIGHBOURS: dict[str, str] = {
-    "sample01[0]_nb_below_4": "4 wrong-valid frames (1-4: centroid 3.1-3.7 px, area +7 to "
-    "+8 %): the first tracked frame bulges into the disc below by 10 % of the area, quality "
-    "0.89-1.0 (no anchored points: the disc's top is lit like the target's inside)",
-}
+NOT_YET_NEIGHBOURS: dict[str, str] = {}
 
 
 @cache

@@ -226,3 +226,58 @@ def test_quality_size_needs_more_of_a_faint_target_and_ignores_growth() -> None:
     grown = replace(faint, size_px=30.0 * math.sqrt(math.pi), size_ref_px=r15.size_px)
     assert quality(replace(grown, size_ref_px=math.inf)) >= 0.9
     assert quality(grown) == quality(faint)
+
+
+def _circle(cx: float, cy: float, r: float, n: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    u = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    normals = np.stack([np.cos(u), np.sin(u)], 1)
+    return np.array([cx, cy]) + r * normals, normals
+
+
+def test_gap_direction_points_at_the_unsupported_arc_and_ignores_scattered_gaps() -> None:
+    from daemon.tracker.quality import gap_direction
+
+    _, normals = _circle(0.0, 0.0, 30.0)
+    below = ~(normals[:, 1] > 0.9)  # the arc facing down (+y) has no edge across it
+    ux, uy, reach = gap_direction(below, normals)
+    assert abs(ux) < 1e-6 and uy > 0.999 and reach > 0.9  # 14 % of the contour
+    scattered = np.ones(256, bool)
+    scattered[::16] = False  # 16 points all round
+    assert gap_direction(scattered, normals)[2] < 0.05
+    assert gap_direction(np.ones(256, bool), normals) == (0.0, 0.0, 0.0)
+
+
+def test_pull_latch_sees_a_contour_sliding_past_its_far_side_not_a_move() -> None:
+    """The lower part bulging 6 px into the neighbour below moves the centroid away from
+    the top (which holds); the whole target moving down by 6 px does not."""
+    from daemon.tracker.quality import PullLatch, reach_from_far_side
+
+    pts0, _ = _circle(100.0, 100.0, 30.0)
+    latch = PullLatch(0.0, 1.0, reach_from_far_side(100.0, 100.0, pts0, 0.0, 1.0))
+    moved = pts0 + (0.0, 6.0)
+    assert abs(latch.drift_px(100.0, 106.0, moved)) < 1e-6
+    bulged = pts0.copy()
+    bulged[:, 1] = np.where(pts0[:, 1] > 100.0, 100.0 + 1.2 * (pts0[:, 1] - 100.0), pts0[:, 1])
+    f = features_of_polygon(bulged)
+    assert f[1] > 101.0
+    assert latch.drift_px(f[0], f[1], bulged) > 1.0
+
+
+def features_of_polygon(pts: np.ndarray) -> tuple[float, float]:
+    """Area centroid of a closed polygon (shoelace)."""
+    x, y = pts[:, 0], pts[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    c = x * yn - xn * y
+    a = c.sum() / 2.0
+    return float(((x + xn) * c).sum() / (6.0 * a)), float(((y + yn) * c).sum() / (6.0 * a))
+
+
+def test_quality_falls_with_the_pull_toward_the_unsupported_arc() -> None:
+    from dataclasses import replace
+
+    from daemon.tracker.quality import PULL_FULL_PX, PULL_NONE_PX, Evidence, quality
+
+    good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
+    assert quality(replace(good, pull_px=PULL_FULL_PX)) == 1.0
+    assert quality(replace(good, pull_px=PULL_NONE_PX)) == 0.0
+    assert 0.0 < quality(replace(good, pull_px=0.5 * (PULL_FULL_PX + PULL_NONE_PX))) < 1.0

@@ -41,12 +41,7 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     "24_neighbour_above_overlap": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
-NOT_YET_WRONG: dict[str, str] = {
-    "22_neighbour_overlap_big": "main: frames 1 and 2 of 3 published valid with the centroid "
-    "3.20 and 3.57 px off (the contour pulled into the neighbour below, area +3.9 / +5.0 %); "
-    "over the whole 32-frame sequence from frame 0: 0 wrong-valid but 3.00 px valid at "
-    "frame 8, 47 % valid, lost once ('grown into a touching neighbour')",
-}
+NOT_YET_WRONG: dict[str, str] = {}
 # Accuracy bounds main does not meet yet, with the figure measured on main.
 NOT_YET: dict[str, str] = {}
 

@@ -15,6 +15,12 @@ dark neighbour, converges too). What does:
 - the area's growth since a dark neighbour began to touch the target (part of the contour
   without an edge across it): a contour creeping into the neighbour grows, the target
   alone seldom does at that moment;
+- the pull toward the unsupported arc: a contour whose lower part slid into a touching
+  neighbour as dark as the target (no level crossing there, so no anchored points either)
+  moves its centroid toward the arc without an edge across it, beyond the prediction, while
+  the far side holds on the target's edge; kept from that frame until the centroid is back
+  as near the far side as in the last valid frame (``PullLatch``), as the prediction
+  follows the contour after the first frame;
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
   of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says; in
   fainter or grainier speckle (contrast-to-noise below CNR_REF, measured on the smoothed
@@ -44,6 +50,10 @@ MIN_STEP_FRACTION = 0.3  # a crossing needs a step of this part of the reference
 # which an edge is placed within EDGE_PRECISION_PX: the phantom's -14 dB targets measure
 # 11.5-13, its -8 dB ones 9, the pymust samples' (grainier speckle) 8.5-9
 CNR_REF = 10.0
+PULL_FULL_PX = 1.0  # centroid pull toward the unsupported arc at which the pull factor is 1
+PULL_NONE_PX = 2.0  # ... and 0
+PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour is latched
+GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
 
 
 @lru_cache(maxsize=4)
@@ -74,6 +84,52 @@ def edge_support(
     return (inside < level) & (outside > level) & (outside - inside > step)
 
 
+def gap_direction(supported: np.ndarray, normals: np.ndarray) -> tuple[float, float, float]:
+    """The unit direction of the part of the contour without an edge across it (the mean
+    outward normal over its points) and how much that part gathers on one side (the mean's
+    length, 0..1: 0 when there is none or it is scattered all round by the speckle), scaled
+    down while it is shorter than GAP_ARC_FULL of the contour (a few points the speckle
+    left without an edge are no arc a neighbour could have taken)."""
+    gap = ~supported
+    n_gap = int(np.count_nonzero(gap))
+    if n_gap == 0:
+        return 0.0, 0.0, 0.0
+    u = normals[gap].sum(axis=0) / n_gap
+    reach = float(math.hypot(u[0], u[1]))
+    if reach < 1e-9:
+        return 0.0, 0.0, 0.0
+    arc = min(n_gap / (GAP_ARC_FULL * gap.shape[0]), 1.0)
+    return float(u[0]) / reach, float(u[1]) / reach, reach * arc
+
+
+def reach_from_far_side(
+    cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float
+) -> float:
+    """How far (px) the centroid lies, along (ux, uy), from the contour's farthest point the
+    other way (the edge opposite the unsupported arc, where the contour holds)."""
+    return cx_px * ux + cy_px * uy - float(np.min(points @ np.array([ux, uy])))
+
+
+@dataclass(slots=True)
+class PullLatch:
+    """Kept from the frame a contour's centroid was pulled toward its unsupported arc until
+    it is back. A contour whose lower part slid into a touching neighbour as dark as the
+    target moves its centroid toward the arc without an edge across it while the far side
+    holds on the target's edge: the centroid's distance from that far side grows, whatever
+    the target's own motion (which moves both). In the frames after, the prediction follows
+    the contour and only that distance, against the last valid frame's, still shows it."""
+
+    ux: float  # unit direction of the unsupported arc when it pulled
+    uy: float
+    reach_ref_px: float  # reach_from_far_side of the last valid frame, along (ux, uy)
+    frames: int = 0  # frames latched
+    peak_px: float = 0.0  # the strongest pull seen while latched, less PULL_DECAY_PX a frame
+
+    def drift_px(self, cx_px: float, cy_px: float, points: np.ndarray) -> float:
+        """How much farther the centroid is from the far side than when last trusted (px)."""
+        return reach_from_far_side(cx_px, cy_px, points, self.ux, self.uy) - self.reach_ref_px
+
+
 @dataclass(frozen=True, slots=True)
 class Evidence:
     """What the tracker knows about one converged (or stopped) contour in one frame."""
@@ -90,6 +146,7 @@ class Evidence:
     touch_growth: float = 1.0
     cnr: float = CNR_REF  # contrast over the speckle's spread (smoothed image)
     size_ref_px: float = math.inf  # sqrt(area) of the last valid frame (inf: none yet)
+    pull_px: float = 0.0  # centroid miss toward the unsupported arc (pull_toward_gap)
 
 
 def _ramp(x: float, zero: float, one: float) -> float:
@@ -113,4 +170,7 @@ def quality(e: Evidence) -> float:
     f_size = _ramp(2.0 * precision_px / max(radius_px, 1e-9), 0.17, 0.12)
     # area rising while part of the contour has no edge across it: spilling into the neighbour
     f_touch = _ramp(e.touch_growth, 1.07, 1.03)
-    return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch
+    # the centroid drawn toward the arc with no edge across it: the contour slid into the
+    # neighbour there (a 3 px error is a third of that arc's shift on a centroid)
+    f_pull = _ramp(e.pull_px, PULL_NONE_PX, PULL_FULL_PX)
+    return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull

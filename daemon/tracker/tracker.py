@@ -59,13 +59,25 @@ from daemon.tracker.potentials import (
     ring_noise,
 )
 from daemon.tracker.predict import MotionState, moved
-from daemon.tracker.quality import Evidence, edge_support, quality
+from daemon.tracker.quality import (
+    PULL_DECAY_PX,
+    Evidence,
+    PullLatch,
+    edge_support,
+    gap_direction,
+    quality,
+    reach_from_far_side,
+)
 
 SIZE_REFUSED = "re-acquired region"
 RETRY_REASONS = (SIZE_REFUSED, "target contrast faded")  # first-frame losses worth retrying
 SEEDED_GROWTH = 1.15  # most a first frame may grow a region found in the image
 TOUCH_POINTS = 4  # anchored points that mean a dark neighbour touches the target
 TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as gone
+PULL_LATCH_PX = 1.0  # a centroid miss toward the unsupported arc that keeps the trusted trail
+PULL_RELEASE_PX = 1.0  # back this near the trusted trail: the latch is let go
+PULL_MAX_MISS = 0.1  # a miss beyond this part of sqrt(area) is motion, not a pull
+PULL_LATCH_FRAMES = 15  # ... or after this many frames (the target's own motion took over)
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -137,6 +149,9 @@ class _Target:
     guard: ReacquireGuard = field(default_factory=ReacquireGuard)  # no re-acquisition loop
     size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
     held: int = 0  # frames in a row whose result was refused (area jump), the state coasting
+    # centre (px) and contour points of the last valid frame; None before the first
+    trusted: tuple[float, float, np.ndarray] | None = None
+    latch: PullLatch | None = None  # pulled toward the unsupported arc (see quality.py)
 
 
 @dataclass(slots=True)
@@ -649,6 +664,7 @@ class MultiTracker:
             contrast if t.fresh else t.contrast_ref,
         )
         support = float(np.count_nonzero(supported)) / supported.shape[0]
+        gap = gap_direction(supported, geom.normals)
         # the speckle's spread outside the contour where it settled: with the contrast, how
         # well this image places an edge (the quality's size factor)
         noise = ring_noise(field.smoothed, geom.points - (ox, oy), geom.normals, field.ring_px)
@@ -737,6 +753,7 @@ class MultiTracker:
                 touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
                 cnr=contrast / max(noise, 1e-9),
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
+                pull_px=self._pull_px(t, fresh, gap, f.cx - px, f.cy - py, geom.points, f.area),
             )
         )
         converged = res.stop == STOP_CONVERGED
@@ -753,6 +770,7 @@ class MultiTracker:
             )  # fmt: skip
         if valid:
             t.size_ref = f.area
+            t.trusted = (f.cx, f.cy, geom.points)
             t.rise_ref = field.rise if not resampled else None
         if not converged:
             why = f"not converged (stopped by {res.stop})"
@@ -774,6 +792,44 @@ class MultiTracker:
             qual,
             support,
         )
+
+    @staticmethod
+    def _pull_px(
+        t: _Target, fresh: bool, gap: tuple[float, float, float], mx_px: float, my_px: float,
+        points: np.ndarray, area_px: float,
+    ) -> float:
+        """The centroid's pull toward the unsupported arc (px, the quality's pull factor):
+        this frame's miss toward it, or while latched how much farther the centroid is from
+        the far side than when last trusted."""
+        if fresh or t.trusted is None:
+            # (re-)acquired: the trail starts again at this frame if it is valid
+            t.latch, t.trusted = None, None
+            return 0.0
+        ux, uy, reach = gap
+        now = max(mx_px * ux + my_px * uy, 0.0) * reach
+        if math.hypot(mx_px, my_px) > PULL_MAX_MISS * math.sqrt(area_px):
+            # a miss this large is the target's own motion the prediction did not know yet
+            # (the first frame after acquisition) or a jump: a spill moves a centroid less
+            now = 0.0
+        if t.latch is None and now > PULL_LATCH_PX:
+            cx0, cy0, pts0 = t.trusted
+            t.latch = PullLatch(ux, uy, reach_from_far_side(cx0, cy0, pts0, ux, uy))
+        if t.latch is None:
+            return now
+        la = t.latch
+        la.frames += 1
+        drift = la.drift_px(t.last_centre[0], t.last_centre[1], points)
+        # a pull fades over a few frames: the prediction follows the contour after it
+        la.peak_px = max(la.peak_px - PULL_DECAY_PX, now, drift)
+        if la.peak_px < PULL_RELEASE_PX:
+            # back on the target's far side: what it covers now is the target, grown since
+            # the neighbour began to touch (a spill is judged against this area from now on)
+            t.latch = None
+            if t.touch_area > 0.0:
+                t.touch_area = max(t.touch_area, area_px)
+        elif la.frames > PULL_LATCH_FRAMES:
+            t.latch = None
+        return la.peak_px
 
     def _published(
         self, f: ShapeFeatures, geom: Geometry, field: ForceField
