@@ -158,8 +158,11 @@ def test_run_closes_the_loop_and_a_released_target_stops_it(tmp_path) -> None:
         _command(c, 41, rm.Command.SERVO_ENABLE)
         d.wait_until(lambda: _read(c, rm.HANDSHAKE_BASE, 4)["cmd_state"]
                      == rm.CommandState.DONE, what="SERVO_ENABLE done")
-        first = d.wait_until(lambda: (s := _status(c))["t0_flags"] & rm.TARGET_FLAG_VALID
-                             and _servo(c)["servo_flags"] & rm.SERVO_FLAG_VALID and s,
+        # the servo block is read after the status block: wait for a status block of a frame
+        # that already has s* (its error is then e = s - s*, not the 0 of "no s* yet")
+        first = d.wait_until(lambda: _servo(c)["servo_flags"] & rm.SERVO_FLAG_VALID
+                             and (s := _status(c))["t0_flags"] & rm.TARGET_FLAG_VALID
+                             and s["t0_flags"] & rm.TARGET_FLAG_DESIRED_SET and s,
                              what="a valid servo command")
         e0 = _errors(first)
         assert max(abs(e0[0]), abs(e0[1])) > 2.0 and abs(e0[2]) > 4.0, e0
