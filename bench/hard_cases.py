@@ -20,6 +20,7 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -137,8 +138,15 @@ def phantom_frames(name: str, seed: int = 1) -> Iterator[tuple[np.ndarray, Truth
 
 
 def sample_frames(name: str, target: int = 0) -> Iterator[tuple[np.ndarray, Truth]]:
-    truth = json.loads((SAMPLES / name / "truth.json").read_text())
-    cap = cv2.VideoCapture(str(SAMPLES / f"{name}.avi"))
+    return truth_video_frames(SAMPLES, name, target)
+
+
+def truth_video_frames(root: Path, name: str, target: int = 0
+                       ) -> Iterator[tuple[np.ndarray, Truth]]:
+    """(grey frame, (cx, cy, area) of the target's truth) per frame of a sequence in the
+    pymust samples' layout (``root/name.avi`` and ``root/name/truth.json``)."""
+    truth = json.loads((root / name / "truth.json").read_text())
+    cap = cv2.VideoCapture(str(root / f"{name}.avi"))
     try:
         for rec in truth["frames"]:
             ok, fr = cap.read()

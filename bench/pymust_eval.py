@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from bench.hard_cases import CaseRun, Truth, table, track
+from bench.hard_cases import CaseRun, Truth, table, track, truth_video_frames
 from daemon.config import Settings
 from daemon.frames import Frame
 from daemon.tracking import TrackingPipeline
@@ -43,17 +43,7 @@ def targets_of(root: Path, name: str) -> int:
 
 def frames(root: Path, name: str, target: int = 0) -> Iterator[tuple[np.ndarray, Truth]]:
     """(grey frame, (cx, cy, area) of the target's truth) per frame of one sequence."""
-    truth = json.loads((root / name / "truth.json").read_text())
-    cap = cv2.VideoCapture(str(root / f"{name}.avi"))
-    try:
-        for rec in truth["frames"]:
-            ok, fr = cap.read()
-            if not ok:
-                break
-            t = rec.get("targets", [rec["target"]])[target]
-            yield np.ascontiguousarray(fr[:, :, 0]), (t["cx"], t["cy"], t["area_px2"])
-    finally:
-        cap.release()
+    return truth_video_frames(root, name, target)
 
 
 def polygons(root: Path, name: str, target: int = 0) -> list[np.ndarray]:

@@ -27,6 +27,7 @@ from collections import deque
 import numpy as np
 
 from daemon.config import ServoConfig
+from daemon.drivers.phantom.sequences import latest_due, wait_due
 from daemon.errors import SourceError
 from daemon.features import FeatureVector
 from daemon.frames import Frame
@@ -110,15 +111,9 @@ class ClosedLoopSource:
             raise SourceError("phantom closed-loop scene is not open")
         seq = self._next
         if self.realtime:
-            period_s = 1.0 / self.fps
-            now = time.monotonic()
-            seq = max(seq, int(math.floor((now - self._t0_s) / period_s)))
-            wait_s = self._t0_s + seq * period_s - now
-            if wait_s > max(timeout_s, 0.0):
-                time.sleep(max(timeout_s, 0.0))
+            seq = latest_due(self._t0_s, self.fps, seq)
+            if not wait_due(self._t0_s, self.fps, seq, timeout_s):
                 return None
-            if wait_s > 0:
-                time.sleep(wait_s)
         if self._next > 0:  # the periods since the last frame (more than one if late)
             self._move(seq - self._next + 1, time.monotonic())
         image = render(self.pose, ROBOT, self.seed, seq)

@@ -552,6 +552,24 @@ def bmode_mask() -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- the frame source
+def latest_due(t0_s: float, fps: float, next_seq: int) -> int:
+    """The frame count to deliver on a frame clock started at ``t0_s``: ``next_seq``, or the
+    latest one due if the reader is late (the latest frame wins: nobody read the others)."""
+    return max(next_seq, int(math.floor((time.monotonic() - t0_s) * fps)))
+
+
+def wait_due(t0_s: float, fps: float, seq: int, timeout_s: float) -> bool:
+    """Wait until frame ``seq`` falls due; False (after waiting ``timeout_s``) if it does
+    not within ``timeout_s``. A simulated source's pacing: the frame clock is the point."""
+    wait_s = t0_s + seq / fps - time.monotonic()
+    if wait_s > max(timeout_s, 0.0):
+        time.sleep(max(timeout_s, 0.0))
+        return False
+    if wait_s > 0:
+        time.sleep(wait_s)
+    return True
+
+
 class PhantomSource:
     """FrameSource that plays a phantom sequence, optionally paced like a real scanner.
 
@@ -596,22 +614,11 @@ class PhantomSource:
         if self._phantom is None:
             raise SourceError(f"phantom source {self.sequence!r} is not open")
         n = self._spec.n_frames
-        seq = self._next
-        if self.realtime:
-            period_s = 1.0 / self.fps
-            now = time.monotonic()
-            due_now = int(math.floor((now - self._t0_s) / period_s))
-            seq = max(seq, due_now)  # latest frame wins: skip the ones nobody read in time
-            if not self.loop and seq >= n:
-                raise EOFError(f"phantom sequence {self.sequence!r} ended after {n} frames")
-            wait_s = self._t0_s + seq * period_s - now
-            if wait_s > max(timeout_s, 0.0):
-                time.sleep(max(timeout_s, 0.0))
-                return None
-            if wait_s > 0:
-                time.sleep(wait_s)
-        elif not self.loop and seq >= n:
+        seq = latest_due(self._t0_s, self.fps, self._next) if self.realtime else self._next
+        if not self.loop and seq >= n:
             raise EOFError(f"phantom sequence {self.sequence!r} ended after {n} frames")
+        if self.realtime and not wait_due(self._t0_s, self.fps, seq, timeout_s):
+            return None
         index = seq % n
         image, truth = self._phantom.render(index)
         self._next = seq + 1
