@@ -44,8 +44,8 @@ def test_the_trimmer_calls_on_its_interval_and_stops() -> None:
     if not t.available:
         pytest.skip("this C library has no malloc_trim")
     t.start()
+    thread = t._thread
+    assert thread is not None and thread.name == "memory-trim"  # its own thread, not the loop
     assert wait_until(lambda: t.trims >= 3, timeout_s=10.0)
-    t.stop()
-    n = t.trims
-    assert t._thread is None
-    assert t.trims == n  # stopped: no call after stop returned
+    t.stop(timeout_s=5.0)
+    assert not thread.is_alive()  # stop ends the thread: no call after it returns
