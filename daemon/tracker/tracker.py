@@ -585,6 +585,7 @@ class MultiTracker:
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
         q_placed, area_placed = q, t.area
+        placed_q: np.ndarray | None = None  # the region as found, when refined (seeded)
         iters = p.first_frame_iterations if t.fresh else p.max_iterations
         t_pre = 0.0
         total = 0  # iterations over the rounds (what ``iterations`` reports)
@@ -637,6 +638,8 @@ class MultiTracker:
                 grown = 1.0
             if grown > SEEDED_GROWTH:
                 q = q_placed
+            else:
+                placed_q = q_placed
         t1 = t0 + t_pre
         t2 = time.perf_counter()
         contrast = 2.0 * field.delta
@@ -665,6 +668,7 @@ class MultiTracker:
         )
         support = float(np.count_nonzero(supported)) / supported.shape[0]
         gap = gap_direction(supported, geom.normals)
+        placed = None if placed_q is None else self._placed_reference(placed_q, geom, supported)
         # the speckle's spread outside the contour where it settled: with the contrast, how
         # well this image places an edge (the quality's size factor)
         noise = ring_noise(field.smoothed, geom.points - (ox, oy), geom.normals, field.ring_px)
@@ -737,7 +741,9 @@ class MultiTracker:
         if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
             t.touch_area = 0.0
         elif touching and t.touch_area <= 0.0:
-            t.touch_area = t.size_ref if t.size_ref > 0 and not fresh else min(area_placed, f.area)
+            t.touch_area = t.size_ref if t.size_ref > 0 and not fresh else f.area
+        # the centroid's miss: of the prediction, or on the first frame of the region as found
+        miss = (f.cx - px, f.cy - py) if placed is None else (f.cx - placed[0], f.cy - placed[1])
         qual = quality(
             Evidence(
                 support=support,
@@ -753,7 +759,7 @@ class MultiTracker:
                 touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
                 cnr=contrast / max(noise, 1e-9),
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
-                pull_px=self._pull_px(t, fresh, gap, f.cx - px, f.cy - py, geom.points, f.area),
+                pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
             )
         )
         converged = res.stop == STOP_CONVERGED
@@ -793,19 +799,52 @@ class MultiTracker:
             support,
         )
 
+    def _placed_reference(
+        self, q_placed: np.ndarray, geom: Geometry, supported: np.ndarray
+    ) -> tuple[float, float, np.ndarray] | None:
+        """The region found in the image, moved out along its normals by the refinement's
+        growth where the refined contour has an edge across it (the median): what the first
+        frame's refinement should have made of it where nothing spilled. The acquisition's
+        threshold sets the region a little inside the edge all round, so a good refinement
+        grows it evenly and leaves its centroid in place; the reference (centroid, points)
+        of the first frame's pull toward an unsupported arc."""
+        if np.count_nonzero(supported) < supported.shape[0] // 4:
+            return None
+        try:
+            fp = features(q_placed)
+        except ValueError:
+            return None
+        g0 = geometry(q_placed, self._ops)
+        # the same parameter's point before and after: how far out the refinement moved it
+        grow_px = np.einsum("ij,ij->i", geom.points - g0.points, g0.normals)
+        pts = g0.points + float(np.median(grow_px[supported])) * g0.normals
+        return fp.cx, fp.cy, pts
+
     @staticmethod
     def _pull_px(
         t: _Target, fresh: bool, gap: tuple[float, float, float], mx_px: float, my_px: float,
         points: np.ndarray, area_px: float,
+        placed: tuple[float, float, np.ndarray] | None = None,
     ) -> float:
         """The centroid's pull toward the unsupported arc (px, the quality's pull factor):
         this frame's miss toward it, or while latched how much farther the centroid is from
-        the far side than when last trusted."""
+        the far side than when last trusted. On the first frame after acquisition from the
+        image the miss is the refinement's shift of the region as found (``placed``): a
+        refinement that slid into a touching neighbour moves the centroid toward it, and the
+        region as found is the trail until a frame is trusted."""
+        ux, uy, reach = gap
         if fresh or t.trusted is None:
             # (re-)acquired: the trail starts again at this frame if it is valid
             t.latch, t.trusted = None, None
-            return 0.0
-        ux, uy, reach = gap
+            if not fresh or placed is None:
+                return 0.0
+            cx0, cy0, pts0 = placed
+            now = max(mx_px * ux + my_px * uy, 0.0) * reach
+            if now > PULL_LATCH_PX:
+                t.trusted = placed
+                t.latch = PullLatch(ux, uy, reach_from_far_side(cx0, cy0, pts0, ux, uy))
+                t.latch.peak_px = now
+            return now
         now = max(mx_px * ux + my_px * uy, 0.0) * reach
         if math.hypot(mx_px, my_px) > PULL_MAX_MISS * math.sqrt(area_px):
             # a miss this large is the target's own motion the prediction did not know yet
