@@ -159,16 +159,21 @@ def truth_video_frames(root: Path, name: str, target: int = 0
 
 
 # The pymust samples with a dark neighbour touching or overlapping the target (in the truth's
-# frame, moving with it as the frozen field does): label -> (sample, target, side, overlap px)
+# frame, moving with it as the frozen field does)
 NEIGHBOUR_SIDES = {"below": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
-SAMPLE_NEIGHBOUR_CASES = {
-    f"{s[:8]}[{k}]_nb_{side}_{ov}": (s, k, side, ov)
-    for s, k in SAMPLE_CASES.values()
-    for side in NEIGHBOUR_SIDES
-    for ov in (0, 4, 8)
-}
 NEIGHBOUR_RADIUS_PX = 30.0
 NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targets': -13..-14)
+# label -> (sample, target, side, overlap px, neighbour radius px, neighbour level dB): a disc
+# of 30 px as dark as the targets, and a smaller (20 px) and a larger one (45 px) than the
+# targets (35-46 px) overlapping by a little
+SAMPLE_NEIGHBOUR_CASES = {
+    f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, NEIGHBOUR_DB)
+    for s, k in SAMPLE_CASES.values()
+    for side in NEIGHBOUR_SIDES
+    for tag, r, overlaps in (("", NEIGHBOUR_RADIUS_PX, (0, 4, 8)), ("_r20", 20.0, (2,)),
+                             ("_r45", 45.0, (2, 6)))
+    for ov in overlaps
+}
 GREY_PER_DB = 255.0 / 45.0  # the samples' log compression (45 dB dynamic range)
 
 
@@ -181,26 +186,28 @@ def _region_fraction(polygon: np.ndarray, shape: tuple[int, int], ss: int = 4) -
 
 
 def neighbour_frames(
-    name: str, target: int, side: str, overlap_px: float
+    name: str, target: int, side: str, overlap_px: float,
+    radius_px: float = NEIGHBOUR_RADIUS_PX, level_db: float = NEIGHBOUR_DB,
 ) -> Iterator[tuple[np.ndarray, Truth]]:
-    """A sample with a dark disc beside the target whose edge overlaps the target's by
-    ``overlap_px`` along ``side``. The samples are log-compressed, where a reflectivity factor
-    over a region is a grey shift (fully developed speckle keeps its spread in dB): the disc,
-    less the target, is shifted by NEIGHBOUR_DB, blurred like the PSF (sigma 2.5 px across,
-    0.9 px in depth). Not above the target: the PSF's axial tail lights the target's top from
-    the speckle above it, which a neighbour there would darken and this shift does not."""
+    """A sample with a dark disc (``radius_px``) beside the target whose edge overlaps the
+    target's by ``overlap_px`` along ``side``. The samples are log-compressed, where a
+    reflectivity factor over a region is a grey shift (fully developed speckle keeps its
+    spread in dB): the disc, less the target, is shifted by ``level_db``, blurred like the
+    PSF (sigma 2.5 px across, 0.9 px in depth). Not above the target: the PSF's axial tail
+    lights the target's top from the speckle above it, which a neighbour there would darken
+    and this shift does not."""
     truth = json.loads((SAMPLES / name / "truth.json").read_text())
     dx, dy = NEIGHBOUR_SIDES[side]
     u = np.linspace(0.0, 2.0 * np.pi, 256, endpoint=False)
-    disc = NEIGHBOUR_RADIUS_PX * np.stack([np.cos(u), np.sin(u)], 1)
+    disc = radius_px * np.stack([np.cos(u), np.sin(u)], 1)
     for (img, t), rec in zip(sample_frames(name, target), truth["frames"], strict=False):
         poly = np.asarray(rec.get("targets", [rec["target"]])[target]["polygon"], float)
         extent = float(np.max((poly - t[:2]) @ np.array([dx, dy])))
-        reach = extent + NEIGHBOUR_RADIUS_PX - overlap_px
+        reach = extent + radius_px - overlap_px
         nb = _region_fraction(disc + (t[0] + dx * reach, t[1] + dy * reach), img.shape)
         nb = np.clip(nb - _region_fraction(poly, img.shape), 0.0, 1.0)
         nb = cv2.GaussianBlur(nb, (0, 0), sigmaX=2.5, sigmaY=0.9)
-        out = img.astype(np.float32) + (NEIGHBOUR_DB * GREY_PER_DB) * nb
+        out = img.astype(np.float32) + (level_db * GREY_PER_DB) * nb
         yield np.clip(out, 0, 255).astype(np.uint8), t
 
 

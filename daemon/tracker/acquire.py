@@ -174,8 +174,7 @@ def contour_from_boundary(
 # ``split_fraction``), as fractions of the inscribed radius, shallowest first
 SPLIT_FRACTION_MIN = 0.35
 SPLIT_FRACTION_MAX = 0.9
-SPLIT_FRACTION_STEP = 0.05
-SPLIT_MIN_PEAK = 0.5  # a core counts when its inscribed radius is this part of the target's
+SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 2.0  # ... and stands this far above the erosion's depth
 
 
@@ -203,12 +202,9 @@ def _cores(
     lobes are narrower than its body); a neighbour as large as the target merged with it
     across a wide waist (overlapping discs) only parts once the erosion is deeper than that
     waist's half width, which may be up to ~0.85 of the inscribed radius."""
-    f = fraction
-    while f <= max_fraction + 1e-9:
-        rho = int(f * r_in)
-        f += SPLIT_FRACTION_STEP
-        if rho < 2:
-            continue
+    # every whole pixel of depth: a neighbour's core stands only a little above the erosion
+    # that parts it from the target, over a pixel or two of depth
+    for rho in range(max(int(fraction * r_in), 2), int(max_fraction * r_in) + 1):
         core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
         n, labels = cv2.connectedComponents(core, connectivity=8)
         k = int(labels[cy, cx])
