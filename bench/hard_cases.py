@@ -164,14 +164,18 @@ NEIGHBOUR_SIDES = {"below": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)
 NEIGHBOUR_RADIUS_PX = 30.0
 NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targets': -13..-14)
 # label -> (sample, target, side, overlap px, neighbour radius px, neighbour level dB): a disc
-# of 30 px as dark as the targets, and a smaller (20 px) and a larger one (45 px) than the
-# targets (35-46 px) overlapping by a little
+# of 30 px as dark as the targets, a smaller (20 px) and a larger one (45 px) than the
+# targets (35-46 px) overlapping by a little, and one darker than the targets (-20 dB)
 SAMPLE_NEIGHBOUR_CASES = {
-    f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, NEIGHBOUR_DB)
+    f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, db)
     for s, k in SAMPLE_CASES.values()
     for side in NEIGHBOUR_SIDES
-    for tag, r, overlaps in (("", NEIGHBOUR_RADIUS_PX, (0, 4, 8)), ("_r20", 20.0, (2,)),
-                             ("_r45", 45.0, (2, 6)))
+    for tag, r, db, overlaps in (
+        ("", NEIGHBOUR_RADIUS_PX, NEIGHBOUR_DB, (0, 4, 8)),
+        ("_r20", 20.0, NEIGHBOUR_DB, (2,)),
+        ("_r45", 45.0, NEIGHBOUR_DB, (2, 6)),
+        ("_dark", NEIGHBOUR_RADIUS_PX, -20.0, (2,)),
+    )
     for ov in overlaps
 }
 GREY_PER_DB = 255.0 / 45.0  # the samples' log compression (45 dB dynamic range)

@@ -169,7 +169,9 @@ def quality(e: Evidence) -> float:
     precision_px = EDGE_PRECISION_PX * max(1.0, CNR_REF / max(e.cnr, 1e-9))
     f_size = _ramp(2.0 * precision_px / max(radius_px, 1e-9), 0.17, 0.12)
     # area rising while part of the contour has no edge across it: spilling into the neighbour
-    f_touch = _ramp(e.touch_growth, 1.07, 1.03)
+    # ... or falling: the contour receding from an arc without an edge across it (a darker
+    # neighbour there draws the region level past the target's own edge)
+    f_touch = _ramp(max(e.touch_growth, 1.0 / max(e.touch_growth, 1e-9)), 1.07, 1.03)
     # the centroid drawn toward the arc with no edge across it: the contour slid into the
     # neighbour there (a 3 px error is a third of that arc's shift on a centroid)
     f_pull = _ramp(e.pull_px, PULL_NONE_PX, PULL_FULL_PX)

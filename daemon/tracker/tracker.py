@@ -77,7 +77,7 @@ TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as 
 PULL_LATCH_PX = 1.0  # a centroid miss toward the unsupported arc that keeps the trusted trail
 PULL_RELEASE_PX = 1.0  # back this near the trusted trail: the latch is let go
 PULL_MAX_MISS = 0.1  # a miss beyond this part of sqrt(area) is motion, not a pull
-PULL_LATCH_FRAMES = 15  # ... or after this many frames (the target's own motion took over)
+PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -774,6 +774,15 @@ class MultiTracker:
                 t, f"grown into a touching neighbour for {p.max_unconverged_frames + 1} frames",
                 res.iterations, res.stop,
             )  # fmt: skip
+        if t.latch is not None and t.latch.frames > PULL_LATCH_FRAMES:
+            # still drawn toward the arc without an edge after that long: the contour took
+            # the neighbour there (no frame of it was trusted); start again from the image,
+            # whose re-acquisition refuses a region not of the target's size
+            pulled, t.latch = t.latch.peak_px, None
+            return self._mark_lost(
+                t, f"drawn {pulled:.1f} px toward an arc without an edge for "
+                f"{PULL_LATCH_FRAMES} frames", res.iterations, res.stop,
+            )  # fmt: skip
         if valid:
             t.size_ref = f.area
             t.trusted = (f.cx, f.cy, geom.points)
@@ -866,8 +875,6 @@ class MultiTracker:
             t.latch = None
             if t.touch_area > 0.0:
                 t.touch_area = max(t.touch_area, area_px)
-        elif la.frames > PULL_LATCH_FRAMES:
-            t.latch = None
         return la.peak_px
 
     def _published(
