@@ -22,13 +22,13 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
    inscribed radius the region falls into cores (a region then still larger than any target
-   is refused, below); a bounded one not parted so is eroded again by a growing part (0.35
-   to 0.9) of it and falls, at the first depth deeper than the waist, into cores, one per
-   blob (a core counts when its own inscribed radius is at least half the target's and
-   rises 2 px above
-   the erosion: one target, lobed or elongated, keeps a single core at every depth on the
-   phantom and the pymust sets); each pixel goes to the nearest core, which cuts across the
-   waist; then a closing seals notches;
+   is refused, below); a bounded one not parted so is eroded again, a whole pixel deeper at
+   a time from 0.35 to 0.9 of it, and falls, at the first depth deeper than the waist, into
+   cores, one per blob (a core counts when its own inscribed radius is at least 0.3 of the
+   target's and rises 2 px above the erosion: one target, lobed or elongated, keeps a single
+   core at every depth on the phantom and the pymust sets, and a neighbour of 20 px beside a
+   35 px target stands above the erosion only over a pixel or two of depth); each pixel goes
+   to the nearest core, which cuts across the waist; then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;

@@ -12,15 +12,17 @@ dark neighbour, converges too). What does:
 - the prediction's miss (px, against the target's size) and the area rate beyond the
   predicted one: a jump the motion model did not expect;
 - the region contrast against the contrast at acquisition;
-- the area's growth since a dark neighbour began to touch the target (part of the contour
-  without an edge across it): a contour creeping into the neighbour grows, the target
-  alone seldom does at that moment;
+- the area's change since a dark neighbour began to touch the target (part of the contour
+  without an edge across it): a contour creeping into the neighbour grows, one receding
+  from a darker neighbour shrinks, the target alone seldom does either at that moment;
 - the pull toward the unsupported arc: a contour whose lower part slid into a touching
   neighbour as dark as the target (no level crossing there, so no anchored points either)
   moves its centroid toward the arc without an edge across it, beyond the prediction, while
   the far side holds on the target's edge; kept from that frame until the centroid is back
   as near the far side as in the last valid frame (``PullLatch``), as the prediction
-  follows the contour after the first frame;
+  follows the contour after the first frame. On the first frame after acquisition the
+  reference is the region as found, grown evenly to the refined contour (the tracker loses
+  a target still pulled after PULL_LATCH_FRAMES frames, and acquires it again);
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
   of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says; in
   fainter or grainier speckle (contrast-to-noise below CNR_REF, measured on the smoothed
