@@ -7,6 +7,7 @@ hold yet the case is marked xfail (not strict) with the figure measured at the l
 
 from __future__ import annotations
 
+import math
 import sys
 from functools import cache
 from pathlib import Path
@@ -26,8 +27,11 @@ from bench.hard_cases import (  # noqa: E402
     sample_frames,
     track,
 )
+from daemon.config import Settings  # noqa: E402
 from daemon.drivers.phantom import HARD_CASES  # noqa: E402
 from daemon.drivers.phantom.cases import DIAGONAL_CASES  # noqa: E402
+from daemon.frames import Frame  # noqa: E402
+from daemon.tracking import TrackingPipeline  # noqa: E402
 
 # whole simulated sequences through the tracker (tens of seconds of CPU): integration
 pytestmark = pytest.mark.integration
@@ -187,3 +191,20 @@ def test_pymust_neighbours_never_valid_and_wrong(name: str) -> None:
     r = run_case(name)
     assert r.acquired, r.reason
     assert r.wrong_valid == 0, summary(r)
+
+
+def test_acquisition_parts_a_neighbour_the_first_erosion_left_joined() -> None:
+    """sample02's ellipse with a 45 px dark disc overlapping it by 12 px on the left, the disc
+    cut by the seed's window: the first erosion parts a sliver of the disc off, the seed's
+    part still holds the rest of it, and only the deeper erosion parts the two (before, the
+    target was acquired at twice its area, 40 px off, and tracked valid)."""
+    if not SAMPLES.is_dir():
+        pytest.skip(f"shared sample data not found at {SAMPLES}")
+    img, (cx, cy, area) = next(iter(neighbour_frames("sample02_two_targets", 1, "left", 12, 45.0)))
+    pipe = TrackingPipeline(Settings())
+    res = pipe.acquire_seed(img, cx, cy)
+    assert res.target_id >= 0, res.reason
+    f = next(o for o in pipe.process(Frame(img, 0, 0.0), None, with_contour=False)
+             if o.target_id == res.target_id)
+    assert abs(f.area_px / area - 1.0) < 0.15, (f.area_px, area)
+    assert math.hypot(f.cx_px - cx, f.cy_px - cy) < 3.0, (f.cx_px, f.cy_px, cx, cy)

@@ -336,7 +336,6 @@ def acquire_from_seed(
     region = (labels[crop] == k).astype(np.uint8)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
     first = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
-    parted_first = first is not region
     region, c = _sealed(first, on[crop], (cx0, cy0), (sx, sy))
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
@@ -356,11 +355,10 @@ def acquire_from_seed(
             False, reason=f"{at} is larger than {params.max_radius_px:g} px in radius (it "
             "leaks into its surroundings)"
         )
-    # a bounded region (not one that leaks: plain speckle, a shadow) that the first erosion
-    # did not part may still hold a neighbour joined across a wider waist: erode deeper
-    parted = region if parted_first else split_at_seed(
-        region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX
-    )
+    # a bounded region (not one that leaks: plain speckle, a shadow) may still hold a
+    # neighbour joined across a wider waist, whether the first erosion parted another from
+    # it or not: erode deeper
+    parted = split_at_seed(region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
     if parted is not region:
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))
