@@ -175,7 +175,7 @@ def contour_from_boundary(
 SPLIT_FRACTION_MIN = 0.35
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
-SPLIT_MIN_DEPTH_PX = 2.0  # ... and stands this far above the erosion's depth
+SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
 
 
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
