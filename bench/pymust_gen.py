@@ -131,6 +131,8 @@ class Case:
     start_px: tuple[float, float] = (0.0, 0.0)  # target 0's screen offset from the centre
     rho: float = 1.0  # speckle correlation from frame to frame (< 1: out-of-plane motion)
     extras: dict = field(default_factory=dict)
+    targets_on_top: bool = False  # a target's reflectivity replaces an overlapping shape's
+    # (set 2: the truth polygon's interior is uniform); False: the factors multiply (set 1)
 
     @property
     def per_frame(self) -> bool:
@@ -254,6 +256,227 @@ def motion_px(case: Case) -> np.ndarray:
     return s[:, None] * d[None, :]
 
 
+# ---- set 2 (``--set 2``, /work/pymust_eval2): harder where the tracker is weakest ----
+# Dark neighbours touching or overlapping the target (some drifting past it), small targets,
+# low-contrast targets moving fast. The targets' reflectivity replaces a neighbour's where
+# they overlap (targets_on_top), so the truth polygon's interior is uniform.
+
+OUT2 = Path("/work/pymust_eval2")
+SEED2 = SEED + 1000  # speckle fields not shared with set 1
+MARGIN_PX = 4  # every shape inside the B-mode region on every frame, by this much
+# sample01's three-lobed balloon: mean radius 4.3 mm, harmonics 2 and 3 of 0.14 and 0.27
+LOBED = dict(a=4.2, lobes=(0.03, 0.14, 0.26), angle_deg=20.0)
+SIDES = {0: "right", 45: "upper-right", 90: "upper", 135: "upper-left", 180: "left",
+         225: "lower-left", 270: "lower", 315: "lower-right"}
+SHORT = {0: "R", 45: "UR", 90: "U", 135: "UL", 180: "L", 225: "DL", 270: "D", 315: "DR"}
+
+
+def _side(deg: float) -> str:
+    """A side of the target in words (screen degrees, 0 right, 90 up)."""
+    return SIDES.get(deg, f"{deg:g} deg")
+
+
+def _compass(d: tuple[float, float]) -> str:
+    """A screen direction (dx, dy; y down) in words."""
+    ang = math.degrees(math.atan2(-d[1], d[0])) % 360
+    names = {0: "right", 45: "up-right", 90: "up", 135: "up-left", 180: "left",
+             225: "down-left", 270: "down", 315: "down-right"}
+    near = min(names, key=lambda a: min(abs(ang - a), 360 - abs(ang - a)))
+    exact = "" if abs(ang - near) < 1 or abs(ang - near) > 359 else f" ({ang:.0f} deg)"
+    return names[near] + exact
+
+
+def _motion_text(motion: str, peak_px: float, d: tuple[float, float]) -> str:
+    if peak_px == 0:
+        return "still field"
+    if motion == "cycle":
+        return (f"field moving {_compass(d)} and back (raised-cosine cycle), peak "
+                f"{peak_px:g} px/frame")
+    if motion == "ramp":
+        return f"field moving {_compass(d)} (raised-cosine ramp), peak {peak_px:g} px/frame"
+    return f"field moving {_compass(d)} at a constant {peak_px:g} px/frame"
+
+
+def _edge_mm(s: Shape, side_deg: float) -> float:
+    """Distance from s's centre to its curve along a screen direction (0 right, 90 up)."""
+    th, t = math.radians(side_deg), math.radians(s.angle_deg)
+    dx, dz = math.cos(th), -math.sin(th)
+    u, v = dx * math.cos(t) - dz * math.sin(t), -dx * math.sin(t) - dz * math.cos(t)
+    return float(s.radius_mm(np.array([math.atan2(v, u)]))[0])
+
+
+def _neighbour(t: Shape, r_mm: float, rc: float, overlap_mm: float, side_deg: float,
+               frames: int, drift: tuple[str, float] | None = None) -> tuple[Shape, str]:
+    """A dark disc on side side_deg of target t, its edge overlapping t's by overlap_mm
+    (0: touching), and its description. drift (kind, mm/frame): 'pass' crosses that side
+    tangentially, at that overlap on the middle frame (arrives and leaves); 'approach'
+    comes in radially, at that overlap on the last frame; 'leave' starts there and goes."""
+    d = _edge_mm(t, side_deg) + r_mm - overlap_mm
+    th = math.radians(side_deg)
+    rx, rz = math.cos(th), -math.sin(th)
+    x, z = t.x_mm + d * rx, t.z_mm + d * rz
+    by = "" if overlap_mm == 0 else f" by {overlap_mm:g} mm"
+    rel = "touching" if overlap_mm == 0 else "overlapping"
+    text = f"dark disc r {r_mm:g} mm (x{rc:g}) {rel} the target's {_side(side_deg)} edge{by}"
+    vel = (0.0, 0.0)
+    n1 = frames - 1
+    if drift is not None:
+        kind, v = drift
+        if kind == "pass":
+            tx, tz = -rz, rx  # along the side (right side: down; lower side: right)
+            x, z = x - v * n1 / 2 * tx, z - v * n1 / 2 * tz
+            vel = (v * tx, v * tz)
+            text = (f"dark disc r {r_mm:g} mm (x{rc:g}) passing the target's "
+                    f"{_side(side_deg)} edge at {abs(v):g} mm/frame, {rel} it{by} on the "
+                    f"middle frame ({abs(v) * n1 / 2:.1f} mm before and after)")
+        elif kind == "approach":
+            x, z = x + v * n1 * rx, z + v * n1 * rz
+            vel = (-v * rx, -v * rz)
+            text = (f"dark disc r {r_mm:g} mm (x{rc:g}) drifting in at {v:g} mm/frame from "
+                    f"{v * n1 - overlap_mm:.1f} mm off the target's {_side(side_deg)} edge, "
+                    f"{rel} it{by} on the last frame")
+        else:  # leave
+            vel = (v * rx, v * rz)
+            text = (f"dark disc r {r_mm:g} mm (x{rc:g}) {rel} the target's "
+                    f"{_side(side_deg)} edge{by} on the first frame, drifting away at {v:g} "
+                    f"mm/frame ({v * n1 - overlap_mm:.1f} mm off on the last)")
+    return Shape(x, z, r_mm, r_mm, rc=rc, kind="neighbour", drift_mm=vel), text
+
+
+def _centred(case: Case, centre_px: tuple[float, float]) -> Case:
+    """case with target 0 starting where its path is centred on centre_px (screen px from
+    the B-mode centre), checked to keep every shape inside the B-mode region."""
+    m = motion_px(case)
+    start = (centre_px[0] - (m[:, 0].max() + m[:, 0].min()) / 2,
+             centre_px[1] - (m[:, 1].max() + m[:, 1].min()) / 2)
+    case = replace(case, start_px=start)
+    for k in range(case.frames):
+        for s in case.shapes_at(k):
+            o = s.outline_mm(256) / PX_MM + (np.asarray(start) + m[k])[None, :]
+            lo, hi = o.min(axis=0), o.max(axis=0)
+            half = np.array([(BW - 1) / 2, (BH - 1) / 2]) - MARGIN_PX
+            if (lo < -half).any() or (hi > half).any():
+                raise ValueError(f"{case.name}: a {s.kind} leaves the B-mode region at "
+                                 f"frame {k}")
+    return case
+
+
+def _target2(spec: float | str, rc: float = RC_INSIDE) -> tuple[Shape, str]:
+    if spec == "lobed":
+        return (_target(LOBED["a"], lobes=LOBED["lobes"], angle_deg=LOBED["angle_deg"], rc=rc),
+                "three-lobed non-convex target like sample01 (mean radius 4.3 mm)")
+    return _target(float(spec), rc=rc), f"round target r {spec:g} mm"
+
+
+# target, [(neighbour r mm, rc, edge overlap mm, side deg, drift)], motion, peak px/frame,
+# direction, depth of the path's centre mm, frames, rho
+_NEIGHBOURS = (
+    (3.5, [(1.5, 0.05, 0.0, 0, None)], "cycle", 4, (0, 1), 20, 32, 1.0),
+    (3.5, [(2.0, 0.01, 0.2, 270, None)], "cycle", 5, (0, 1), 18, 32, 1.0),
+    (3.5, [(3.0, 0.2, 0.6, 180, None)], "cycle", 6, (1, 0), 22, 32, 1.0),
+    (3.5, [(4.5, 0.35, 1.2, 90, None)], "ramp", 4, (0, 1), 22, 28, 1.0),
+    (3.0, [(1.5, 0.01, 0.6, 315, None)], "cycle", 3, (1, 0), 16, 32, 1.0),
+    (3.0, [(2.0, 0.05, 1.2, 135, None)], "ramp", 5, (0.6, 0.8), 22, 28, 1.0),
+    (3.0, [(3.0, 0.35, 0.0, 270, None)], "cycle", 8, (0, 1), 17, 32, 1.0),
+    (3.0, [(4.5, 0.2, 0.2, 0, None)], "cycle", 2, (0.7071, 0.7071), 24, 32, 1.0),
+    (4.0, [(1.5, 0.2, 1.2, 90, None)], "cycle", 5, (1, 0), 25, 32, 1.0),
+    (4.0, [(2.0, 0.35, 0.6, 225, None)], "cycle", 6, (-0.7071, 0.7071), 18, 30, 1.0),
+    (4.0, [(3.0, 0.05, 0.2, 45, None)], "ramp", 6, (-1, 0), 24, 28, 1.0),
+    (4.0, [(4.5, 0.01, 0.0, 180, None)], "cycle", 4, (0, -1), 21, 32, 1.0),
+    (4.5, [(1.5, 0.35, 0.2, 270, None)], "ramp", 3, (0, -1), 19, 28, 1.0),
+    (4.5, [(2.0, 0.2, 0.0, 0, None)], "cycle", 7, (0.8, -0.6), 21, 30, 1.0),
+    (4.5, [(3.0, 0.01, 1.2, 225, None)], "cycle", 4, (0, 1), 18, 32, 1.0),
+    (4.5, [(4.5, 0.05, 0.6, 315, None)], "ramp", 8, (1, 0), 16, 24, 1.0),
+    ("lobed", [(1.5, 0.05, 0.6, 315, None)], "cycle", 4, (0, 1), 21, 28, 1.0),
+    ("lobed", [(3.0, 0.01, 0.2, 0, None)], "ramp", 5, (1, 0), 22, 28, 1.0),
+    ("lobed", [(4.5, 0.2, 0.0, 270, None)], "cycle", 3, (0.6, 0.8), 17, 32, 1.0),
+    ("lobed", [(2.0, 0.35, 1.2, 135, None)], "cycle", 6, (0, 1), 24, 30, 1.0),
+    # the neighbour moving against the target: it arrives and leaves, or comes in, or goes
+    (3.5, [(3.0, 0.05, 0.6, 270, ("pass", 0.15))], "cycle", 3, (0, 1), 18, 32, 1.0),
+    (3.5, [(2.0, 0.01, 1.2, 0, ("approach", 0.1))], "ramp", 4, (0, 1), 22, 28, 1.0),
+    (4.0, [(4.5, 0.2, 0.2, 90, ("pass", 0.2))], "cycle", 5, (1, 0), 24, 32, 1.0),
+    (3.0, [(1.5, 0.35, 0.6, 180, ("leave", 0.08))], "cycle", 6, (0, 1), 20, 30, 1.0),
+    (4.5, [(3.0, 0.05, 0.0, 225, ("approach", 0.08))], "cycle", 2, (1, 0), 18, 32, 0.9),
+    ("lobed", [(3.0, 0.05, 0.6, 0, ("pass", 0.2))], "cycle", 4, (0, 1), 21, 30, 1.0),
+    (3.5, [(4.5, 0.01, 1.2, 315, ("pass", -0.25))], "ramp", 6, (-0.7071, 0.7071), 18, 26, 1.0),
+    (4.0, [(1.5, 0.2, 0.6, 90, ("approach", 0.1))], "cycle", 8, (0, 1), 23, 30, 0.9),
+    # two neighbours
+    (3.5, [(2.0, 0.05, 0.0, 180, None), (3.0, 0.2, 0.6, 0, None)], "cycle", 5, (1, 0), 20,
+     32, 1.0),
+    (3.0, [(4.5, 0.05, 0.6, 270, None), (1.5, 0.01, 0.2, 90, None)], "ramp", 5, (0, 1), 19,
+     28, 1.0),
+)
+
+# radius mm, rc, rho, motion, peak px/frame, direction, depth mm, frames
+_SMALL = (
+    (0.8, 0.05, 1.0, "constant", 0, (0, 1), 10, 24),
+    (0.8, 0.15, 0.8, "cycle", 3, (1, 0), 20, 30),
+    (1.0, 0.05, 0.8, "constant", 0, (0, 1), 25, 24),
+    (1.0, 0.15, 1.0, "cycle", 5, (0, 1), 15, 30),
+    (1.2, 0.05, 1.0, "cycle", 4, (0.7071, 0.7071), 30, 30),
+    (1.2, 0.15, 0.8, "constant", 0, (0, 1), 12, 24),
+    (1.5, 0.05, 0.8, "cycle", 5, (0, 1), 18, 30),
+    (1.5, 0.15, 1.0, "constant", 0, (0, 1), 28, 24),
+    (0.8, 0.05, 0.8, "cycle", 2, (0, 1), 22, 30),
+    (1.0, 0.05, 1.0, "ramp", 3, (1, 0), 30, 28),
+    (1.2, 0.15, 1.0, "ramp", 2, (0.6, -0.8), 11, 28),
+    (1.5, 0.05, 0.8, "cycle", 4, (-1, 0), 26, 30),
+)
+
+# (a mm, b mm, angle deg), rc, rho, motion, peak px/frame, direction, depth mm, frames
+_FAINT_FAST = (
+    ((3.5, 3.5, 0), 0.3, 1.0, "cycle", 8, (0, 1), 20, 32),
+    ((3.0, 3.0, 0), 0.4, 1.0, "cycle", 10, (1, 0), 20, 32),
+    ((4.0, 3.0, 30), 0.3, 1.0, "constant", 6, (0.7071, 0.7071), 20, 26),
+    ((4.0, 4.0, 0), 0.4, 1.0, "ramp", 7, (0.6, 0.8), 20, 28),
+    ((3.5, 3.5, 0), 0.3, 0.9, "cycle", 9, (0, 1), 20, 32),
+)
+
+
+def _rho_text(rho: float) -> str:
+    return "frozen speckle" if rho >= 1 else f"speckle correlation {rho:g} frame to frame"
+
+
+def _set2() -> tuple[Case, ...]:
+    out = []
+    for i, (tgt, nbs, motion, peak, d, depth, n, rho) in enumerate(_NEIGHBOURS, start=1):
+        t, ttext = _target2(tgt)
+        shapes, texts = [t], []
+        for r, rc, ov, side, drift in nbs:
+            s, text = _neighbour(t, r, rc, ov, side, n, drift)
+            shapes.append(s)
+            texts.append(text)
+        tag = "lobed" if tgt == "lobed" else f"r{tgt:g}"
+        kind = "drift" if any(nb[4] for nb in nbs) else "nb"
+        name = f"{kind}{i:02d}_{tag}_" + "_".join(
+            f"n{r:g}x{rc:g}{SHORT[side]}{ov:g}" for r, rc, ov, side, _ in nbs)
+        desc = (f"{ttext} (x0.05); " + "; ".join(texts) + f"; {_motion_text(motion, peak, d)}"
+                f", path centred at {depth:g} mm depth; {_rho_text(rho)}")
+        out.append(_centred(Case(name, desc, tuple(shapes), n, motion, float(peak), d,
+                                 rho=rho, targets_on_top=True), (0.0, (depth - 20) * 10)))
+    for r, rc, rho, motion, peak, d, depth, n in _SMALL:
+        move = "still" if peak == 0 else f"{motion}{peak:g}"
+        name = f"small_r{r:g}_x{rc:g}_{'frozen' if rho >= 1 else 'rho0.8'}_{move}_z{depth:g}"
+        desc = (f"small round target r {r:g} mm (x{rc:g}) at {depth:g} mm depth; "
+                f"{_motion_text(motion, peak, d)}; {_rho_text(rho)}")
+        out.append(_centred(Case(name, desc, (_target(r, rc=rc),), n, motion, float(peak), d,
+                                 rho=rho, targets_on_top=True), (0.0, (depth - 20) * 10)))
+    for (a, b, ang), rc, rho, motion, peak, d, depth, n in _FAINT_FAST:
+        shape = f"round target r {a:g} mm" if a == b else \
+            f"ellipse {a:g} x {b:g} mm tilted {ang:g} deg"
+        name = f"faint_x{rc:g}_{'r' if a == b else 'ell'}{a:g}_{motion}{peak:g}" + \
+            ("" if rho >= 1 else f"_rho{rho:g}")
+        desc = (f"low-contrast {shape} (x{rc:g}); {_motion_text(motion, peak, d)}; "
+                f"{_rho_text(rho)}")
+        out.append(_centred(Case(name, desc, (_target(a, b, angle_deg=ang, rc=rc),), n, motion,
+                                 float(peak), d, rho=rho, targets_on_top=True),
+                            (0.0, (depth - 20) * 10)))
+    return tuple(out)
+
+
+CASES2: dict[str, Case] = {c.name: c for c in _set2()}
+
+
 def compute_psfs(cache: Path) -> tuple[np.ndarray, np.ndarray]:
     """The compounded IQ point-spread function at each of PSF_DEPTHS_MM (depths x rows x
     cols, 0.05 mm grid; the scatterer at row PSF_UP_MM/0.05, centre column), simulated once
@@ -321,16 +544,24 @@ def scatterers(size: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndar
 
 
 def masked(rc: np.ndarray, shapes: tuple[Shape, ...], t_px: tuple[float, float],
-           r0: int = 0, c0: int = 0) -> np.ndarray:
+           r0: int = 0, c0: int = 0, targets_on_top: bool = False) -> np.ndarray:
     """rc (fine grid, its cell [0, 0] at fine cell [r0, c0] of the field) scaled inside each
-    shape, tested with the exact curves at the cell centres."""
+    shape, tested with the exact curves at the cell centres. With targets_on_top the targets'
+    factors replace the other shapes' where they overlap (the target uniform inside its
+    truth), else all factors multiply."""
     x_mm = ((c0 + np.arange(rc.shape[1])) / FINE - t_px[0]) * PX_MM
     z_mm = ((r0 + np.arange(rc.shape[0])) / FINE - t_px[1]) * PX_MM
     xx, zz = np.meshgrid(x_mm, z_mm)
     rc = rc.copy()
-    for s in shapes:
-        rc[s.inside(xx, zz)] *= s.rc
-    return rc
+    if not targets_on_top:
+        for s in shapes:
+            rc[s.inside(xx, zz)] *= s.rc
+        return rc
+    factor = np.ones(rc.shape, np.float32)
+    for s in sorted(shapes, key=lambda s: s.kind == "target"):  # targets last
+        inside = s.inside(xx, zz)
+        factor[inside] = factor[inside] * s.rc if s.kind != "target" else s.rc
+    return rc * factor
 
 
 def _fft_conv(a: np.ndarray, k: np.ndarray, row0: int, col0: int) -> np.ndarray:
@@ -386,7 +617,7 @@ def simulate(case: Case, depths_mm: np.ndarray, psf: np.ndarray, seed: int) -> F
     amp, g = scatterers(size, np.random.default_rng([seed, 1]))
     if case.per_frame:
         return simulate_frames(case, (amp, g), depths_mm, psf, seed)
-    rc = masked(amp * g, case.shapes, t_px)
+    rc = masked(amp * g, case.shapes, t_px, targets_on_top=case.targets_on_top)
     mid_oy = int(offsets[len(offsets) // 2, 1])
     env = envelope(rc, depths_mm, psf, depth0_mm=-mid_oy * PX_MM)
     return Field(log_compress(env, background(env.shape, case.shapes, t_px)), offsets, t_px)
@@ -408,7 +639,7 @@ def simulate_frames(case: Case, scat: tuple[np.ndarray, np.ndarray], depths_mm: 
         ox, oy = (int(v) for v in offsets[k])
         r0, c0 = (oy - PAD) * FINE, (ox - PAD) * FINE
         crop = (amp * g)[r0:r0 + (BH + 2 * PAD) * FINE, c0:c0 + (BW + 2 * PAD) * FINE]
-        rc = masked(crop, case.shapes_at(k), t_px, r0, c0)
+        rc = masked(crop, case.shapes_at(k), t_px, r0, c0, case.targets_on_top)
         env = envelope(rc, depths_mm, psf, depth0_mm=-PAD * PX_MM)
         bg = background(env.shape, case.shapes_at(k), t_px, oy - PAD, ox - PAD)
         windows.append(log_compress(env, bg)[PAD:PAD + BH, PAD:PAD + BW])
@@ -619,13 +850,20 @@ def check_model(depths_mm: np.ndarray, psf: np.ndarray, z_mm: float, seed: int =
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("cases", nargs="*", help=f"cases (default all): {', '.join(CASES)}")
-    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("cases", nargs="*", help=f"cases of the set (default all); set 1: "
+                    f"{', '.join(CASES)}; set 2: {', '.join(CASES2)}")
+    ap.add_argument("--set", type=int, choices=(1, 2), default=1, dest="which",
+                    help="1: CASES (default out /work/pymust_eval); 2: CASES2, neighbours, "
+                         "small and faint fast targets (default out /work/pymust_eval2)")
+    ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
                     help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
     ap.add_argument("--check", type=float, metavar="DEPTH_MM",
                     help="compare full SIMUS with the PSF-convolution model at that depth")
     args = ap.parse_args(argv)
+    cases, seed = (CASES, SEED) if args.which == 1 else (CASES2, SEED2)
+    if args.out is None:
+        args.out = OUT if args.which == 1 else OUT2
     if args.trim:
         name, first, count = args.trim[0], int(args.trim[1]), int(args.trim[2])
         dest = Path(__file__).resolve().parents[1] / "tests" / "data" / "pymust_eval"
@@ -637,18 +875,21 @@ def main(argv: list[str]) -> int:
         print("pymust_gen: pymust is not installed here (an offline tool: run it with "
               "/work/pmenv/bin/python, see its docstring)", file=sys.stderr)
         return 2
-    unknown = [c for c in args.cases if c not in CASES]
+    unknown = [c for c in args.cases if c not in cases]
     if unknown:
-        print(f"pymust_gen: unknown case {unknown[0]!r}; known: {', '.join(CASES)}",
-              file=sys.stderr)
+        print(f"pymust_gen: unknown case {unknown[0]!r} in set {args.which}; known: "
+              f"{', '.join(cases)}", file=sys.stderr)
         return 2
-    depths, psf = compute_psfs(args.out / ".psf_cache.npz")
+    cache = args.out / ".psf_cache.npz"
+    if not cache.exists() and (OUT / ".psf_cache.npz").exists():
+        cache = OUT / ".psf_cache.npz"  # the same PSFs: set 1's cache
+    depths, psf = compute_psfs(cache)
     if args.check is not None:
         print(check_model(depths, psf, args.check))
         return 0
-    order = list(CASES)
+    order = list(cases)
     for name in args.cases or order:
-        avi = write_case(CASES[name], order.index(name) + 1, args.out, depths, psf)
+        avi = write_case(cases[name], order.index(name) + 1, args.out, depths, psf, seed)
         print(f"wrote {avi}", flush=True)
     return 0
 
