@@ -1,6 +1,6 @@
 """Held-out pymust-simulated sequences, harder than the shipped samples, in their exact format.
 
-    /work/pmenv/bin/python bench/pymust_gen.py [--out DIR] [CASE ...]
+    /work/pmenv/bin/python bench/pymust_gen.py [--set 1|2] [--out DIR] [CASE ...]
     python bench/pymust_gen.py [--out DIR] --trim NAME FIRST COUNT   (tests/data/pymust_eval)
     /work/pmenv/bin/python bench/pymust_gen.py --check DEPTH_MM       (the model against SIMUS)
 
@@ -8,7 +8,11 @@ An offline tool: it runs only where pymust (LGPL) is installed, in its own venv,
 dependency of the product or of its test/bench extras. Writes, per case, into DIR
 (default /work/pymust_eval): ``NN_name.avi`` (FFV1, gray, 25 fps), ``NN_name/truth.json``
 (per-frame polygons, area, centroid, moments, ellipse, as ``pymust_sample``) and
-``NN_name/frame_0000.png``.
+``NN_name/frame_0000.png``. ``--set 2`` (CASES2, default DIR /work/pymust_eval2, 47 cases,
+about 7 min on two processes): dark neighbours (r 1.5-4.5 mm, x0.01-x0.35) touching or
+overlapping round and three-lobed targets on every side, some drifting past, in or away; small
+targets (r 0.8-1.5 mm, x0.05 / x0.15, frozen or rho 0.8, still or moving, 10-30 mm deep); faint
+targets (x0.3 / x0.4) moving 6-10 px a frame.
 
 Image formation. The compounded point-spread function is pymust's own: SIMUS (2-D, L11-5v
 type array widened to 192 elements, 7.6 MHz) for one scatterer at each of several depths,
@@ -439,7 +443,7 @@ def _rho_text(rho: float) -> str:
 
 def _set2() -> tuple[Case, ...]:
     out = []
-    for i, (tgt, nbs, motion, peak, d, depth, n, rho) in enumerate(_NEIGHBOURS, start=1):
+    for tgt, nbs, motion, peak, d, depth, n, rho in _NEIGHBOURS:
         t, ttext = _target2(tgt)
         shapes, texts = [t], []
         for r, rc, ov, side, drift in nbs:
@@ -448,7 +452,7 @@ def _set2() -> tuple[Case, ...]:
             texts.append(text)
         tag = "lobed" if tgt == "lobed" else f"r{tgt:g}"
         kind = "drift" if any(nb[4] for nb in nbs) else "nb"
-        name = f"{kind}{i:02d}_{tag}_" + "_".join(
+        name = f"{kind}_{tag}_" + "_".join(
             f"n{r:g}x{rc:g}{SHORT[side]}{ov:g}" for r, rc, ov, side, _ in nbs)
         desc = (f"{ttext} (x0.05); " + "; ".join(texts) + f"; {_motion_text(motion, peak, d)}"
                 f", path centred at {depth:g} mm depth; {_rho_text(rho)}")
