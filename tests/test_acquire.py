@@ -306,3 +306,34 @@ def test_a_dark_region_larger_than_a_target_is_refused() -> None:
     # and the target beside it, the dark area filling half its window, is still found
     t = truths[0]
     check_first_contour(seed_acquire(dark, t.cx_px, t.cy_px), t, 1.5, 0.85, 1.1)
+
+
+def _discs_in_speckle(discs: list[tuple[float, float, float]], seed: int = 3) -> np.ndarray:
+    """A 640x480 frame of blurred speckle-like noise (grey 150) with dark discs (grey 40)."""
+    rng = np.random.default_rng(seed)
+    img = 150.0 + 25.0 * rng.standard_normal((480, 640))
+    yy, xx = np.mgrid[0:480, 0:640]
+    for cx, cy, r in discs:
+        img[np.hypot(xx - cx, yy - cy) <= r] = 40.0 + 10.0 * rng.standard_normal()
+    img = cv2.GaussianBlur(img, (0, 0), 1.5)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("rounds", [1, 3])
+def test_a_neighbour_left_joined_after_another_was_parted_off_is_parted_too(
+    rounds: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A target (r 30) between a small neighbour above (r 14, 3 px overlap, a narrow waist)
+    and a large one below (r 44, 8 px overlap, a wider waist): the shallowest erosion that
+    parts anything parts the small one only; the seed's part is eroded again and the large
+    one goes too (one round alone keeps it, at twice the target's area)."""
+    import daemon.tracker.acquire as acquire_module
+
+    monkeypatch.setattr(acquire_module, "SPLIT_ROUNDS", rounds)
+    cx, cy, r = 320.0, 230.0, 30.0
+    image = _discs_in_speckle([(cx, cy, r), (cx, cy - r - 14 + 3, 14), (cx, cy + r + 44 - 8, 44)])
+    acq = seed_acquire(image, cx, cy)
+    assert acq.ok, acq.reason
+    f = features(acq.q)
+    parted = abs(f.area / (math.pi * r * r) - 1.0) < 0.2 and math.hypot(f.cx - cx, f.cy - cy) < 3
+    assert parted == (rounds > 1), (rounds, f.area, f.cx, f.cy)

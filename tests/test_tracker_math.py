@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -245,6 +246,27 @@ def test_gap_direction_points_at_the_unsupported_arc_and_ignores_scattered_gaps(
     scattered[::16] = False  # 16 points all round
     assert gap_direction(scattered, normals)[2] < 0.05
     assert gap_direction(np.ones(256, bool), normals) == (0.0, 0.0, 0.0)
+
+
+def test_opposed_gap_sees_arcs_without_edges_at_both_ends_of_an_axis() -> None:
+    """A target pressed between neighbours above and below (no edge at either end in depth)
+    is free to slide in depth; one neighbour below, or gaps scattered all round, hold it."""
+    from daemon.tracker.quality import Evidence, opposed_gap, quality
+
+    _, normals = _circle(0.0, 0.0, 30.0)
+    both = ~(np.abs(normals[:, 1]) > 0.9)  # the arcs facing up and down have no edge
+    one = ~(normals[:, 1] > 0.9)  # only the arc facing down
+    scattered = np.ones(256, bool)
+    scattered[::8] = False
+    assert opposed_gap(both, normals) > 0.5
+    assert opposed_gap(one, normals) == 0.0
+    assert opposed_gap(scattered, normals) < 0.2
+    assert opposed_gap(np.ones(256, bool), normals) == 0.0
+    good = Evidence(support=0.95, creep_px=0.05, tolerance_px=0.1, miss_px=0.2, size_px=60.0,
+                    area_rate=0.0, contrast_ratio=1.0)
+    assert quality(good) == 1.0
+    assert quality(replace(good, opposed=opposed_gap(both, normals))) == 0.0
+    assert quality(replace(good, opposed=opposed_gap(scattered, normals))) == 1.0
 
 
 def test_pull_latch_sees_a_contour_sliding_past_its_far_side_not_a_move() -> None:

@@ -176,6 +176,7 @@ SPLIT_FRACTION_MIN = 0.35
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
+SPLIT_ROUNDS = 3  # neighbours parted off one after another at most
 
 
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
@@ -243,7 +244,7 @@ def split_at_seed(
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
     region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
     falls into cores, and each pixel goes to the nearest core, which parts the region across
-    the waist."""
+    the waist; the part whose core is nearest the seed is kept."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
     found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
@@ -258,7 +259,10 @@ def split_at_seed(
         closer = d < nearest
         nearest[closer] = d[closer]
         owner[closer] = j
-    return ((owner == k) & (region > 0)).astype(np.uint8)
+    # the seed's own part: the climb to the largest inscribed circle may have ended in a
+    # neighbour larger than the target (its core is the deepest of the union)
+    mine = int(owner[y, x]) if region[y, x] else 0
+    return ((owner == (mine or k)) & (region > 0)).astype(np.uint8)
 
 
 # --------------------------------------------------------------------------- from a seed
@@ -358,7 +362,14 @@ def acquire_from_seed(
     # a bounded region (not one that leaks: plain speckle, a shadow) may still hold a
     # neighbour joined across a wider waist, whether the first erosion parted another from
     # it or not: erode deeper
-    parted = split_at_seed(region, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
+    # (again on the seed's part: the shallowest depth that parts one neighbour off may leave
+    # another, joined across a wider waist, with the target)
+    parted = region
+    for _ in range(SPLIT_ROUNDS):
+        part = split_at_seed(parted, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
+        if part is parted:
+            break
+        parted = part
     if parted is not region:
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))

@@ -23,6 +23,9 @@ dark neighbour, converges too). What does:
   follows the contour after the first frame. On the first frame after acquisition the
   reference is the region as found, grown evenly to the refined contour (the tracker loses
   a target still pulled after PULL_LATCH_FRAMES frames, and acquires it again);
+- no edge at either end of an axis (``opposed_gap``): a target pressed between two dark
+  neighbours, or along a neighbour's length, has nothing to hold its contour from sliding
+  along that axis, and the prediction follows the slide;
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
   of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says; in
   fainter or grainier speckle (contrast-to-noise below CNR_REF, measured on the smoothed
@@ -55,6 +58,10 @@ CNR_REF = 10.0
 PULL_FULL_PX = 1.0  # centroid pull toward the unsupported arc at which the pull factor is 1
 PULL_NONE_PX = 2.0  # ... and 0
 PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour is latched
+OPPOSED_FULL = 0.25  # opposed_gap at which its factor is 1 (valid frames: 99 % below 0.23)
+OPPOSED_NONE = 0.35  # ... and 0
+OPPOSED_COS = math.cos(math.radians(45.0))  # a point faces an axis' end within this angle
+OPPOSED_AXES = tuple((math.cos(a), math.sin(a)) for a in np.radians([0.0, 45.0, 90.0, 135.0]))
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
 
 
@@ -104,6 +111,23 @@ def gap_direction(supported: np.ndarray, normals: np.ndarray) -> tuple[float, fl
     return float(u[0]) / reach, float(u[1]) / reach, reach * arc
 
 
+def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
+    """How free the contour is to slide between two arcs without an edge across them, on
+    opposite sides (a target between two neighbours, or pressed into one along its length):
+    over four axes, the smaller of the unsupported parts of the points facing either way
+    along it (normal within 45 deg), the largest over the axes. 0 when every such pair of
+    ends has an edge on one side at least, which then holds the contour."""
+    worst = 0.0
+    for ux, uy in OPPOSED_AXES:
+        along = normals @ np.array([ux, uy])
+        ends = []
+        for facing in (along > OPPOSED_COS, along < -OPPOSED_COS):
+            n_end = int(np.count_nonzero(facing))
+            ends.append(1.0 - np.count_nonzero(supported & facing) / n_end if n_end else 0.0)
+        worst = max(worst, min(ends))
+    return worst
+
+
 def reach_from_far_side(
     cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float
 ) -> float:
@@ -149,6 +173,7 @@ class Evidence:
     cnr: float = CNR_REF  # contrast over the speckle's spread (smoothed image)
     size_ref_px: float = math.inf  # sqrt(area) of the last valid frame (inf: none yet)
     pull_px: float = 0.0  # centroid miss toward the unsupported arc (pull_toward_gap)
+    opposed: float = 0.0  # unsupported share of an axis' two ends, the smaller (opposed_gap)
 
 
 def _ramp(x: float, zero: float, one: float) -> float:
@@ -177,4 +202,7 @@ def quality(e: Evidence) -> float:
     # the centroid drawn toward the arc with no edge across it: the contour slid into the
     # neighbour there (a 3 px error is a third of that arc's shift on a centroid)
     f_pull = _ramp(e.pull_px, PULL_NONE_PX, PULL_FULL_PX)
-    return f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull
+    # no edge at either end of an axis: nothing holds the contour from sliding along it
+    f_opposed = _ramp(e.opposed, OPPOSED_NONE, OPPOSED_FULL)
+    return (f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull
+            * f_opposed)

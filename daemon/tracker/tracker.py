@@ -65,6 +65,7 @@ from daemon.tracker.quality import (
     PullLatch,
     edge_support,
     gap_direction,
+    opposed_gap,
     quality,
     reach_from_far_side,
 )
@@ -668,6 +669,7 @@ class MultiTracker:
         )
         support = float(np.count_nonzero(supported)) / supported.shape[0]
         gap = gap_direction(supported, geom.normals)
+        opposed = opposed_gap(supported, geom.normals)
         placed = None if placed_q is None else self._placed_reference(placed_q, geom, supported)
         # the speckle's spread outside the contour where it settled: with the contrast, how
         # well this image places an edge (the quality's size factor)
@@ -760,6 +762,7 @@ class MultiTracker:
                 cnr=contrast / max(noise, 1e-9),
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
                 pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
+                opposed=opposed,
             )
         )
         converged = res.stop == STOP_CONVERGED
