@@ -15,7 +15,7 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    darker than the surround moves to the darkest point within the search radius (a seed
    beside a small target, a target moved off its last centre), and if that is no darker it
    is in plain speckle and is refused, saying so;
-3. the region darker than the level ``level_fraction`` (0.6) of the way from the seed's level
+3. the region darker than the level ``level_fraction`` (0.55) of the way from the seed's level
    to the surround's that holds the seed, opened (speckle bridges), closed (notches), its
    holes filled (the
    displayed edge of a blurred, log-compressed target sits inside its true edge, so halfway
