@@ -22,13 +22,16 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    would take it small);
 4. split from a touching or overlapping dark neighbour: eroded by two thirds of the target's
    inscribed radius the region falls into cores (a region then still larger than any target
-   is refused, below); a bounded one not parted so is eroded again, a whole pixel deeper at
-   a time from 0.35 to 0.9 of it, and falls, at the first depth deeper than the waist, into
-   cores, one per blob (a core counts when its own inscribed radius is at least 0.3 of the
-   target's and rises 2 px above the erosion: one target, lobed or elongated, keeps a single
-   core at every depth on the phantom and the pymust sets, and a neighbour of 20 px beside a
-   35 px target stands above the erosion only over a pixel or two of depth); each pixel goes
-   to the nearest core, which cuts across the waist; then a closing seals notches;
+   is refused, below); the seed's part is eroded again, a whole pixel deeper at a time from
+   0.2 to 0.9 of it, and falls, at the first depth deeper than the waist, into cores, one
+   per blob (a core counts when its own inscribed radius is at least 0.3 of the target's
+   and rises 1 px above the erosion: one target, lobed or elongated, keeps a single core at
+   every depth on the phantom and the pymust sets, while a neighbour of 20 px beside a 35 px
+   target stands above the erosion only over a pixel or two of depth, and a grey one, of
+   which the level keeps only the darker speckle, only at shallow depths); each pixel goes
+   to the nearest core, which cuts across the waist, and the part nearest the seed is
+   eroded again (up to SPLIT_ROUNDS times: one neighbour parted off may leave another
+   joined across a wider waist); then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -172,7 +175,7 @@ def contour_from_boundary(
 
 # the erosions tried to part a merged neighbour from a bounded region (after the first at
 # ``split_fraction``), as fractions of the inscribed radius, shallowest first
-SPLIT_FRACTION_MIN = 0.35
+SPLIT_FRACTION_MIN = 0.2
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
