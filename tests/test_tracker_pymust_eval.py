@@ -39,6 +39,12 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # there; only the promise is asserted (valid means right)
     "22_neighbour_overlap_big": None,
     "24_neighbour_above_overlap": None,
+    # the second set (bench/pymust_gen.py --set 2), its first two frames: a 4.5 mm target
+    # touching a grey (x0.2) 2 mm disc, once acquired together with it (9 px off, +17 %,
+    # valid); a 3 mm target between a 4.5 mm disc below and a darker 1.5 mm one above, once
+    # acquired with the large one (41 px off, +250 %, valid)
+    "14_nb_r4.5_n2x0.2R0": (math.inf, 3.0, 0.15, 0.9),
+    "30_nb_r3_n4.5x0.05D0.6_n1.5x0.01U0.2": (math.inf, 3.0, 0.15, 0.0),
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}
