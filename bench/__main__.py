@@ -16,6 +16,7 @@ import cv2  # noqa: E402
 BENCHES = {
     "tracker": "bench.tracker_compare",
     "hard": "bench.hard_cases",
+    "neighbours": "bench.neighbour_variants",
     "soak": "bench.soak",
     "modbus": "bench.modbus_load",
     "modbus_fuzz": "bench.modbus_fuzz",
