@@ -32,7 +32,15 @@ dark neighbour, converges too). What does:
   image) the edge is placed that much less well (the precision of a level crossing is the
   blur over the contrast-to-noise ratio), and the size needed grows with it. The size is the
   smaller of this frame's and the last valid frame's: a contour does not earn trust by
-  growing.
+  growing. That pixel is the precision at the speckle grain of the 0.1 mm/px images it was
+  measured on; the speckle's error is set by its grain, not by the pixel (a target needs as
+  many grains across at any pixel spacing), so the precision is at least the grain measured
+  on this frame (``speckle_grain_px``) over GRAIN_REF_PX. Measured on the frame, nothing
+  else tells a small target's good frames from its bad ones: over 40 speckle realisations
+  of pymust targets of radius 8-15 px (frozen speckle, one draw each) the area is off by
+  -12 .. +33 % (radius 10 px: sd 10 %) at the same contrast-to-noise, edge noise over
+  slope, edge blur, edge support, frame-to-frame jitter and contour irregularity as the
+  realisations within 3 %.
 
 Each gives a factor in 0..1 and the quality is their product: any one piece of evidence
 against the contour is enough to lower it (fail safe).
@@ -55,6 +63,14 @@ MIN_STEP_FRACTION = 0.3  # a crossing needs a step of this part of the reference
 # which an edge is placed within EDGE_PRECISION_PX: the phantom's -14 dB targets measure
 # 11.5-13, its -8 dB ones 9, the pymust samples' (grainier speckle) 8.5-9
 CNR_REF = 10.0
+# speckle grain (speckle_grain_px) at which an edge is placed within EDGE_PRECISION_PX: the top
+# of the images that precision was measured on (per frame, the phantom's 1.26-1.59 px,
+# pymust's 1.34-1.60 px at 0.1 mm/px), so they are judged as before but where the window
+# takes in the image's border (up to 2.15 px); pymust frames at 0.05 mm/px (upsampled 2x)
+# measure 2.8-3.2 px
+GRAIN_REF_PX = 1.6
+GRAIN_MARGIN_PX = 4.0  # the grain is measured this far and more outside the contour
+GRAIN_MAX_RADIUS_PX = 60.0  # beyond this radius the grain cannot make the size factor bite
 PULL_FULL_PX = 1.0  # centroid pull toward the unsupported arc at which the pull factor is 1
 PULL_NONE_PX = 2.0  # ... and 0
 PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour is latched
@@ -174,6 +190,59 @@ class Evidence:
     size_ref_px: float = math.inf  # sqrt(area) of the last valid frame (inf: none yet)
     pull_px: float = 0.0  # centroid miss toward the unsupported arc (pull_toward_gap)
     opposed: float = 0.0  # unsupported share of an axis' two ends, the smaller (opposed_gap)
+    grain_px: float = math.nan  # speckle grain around the target (speckle_grain_px; NaN: unknown)
+
+
+def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
+    """The speckle grain around a contour (px): the geometric mean of the half-widths at half
+    maximum of the raw window's autocorrelation across (x) and along (y) the beam, outside
+    the contour (``points``, window coordinates) grown by GRAIN_MARGIN_PX, each row's and
+    column's mean removed, from the correlation at lags 1 and 2 px each way fitted by a
+    Gaussian. NaN when the contour is larger than GRAIN_MAX_RADIUS_PX (it cannot matter
+    there) or too few pixels remain."""
+    centre = points.mean(axis=0)
+    reach = float(np.sqrt(np.max(np.sum((points - centre) ** 2, axis=1))))
+    if reach > GRAIN_MAX_RADIUS_PX:
+        return math.nan
+    reach += GRAIN_MARGIN_PX
+    h, w = win.shape
+    yy = (np.arange(h, dtype=np.float32) - np.float32(centre[1]))[:, None]
+    xx = (np.arange(w, dtype=np.float32) - np.float32(centre[0]))[None, :]
+    keep = xx * xx + yy * yy > np.float32(reach * reach)
+    n = int(np.count_nonzero(keep))
+    if n < 200:
+        return math.nan
+    d = win.astype(np.float32) * keep  # 0 inside: a product with it does not count
+    # less each row's and each column's mean: a depth gain or a lateral shading is no grain
+    for axis in (1, 0):
+        count = np.maximum(np.add.reduce(keep, axis=axis, dtype=np.float32), 1.0)
+        mean = np.add.reduce(d, axis=axis) / count
+        d -= np.expand_dims(mean, axis) * keep
+    var = float(np.add.reduce(d * d, axis=None)) / n
+    if var <= 0.0:
+        return math.nan
+    hwhm = []
+    for across in (True, False):
+        num = den = 0.0
+        for k in (1, 2):
+            if across:
+                pair, both = d[:, :-k] * d[:, k:], keep[:, :-k] & keep[:, k:]
+            else:
+                pair, both = d[:-k] * d[k:], keep[:-k] & keep[k:]
+            c = float(np.add.reduce(pair, axis=None)) / max(int(np.count_nonzero(both)), 1) / var
+            y = -2.0 * math.log(min(max(c, 0.01), 0.999))  # c = exp(-k^2 / (2 s^2))
+            num += k * k * y
+            den += k**4
+        hwhm.append(math.sqrt(2.0 * math.log(2.0) * den / num))
+    return math.sqrt(hwhm[0] * hwhm[1])
+
+
+def edge_precision_px(grain_px: float) -> float:
+    """How well an edge is placed at the reference contrast-to-noise (px): a pixel, or more
+    where the speckle grain is larger than GRAIN_REF_PX (a finer pixel spacing)."""
+    if not math.isfinite(grain_px):
+        return EDGE_PRECISION_PX
+    return EDGE_PRECISION_PX * max(1.0, grain_px / GRAIN_REF_PX)
 
 
 def _ramp(x: float, zero: float, one: float) -> float:
@@ -193,7 +262,7 @@ def quality(e: Evidence) -> float:
     f_contrast = _ramp(e.contrast_ratio, 0.35, 0.6)
     # relative area precision of the edge placement on a disc of the same area
     radius_px = min(e.size_px, e.size_ref_px) / math.sqrt(math.pi)
-    precision_px = EDGE_PRECISION_PX * max(1.0, CNR_REF / max(e.cnr, 1e-9))
+    precision_px = edge_precision_px(e.grain_px) * max(1.0, CNR_REF / max(e.cnr, 1e-9))
     f_size = _ramp(2.0 * precision_px / max(radius_px, 1e-9), 0.17, 0.12)
     # area rising while part of the contour has no edge across it: spilling into the neighbour
     # ... or falling: the contour receding from an arc without an edge across it (a darker

@@ -68,6 +68,7 @@ from daemon.tracker.quality import (
     opposed_gap,
     quality,
     reach_from_far_side,
+    speckle_grain_px,
 )
 
 SIZE_REFUSED = "re-acquired region"
@@ -763,6 +764,9 @@ class MultiTracker:
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
                 pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
                 opposed=opposed,
+                grain_px=speckle_grain_px(frame[oy:oy + field.smoothed.shape[0],
+                                                ox:ox + field.smoothed.shape[1]],
+                                          geom.points - (ox, oy)),
             )
         )
         converged = res.stop == STOP_CONVERGED
