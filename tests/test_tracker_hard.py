@@ -68,9 +68,9 @@ NOT_YET: dict[str, str] = {
     "the area) that the level crossing of log-compressed speckle puts there and that differs "
     "between renderers (about 0 on the pymust samples), plus a slowly wandering speckle "
     "error of 6-8 % (sd) that no frame's evidence shows: fewer harmonics (3, 4), less "
-    "smoothing or other levels do not narrow it. Not the phantom's alone: 24 pymust "
-    "realisations of radius 8-12 px (frozen speckle) are off by -12 .. +33 % (radius 10: sd "
-    "10 %) at the same contrast-to-noise, edge noise, blur and support as those within 3 % "
+    "smoothing or other levels do not narrow it. Not the phantom's alone: 40 pymust "
+    "realisations of radius 8-12 px (frozen speckle) are off by -12 .. +32 % (radius 10: sd "
+    "12 %) at the same contrast-to-noise, edge noise, blur and support as those within 3 % "
     "(tests/test_tracker_small.py); frozen, radius_10's seeds 1-4 are -11 .. -16 % off",
     "radius_10_still": "as radius_10: area 7.8 % small (per frame -19 .. +20 %), 0 % valid",
 }

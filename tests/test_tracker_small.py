@@ -1,7 +1,7 @@
 """Small targets: the quality's size factor and the speckle grain it is scaled by.
 
-A small target's area is set by a few speckle grains along its edge and inside it: over 40
-pymust realisations of targets of radius 8-15 px (0.1 mm/px) the area is off by -12 .. +33 %
+A small target's area is set by a few speckle grains along its edge and inside it: over 52
+pymust realisations of targets of radius 8-15 px (0.1 mm/px) the area is off by -12 .. +32 %
 with evidence (contrast-to-noise, edge support, edge noise and blur, jitter) no different
 from the realisations within 3 %, so the size needed is a number of grains, not of pixels.
 ``tests/data/pymust_small`` holds the first frames of one such realisation (radius 10 px, area

@@ -36,11 +36,11 @@ dark neighbour, converges too). What does:
   measured on; the speckle's error is set by its grain, not by the pixel (a target needs as
   many grains across at any pixel spacing), so the precision is at least the grain measured
   on this frame (``speckle_grain_px``) over GRAIN_REF_PX. Measured on the frame, nothing
-  else tells a small target's good frames from its bad ones: over 40 speckle realisations
+  else tells a small target's good frames from its bad ones: over 52 speckle realisations
   of pymust targets of radius 8-15 px (frozen speckle, one draw each) the area is off by
-  -12 .. +33 % (radius 10 px: sd 10 %) at the same contrast-to-noise, edge noise over
-  slope, edge blur, edge support, frame-to-frame jitter and contour irregularity as the
-  realisations within 3 %.
+  -12 .. +32 % (the median of each; radius 10 px: 24 realisations, mean +5 %, sd 12 %) at
+  the same contrast-to-noise, edge noise over slope, edge blur, edge support,
+  frame-to-frame jitter and contour irregularity as the realisations within 3 %.
 
 Each gives a factor in 0..1 and the quality is their product: any one piece of evidence
 against the contour is enough to lower it (fail safe).
