@@ -79,6 +79,7 @@ TOUCH_RELEASE_FRAMES = 10  # frames without them before the neighbour counts as 
 PULL_LATCH_PX = 1.0  # a centroid miss toward the unsupported arc that keeps the trusted trail
 PULL_RELEASE_PX = 1.0  # back this near the trusted trail: the latch is let go
 PULL_MAX_MISS = 0.1  # a miss beyond this part of sqrt(area) is motion, not a pull
+GRAIN_EVERY_FRAMES = 25  # the speckle grain is measured again after this many frames
 PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
@@ -147,6 +148,8 @@ class _Target:
     rise_ref: np.ndarray | None = None  # per-point contrast in the last valid frame
     touch_area: float = 0.0  # area when a neighbour began to touch (anchored points); 0: none
     untouched: int = 0  # frames since anchored points were last seen
+    grain_px: float = math.nan  # speckle grain around the target (quality.speckle_grain_px)
+    grain_age: int = 0  # frames since it was measured
     low_quality: int = 0  # frames in a row below the minimum quality
     guard: ReacquireGuard = field(default_factory=ReacquireGuard)  # no re-acquisition loop
     size_ref: float = 0.0  # area (px) of the last valid frame; 0 before the first
@@ -764,9 +767,7 @@ class MultiTracker:
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
                 pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
                 opposed=opposed,
-                grain_px=speckle_grain_px(frame[oy:oy + field.smoothed.shape[0],
-                                                ox:ox + field.smoothed.shape[1]],
-                                          geom.points - (ox, oy)),
+                grain_px=self._grain_px(t, fresh, frame, field, geom.points),
             )
         )
         converged = res.stop == STOP_CONVERGED
@@ -835,6 +836,21 @@ class MultiTracker:
         grow_px = np.einsum("ij,ij->i", geom.points - g0.points, g0.normals)
         pts = g0.points + float(np.median(grow_px[supported])) * g0.normals
         return fp.cx, fp.cy, pts
+
+    @staticmethod
+    def _grain_px(
+        t: _Target, fresh: bool, frame: np.ndarray, field: ForceField, points: np.ndarray
+    ) -> float:
+        """The speckle grain around the target, measured on its first frame and again every
+        GRAIN_EVERY_FRAMES (it is the scanner's resolution at that depth and the pixel
+        spacing, which change with a setting, not from frame to frame; 0.1-0.25 ms)."""
+        t.grain_age += 1
+        if fresh or t.grain_age >= GRAIN_EVERY_FRAMES:
+            ox, oy = field.origin_px
+            h, w = field.smoothed.shape
+            t.grain_px = speckle_grain_px(frame[oy:oy + h, ox:ox + w], points - (ox, oy))
+            t.grain_age = 0
+        return t.grain_px
 
     @staticmethod
     def _pull_px(
