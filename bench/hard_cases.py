@@ -164,8 +164,9 @@ NEIGHBOUR_SIDES = {"below": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)
 NEIGHBOUR_RADIUS_PX = 30.0
 NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targets': -13..-14)
 # label -> (sample, target, side, overlap px, neighbour radius px, neighbour level dB): a disc
-# of 30 px as dark as the targets, a smaller (20 px) and a larger one (45 px) than the
-# targets (35-46 px) overlapping by a little, and one darker than the targets (-20 dB)
+# of 30 px as dark as the targets, a smaller one (20 px) than the targets (35-46 px)
+# overlapping by a little, and one darker than the targets (-20 dB); the wider grid (45 px
+# discs, grey ones, deeper overlaps) is bench.neighbour_variants
 SAMPLE_NEIGHBOUR_CASES = {
     f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, db)
     for s, k in SAMPLE_CASES.values()
@@ -173,7 +174,6 @@ SAMPLE_NEIGHBOUR_CASES = {
     for tag, r, db, overlaps in (
         ("", NEIGHBOUR_RADIUS_PX, NEIGHBOUR_DB, (0, 4, 8)),
         ("_r20", 20.0, NEIGHBOUR_DB, (2,)),
-        ("_r45", 45.0, NEIGHBOUR_DB, (2, 6)),
         ("_dark", NEIGHBOUR_RADIUS_PX, -20.0, (2,)),
     )
     for ov in overlaps
