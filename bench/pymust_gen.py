@@ -871,7 +871,11 @@ def main(argv: list[str]) -> int:
     if args.trim:
         name, first, count = args.trim[0], int(args.trim[1]), int(args.trim[2])
         dest = Path(__file__).resolve().parents[1] / "tests" / "data" / "pymust_eval"
-        print(f"wrote {trim(args.out, name, first, count, dest)}")
+        try:
+            print(f"wrote {trim(args.out, name, first, count, dest)}")
+        except (RuntimeError, OSError) as err:  # a missing sequence or frame: one line
+            print(f"pymust_gen: --trim {name} {first} {count}: {err}", file=sys.stderr)
+            return 2
         return 0
     try:
         import pymust  # noqa: F401
