@@ -364,9 +364,8 @@ def acquire_from_seed(
         )
     # a bounded region (not one that leaks: plain speckle, a shadow) may still hold a
     # neighbour joined across a wider waist, whether the first erosion parted another from
-    # it or not: erode deeper
-    # (again on the seed's part: the shallowest depth that parts one neighbour off may leave
-    # another, joined across a wider waist, with the target)
+    # it or not: erode deeper, and again on the seed's part (the shallowest depth that
+    # parts one neighbour off may leave another, joined across a wider waist)
     parted = region
     for _ in range(SPLIT_ROUNDS):
         part = split_at_seed(parted, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)

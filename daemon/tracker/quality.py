@@ -77,7 +77,7 @@ PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour
 OPPOSED_FULL = 0.25  # opposed_gap at which its factor is 1 (valid frames: 99 % below 0.23)
 OPPOSED_NONE = 0.35  # ... and 0
 OPPOSED_COS = math.cos(math.radians(45.0))  # a point faces an axis' end within this angle
-OPPOSED_AXES = tuple((math.cos(a), math.sin(a)) for a in np.radians([0.0, 45.0, 90.0, 135.0]))
+OPPOSED_AXES = tuple(np.array([math.cos(a), math.sin(a)]) for a in np.radians([0, 45, 90, 135]))
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
 
 
@@ -134,8 +134,8 @@ def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
     along it (normal within 45 deg), the largest over the axes. 0 when every such pair of
     ends has an edge on one side at least, which then holds the contour."""
     worst = 0.0
-    for ux, uy in OPPOSED_AXES:
-        along = normals @ np.array([ux, uy])
+    for axis in OPPOSED_AXES:
+        along = normals @ axis
         ends = []
         for facing in (along > OPPOSED_COS, along < -OPPOSED_COS):
             n_end = int(np.count_nonzero(facing))

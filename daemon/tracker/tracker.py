@@ -865,19 +865,18 @@ class MultiTracker:
         refinement that slid into a touching neighbour moves the centroid toward it, and the
         region as found is the trail until a frame is trusted."""
         ux, uy, reach = gap
+        now = max(mx_px * ux + my_px * uy, 0.0) * reach
         if fresh or t.trusted is None:
             # (re-)acquired: the trail starts again at this frame if it is valid
             t.latch, t.trusted = None, None
             if not fresh or placed is None:
                 return 0.0
-            cx0, cy0, pts0 = placed
-            now = max(mx_px * ux + my_px * uy, 0.0) * reach
             if now > PULL_LATCH_PX:
+                cx0, cy0, pts0 = placed
                 t.trusted = placed
                 t.latch = PullLatch(ux, uy, reach_from_far_side(cx0, cy0, pts0, ux, uy))
                 t.latch.peak_px = now
             return now
-        now = max(mx_px * ux + my_px * uy, 0.0) * reach
         if math.hypot(mx_px, my_px) > PULL_MAX_MISS * math.sqrt(area_px):
             # a miss this large is the target's own motion the prediction did not know yet
             # (the first frame after acquisition) or a jump: a spill moves a centroid less
