@@ -225,6 +225,14 @@ class Acquisitions:
         for pool in (self._executor, self._thread_pool):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
+        if isinstance(self._executor, ProcessPoolExecutor):
+            # let the pool's manager thread close its wake-up pipe before the interpreter's
+            # exit hook writes to it (CPython 3.11 races the two: "Exception ignored ...
+            # OSError: [Errno 9] Bad file descriptor" on stderr at exit); bounded, as a
+            # running job is not waited for
+            manager = getattr(self._executor, "_executor_manager_thread", None)
+            if manager is not None:
+                manager.join(timeout_s)
         self._executor = self._thread_pool = self._warm = None
 
     # ------------------------------------------------------------------ jobs
