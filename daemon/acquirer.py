@@ -41,6 +41,7 @@ import dataclasses
 import hashlib
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -145,6 +146,31 @@ def compute_in_worker(job: AcquireJob, known_area: bytes | None = None) -> Acqui
     return out
 
 
+def guard_exit_race(pool: ProcessPoolExecutor) -> None:
+    """Put one lock around ``close`` and ``wakeup`` of ``pool``'s wake-up pipe.
+
+    Why: CPython 3.11's pool lets its manager thread close that pipe while the interpreter's
+    exit hook writes to it, unlocked ("Exception ignored ... OSError: [Errno 9] Bad file
+    descriptor" on stderr at exit, now and then); 3.12 puts a lock there (gh-105829). This
+    is that fix, for a pool made here; a no-op where the pipe has its lock already.
+    """
+    wake = getattr(pool, "_executor_manager_thread_wakeup", None)
+    if wake is None or hasattr(wake, "_lock"):
+        return
+    lock = threading.Lock()
+    close, wakeup = wake.close, wake.wakeup
+
+    def locked_close() -> None:
+        with lock:
+            close()
+
+    def locked_wakeup() -> None:
+        with lock:
+            wakeup()
+
+    wake.close, wake.wakeup, wake._lock = locked_close, locked_wakeup, lock
+
+
 def _warm() -> bool:
     return True
 
@@ -192,9 +218,10 @@ class Acquisitions:
         if self._executor is None:
             if self.kind == "process":
                 ctx = mp_context(["daemon.tracker.tracker"])
-                self._executor = ProcessPoolExecutor(1, mp_context=ctx,
-                                                     initializer=_process_init,
-                                                     initargs=(self.nice, os.getpid()))
+                pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_process_init,
+                                           initargs=(self.nice, os.getpid()))
+                guard_exit_race(pool)
+                self._executor = pool
             else:
                 self._executor = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
         return self._executor
@@ -222,17 +249,16 @@ class Acquisitions:
             p.future.cancel()
         self._pending = []
         self._unsent = []
+        # the manager thread, taken before ``shutdown`` forgets it
+        manager = getattr(self._executor, "_executor_manager_thread", None)
         for pool in (self._executor, self._thread_pool):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
-        if isinstance(self._executor, ProcessPoolExecutor):
-            # let the pool's manager thread close its wake-up pipe before the interpreter's
-            # exit hook writes to it (CPython 3.11 races the two: "Exception ignored ...
-            # OSError: [Errno 9] Bad file descriptor" on stderr at exit); bounded, as a
-            # running job is not waited for
-            manager = getattr(self._executor, "_executor_manager_thread", None)
-            if manager is not None:
-                manager.join(timeout_s)
+        if manager is not None:
+            # let the pool end while the daemon ends its own work, not at the interpreter's
+            # exit (``guard_exit_race`` makes the two safe together); bounded, as a running
+            # job is not waited for
+            manager.join(timeout_s)
         self._executor = self._thread_pool = self._warm = None
 
     # ------------------------------------------------------------------ jobs
