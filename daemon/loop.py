@@ -35,6 +35,7 @@ from daemon.outputs import Fanout
 from daemon.servo import ServoLaw
 from daemon.sources import simulated
 from daemon.status import LoopStatus, derive, invalid, status_text
+from daemon.targetlog import TargetLog
 from daemon.watchdog import DeadlineWatchdog
 
 if TYPE_CHECKING:
@@ -93,6 +94,7 @@ class RealTimeLoop:
         if control.acquisitions is None:
             control.acquisitions = self.acquisitions
         self.auto = AutoAcquirer(pipeline, self.acquisitions)
+        self.target_log = TargetLog()  # a line when a target is lost and tracked again
         self.journal = Journal(control)  # what a replay of a recording needs to know
         control.journal = self.journal
         self.acquisitions.on_event = self.auto.on_event = self.journal.note
@@ -201,6 +203,7 @@ class RealTimeLoop:
             self.pipeline.defer_reacquire = not in_loop
         try:
             targets = tuple(self.pipeline.process(frame, self._budget_for(frame)))
+            self.target_log.note(targets)
             if not in_loop:
                 self.acquisitions.reacquire(frame.image)
             return targets, ""

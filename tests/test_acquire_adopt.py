@@ -1,14 +1,17 @@
 """An acquisition in two steps: the pure compute (a worker's) and the adopt (the loop's).
 
 The worker sees the other targets as of when the job was made; the adopt step re-checks
-overlap with the targets as they are now, so a region taken meanwhile is refused.
+overlap with the targets as they are now, so a region taken meanwhile is refused; a region
+found frames before it is adopted is followed to where the target is then.
 """
 
 from __future__ import annotations
 
+import math
 import pickle
 
 import numpy as np
+import pytest
 
 from daemon.config import settings_from_dict
 from daemon.drivers.phantom import render
@@ -76,3 +79,40 @@ def _frame(img):
     from daemon.frames import Frame
 
     return Frame(image=img, seq=0, t_capture_s=0.0)
+
+
+@pytest.mark.parametrize("lag_frames", [0, 4, 8, 12])
+def test_a_result_adopted_frames_later_follows_the_target_there(lag_frames: int) -> None:
+    """The worker's answer comes frames after the job's frame (5-15 on a loaded machine):
+    the lateral phantom's target, 2.5-3.5 px a frame there, is 10-40 px from the region
+    found. Followed to the frame it is adopted on, it is tracked and valid from its first
+    frame, on the truth (before, beyond ~8 frames, the refinement grew into it from one
+    side, was taken for a spill and lost, and the loop of late re-acquisitions went on)."""
+    first = 30  # mid-sweep: the target moves fastest
+    img, truth = render("lateral", first, 1)
+    p = _pipeline()
+    job = p.seed_job(img, (truth[0].cx_px, truth[0].cy_px), 0)
+    out = compute_acquisition(job)
+    later, now = render("lateral", first + lag_frames, 1)
+    moved_px = abs(now[0].cx_px - truth[0].cx_px)
+    assert moved_px >= 2.5 * lag_frames  # the case is what it says
+    assert p.adopt(job, out).reason == "acquired"
+    for k in range(3):
+        im, tr = render("lateral", first + lag_frames + k, 1)
+        f = p.process(_frame(im if k else later))[0]
+        assert f.valid, (k, f.status, f.reason)
+        assert math.hypot(f.cx_px - tr[0].cx_px, f.cy_px - tr[0].cy_px) < 1.5, (k, f)
+
+
+def test_following_a_region_into_frames_it_is_not_in_gives_nothing() -> None:
+    from daemon.tracker.follow import displacement_px
+
+    img, truth = render("lateral", 30, 1)
+    t = truth[0]
+    u = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+    points = np.stack([t.cx_px + t.a_px * np.cos(u), t.cy_px + t.b_px * np.sin(u)], 1)
+    assert displacement_px(img, img, points, 40.0) == (0.0, 0.0)
+    flat = np.full_like(img, 128)
+    assert displacement_px(img, flat, points, 40.0) is None  # nothing correlates
+    noise = np.random.default_rng(3).integers(0, 256, img.shape, dtype=np.uint8)
+    assert displacement_px(img, noise, points, 40.0) is None

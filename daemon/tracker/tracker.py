@@ -45,6 +45,7 @@ from daemon.tracker.evolve import (
     geometry,
     operators,
 )
+from daemon.tracker.follow import displacement_px
 from daemon.tracker.moments import (
     ShapeFeatures,
     features,
@@ -80,6 +81,9 @@ PULL_LATCH_PX = 1.0  # a centroid miss toward the unsupported arc that keeps the
 PULL_RELEASE_PX = 1.0  # back this near the trusted trail: the latch is let go
 PULL_MAX_MISS = 0.1  # a miss beyond this part of sqrt(area) is motion, not a pull
 GRAIN_EVERY_FRAMES = 25  # the speckle grain is measured again after this many frames
+# how far (px, each way) an adopted region is looked for on the frame it is adopted on: 15
+# frames of a target at 4 px a frame
+FOLLOW_SEARCH_PX = 60.0
 PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
@@ -157,6 +161,9 @@ class _Target:
     # centre (px) and contour points of the last valid frame; None before the first
     trusted: tuple[float, float, np.ndarray] | None = None
     latch: PullLatch | None = None  # pulled toward the unsupported arc (see quality.py)
+    # the frame an adopted acquisition was found on, until the target's first frame (its
+    # contour is followed from there to that frame: ``follow``)
+    found_on: np.ndarray | None = None
 
 
 @dataclass(slots=True)
@@ -445,6 +452,7 @@ class MultiTracker:
                 )
         self._start(tid, acq.q)
         self._targets[tid].seeded = True
+        self._targets[tid].found_on = job.frame
         return tid, acq
 
     def _adopt_reacquired(
@@ -472,7 +480,7 @@ class MultiTracker:
         q = acq.q
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
-        t.seeded, t.rise_ref = True, None
+        t.seeded, t.rise_ref, t.found_on = True, None, job.frame
         t.geom = geometry(q, self._ops)
         return tid, acq
 
@@ -586,6 +594,17 @@ class MultiTracker:
             if px != m.cx_px or py != m.cy_px or ratio != 1.0:
                 q = moved(q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
                 geom = geometry(q, self._ops)
+        if t.found_on is not None:
+            # found on an earlier frame (the worker's result comes frames later): start
+            # where the region is now
+            if t.found_on is not frame and t.found_on.shape == frame.shape:
+                shift = displacement_px(t.found_on, frame, geom.points,
+                                        FOLLOW_SEARCH_PX)
+                if shift is not None and math.hypot(*shift) >= 1.0:
+                    q = moved(q, px, py, shift[0], shift[1], 1.0)
+                    geom = geometry(q, self._ops)
+                    px, py = px + shift[0], py + shift[1]
+            t.found_on = None
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
