@@ -211,3 +211,16 @@ def test_acquisition_parts_a_neighbour_the_first_erosion_left_joined() -> None:
              if o.target_id == res.target_id)
     assert abs(f.area_px / area - 1.0) < 0.15, (f.area_px, area)
     assert math.hypot(f.cx_px - cx, f.cy_px - cy) < 3.0, (f.cx_px, f.cy_px, cx, cy)
+
+
+def test_a_slow_creep_into_a_larger_neighbour_is_not_valid() -> None:
+    """sample01's target with a 45 px dark disc overlapping it by 8 px below: the contour
+    creeps into the disc 0.1-0.8 px a frame, which the prediction follows and which never
+    pulls it by a pixel at once (before, 18 frames were valid 3.2-3.7 px off; the drift from
+    the far side since the touch began sees it), while its first frames are valid."""
+    if not SAMPLES.is_dir():
+        pytest.skip(f"shared sample data not found at {SAMPLES}")
+    r = track("creep", neighbour_frames("sample01_irregular", 0, "below", 8, 45.0))
+    assert r.acquired, r.reason
+    assert r.wrong_valid == 0, summary(r)
+    assert r.valid[:5].all(), summary(r)

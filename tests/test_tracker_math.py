@@ -303,3 +303,30 @@ def test_quality_falls_with_the_pull_toward_the_unsupported_arc() -> None:
     assert quality(replace(good, pull_px=PULL_FULL_PX)) == 1.0
     assert quality(replace(good, pull_px=PULL_NONE_PX)) == 0.0
     assert 0.0 < quality(replace(good, pull_px=0.5 * (PULL_FULL_PX + PULL_NONE_PX))) < 1.0
+
+
+def test_touch_drift_sees_a_creep_into_the_neighbour_not_a_move() -> None:
+    """Against the contour when the neighbour began to touch (below): the whole target moved
+    down by 6 px has not drifted; its lower part bulged into the neighbour has."""
+    from daemon.tracker.quality import touch_drift_px
+
+    pts0, _ = _circle(100.0, 100.0, 30.0)
+    ref = (100.0, 100.0, pts0)
+    below = (0.0, 1.0, 1.0)
+    assert touch_drift_px(ref, 100.0, 106.0, pts0 + (0.0, 6.0), below) < 1e-6
+    bulged = pts0.copy()
+    bulged[:, 1] = np.where(pts0[:, 1] > 100.0, 100.0 + 1.2 * (pts0[:, 1] - 100.0), pts0[:, 1])
+    cx, cy = features_of_polygon(bulged)
+    assert touch_drift_px(ref, cx, cy, bulged, below) > 1.0
+    assert touch_drift_px(ref, cx, cy, bulged, (0.0, 1.0, 0.5)) == pytest.approx(
+        0.5 * touch_drift_px(ref, cx, cy, bulged, below))  # weighted by how it gathers
+    assert touch_drift_px(None, cx, cy, bulged, below) == 0.0  # nothing touches
+    assert touch_drift_px(ref, cx, cy, bulged, (0.0, 0.0, 0.0)) == 0.0  # no arc without edge
+
+
+def test_quality_falls_with_the_drift_since_the_touch_as_with_the_pull() -> None:
+    from daemon.tracker.quality import PULL_FULL_PX, PULL_NONE_PX, Evidence, quality
+
+    good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
+    assert quality(replace(good, touch_drift_px=PULL_FULL_PX)) == 1.0
+    assert quality(replace(good, touch_drift_px=PULL_NONE_PX)) == 0.0

@@ -23,6 +23,9 @@ dark neighbour, converges too). What does:
   follows the contour after the first frame. On the first frame after acquisition the
   reference is the region as found, grown evenly to the refined contour (the tracker loses
   a target still pulled after PULL_LATCH_FRAMES frames, and acquires it again);
+- the drift since a neighbour began to touch (``touch_drift_px``): a contour creeping into
+  it a little every frame, which the prediction follows and the pull never shows, moves its
+  centroid away from the far side of the arc without an edge; judged like the pull;
 - no edge at either end of an axis (``opposed_gap``): a target pressed between two dark
   neighbours, or along a neighbour's length, has nothing to hold its contour from sliding
   along that axis, and the prediction follows the slide;
@@ -152,6 +155,35 @@ def reach_from_far_side(
     return cx_px * ux + cy_px * uy - float(np.min(points @ np.array([ux, uy])))
 
 
+def reach_from_far_arc(
+    cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float
+) -> float:
+    """As ``reach_from_far_side``, from the mean of the farthest sixteenth of the points the
+    other way: an arc, not the one point the speckle moves most."""
+    proj = points @ np.array([ux, uy])
+    k = max(3, proj.shape[0] // 16)
+    return cx_px * ux + cy_px * uy - float(np.partition(proj, k)[:k].mean())
+
+
+def touch_drift_px(
+    ref: tuple[float, float, np.ndarray] | None, cx_px: float, cy_px: float,
+    points: np.ndarray, gap: tuple[float, float, float],
+) -> float:
+    """How much farther (px) the centroid lies from the far side of the unsupported arc than
+    in ``ref`` (centre and points when a neighbour began to touch), along that arc's
+    direction now (``gap_direction``) and weighted by how much it gathers on one side. The
+    target's own motion moves the far side with it; a contour creeping into the neighbour a
+    little every frame moves its centroid away from it, which the prediction follows and the
+    pull latch, set off by a pull larger than the speckle's, does not see."""
+    ux, uy, gathered = gap
+    if ref is None or gathered <= 0.0:
+        return 0.0
+    cx0, cy0, pts0 = ref
+    drift = reach_from_far_arc(cx_px, cy_px, points, ux, uy) - reach_from_far_arc(
+        cx0, cy0, pts0, ux, uy)
+    return max(drift, 0.0) * gathered
+
+
 @dataclass(slots=True)
 class PullLatch:
     """Kept from the frame a contour's centroid was pulled toward its unsupported arc until
@@ -191,6 +223,8 @@ class Evidence:
     pull_px: float = 0.0  # centroid miss toward the unsupported arc (pull_toward_gap)
     opposed: float = 0.0  # unsupported share of an axis' two ends, the smaller (opposed_gap)
     grain_px: float = math.nan  # speckle grain around the target (speckle_grain_px; NaN: unknown)
+    # centroid drift away from the unsupported arc's far side since the touch began (px)
+    touch_drift_px: float = 0.0
 
 
 def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
@@ -270,7 +304,7 @@ def quality(e: Evidence) -> float:
     f_touch = _ramp(max(e.touch_growth, 1.0 / max(e.touch_growth, 1e-9)), 1.07, 1.03)
     # the centroid drawn toward the arc with no edge across it: the contour slid into the
     # neighbour there (a 3 px error is a third of that arc's shift on a centroid)
-    f_pull = _ramp(e.pull_px, PULL_NONE_PX, PULL_FULL_PX)
+    f_pull = _ramp(max(e.pull_px, e.touch_drift_px), PULL_NONE_PX, PULL_FULL_PX)
     # no edge at either end of an axis: nothing holds the contour from sliding along it
     f_opposed = _ramp(e.opposed, OPPOSED_NONE, OPPOSED_FULL)
     return (f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull

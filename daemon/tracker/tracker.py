@@ -69,6 +69,7 @@ from daemon.tracker.quality import (
     quality,
     reach_from_far_side,
     speckle_grain_px,
+    touch_drift_px,
 )
 
 SIZE_REFUSED = "re-acquired region"
@@ -147,6 +148,8 @@ class _Target:
     seeded: bool = False  # acquired from the image (its contour lies on the edges already)
     rise_ref: np.ndarray | None = None  # per-point contrast in the last valid frame
     touch_area: float = 0.0  # area when a neighbour began to touch (anchored points); 0: none
+    # centre (px) and contour points when it began (the last valid frame's); None: none
+    touch_ref: tuple[float, float, np.ndarray] | None = None
     untouched: int = 0  # frames since anchored points were last seen
     grain_px: float = math.nan  # speckle grain around the target (quality.speckle_grain_px)
     grain_age: int = 0  # frames since it was measured
@@ -745,9 +748,11 @@ class MultiTracker:
         # ... and back at that area: a contour that swallowed the neighbour whole has no
         # anchored points left, but stays that much larger
         if t.untouched > TOUCH_RELEASE_FRAMES and f.area <= 1.03 * t.touch_area:
-            t.touch_area = 0.0
+            t.touch_area, t.touch_ref = 0.0, None
         elif touching and t.touch_area <= 0.0:
-            t.touch_area = t.size_ref if t.size_ref > 0 and not fresh else f.area
+            known = t.size_ref > 0 and not fresh and t.trusted is not None
+            t.touch_area = t.size_ref if known else f.area
+            t.touch_ref = t.trusted if known else (f.cx, f.cy, geom.points)
         # the centroid's miss: of the prediction, or on the first frame of the region as found
         miss = (f.cx - px, f.cy - py) if placed is None else (f.cx - placed[0], f.cy - placed[1])
         qual = quality(
@@ -766,6 +771,7 @@ class MultiTracker:
                 cnr=contrast / max(noise, 1e-9),
                 size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
                 pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
+                touch_drift_px=touch_drift_px(t.touch_ref, f.cx, f.cy, geom.points, gap),
                 opposed=opposed,
                 grain_px=self._grain_px(t, fresh, frame, field, geom.points),
             )
