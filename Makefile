@@ -29,7 +29,7 @@ run: $(STAMP)
 
 # unit and integration tests (tests/conftest.py marks each); `pytest -m unit` runs the quick half
 test: $(TESTSTAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 lint: $(TESTSTAMP)
 	$(VENV)/bin/ruff check .
