@@ -81,13 +81,17 @@ def _frame(img):
     return Frame(image=img, seq=0, t_capture_s=0.0)
 
 
+@pytest.mark.parametrize("stepped", [False, True])
 @pytest.mark.parametrize("lag_frames", [0, 4, 8, 12])
-def test_a_result_adopted_frames_later_follows_the_target_there(lag_frames: int) -> None:
+def test_a_result_adopted_frames_later_follows_the_target_there(lag_frames: int,
+                                                                stepped: bool) -> None:
     """The worker's answer comes frames after the job's frame (5-15 on a loaded machine):
     the lateral phantom's target, 2.5-3.5 px a frame there, is 10-40 px from the region
     found. Followed to the frame it is adopted on, it is tracked and valid from its first
     frame, on the truth (before, beyond ~8 frames, the refinement grew into it from one
-    side, was taken for a spill and lost, and the loop of late re-acquisitions went on)."""
+    side, was taken for a spill and lost, and the loop of late re-acquisitions went on).
+Stepped: the frames in between went through the tracker, which counts them (its search
+reaches 12 px a frame of that lag); not: it did not see them (no target yet), 60 px."""
     first = 30  # mid-sweep: the target moves fastest
     img, truth = render("lateral", first, 1)
     p = _pipeline()
@@ -96,6 +100,9 @@ def test_a_result_adopted_frames_later_follows_the_target_there(lag_frames: int)
     later, now = render("lateral", first + lag_frames, 1)
     moved_px = abs(now[0].cx_px - truth[0].cx_px)
     assert moved_px >= 2.5 * lag_frames  # the case is what it says
+    if stepped:  # the tracker stepped through the frames meanwhile (a lost target's case)
+        for k in range(1, lag_frames):
+            p.process(_frame(render("lateral", first + k, 1)[0]))
     assert p.adopt(job, out).reason == "acquired"
     for k in range(3):
         im, tr = render("lateral", first + lag_frames + k, 1)

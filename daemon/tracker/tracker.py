@@ -82,8 +82,9 @@ PULL_LATCH_PX = 1.0  # a centroid miss toward the unsupported arc that keeps the
 PULL_RELEASE_PX = 1.0  # back this near the trusted trail: the latch is let go
 PULL_MAX_MISS = 0.1  # a miss beyond this part of sqrt(area) is motion, not a pull
 GRAIN_EVERY_FRAMES = 25  # the speckle grain is measured again after this many frames
-# how far (px, each way) an adopted region is looked for on the frame it is adopted on: 15
-# frames of a target at 4 px a frame
+# how far (px, each way) an adopted region is looked for on the frame it is adopted on: up
+# to 12 px a frame since its job's frame, and 60 px at most (15 frames at 4 px a frame)
+FOLLOW_PX_PER_FRAME = 12.0
 FOLLOW_SEARCH_PX = 60.0
 PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
 STATUS_TRACKING = "tracking"
@@ -167,6 +168,7 @@ class _Target:
     # the frame an adopted acquisition was found on, until the target's first frame (its
     # contour is followed from there to that frame: ``follow``)
     found_on: np.ndarray | None = None
+    found_steps: int = 0  # the tracker's steps when that job was made
 
 
 @dataclass(slots=True)
@@ -256,6 +258,7 @@ class AcquireJob:
     others: tuple[np.ndarray, ...]  # the other targets' descriptors when the job was made
     window: tuple[int, int, int, int] | None = None
     roi: np.ndarray | None = None
+    steps: int = 0  # frames the tracker had stepped through when the job was made
 
 
 @dataclass(frozen=True, slots=True)
@@ -349,6 +352,8 @@ class MultiTracker:
         # True: a lost target is not re-acquired inside ``step``; its id goes into
         # ``reacquire_wanted`` and the caller runs ``reacquire_job`` elsewhere, then ``adopt``
         self.defer_reacquire = False
+        self._steps = 0  # frames stepped through (an adopted job's age is counted in them)
+        self._last_frame: np.ndarray | None = None  # the last one
         self.reacquire_wanted: set[int] = set()
 
     # ------------------------------------------------------------------ state
@@ -418,7 +423,8 @@ class MultiTracker:
         """The acquisition at a seed as a job for ``compute_acquisition`` (then ``adopt``)."""
         check_frame(frame)
         tid = self._free_id() if target_id is None else target_id
-        return AcquireJob(self.params, frame, seed_xy, target_id, self._others(tid))
+        return AcquireJob(self.params, frame, seed_xy, target_id, self._others(tid),
+                          steps=self._steps)
 
     def reacquire_job(self, target_id: int, frame: np.ndarray) -> AcquireJob | None:
         """The re-acquisition of a lost target as a job: the search radius plus the target's
@@ -433,7 +439,7 @@ class MultiTracker:
         x0, y0 = max(int(cx) - half, 0), max(int(cy) - half, 0)
         x1, y1 = min(int(cx) + half + 1, w), min(int(cy) + half + 1, h)
         return AcquireJob(self.params, frame, (cx, cy), target_id, self._others(target_id),
-                          (x0, y0, x1, y1), self.roi(frame))
+                          (x0, y0, x1, y1), self.roi(frame), steps=self._steps)
 
     def adopt(self, job: AcquireJob, out: AcquireOutcome) -> tuple[int | None, Acquisition]:
         """Apply a computed acquisition (cheap). The other targets may have moved or been
@@ -455,7 +461,7 @@ class MultiTracker:
                 )
         self._start(tid, acq.q)
         self._targets[tid].seeded = True
-        self._targets[tid].found_on = job.frame
+        self._targets[tid].found_on, self._targets[tid].found_steps = job.frame, job.steps
         return tid, acq
 
     def _adopt_reacquired(
@@ -483,7 +489,7 @@ class MultiTracker:
         q = acq.q
         f = features(q)
         t.q, t.area, t.fresh, t.status, t.unconverged = q, f.area, True, STATUS_ACQUIRING, 0
-        t.seeded, t.rise_ref, t.found_on = True, None, job.frame
+        t.seeded, t.rise_ref, t.found_on, t.found_steps = True, None, job.frame, job.steps
         t.geom = geometry(q, self._ops)
         return tid, acq
 
@@ -524,6 +530,7 @@ class MultiTracker:
         iterations in all (``stop = "budget"``) instead of at the deadline, as a live run's
         budget cut them: a replay of a recording gives the same contours."""
         check_frame(frame)
+        self._steps += 1
         self.timings = Timings()
         roi = self.roi(frame)
         out = []
@@ -536,6 +543,7 @@ class MultiTracker:
                 now = time.perf_counter()
                 dl = now + (deadline_s - now) / (n - i)
             out.append(self._step_one(self._targets[tid], frame, roi, dl, limit))
+        self._last_frame = frame
         return out
 
     def _window(
@@ -598,11 +606,16 @@ class MultiTracker:
                 q = moved(q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
                 geom = geometry(q, self._ops)
         if t.found_on is not None:
-            # found on an earlier frame (the worker's result comes frames later): start
-            # where the region is now
-            if t.found_on is not frame and t.found_on.shape == frame.shape:
+            # found frames before this one (the worker's result comes frames later): start
+            # where the region is now; a frame after (an acquisition in the step before, or
+            # a seed on the frame before) the first refinement's wider window catches it
+            lag = self._steps - t.found_steps  # 1: no frame stepped through since
+            if lag == 1 and t.found_on is not self._last_frame:
+                lag = 0  # nor was its own (no target while it ran): how many, unknown
+            if lag != 1 and t.found_on is not frame and t.found_on.shape == frame.shape:
+                reach = FOLLOW_SEARCH_PX if lag == 0 else FOLLOW_PX_PER_FRAME * lag
                 shift = displacement_px(t.found_on, frame, geom.points,
-                                        FOLLOW_SEARCH_PX)
+                                        min(reach, FOLLOW_SEARCH_PX))
                 if shift is not None and math.hypot(*shift) >= 1.0:
                     q = moved(q, px, py, shift[0], shift[1], 1.0)
                     geom = geometry(q, self._ops)
