@@ -180,6 +180,9 @@ SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
 SPLIT_ROUNDS = 3  # neighbours parted off one after another at most
+# a region whose centroid is this part of its equivalent radius from the seed (taken for the
+# target's centre) may hold a neighbour on one side (part_at_an_off_centre_seed)
+SEED_OFFSET_MAX = 0.15
 
 
 def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
@@ -198,7 +201,8 @@ def _inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int
 
 
 def _cores(
-    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float
+    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float,
+    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
 ) -> tuple[int, np.ndarray, int] | None:
     """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
     radius up to ``max_fraction``, that parts it in two or more: (count + 1, labels, the
@@ -219,7 +223,7 @@ def _cores(
             # speckle bump on the boundary): the others' pixels go to the nearest that counts
             # nor a core that barely clears the erosion (a bump on an elongated target's
             # ridge, whose height is the thresholded boundary's roughness)
-            least = max(SPLIT_MIN_PEAK * r_in, rho + SPLIT_MIN_DEPTH_PX)
+            least = max(SPLIT_MIN_PEAK * r_in, rho + min_depth_px)
             for j in range(1, n):
                 if j != k and float(dist[labels == j].max()) < least:
                     labels[labels == j] = 0
@@ -242,7 +246,8 @@ def _sealed(
 
 
 def split_at_seed(
-    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None,
+    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
 ) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
     region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
@@ -250,7 +255,8 @@ def split_at_seed(
     the waist; the part whose core is nearest the seed is kept."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = _inscribed_radius(dist, x, y)
-    found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
+    found = _cores(dist, r_in, cx, cy, fraction,
+                   fraction if max_fraction is None else max_fraction, min_depth_px)
     if found is None:
         return region  # one core at every depth: nothing to part
     n, labels, k = found
@@ -266,6 +272,39 @@ def split_at_seed(
     # neighbour larger than the target (its core is the deepest of the union)
     mine = int(owner[y, x]) if region[y, x] else 0
     return ((owner == (mine or k)) & (region > 0)).astype(np.uint8)
+
+
+def _centroid_area(mask: np.ndarray) -> tuple[float, float, float]:
+    m = cv2.moments(mask, True)
+    area = float(m["m00"])
+    if area <= 0.0:
+        return math.nan, math.nan, 0.0
+    return float(m["m10"]) / area, float(m["m01"]) / area, area
+
+
+def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray:
+    """The seed's part of ``region`` when the seed, put at the target's centre, lies far
+    from the region's (SEED_OFFSET_MAX of its equivalent radius): a neighbour merged on one
+    side across a waist hardly narrower than itself (a 20 px disc overlapping a 40 px target
+    by 8-12 px: its core clears the erosion by under a pixel, which a lobed target's ridge
+    does too, so the erosion alone keeps them joined). Parted as ``split_at_seed`` does, at
+    the shallowest depth whose seed's part keeps half the area or more and has its centroid
+    at least twice as near the seed; otherwise the region as it is."""
+    cx, cy, area = _centroid_area(region)
+    off = math.hypot(cx - x, cy - y)
+    if not off > SEED_OFFSET_MAX * math.sqrt(area / math.pi):
+        return region
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, _, _ = _inscribed_radius(dist, x, y)
+    for rho in range(max(int(SPLIT_FRACTION_MIN * r_in), 2), int(SPLIT_FRACTION_MAX * r_in) + 1):
+        f = (rho + 0.5) / r_in  # that one depth
+        part = split_at_seed(region, x, y, f, f, min_depth_px=0.0)
+        if part is region:
+            continue
+        px, py, part_area = _centroid_area(part)
+        if part_area >= 0.5 * area and math.hypot(px - x, py - y) <= 0.5 * off:
+            return part
+    return region
 
 
 # --------------------------------------------------------------------------- from a seed
@@ -285,8 +324,12 @@ def acquire_from_seed(
     pot: PotentialParams,
     params: AcquireParams,
     exclude: np.ndarray | None = None,
+    centred_seed: bool = False,
 ) -> Acquisition:
-    """A first contour around a seed inside the target (steps in the module docstring)."""
+    """A first contour around a seed inside the target (steps in the module docstring);
+    ``centred_seed``: the seed was put at the target's centre (an operator's, not a lost
+    target's last centre), which parts a region far off-centre of it
+    (``part_at_an_off_centre_seed``)."""
     x0, y0, x1, y1 = _seed_window(frame.shape, seed, params)
     sx, sy = int(round(seed[0])) - x0, int(round(seed[1])) - y0
     on = roi[y0:y1, x0:x1] > 0
@@ -322,8 +365,10 @@ def acquire_from_seed(
         sx, sy, seed_level = nx, ny, level
         at = (f"seed ({seed[0]:.0f}, {seed[1]:.0f}) is in plain speckle: the darkest spot "
               f"within {params.search_radius_px:g} px, at ({nx + x0}, {ny + y0}),")
+        centred = False  # the darkest spot is no target's centre
     else:
         at = f"the dark region at the seed ({seed[0]:.0f}, {seed[1]:.0f})"
+        centred = True
     level = seed_level + params.level_fraction * (float(surround) - seed_level)
     dark = ((g < level) & on).astype(np.uint8)
     if params.morph_radius_px > 0:
@@ -372,6 +417,8 @@ def acquire_from_seed(
         if part is parted:
             break
         parted = part
+    if centred and centred_seed:
+        parted = part_at_an_off_centre_seed(parted, sx - cx0, sy - cy0)
     if parted is not region:
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))
@@ -478,8 +525,10 @@ def acquire(
     pot: PotentialParams,
     params: AcquireParams,
     exclude: np.ndarray | None = None,
+    centred_seed: bool = False,
 ) -> Acquisition:
-    """A first contour from a seed point (or, with None, nearest the image-area centre).
+    """A first contour from a seed point (or, with None, nearest the image-area centre;
+    ``centred_seed``: see ``acquire_from_seed``).
 
     ``exclude`` (uint8 0/1) masks regions already tracked, so two targets never share one.
     """
@@ -494,7 +543,7 @@ def acquire(
             return Acquisition(
                 False, reason=f"seed ({seed[0]:.0f}, {seed[1]:.0f}) outside the frame"
             )
-        return acquire_from_seed(frame, roi, seed, pot, params, exclude)
+        return acquire_from_seed(frame, roi, seed, pot, params, exclude, centred_seed)
     ys, xs = np.nonzero(roi)
     found = _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
                              exclude)

@@ -289,7 +289,9 @@ def compute_acquisition(job: AcquireJob) -> AcquireOutcome:
     exclude = exclusion_mask(job.frame.shape, job.others)
     if job.window is None:
         roi = _area_of(job.frame, p)
-        acq = acquire(job.frame, roi, job.seed_xy, p.potential, p.acquire, exclude=exclude)
+        # a seed (not a lost target's window) is put at the target's centre
+        acq = acquire(job.frame, roi, job.seed_xy, p.potential, p.acquire, exclude=exclude,
+                      centred_seed=True)
         return AcquireOutcome(acq, roi, area_depth(roi))
     assert job.roi is not None and job.seed_xy is not None
     x0, y0, x1, y1 = job.window
