@@ -31,7 +31,10 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    which the level keeps only the darker speckle, only at shallow depths); each pixel goes
    to the nearest core, which cuts across the waist, and the part nearest the seed is
    eroded again (up to SPLIT_ROUNDS times: one neighbour parted off may leave another
-   joined across a wider waist); then a closing seals notches;
+   joined across a wider waist); a region whose centroid lies far from a seed put at the
+   target's centre is parted also where the neighbour's core clears the erosion by under a
+   pixel, if that brings the seed's part's centroid twice as near
+   (``part_at_an_off_centre_seed``); then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
