@@ -619,9 +619,12 @@ class MultiTracker:
                 shift = displacement_px(t.found_on, frame, geom.points,
                                         min(reach, FOLLOW_SEARCH_PX))
                 if shift is not None and math.hypot(*shift) >= 1.0:
-                    q = moved(q, px, py, shift[0], shift[1], 1.0)
-                    geom = geometry(q, self._ops)
-                    px, py = px + shift[0], py + shift[1]
+                    q_to = moved(q, px, py, shift[0], shift[1], 1.0)
+                    others = list(self._others(t.target_id))
+                    # not onto another target (a dark region much like it, within reach)
+                    if not others or overlap_fraction(q_to, others) <= MAX_ADOPT_OVERLAP:
+                        q, geom = q_to, geometry(q_to, self._ops)
+                        px, py = px + shift[0], py + shift[1]
             t.found_on = None
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
