@@ -148,21 +148,15 @@ def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
 
 
 def reach_from_far_side(
-    cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float
+    cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float, far_points: int = 1
 ) -> float:
     """How far (px) the centroid lies, along (ux, uy), from the contour's farthest point the
-    other way (the edge opposite the unsupported arc, where the contour holds)."""
-    return cx_px * ux + cy_px * uy - float(np.min(points @ np.array([ux, uy])))
-
-
-def reach_from_far_arc(
-    cx_px: float, cy_px: float, points: np.ndarray, ux: float, uy: float
-) -> float:
-    """As ``reach_from_far_side``, from the mean of the farthest sixteenth of the points the
-    other way: an arc, not the one point the speckle moves most."""
+    other way (the edge opposite the unsupported arc, where the contour holds), or from the
+    mean of its ``far_points`` farthest (an arc, not the one point the speckle moves most)."""
     proj = points @ np.array([ux, uy])
-    k = max(3, proj.shape[0] // 16)
-    return cx_px * ux + cy_px * uy - float(np.partition(proj, k)[:k].mean())
+    far = float(np.min(proj)) if far_points <= 1 else float(
+        np.partition(proj, far_points)[:far_points].mean())
+    return cx_px * ux + cy_px * uy - far
 
 
 def touch_drift_px(
@@ -179,8 +173,9 @@ def touch_drift_px(
     if ref is None or gathered <= 0.0:
         return 0.0
     cx0, cy0, pts0 = ref
-    drift = reach_from_far_arc(cx_px, cy_px, points, ux, uy) - reach_from_far_arc(
-        cx0, cy0, pts0, ux, uy)
+    k = max(3, points.shape[0] // 16)  # the far side: the farthest sixteenth of the points
+    drift = reach_from_far_side(cx_px, cy_px, points, ux, uy, k) - reach_from_far_side(
+        cx0, cy0, pts0, ux, uy, k)
     return max(drift, 0.0) * gathered
 
 
