@@ -262,7 +262,12 @@ def split_at_seed(
                    fraction if max_fraction is None else max_fraction, min_depth_px)
     if found is None:
         return region  # one core at every depth: nothing to part
-    n, labels, k = found
+    return _seed_part(region, x, y, *found)
+
+
+def _seed_part(region: np.ndarray, x: int, y: int, n: int, labels: np.ndarray, k: int
+               ) -> np.ndarray:
+    """The part of ``region`` nearer the seed's core than any other (``_cores``' labels)."""
     # each pixel of the region goes to the nearest core: the cut runs across the waist
     nearest = np.full(region.shape, np.inf, np.float32)
     owner = np.zeros(region.shape, np.int32)
@@ -298,12 +303,13 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
     if not off > SEED_OFFSET_MAX * math.sqrt(area / math.pi):
         return region
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
-    r_in, _, _ = _inscribed_radius(dist, x, y)
+    r_in, rx, ry = _inscribed_radius(dist, x, y)
     for rho in range(max(int(SPLIT_FRACTION_MIN * r_in), 2), int(SPLIT_FRACTION_MAX * r_in) + 1):
         f = (rho + 0.5) / r_in  # that one depth
-        part = split_at_seed(region, x, y, f, f, min_depth_px=0.0)
-        if part is region:
+        found = _cores(dist, r_in, rx, ry, f, f, min_depth_px=0.0)
+        if found is None:
             continue
+        part = _seed_part(region, x, y, *found)
         px, py, part_area = _centroid_area(part)
         if part_area >= 0.5 * area and math.hypot(px - x, py - y) <= 0.5 * off:
             return part
