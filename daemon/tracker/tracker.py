@@ -608,24 +608,12 @@ class MultiTracker:
                 q = moved(q, m.cx_px, m.cy_px, px - m.cx_px, py - m.cy_px, ratio)
                 geom = geometry(q, self._ops)
         if t.found_on is not None:
-            # found frames before this one (the worker's result comes frames later): start
-            # where the region is now; a frame after (an acquisition in the step before, or
-            # a seed on the frame before) the first refinement's wider window catches it
-            lag = self._steps - t.found_steps  # 1: no frame stepped through since
-            if lag == 1 and t.found_on is not self._last_frame:
-                lag = 0  # nor was its own (no target while it ran): how many, unknown
-            if lag != 1 and t.found_on is not frame and t.found_on.shape == frame.shape:
-                reach = FOLLOW_SEARCH_PX if lag == 0 else FOLLOW_PX_PER_FRAME * lag
-                shift = displacement_px(t.found_on, frame, geom.points,
-                                        min(reach, FOLLOW_SEARCH_PX))
-                if shift is not None and math.hypot(*shift) >= 1.0:
-                    q_to = moved(q, px, py, shift[0], shift[1], 1.0)
-                    others = list(self._others(t.target_id))
-                    # not onto another target (a dark region much like it, within reach)
-                    if not others or overlap_fraction(q_to, others) <= MAX_ADOPT_OVERLAP:
-                        q, geom = q_to, geometry(q_to, self._ops)
-                        px, py = px + shift[0], py + shift[1]
+            shift = self._followed(t, frame, q, geom.points)
             t.found_on = None
+            if shift is not None:
+                q = moved(q, px, py, shift[0], shift[1], 1.0)
+                geom = geometry(q, self._ops)
+                px, py = px + shift[0], py + shift[1]
         # a fresh contour (just acquired) gets a wider window and a few rounds, each with
         # the inside/outside levels re-measured on the contour of the round before
         rounds, grow = (p.acquire_rounds, 3) if t.fresh else (1, 1)
@@ -879,6 +867,31 @@ class MultiTracker:
         grow_px = np.einsum("ij,ij->i", geom.points - g0.points, g0.normals)
         pts = g0.points + float(np.median(grow_px[supported])) * g0.normals
         return fp.cx, fp.cy, pts
+
+    def _followed(self, t: _Target, frame: np.ndarray, q: np.ndarray, points: np.ndarray
+                  ) -> tuple[float, float] | None:
+        """Where the region adopted from an earlier frame (``found_on``: the worker's result
+        comes frames later) is on this one (``follow.displacement_px``): its shift, or None
+        to start where it is. A frame after (an acquisition in the step before, a seed on
+        the frame before) the first refinement's wider window catches it; a shift onto
+        another target (a dark region much like it, within reach) is not taken."""
+        found = t.found_on
+        assert found is not None
+        lag = self._steps - t.found_steps  # 1: no frame stepped through since
+        if lag == 1 and found is not self._last_frame:
+            lag = 0  # nor was its own (no target while it ran): how many, unknown
+        if lag == 1 or found is frame or found.shape != frame.shape:
+            return None
+        reach = FOLLOW_SEARCH_PX if lag == 0 else FOLLOW_PX_PER_FRAME * lag
+        shift = displacement_px(found, frame, points, min(reach, FOLLOW_SEARCH_PX))
+        if shift is None or math.hypot(*shift) < 1.0:
+            return None
+        others = list(self._others(t.target_id))
+        if others and overlap_fraction(moved(q, 0.0, 0.0, *shift, 1.0), others) > (
+            MAX_ADOPT_OVERLAP
+        ):
+            return None
+        return shift
 
     @staticmethod
     def _grain_px(
