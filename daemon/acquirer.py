@@ -243,22 +243,15 @@ class Acquisitions:
             self._thread_pool = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)
         return self._thread_pool
 
-    def close(self, timeout_s: float = 1.0) -> None:
+    def close(self) -> None:
         """Drop the pending jobs and stop the worker (a running job is not waited for)."""
         for p in self._pending:
             p.future.cancel()
         self._pending = []
         self._unsent = []
-        # the manager thread, taken before ``shutdown`` forgets it
-        manager = getattr(self._executor, "_executor_manager_thread", None)
         for pool in (self._executor, self._thread_pool):
-            if pool is not None:
+            if pool is not None:  # its end at the interpreter's exit: ``guard_exit_race``
                 pool.shutdown(wait=False, cancel_futures=True)
-        if manager is not None:
-            # let the pool end while the daemon ends its own work, not at the interpreter's
-            # exit (``guard_exit_race`` makes the two safe together); bounded, as a running
-            # job is not waited for
-            manager.join(timeout_s)
         self._executor = self._thread_pool = self._warm = None
 
     # ------------------------------------------------------------------ jobs

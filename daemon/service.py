@@ -189,7 +189,7 @@ class Service:
             self._trimmer.stop()
         if not self.feed.stop(1.0):
             log.warning("capture thread did not stop within 1 s")
-        self.acquisitions.close(1.0)
+        self.acquisitions.close()
         self.reloader.join(10.0)  # outputs it started are stopped with the others
         w = self.watchdog
         if self._started:
