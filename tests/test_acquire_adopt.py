@@ -12,6 +12,7 @@ import pickle
 
 import numpy as np
 import pytest
+from test_acquire import _discs_in_speckle
 
 from daemon.config import settings_from_dict
 from daemon.drivers.phantom import render
@@ -125,26 +126,13 @@ def test_following_a_region_into_frames_it_is_not_in_gives_nothing() -> None:
     assert displacement_px(img, noise, points, 40.0) is None
 
 
-def _speckle_with_discs(rng: np.random.Generator, discs: list[tuple[float, float, float]]
-                        ) -> np.ndarray:
-    """A log-compressed Rayleigh speckle frame (640x480) with discs 14 dB darker."""
-    import cv2
-
-    z = cv2.GaussianBlur(rng.rayleigh(1.0, (480, 640)).astype(np.float32), (0, 0), 1.2)
-    yy, xx = np.mgrid[0:480, 0:640]
-    for cx, cy, r in discs:
-        z[(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r] *= 0.2
-    return np.clip((20 * np.log10(z + 1e-3) + 30) * 255 / 45, 0, 255).astype(np.uint8)
-
-
 def test_a_late_region_is_not_followed_onto_another_target() -> None:
     """Two like dark discs 52 px apart; target 0 tracks the right one; a seed job for the
     left one is adopted six frames later, when the left disc has gone out of reach: the best
     match within reach is target 0's disc, and following there would track one disc twice
     (it did, valid, before the follow checked the other targets); the region stays put."""
-    rng = np.random.default_rng(5)
-    before = _speckle_with_discs(rng, [(220, 240, 22), (272, 240, 22)])
-    after = _speckle_with_discs(rng, [(220, 380, 22), (272, 240, 22)])
+    before = _discs_in_speckle([(220, 240, 22), (272, 240, 22)], seed=5)
+    after = _discs_in_speckle([(220, 380, 22), (272, 240, 22)], seed=6)
     p = _pipeline()
     assert p.acquire_seed(before, 272, 240).target_id == 0
     p.process(_frame(before))
