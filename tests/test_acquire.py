@@ -337,3 +337,35 @@ def test_a_neighbour_left_joined_after_another_was_parted_off_is_parted_too(
     f = features(acq.q)
     parted = abs(f.area / (math.pi * r * r) - 1.0) < 0.2 and math.hypot(f.cx - cx, f.cy - cy) < 3
     assert parted == (rounds > 1), (rounds, f.area, f.cx, f.cy)
+
+
+def _bar(image: np.ndarray, x0: float, x1: float, y: float, half_width: float) -> None:
+    """Darken a horizontal bar (grey 40) of the given half width in place."""
+    yy, xx = np.mgrid[0 : image.shape[0], 0 : image.shape[1]]
+    image[(xx >= x0) & (xx <= x1) & (np.abs(yy - y) <= half_width)] = 40
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_a_blob_joined_by_a_neck_is_cut_off(cut: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A target (r 30) joined by a neck 9 px wide to a dark blob (r 7) on its left: the
+    level's bridge through the speckle to a dark spot in a grey neighbour. The blob is too
+    small to count as a core (the erosion split keeps it) and the neck too wide for the
+    mask's opening; only the opening at the target's scale cuts it off, which leaves the
+    first contour on the target (kept, it draws the centroid 3 px toward the blob)."""
+    import daemon.tracker.acquire as acquire_module
+
+    if not cut:
+        monkeypatch.setattr(acquire_module, "NECK_FRACTION", 0.0)
+    cx, cy, r = 320.0, 230.0, 30.0
+    rng = np.random.default_rng(5)
+    img = 150.0 + 25.0 * rng.standard_normal((480, 640))
+    yy, xx = np.mgrid[0:480, 0:640]
+    img[np.hypot(xx - cx, yy - cy) <= r] = 40.0
+    img[np.hypot(xx - (cx - r - 20), yy - cy) <= 7] = 40.0
+    _bar(img, cx - r - 16, cx - r + 3, cy, 4.5)
+    image = np.clip(cv2.GaussianBlur(img, (0, 0), 1.5), 0, 255).astype(np.uint8)
+    acq = seed_acquire(image, cx, cy)
+    assert acq.ok, acq.reason
+    f = features(acq.q)
+    on_target = math.hypot(f.cx - cx, f.cy - cy) < 1.5 and abs(f.area / (math.pi * r * r) - 1) < 0.1
+    assert on_target == cut, (f.cx - cx, f.cy - cy, f.area / (math.pi * r * r))

@@ -34,7 +34,9 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    joined across a wider waist); a region whose centroid lies far from a seed put at the
    target's centre is parted also where the neighbour's core clears the erosion by under a
    pixel, if that brings the seed's part's centroid twice as near
-   (``part_at_an_off_centre_seed``); then a closing seals notches;
+   (``part_at_an_off_centre_seed``); opened at the target's scale (``without_appendages``:
+   a dark spot in a grey neighbour, joined by a neck of the level's speckle and too small to
+   count as a core, is cut off); then a closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;
@@ -183,6 +185,10 @@ SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
 SPLIT_ROUNDS = 3  # neighbours parted off one after another at most
+# an appendage joined to the target by a neck narrower than twice this part of its inscribed
+# radius is speckle bridged to a dark spot (in a grey neighbour, say), not the target
+NECK_FRACTION = 0.25
+NECK_KEEP_PX = 2  # the region's pixels this near the opened part are kept (its corners)
 # a region whose centroid is this part of its equivalent radius from the seed (taken for the
 # target's centre) may hold a neighbour on one side (part_at_an_off_centre_seed)
 SEED_OFFSET_MAX = 0.15
@@ -280,6 +286,33 @@ def _seed_part(region: np.ndarray, x: int, y: int, n: int, labels: np.ndarray, k
     # neighbour larger than the target (its core is the deepest of the union)
     mine = int(owner[y, x]) if region[y, x] else 0
     return ((owner == (mine or k)) & (region > 0)).astype(np.uint8)
+
+
+def without_appendages(region: np.ndarray, x: int, y: int) -> np.ndarray:
+    """``region`` (uint8 0/1) opened by a disk of NECK_FRACTION of its inscribed radius at
+    the seed, the part that holds the seed's inscribed circle: a blob joined to the target
+    by a thin neck (the level's bridge through the speckle to a dark spot in a grey
+    neighbour) is cut off, which the erosion split cannot do (the blob is too small to
+    count as a core); the target, whose boundary bends no tighter than that disk, keeps its
+    shape."""
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, cx, cy = _inscribed_radius(dist, x, y)
+    rho = NECK_FRACTION * r_in
+    if rho <= 1.0:
+        return region
+    core = (dist > rho).astype(np.uint8)
+    # the opening: every pixel within rho of the eroded region (the disks' union)
+    reach = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3)
+    opened = ((reach <= rho) & (region > 0)).astype(np.uint8)
+    n, labels = cv2.connectedComponents(opened, connectivity=8)
+    k = int(labels[cy, cx])
+    if k == 0:
+        return region  # the seed's circle is the whole region's width: nothing to open
+    # the seed's part, and the region's pixels within a pixel or two of it (the opening's
+    # corners), not the neck: left there, a stub draws the contour out along it
+    mine = (labels == k).astype(np.uint8)
+    near = cv2.dilate(mine, disk(NECK_KEEP_PX))
+    return (near & (labels == 0) & (region > 0)).astype(np.uint8) | mine
 
 
 def _centroid_area(mask: np.ndarray) -> tuple[float, float, float]:
@@ -428,6 +461,7 @@ def acquire_from_seed(
         parted = part
     if centred and centred_seed:
         parted = part_at_an_off_centre_seed(parted, sx - cx0, sy - cy0)
+    parted = without_appendages(parted, sx - cx0, sy - cy0)
     if parted is not region:
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))

@@ -927,6 +927,11 @@ class MultiTracker:
             t.latch, t.trusted = None, None
             if not fresh or placed is None:
                 return 0.0
+            # on the frame the region was found on nothing moved and nothing was predicted:
+            # a shift of the centroid toward the part without an edge is the refinement's
+            # slide, however spread that part is (valid first frames on the benches shift
+            # under 1.1 px; ones slid into a neighbour 2.5-3 px, which the spread halves)
+            now = max(mx_px * ux + my_px * uy, 0.0) if reach > 0.0 else 0.0
             if now > PULL_LATCH_PX:
                 cx0, cy0, pts0 = placed
                 t.trusted = placed
