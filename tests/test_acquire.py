@@ -369,3 +369,31 @@ def test_a_blob_joined_by_a_neck_is_cut_off(cut: bool, monkeypatch: pytest.Monke
     f = features(acq.q)
     on_target = math.hypot(f.cx - cx, f.cy - cy) < 1.5 and abs(f.area / (math.pi * r * r) - 1) < 0.1
     assert on_target == cut, (f.cx - cx, f.cy - cy, f.area / (math.pi * r * r))
+
+
+def _faint_disc(radius_px: float, grey: float, seed: int = 3) -> np.ndarray:
+    """Blurred speckle-like noise (grey 150, sd 25) with a disc of the same noise at a lower
+    mean (``grey``) at (320, 230): a target of low contrast, or a speckle-sized dark spot."""
+    rng = np.random.default_rng(seed)
+    img = 150.0 + 25.0 * rng.standard_normal((480, 640))
+    yy, xx = np.mgrid[0:480, 0:640]
+    inside = np.hypot(xx - 320, yy - 230) <= radius_px
+    img[inside] = grey + 25.0 * rng.standard_normal(np.count_nonzero(inside))
+    return np.clip(cv2.GaussianBlur(img, (0, 0), 1.5), 0, 255).astype(np.uint8)
+
+
+def test_the_contrast_a_region_needs_falls_with_its_size() -> None:
+    """A faint disc of radius 35 px (ring contrast 2.6 IQR) is a target; a spot of radius 5
+    px (3.0 IQR, 134 px: the size of a dark speckle spot) is not. The single threshold of 2.9
+    before took the spot and refused the disc."""
+    big = seed_acquire(_faint_disc(35.0, 143.0), 320.0, 230.0)
+    assert big.ok, big.reason
+    f = features(big.q)
+    assert math.hypot(f.cx - 320.0, f.cy - 230.0) < 2.0, (f.cx, f.cy)
+    assert abs(f.area / (math.pi * 35**2) - 1) < 0.2, f.area
+    assert 2.2 < big.contrast < 2.9, big.contrast
+    spot = seed_acquire(_faint_disc(5.0, 133.0), 320.0, 230.0)
+    assert not spot.ok
+    assert "plain speckle" in spot.reason, spot.reason
+    assert "a target of its size needs" in spot.reason, spot.reason
+    assert spot.contrast > 2.9, spot.contrast

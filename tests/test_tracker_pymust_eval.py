@@ -45,6 +45,10 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # acquired with the large one (41 px off, +250 %, valid)
     "14_nb_r4.5_n2x0.2R0": (math.inf, 3.0, 0.15, 0.9),
     "30_nb_r3_n4.5x0.05D0.6_n1.5x0.01U0.2": (math.inf, 3.0, 0.15, 0.0),
+    # a faint (x0.4, -8 dB) 4 mm target, its first two frames: its ring contrast (2.4 IQR) is
+    # below the 2.9 a single threshold asked of every region (refused before), above what
+    # a region of its size needs (acquire.region_contrast_for)
+    "46_faint_x0.4_r4_ramp7": (1.5, 1.5, 0.1, 1.0),
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}

@@ -96,7 +96,11 @@ class AcquireParams:
     max_radius_px: float = 100.0  # the largest target the window around a seed holds
     extra_sigma_px: float = 2.0  # smoothing beyond the tracker's, for the mask only
     min_seed_contrast: float = 1.6  # surround - seed level, in interquartile ranges of the mask
-    min_region_contrast: float = 2.9  # surround ring - region, likewise
+    # surround ring - region, likewise: at least this, and more for a smaller region (the
+    # speckle's error of a region's level falls with the square root of the grains it holds):
+    # min_region_contrast + region_contrast_px / sqrt(region's pixels) (region_contrast_for)
+    min_region_contrast: float = 2.0
+    region_contrast_px: float = 13.0
     split_fraction: float = 0.65  # of the inscribed radius: the disk that parts neighbours
     block_px: int = 48  # blocks of the window whose statistics give the surround
     level_fraction: float = 0.55  # the mask's level from the seed's (0) to the surround's (1)
@@ -349,6 +353,20 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
     return region
 
 
+def region_contrast_for(area_px: int, params: AcquireParams) -> float:
+    """The ring contrast (IQR) a region of ``area_px`` pixels needs to count as a target.
+
+    A spot of plain speckle dark enough to hold a seed reaches a contrast that falls with
+    its size, as the speckle's error of its level does (with the square root of the grains
+    in it): of 2340 seeds in plain speckle on 79 pymust sequences at 0.1 mm/px (five draws),
+    1838 gave a region; those of about 100 px reached 3.19, of 200-400 px 2.75, none was
+    over 700 px, and (contrast - 2) sqrt(area) reached 12.2. The targets measure 2.92 (radius 8 px,
+    x0.15: 13.6) to 7; the faintest (x0.4, -8 dB) 2.31-2.37 at 3800-5400 px (19-27). The
+    single threshold of 2.9 before let 17 of those speckle spots (all under 190 px) through
+    and refused the faint targets."""
+    return params.min_region_contrast + params.region_contrast_px / math.sqrt(max(area_px, 1))
+
+
 # --------------------------------------------------------------------------- from a seed
 def _seed_window(
     shape: tuple[int, int], seed: tuple[float, float], params: AcquireParams
@@ -466,10 +484,11 @@ def acquire_from_seed(
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))
     contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
-    if contrast < params.min_region_contrast:
+    needed = region_contrast_for(int(np.count_nonzero(region)), params)
+    if contrast < needed:
         return Acquisition(
             False, reason=f"{at} is only {contrast:.2f} interquartile ranges darker than its "
-            f"surroundings (a target needs {params.min_region_contrast:g}): plain speckle",
+            f"surroundings (a target of its size needs {needed:.2f}): plain speckle",
             contrast=contrast,
         )
     fit = contour_from_boundary(c.reshape(-1, 2) + (x0, y0), params)
