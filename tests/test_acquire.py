@@ -352,10 +352,10 @@ def test_a_blob_joined_by_a_neck_is_cut_off(cut: bool, monkeypatch: pytest.Monke
     small to count as a core (the erosion split keeps it) and the neck too wide for the
     mask's opening; only the opening at the target's scale cuts it off, which leaves the
     first contour on the target (kept, it draws the centroid 3 px toward the blob)."""
-    import daemon.tracker.acquire as acquire_module
+    import daemon.tracker.split as split_module
 
     if not cut:
-        monkeypatch.setattr(acquire_module, "NECK_FRACTION", 0.0)
+        monkeypatch.setattr(split_module, "NECK_FRACTION", 0.0)
     cx, cy, r = 320.0, 230.0, 30.0
     rng = np.random.default_rng(5)
     img = 150.0 + 25.0 * rng.standard_normal((480, 640))

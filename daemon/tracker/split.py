@@ -1,0 +1,171 @@
+"""Parting a dark region from what it was merged with: a touching or overlapping dark
+neighbour joined across a waist (the erosion split), one merged on one side of a seed put at
+the target's centre, and a dark spot joined by a thin neck of speckle (the opening at the
+target's scale). Each takes a region (uint8 0/1) and a seed inside it and gives the seed's
+part; ``acquire.acquire_from_seed`` says in which order (its docstring, step 4)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from daemon.tracker.potentials import disk
+
+# the erosions tried to part a merged neighbour from a bounded region (after the first at
+# ``split_fraction``), as fractions of the inscribed radius, shallowest first
+SPLIT_FRACTION_MIN = 0.2
+SPLIT_FRACTION_MAX = 0.9
+SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
+SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
+# an appendage joined to the target by a neck narrower than twice this part of its inscribed
+# radius is speckle bridged to a dark spot (in a grey neighbour, say), not the target
+NECK_FRACTION = 0.25
+NECK_KEEP_PX = 2  # the region's pixels this near the opened part are kept (its corners)
+# a region whose centroid is this part of its equivalent radius from the seed (taken for the
+# target's centre) may hold a neighbour on one side (part_at_an_off_centre_seed)
+SEED_OFFSET_MAX = 0.15
+
+
+def inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
+    """Climb the distance map from (x, y) to its local maximum: (radius, x, y)."""
+    h, w = dist.shape
+    for _ in range(8):
+        r = max(int(dist[y, x]), 1)
+        y0, y1, x0, x1 = max(y - r, 0), min(y + r + 1, h), max(x - r, 0), min(x + r + 1, w)
+        patch = dist[y0:y1, x0:x1]
+        k = int(np.argmax(patch))
+        ny, nx = y0 + k // patch.shape[1], x0 + k % patch.shape[1]
+        if dist[ny, nx] <= dist[y, x]:
+            break
+        x, y = nx, ny
+    return float(dist[y, x]), x, y
+
+
+def _cores(
+    dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float,
+    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
+) -> tuple[int, np.ndarray, int] | None:
+    """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
+    radius up to ``max_fraction``, that parts it in two or more: (count + 1, labels, the
+    seed's label), or None. One target, lobed or not, keeps one core at every depth (its
+    lobes are narrower than its body); a neighbour as large as the target merged with it
+    across a wide waist (overlapping discs) only parts once the erosion is deeper than that
+    waist's half width, which may be up to ~0.85 of the inscribed radius."""
+    # every whole pixel of depth: a neighbour's core stands only a little above the erosion
+    # that parts it from the target, over a pixel or two of depth
+    for rho in range(max(int(fraction * r_in), 2), int(max_fraction * r_in) + 1):
+        core = (dist > rho).astype(np.uint8)  # the erosion by a disk of radius rho
+        n, labels = cv2.connectedComponents(core, connectivity=8)
+        k = int(labels[cy, cx])
+        if k == 0:
+            return None
+        if n > 2:
+            # only cores of a blob comparable to the target's count (not a lobe's tip or a
+            # speckle bump on the boundary): the others' pixels go to the nearest that counts
+            # nor a core that barely clears the erosion (a bump on an elongated target's
+            # ridge, whose height is the thresholded boundary's roughness)
+            least = max(SPLIT_MIN_PEAK * r_in, rho + min_depth_px)
+            for j in range(1, n):
+                if j != k and float(dist[labels == j].max()) < least:
+                    labels[labels == j] = 0
+            kept = np.unique(labels)
+            if kept.size > 2:
+                return int(kept.max()) + 1, labels, k
+    return None
+
+
+def split_at_seed(
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None,
+    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
+) -> np.ndarray:
+    """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
+    region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
+    falls into cores, and each pixel goes to the nearest core, which parts the region across
+    the waist; the part whose core is nearest the seed is kept."""
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, cx, cy = inscribed_radius(dist, x, y)
+    found = _cores(dist, r_in, cx, cy, fraction,
+                   fraction if max_fraction is None else max_fraction, min_depth_px)
+    if found is None:
+        return region  # one core at every depth: nothing to part
+    return _seed_part(region, x, y, *found)
+
+
+def _seed_part(region: np.ndarray, x: int, y: int, n: int, labels: np.ndarray, k: int
+               ) -> np.ndarray:
+    """The part of ``region`` nearer the seed's core than any other (``_cores``' labels)."""
+    # each pixel of the region goes to the nearest core: the cut runs across the waist
+    nearest = np.full(region.shape, np.inf, np.float32)
+    owner = np.zeros(region.shape, np.int32)
+    for j in range(1, n):
+        d = cv2.distanceTransform((labels != j).astype(np.uint8), cv2.DIST_L2, 3)
+        closer = d < nearest
+        nearest[closer] = d[closer]
+        owner[closer] = j
+    # the seed's own part: the climb to the largest inscribed circle may have ended in a
+    # neighbour larger than the target (its core is the deepest of the union)
+    mine = int(owner[y, x]) if region[y, x] else 0
+    return ((owner == (mine or k)) & (region > 0)).astype(np.uint8)
+
+
+def without_appendages(region: np.ndarray, x: int, y: int) -> np.ndarray:
+    """``region`` (uint8 0/1) opened by a disk of NECK_FRACTION of its inscribed radius at
+    the seed, the part that holds the seed's inscribed circle: a blob joined to the target
+    by a thin neck (the level's bridge through the speckle to a dark spot in a grey
+    neighbour) is cut off, which the erosion split cannot do (the blob is too small to
+    count as a core); the target, whose boundary bends no tighter than that disk, keeps its
+    shape."""
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, cx, cy = inscribed_radius(dist, x, y)
+    rho = NECK_FRACTION * r_in
+    if rho <= 1.0:
+        return region
+    core = (dist > rho).astype(np.uint8)
+    # the opening: every pixel within rho of the eroded region (the disks' union)
+    reach = cv2.distanceTransform(1 - core, cv2.DIST_L2, 3)
+    opened = ((reach <= rho) & (region > 0)).astype(np.uint8)
+    n, labels = cv2.connectedComponents(opened, connectivity=8)
+    k = int(labels[cy, cx])
+    if k == 0:
+        return region  # the seed's circle is the whole region's width: nothing to open
+    # the seed's part, and the region's pixels within a pixel or two of it (the opening's
+    # corners), not the neck: left there, a stub draws the contour out along it
+    mine = (labels == k).astype(np.uint8)
+    near = cv2.dilate(mine, disk(NECK_KEEP_PX))
+    return (near & (labels == 0) & (region > 0)).astype(np.uint8) | mine
+
+
+def _centroid_area(mask: np.ndarray) -> tuple[float, float, float]:
+    m = cv2.moments(mask, True)
+    area = float(m["m00"])
+    if area <= 0.0:
+        return math.nan, math.nan, 0.0
+    return float(m["m10"]) / area, float(m["m01"]) / area, area
+
+
+def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray:
+    """The seed's part of ``region`` when the seed, put at the target's centre, lies far
+    from the region's (SEED_OFFSET_MAX of its equivalent radius): a neighbour merged on one
+    side across a waist hardly narrower than itself (a 20 px disc overlapping a 40 px target
+    by 8-12 px: its core clears the erosion by under a pixel, which a lobed target's ridge
+    does too, so the erosion alone keeps them joined). Parted as ``split_at_seed`` does, at
+    the shallowest depth whose seed's part keeps half the area or more and has its centroid
+    at least twice as near the seed; otherwise the region as it is."""
+    cx, cy, area = _centroid_area(region)
+    off = math.hypot(cx - x, cy - y)
+    if not off > SEED_OFFSET_MAX * math.sqrt(area / math.pi):
+        return region
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    r_in, rx, ry = inscribed_radius(dist, x, y)
+    for rho in range(max(int(SPLIT_FRACTION_MIN * r_in), 2), int(SPLIT_FRACTION_MAX * r_in) + 1):
+        f = (rho + 0.5) / r_in  # that one depth
+        found = _cores(dist, r_in, rx, ry, f, f, min_depth_px=0.0)
+        if found is None:
+            continue
+        part = _seed_part(region, x, y, *found)
+        px, py, part_area = _centroid_area(part)
+        if part_area >= 0.5 * area and math.hypot(px - x, py - y) <= 0.5 * off:
+            return part
+    return region
