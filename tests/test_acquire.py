@@ -276,6 +276,40 @@ def test_automatic_acquisition_takes_the_target_alone(sequence: str) -> None:
     check_first_contour(acq, truths[0], 1.5, 0.85, 1.1)
 
 
+def _speckle_frame(seed: int) -> np.ndarray:
+    """A 640x480 frame of blurred speckle-like noise with no target at all."""
+    rng = np.random.default_rng(seed)
+    img = 150.0 + 25.0 * rng.standard_normal((480, 640))
+    return np.clip(cv2.GaussianBlur(img, (0, 0), 1.5), 0, 255).astype(np.uint8)
+
+
+def _sample_without_targets(name: str) -> np.ndarray:
+    """A pymust sample's first frame with each target covered by the speckle 130 px beside
+    it: the scanner's speckle and layout, nothing dark in them."""
+    image, truth = first_sample_frame(name)
+    image = image.copy()
+    rec = truth["frames"][0]
+    for t in rec.get("targets", [rec["target"]]):
+        r, cx, cy = int(t["a"] + 25), int(t["cx"]), int(t["cy"])
+        sx = cx + 130 if cx < 300 else cx - 130
+        image[cy - r : cy + r, cx - r : cx + r] = image[cy - r : cy + r, sx - r : sx + r]
+    return image
+
+
+@pytest.mark.parametrize("frame", ["speckle_1", "speckle_2", "speckle_3", "sample01_irregular"])
+def test_automatic_acquisition_in_plain_speckle_finds_no_target(frame: str) -> None:
+    """Without a seed and with no target in the frame, the darkest regions are speckle spots:
+    each fails the contrast its size needs, and nothing is acquired (before, the darkest
+    class's region nearest the centre was taken whatever that check said)."""
+    if frame.startswith("speckle_"):
+        image = _speckle_frame(100 + int(frame[-1]))
+    else:
+        image = _sample_without_targets(frame)
+    acq = acquire(image, image_area(image, 4), None, PARAMS.potential, PARAMS.acquire)
+    assert not acq.ok, features(acq.q)
+    assert acq.reason, "a refusal says why"
+
+
 def test_image_area_of_an_odd_sized_frame() -> None:
     """Found at half resolution, the area still covers an odd-sized frame exactly."""
     image, _ = ph.render("scanner_sector", 0)

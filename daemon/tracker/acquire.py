@@ -2,8 +2,10 @@
 plausible region nearest the image centre), and the scanner's image area (``imagearea``).
 
 Without a seed: multi-level Otsu on the image area, the darkest class, its compact regions
-darker than their surroundings, the one nearest the image centre; then taken again as from a
-seed at its deepest inside point (below), which parts a neighbour the class joined to it.
+darker than their surroundings, nearest the image centre first; each taken again as from a
+seed at its deepest inside point (below), which parts a neighbour the class joined to it and
+checks its contrast (most of the darkest class of plain speckle is speckle spots); the first
+that passes is the target, none passing, no target.
 
 From a seed (thesis step 2, made automatic), in a window around it only:
 1. the filtered image (speckle filter, Gaussian) smoothed once more, so that a target of low
@@ -190,6 +192,8 @@ def contour_from_boundary(
 
 
 SPLIT_ROUNDS = 3  # neighbours parted off one after another at most
+AUTO_CANDIDATES = 6  # regions of the darkest class tried as seeds without one, nearest first
+AUTO_CONTRAST_PX = 16.0  # region_contrast_px for those (region_contrast_for)
 
 
 def _sealed(
@@ -204,8 +208,12 @@ def _sealed(
     return region, max(inside or cnts, key=cv2.contourArea)
 
 
-def region_contrast_for(area_px: int, params: AcquireParams) -> float:
-    """The ring contrast (IQR) a region of ``area_px`` pixels needs to count as a target.
+def region_contrast_for(area_px: int, params: AcquireParams, searched: bool = False) -> float:
+    """The ring contrast (IQR) a region of ``area_px`` pixels needs to count as a target;
+    ``searched``: without an operator's seed, where the darkest regions of a frame are tried
+    one after another (AUTO_CANDIDATES) and again on later frames while nothing is found,
+    each a chance for a speckle spot to pass: AUTO_CONTRAST_PX instead of
+    ``region_contrast_px`` (the least target measured needs 13.6, speckle spots 12.2).
 
     A spot of plain speckle dark enough to hold a seed reaches a contrast that falls with
     its size, as the speckle's error of its level does (with the square root of the grains
@@ -215,7 +223,8 @@ def region_contrast_for(area_px: int, params: AcquireParams) -> float:
     x0.15: 13.6) to 7; the faintest (x0.4, -8 dB) 2.31-2.37 at 3800-5400 px (19-27). The
     single threshold of 2.9 before let 17 of those speckle spots (all under 190 px) through
     and refused the faint targets."""
-    return params.min_region_contrast + params.region_contrast_px / math.sqrt(max(area_px, 1))
+    k = AUTO_CONTRAST_PX if searched else params.region_contrast_px
+    return params.min_region_contrast + k / math.sqrt(max(area_px, 1))
 
 
 # --------------------------------------------------------------------------- from a seed
@@ -236,11 +245,14 @@ def acquire_from_seed(
     params: AcquireParams,
     exclude: np.ndarray | None = None,
     centred_seed: bool = False,
+    searched: bool = False,
 ) -> Acquisition:
     """A first contour around a seed inside the target (steps in the module docstring);
     ``centred_seed``: the seed was put at the target's centre (an operator's, not a lost
     target's last centre), which parts a region far off-centre of it
-    (``part_at_an_off_centre_seed``)."""
+    (``part_at_an_off_centre_seed``); ``searched``: the seed is one of several regions
+    tried without an operator's seed, which asks more contrast of it
+    (``region_contrast_for``)."""
     x0, y0, x1, y1 = _seed_window(frame.shape, seed, params)
     sx, sy = int(round(seed[0])) - x0, int(round(seed[1])) - y0
     on = roi[y0:y1, x0:x1] > 0
@@ -335,7 +347,7 @@ def acquire_from_seed(
         region, c = _sealed(parted, on[crop], (cx0, cy0), (sx, sy))
         area = float(cv2.contourArea(c))
     contrast = _ring_contrast(g[crop], region, on[crop], spread)  # the pad holds the ring
-    needed = region_contrast_for(int(np.count_nonzero(region)), params)
+    needed = region_contrast_for(int(np.count_nonzero(region)), params, searched)
     if contrast < needed:
         return Acquisition(
             False, reason=f"{at} is only {contrast:.2f} interquartile ranges darker than its "
@@ -458,15 +470,23 @@ def acquire(
             )
         return acquire_from_seed(frame, roi, seed, pot, params, exclude, centred_seed)
     ys, xs = np.nonzero(roi)
-    found = _acquire_darkest(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
-                             exclude)
-    if not found.ok:
-        return found
-    # the region found, taken again from its inside point as from a seed: the local level,
-    # and a neighbour that the darkest class joined to it parted
-    x, y = _inside_point(found.q)
-    again = acquire_from_seed(frame, roi, (x, y), pot, params, exclude)
-    return again if again.ok else found
+    found, why = _dark_candidates(frame, roi, (float(xs.mean()), float(ys.mean())), pot, params,
+                                  exclude)
+    # each region found, nearest the centre first, taken again from its inside point as from
+    # a seed: the local level, a neighbour that the darkest class joined to it parted, and
+    # the checks a seed's region passes (its contrast for its size: most of the darkest
+    # class of plain speckle is speckle spots); the first that passes is the target
+    for c in found[:AUTO_CANDIDATES]:
+        fit = contour_from_boundary(c.reshape(-1, 2), params)
+        if fit is None:
+            why = "the region's boundary gives no simple contour"
+            continue
+        x, y = _inside_point(fit[0])
+        again = acquire_from_seed(frame, roi, (x, y), pot, params, exclude, searched=True)
+        if again.ok:
+            return again
+        why = again.reason
+    return Acquisition(False, reason=why)
 
 
 def _inside_point(q: np.ndarray) -> tuple[float, float]:
@@ -481,17 +501,17 @@ def _inside_point(q: np.ndarray) -> tuple[float, float]:
     return float(lo[0] + k % m.shape[1]), float(lo[1] + k // m.shape[1])
 
 
-def _acquire_darkest(
+def _dark_candidates(
     frame: np.ndarray,
     roi: np.ndarray,
     centre: tuple[float, float],
     pot: PotentialParams,
     params: AcquireParams,
     exclude: np.ndarray | None,
-) -> Acquisition:
+) -> tuple[list[np.ndarray], str]:
     """Multi-level Otsu on the image area, the darkest class, opened, its compact regions
-    darker than their surroundings; the one nearest ``centre``, cleaned (holes filled,
-    notches closed, outer boundary)."""
+    darker than their surroundings, cleaned (holes filled, notches closed, outer boundary,
+    frame px), nearest ``centre`` first; and why there is none."""
     g = smooth(frame, pot)
     g8 = np.clip(g, 0, 255).astype(np.uint8)
     cuts = multi_otsu_thresholds(g8[roi > 0], params.otsu_levels)
@@ -504,7 +524,8 @@ def _acquire_darkest(
     roi_area = float(np.count_nonzero(roi))
     q25, q75 = np.percentile(frame[roi > 0], [25, 75])  # the raw speckle's spread
     spread = max(float(q75 - q25), 1.0)
-    best, best_score, why = None, np.inf, "no dark region found"
+    found: list[tuple[float, np.ndarray]] = []
+    why = "no dark region found"
     for k in range(1, n):
         area = float(stats[k, cv2.CC_STAT_AREA])
         if area < params.min_area_px:
@@ -534,17 +555,9 @@ def _acquire_darkest(
             why = f"no region darker than its surroundings (contrast {contrast:.2f} IQR)"
             continue
         c = c + (sl[1].start, sl[0].start)
-        d = cv2.pointPolygonTest(c, centre, True)
-        score = max(-d, 0.0)
-        if score < best_score:
-            best, best_score = c, score
-    if best is None:
-        return Acquisition(False, reason=why)
-    fit = contour_from_boundary(best.reshape(-1, 2), params)
-    if fit is None:
-        return Acquisition(False, reason="the region's boundary gives no simple contour")
-    q, h_eff = fit
-    return Acquisition(True, q=q, area_px=float(cv2.contourArea(best)), harmonics=h_eff)
+        found.append((max(-cv2.pointPolygonTest(c, centre, True), 0.0), c))
+    found.sort(key=lambda sc: sc[0])
+    return [c for _, c in found], why
 
 
 # --------------------------------------------------------------------------- re-acquisition
