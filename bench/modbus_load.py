@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.daemon_proc import Daemon, fmt, read_feature_log, split_cores, write_config
+from daemon import registers as rm
 
 PHASE_S = float(os.environ.get("SONOTRACK_MODBUS_BENCH_S", "20"))
 WARMUP_S = 5.0
@@ -33,6 +34,14 @@ CLIENTS = 8
 RATE_HZ = 100.0
 ROUNDS = 5
 TARGET_P99_INCREASE = 0.20
+# the float block as two FC04 reads (start, count), each within the 125 registers a read may
+# take: status and targets 0-1, then targets 2-3 (up to the integer block)
+READS = (
+    (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE),
+    (rm.TARGET_BASE + 2 * rm.TARGET_STRIDE, 2 * rm.TARGET_STRIDE),
+)
+assert READS[1][0] + READS[1][1] == rm.INT_STATUS_BASE
+assert all(n <= rm.MAX_READ_COUNT for _, n in READS)
 
 
 class _Poller(threading.Thread):
@@ -47,10 +56,8 @@ class _Poller(threading.Thread):
     def run(self) -> None:
         from pymodbus.client import ModbusTcpClient
 
-        from daemon import registers as rm
-
-        first = (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE)
-        second = (first[0] + first[1], rm.READ_BLOCK_COUNT - first[0] - first[1])
+        first = READS[0]
+        second = READS[1]
         f = rm.BY_NAME
         c = ModbusTcpClient("127.0.0.1", port=self.port, timeout=2, retries=0)
         if not c.connect():
@@ -239,10 +246,11 @@ def _table(r: dict) -> str:
          f"{l['frames']} / {l['valid']}", f"{s['frames']} / {s['valid']}", ""),
     ]
     lines = [
-        f"## modbus: {CLIENTS} clients polling the whole block, sonotrackd on the phantom "
+        f"## modbus: {CLIENTS} clients polling the float block, sonotrackd on the phantom "
         f"at 25 fps ({r['phase_s']:g} s per phase)",
         "",
-        f"{where}; each poll is two FC04 reads (104 + 80 registers); load average "
+        f"{where}; each poll is two FC04 reads "
+        f"({READS[0][1]} + {READS[1][1]} registers); load average "
         f"{r['loadavg']:.2f} at the start (other work on the machine makes p99 noisy).",
         "",
         f"| measure | no clients | {CLIENTS} x {RATE_HZ:g} Hz | {CLIENTS} back to back | "

@@ -25,11 +25,13 @@ from test_modbus_peers import (
     truth_fv,
 )
 
+from bench.modbus_load import READS
 from daemon import registers as rm
 from daemon.features import FEATURE_FIELDS
 
-FIRST = (rm.STATUS_BASE, rm.TARGET_BASE + 2 * rm.TARGET_STRIDE - rm.STATUS_BASE)  # 16, 104
-SECOND = (FIRST[0] + FIRST[1], rm.INT_STATUS_BASE - FIRST[0] - FIRST[1])  # 120, 80 (targets 2, 3)
+# the float block in two reads, as `make bench`'s pollers read it (bench.modbus_load): status
+# and targets 0, 1 (16..119), then targets 2, 3 (120..199)
+FIRST, SECOND = READS
 
 
 def check_first(d: dict) -> int:
