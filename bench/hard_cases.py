@@ -165,7 +165,8 @@ NEIGHBOUR_RADIUS_PX = 30.0
 NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targets': -13..-14)
 # label -> (sample, target, side, overlap px, neighbour radius px, neighbour level dB): a disc
 # of 30 px as dark as the targets, a smaller one (20 px) than the targets (35-46 px)
-# overlapping by a little, and one darker than the targets (-20 dB); the wider grid (45 px
+# overlapping by a little, a small one (15 px) overlapping by two thirds of its radius (a
+# bump with no waist), and one darker than the targets (-20 dB); the wider grid (45 px
 # discs, grey ones, deeper overlaps) is bench.neighbour_variants
 SAMPLE_NEIGHBOUR_CASES = {
     f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, db)
@@ -174,6 +175,7 @@ SAMPLE_NEIGHBOUR_CASES = {
     for tag, r, db, overlaps in (
         ("", NEIGHBOUR_RADIUS_PX, NEIGHBOUR_DB, (0, 4, 8)),
         ("_r20", 20.0, NEIGHBOUR_DB, (2,)),
+        ("_r15", 15.0, NEIGHBOUR_DB, (10,)),
         ("_dark", NEIGHBOUR_RADIUS_PX, -20.0, (2,)),
     )
     for ov in overlaps

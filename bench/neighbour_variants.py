@@ -2,11 +2,11 @@
 it (``hard_cases.neighbour_frames``) over a grid of the disc's size, level and overlap, tracked
 from a seed at the truth's centre with no time budget.
 
-Grid: disc radius 20, 30 and 45 px (the targets' are 35-46 px) as dark as the targets
+Grid: disc radius 15, 20, 30 and 45 px (the targets' are 35-46 px) as dark as the targets
 (-14 dB), and 30 px discs greyer (-8 dB) and darker (-20 dB) than them; overlaps of the edges
 2, 6 and 12 px; left, right and below (not above: the PSF's axial tail lights the target's top
 from the speckle above, which a neighbour there would darken and this log-domain shift does
-not). 108 sequences of 28 frames. Per group (level, radius, overlap; 9 sequences each): frames
+not). 135 sequences of 28 frames. Per group (level, radius, overlap; 9 sequences each): frames
 valid and within bounds (centroid <= 3 px, area <= 15 %) and wrong-valid frames (valid but
 outside them), the product's promise.
 
@@ -24,7 +24,8 @@ from bench.hard_cases import (
     track,
 )
 
-LEVELS_RADII_DB_PX = ((-14.0, 20.0), (-14.0, 30.0), (-14.0, 45.0), (-8.0, 30.0), (-20.0, 30.0))
+LEVELS_RADII_DB_PX = ((-14.0, 15.0), (-14.0, 20.0), (-14.0, 30.0), (-14.0, 45.0), (-8.0, 30.0),
+                      (-20.0, 30.0))
 OVERLAPS_PX = (2, 6, 12)
 
 

@@ -405,6 +405,35 @@ def test_a_blob_joined_by_a_neck_is_cut_off(cut: bool, monkeypatch: pytest.Monke
     assert on_target == cut, (f.cx - cx, f.cy - cy, f.area / (math.pi * r * r))
 
 
+@pytest.mark.parametrize("cut", [False, True])
+@pytest.mark.parametrize(("r_nb", "overlap", "side"), [
+    (20, 12, (1, 0)), (20, 12, (0, 1)), (20, 12, (-1, 0)), (15, 10, (0, -1)), (15, 10, (1, 0)),
+])  # fmt: skip
+def test_a_small_neighbour_merged_without_a_waist_is_cut_at_the_corners(
+    cut: bool, r_nb: float, overlap: float, side: tuple[int, int],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A target (r 40) and a disc as dark (r 15-20) whose edge overlaps it by 10-12 px, the
+    seed at the target's centre (an operator's): no erosion parts them (the waist is hardly
+    narrower than the disc), and the region's centroid lies 7-8 px off the seed. Cut along
+    the chord between the two corners where the outlines cross, the first contour is the
+    target's; without that cut it takes the disc too (valid and 8 px off, before)."""
+    import daemon.tracker.split as split_module
+
+    if not cut:
+        monkeypatch.setattr(split_module, "_cut_at_corners", lambda region, *_: region)
+    cx, cy, r = 320.0, 230.0, 40.0
+    d = r + r_nb - overlap
+    image = _discs_in_speckle([(cx, cy, r), (cx + side[0] * d, cy + side[1] * d, r_nb)])
+    acq = acquire(image, image_area(image, 4), (cx, cy), PARAMS.potential, PARAMS.acquire,
+                  centred_seed=True)
+    assert acq.ok, acq.reason
+    f = features(acq.q)
+    area = f.area / (math.pi * r * r)
+    on_target = math.hypot(f.cx - cx, f.cy - cy) < 1.5 and abs(area - 1) < 0.06
+    assert on_target == cut, (f.cx - cx, f.cy - cy, area)
+
+
 def _faint_disc(radius_px: float, grey: float, seed: int = 3) -> np.ndarray:
     """Blurred speckle-like noise (grey 150, sd 25) with a disc of the same noise at a lower
     mean (``grey``) at (320, 230): a target of low contrast, or a speckle-sized dark spot."""

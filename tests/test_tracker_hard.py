@@ -107,7 +107,14 @@ NOT_YET_SAMPLES: dict[str, str] = {
 
 # The pymust samples with a dark disc touching or overlapping the target beside or below it
 # (bench/hard_cases.neighbour_frames), where the bound does not hold yet.
-NOT_YET_NEIGHBOURS: dict[str, str] = {}
+# sample01's three-lobed target with a 15 px disc overlapping by 10 px: the region's centroid
+# lies off the seed, but cut at its corners the target left is not convex, and a disc there
+# cannot be told from one of its lobes (cutting anyway takes a lobe off the target alone when
+# the seed is put 7 px off its centre, valid and wrong): acquired together, 5 px off, valid.
+NOT_YET_NEIGHBOURS: dict[str, str] = {
+    f"sample01[0]_nb_{side}_10_r15": "a lobed target merged with a 15 px disc is not cut"
+    for side in ("below", "left", "right")
+}
 
 
 @cache

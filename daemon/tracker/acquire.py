@@ -36,9 +36,11 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    joined across a wider waist); a region whose centroid lies far from a seed put at the
    target's centre is parted also where the neighbour's core clears the erosion by under a
    pixel, if that brings the seed's part's centroid twice as near
-   (``part_at_an_off_centre_seed``); opened at the target's scale (``without_appendages``:
-   a dark spot in a grey neighbour, joined by a neck of the level's speckle and too small to
-   count as a core, is cut off); then a closing seals notches;
+   (``part_at_an_off_centre_seed``), or, where no erosion parts it, along the chord between
+   two of its concave corners (a smaller disc merged without a waist); opened at the
+   target's scale (``without_appendages``: a dark spot in a grey neighbour, joined by a
+   neck of the level's speckle and too small to count as a core, is cut off); then a
+   closing seals notches;
 5. its outer boundary, re-sampled evenly, its descriptors, with the harmonics limited so no
    harmonic describes a wavelength shorter than ``min_wavelength_px`` of the boundary (small
    targets get fewer) and lowered further until the contour winds once without crossing itself;

@@ -1,8 +1,10 @@
 """Parting a dark region from what it was merged with: a touching or overlapping dark
 neighbour joined across a waist (the erosion split), one merged on one side of a seed put at
-the target's centre, and a dark spot joined by a thin neck of speckle (the opening at the
-target's scale). Each takes a region (uint8 0/1) and a seed inside it and gives the seed's
-part; ``acquire.acquire_from_seed`` says in which order (its docstring, step 4)."""
+the target's centre (at a deeper erosion, or across the chord between the two corners where
+its outline crosses the target's), and a dark spot joined by a thin neck of speckle (the
+opening at the target's scale). Each takes a region (uint8 0/1) and a seed inside it and
+gives the seed's part; ``acquire.acquire_from_seed`` says in which order (its docstring,
+step 4)."""
 
 from __future__ import annotations
 
@@ -26,6 +28,21 @@ NECK_KEEP_PX = 2  # the region's pixels this near the opened part are kept (its 
 # a region whose centroid is this part of its equivalent radius from the seed (taken for the
 # target's centre) may hold a neighbour on one side (part_at_an_off_centre_seed)
 SEED_OFFSET_MAX = 0.15
+# a concave corner of the region counts for a cut (_cut_at_corners) when the convex hull
+# stands this part of the equivalent radius off it (the boundary's speckle roughness: less)
+CORNER_DEPTH_FRACTION = 0.08
+# a region whose centroid is this part of its equivalent radius from the seed may be cut at
+# its corners (a small neighbour merged on one side draws the centroid less far than
+# SEED_OFFSET_MAX; a target alone, seeded at its centre, measures under 0.05)
+CUT_OFFSET_MIN = 0.05
+# the piece a cut takes off must be a blob (a merged disc: its inscribed radius 0.7-0.9 of
+# its equivalent one), not the flat cap a chord between two notches of a ragged target cuts
+# off under a seed put off its centre (0.55-0.65)
+CUT_PIECE_COMPACT = 0.7
+# ... and leave a convex target (a round one measures 0.96-0.98 after the cut): a lobed
+# target merged with a disc is not cut, as the disc cannot be told from one of its lobes
+CUT_PART_SOLIDITY = 0.95
+CUT_WIDTH_PX = 3  # the cut's width: wide enough that 8-connected pixels do not cross it
 
 
 def inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]:
@@ -152,11 +169,17 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
     by 8-12 px: its core clears the erosion by under a pixel, which a lobed target's ridge
     does too, so the erosion alone keeps them joined). Parted as ``split_at_seed`` does, at
     the shallowest depth whose seed's part keeps half the area or more and has its centroid
-    at least twice as near the seed; otherwise the region as it is."""
+    at least twice as near the seed; where no depth does (the neighbour's core never clears
+    the erosion), and from CUT_OFFSET_MIN of the radius on (a smaller disc, 15 px, draws the
+    centroid less far), across the chord between two of the region's concave corners
+    (``_cut_at_corners``), on the same terms; otherwise the region as it is."""
     cx, cy, area = _centroid_area(region)
     off = math.hypot(cx - x, cy - y)
-    if not off > SEED_OFFSET_MAX * math.sqrt(area / math.pi):
+    r_eq = math.sqrt(area / math.pi)
+    if not off > CUT_OFFSET_MIN * r_eq:
         return region
+    if not off > SEED_OFFSET_MAX * r_eq:
+        return _cut_at_corners(region, x, y, area, off)
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, rx, ry = inscribed_radius(dist, x, y)
     for rho in range(max(int(SPLIT_FRACTION_MIN * r_in), 2), int(SPLIT_FRACTION_MAX * r_in) + 1):
@@ -168,4 +191,70 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
         px, py, part_area = _centroid_area(part)
         if part_area >= 0.5 * area and math.hypot(px - x, py - y) <= 0.5 * off:
             return part
-    return region
+    return _cut_at_corners(region, x, y, area, off)
+
+
+def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float) -> np.ndarray:
+    """The seed's part of ``region`` cut along the chord between two of its concave corners
+    (the convex hull's defects at least CORNER_DEPTH_FRACTION of the equivalent radius deep):
+    where a disc merges with the target, the two outlines cross at two such corners, and the
+    chord between them is the target's own edge there, near enough. Of the cuts whose seed's
+    part keeps half the area or more and has its centroid at least twice as near the seed
+    (``off``: the region's centroid from the seed), whose piece cut off is a blob
+    (CUT_PIECE_COMPACT) and whose part is convex (CUT_PART_SOLIDITY), the one that keeps the
+    most; the region as it is when none does. The last two keep a seed put a little off the
+    centre of a ragged or lobed target alone from cutting a cap or a lobe off it."""
+    cnts, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cnts:
+        return region
+    c = max(cnts, key=cv2.contourArea)
+    hull = cv2.convexHull(c, clockwise=False, returnPoints=False)
+    if hull is None or len(hull) < 3 or len(c) < 8:
+        return region
+    try:
+        defects = cv2.convexityDefects(c, np.sort(hull, axis=0))
+    except cv2.error:  # a hull OpenCV takes as not monotonous (a self-touching outline)
+        return region
+    if defects is None:
+        return region
+    least = CORNER_DEPTH_FRACTION * math.sqrt(area / math.pi)
+    corners = [tuple(c[f, 0]) for _, _, f, d in defects[:, 0] if d / 256.0 >= least]
+    best, best_area = region, 0.0
+    for i in range(len(corners)):
+        for j in range(i + 1, len(corners)):
+            cut = region.copy()
+            cv2.line(cut, corners[i], corners[j], 0, CUT_WIDTH_PX)
+            if not cut[y, x]:
+                continue
+            _, labels = cv2.connectedComponents(cut, connectivity=8)
+            part = (labels == labels[y, x]).astype(np.uint8)
+            # the cut's own pixels next to the seed's part go with it
+            part |= cv2.dilate(part, disk(CUT_WIDTH_PX // 2 + 1)) & region & (1 - cut)
+            px, py, part_area = _centroid_area(part)
+            if (best_area < part_area < area - 1 and part_area >= 0.5 * area
+                    and math.hypot(px - x, py - y) <= 0.5 * off
+                    and _compactness(region & (1 - part)) >= CUT_PIECE_COMPACT
+                    and _solidity(part) >= CUT_PART_SOLIDITY):
+                best, best_area = part, part_area
+    return best
+
+
+def _solidity(mask: np.ndarray) -> float:
+    """The area of ``mask``'s outer boundary over its convex hull's."""
+    cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cnts:
+        return 0.0
+    c = max(cnts, key=cv2.contourArea)
+    return float(cv2.contourArea(c)) / max(float(cv2.contourArea(cv2.convexHull(c))), 1.0)
+
+
+def _compactness(piece: np.ndarray) -> float:
+    """The inscribed radius of ``piece``'s largest blob over its equivalent radius: 1 for a
+    disc, about 0.5 for the flat cap a chord cuts off a disc."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(piece, connectivity=8)
+    if n < 2:
+        return 0.0
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    blob = (labels == k).astype(np.uint8)
+    inscribed = float(cv2.distanceTransform(blob, cv2.DIST_L2, 3).max())
+    return inscribed / math.sqrt(float(stats[k, cv2.CC_STAT_AREA]) / math.pi)
