@@ -42,6 +42,7 @@ CUT_PIECE_COMPACT = 0.7
 # ... and leave a convex target (a round one measures 0.96-0.98 after the cut): a lobed
 # target merged with a disc is not cut, as the disc cannot be told from one of its lobes
 CUT_PART_SOLIDITY = 0.95
+CUT_CORNERS_MAX = 6  # the deepest corners tried, pair by pair (15 cuts at most: a few ms)
 CUT_WIDTH_PX = 3  # the cut's width: wide enough that 8-connected pixels do not cross it
 
 
@@ -218,7 +219,8 @@ def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float)
     if defects is None:
         return region
     least = CORNER_DEPTH_FRACTION * math.sqrt(area / math.pi)
-    corners = [tuple(c[f, 0]) for _, _, f, d in defects[:, 0] if d / 256.0 >= least]
+    deep = sorted(((d, f) for _, _, f, d in defects[:, 0] if d / 256.0 >= least), reverse=True)
+    corners = [tuple(c[f, 0]) for _, f in deep[:CUT_CORNERS_MAX]]
     best, best_area = region, 0.0
     for i in range(len(corners)):
         for j in range(i + 1, len(corners)):
