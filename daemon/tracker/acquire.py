@@ -76,6 +76,7 @@ from daemon.tracker.split import (
     SPLIT_FRACTION_MAX,
     SPLIT_FRACTION_MIN,
     part_at_an_off_centre_seed,
+    solidity,
     split_at_seed,
     without_appendages,
 )
@@ -543,9 +544,7 @@ def _dark_candidates(
         local = cv2.morphologyEx(local, cv2.MORPH_CLOSE, disk(3))
         cnts, _ = cv2.findContours(local, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         c = max(cnts, key=cv2.contourArea)
-        hull_area = cv2.contourArea(cv2.convexHull(c))
-        solidity = cv2.contourArea(c) / hull_area if hull_area > 0 else 0.0
-        if solidity < params.min_solidity:
+        if solidity(c) < params.min_solidity:
             why = f"dark regions not compact (solidity < {params.min_solidity:g})"
             continue
         ring = (cv2.dilate(local, disk(8)) > 0) & (cv2.dilate(local, disk(2)) == 0)

@@ -95,8 +95,7 @@ def _cores(
 
 
 def split_at_seed(
-    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None,
-    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None
 ) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
     region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
@@ -104,8 +103,7 @@ def split_at_seed(
     the waist; the part whose core is nearest the seed is kept."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = inscribed_radius(dist, x, y)
-    found = _cores(dist, r_in, cx, cy, fraction,
-                   fraction if max_fraction is None else max_fraction, min_depth_px)
+    found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
     if found is None:
         return region  # one core at every depth: nothing to part
     return _seed_part(region, x, y, *found)
@@ -220,7 +218,7 @@ def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float)
         return region
     least = CORNER_DEPTH_FRACTION * math.sqrt(area / math.pi)
     deep = sorted(((d, f) for _, _, f, d in defects[:, 0] if d / 256.0 >= least), reverse=True)
-    corners = [tuple(c[f, 0]) for _, f in deep[:CUT_CORNERS_MAX]]
+    corners = [(int(c[f, 0, 0]), int(c[f, 0, 1])) for _, f in deep[:CUT_CORNERS_MAX]]
     best, best_area = region, 0.0
     for i in range(len(corners)):
         for j in range(i + 1, len(corners)):
@@ -241,13 +239,16 @@ def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float)
     return best
 
 
+def solidity(contour: np.ndarray) -> float:
+    """The area inside ``contour`` (OpenCV points) over its convex hull's (0 for none)."""
+    hull_area = float(cv2.contourArea(cv2.convexHull(contour)))
+    return float(cv2.contourArea(contour)) / hull_area if hull_area > 0 else 0.0
+
+
 def _solidity(mask: np.ndarray) -> float:
-    """The area of ``mask``'s outer boundary over its convex hull's."""
+    """The solidity of ``mask``'s largest outer boundary."""
     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not cnts:
-        return 0.0
-    c = max(cnts, key=cv2.contourArea)
-    return float(cv2.contourArea(c)) / max(float(cv2.contourArea(cv2.convexHull(c))), 1.0)
+    return solidity(max(cnts, key=cv2.contourArea)) if cnts else 0.0
 
 
 def _compactness(piece: np.ndarray) -> float:

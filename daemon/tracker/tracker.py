@@ -921,7 +921,8 @@ class MultiTracker:
         refinement that slid into a touching neighbour moves the centroid toward it, and the
         region as found is the trail until a frame is trusted."""
         ux, uy, reach = gap
-        now = max(mx_px * ux + my_px * uy, 0.0) * reach
+        toward = max(mx_px * ux + my_px * uy, 0.0)  # the miss toward the arc (px)
+        now = toward * reach
         if fresh or t.trusted is None:
             # (re-)acquired: the trail starts again at this frame if it is valid
             t.latch, t.trusted = None, None
@@ -931,7 +932,7 @@ class MultiTracker:
             # a shift of the centroid toward the part without an edge is the refinement's
             # slide, however spread that part is (valid first frames on the benches shift
             # under 1.1 px; ones slid into a neighbour 2.5-3 px, which the spread halves)
-            now = max(mx_px * ux + my_px * uy, 0.0) if reach > 0.0 else 0.0
+            now = toward if reach > 0.0 else 0.0
             if now > PULL_LATCH_PX:
                 cx0, cy0, pts0 = placed
                 t.trusted = placed
