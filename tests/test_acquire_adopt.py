@@ -91,8 +91,8 @@ def test_a_result_adopted_frames_later_follows_the_target_there(lag_frames: int,
     found. Followed to the frame it is adopted on, it is tracked and valid from its first
     frame, on the truth (before, beyond ~8 frames, the refinement grew into it from one
     side, was taken for a spill and lost, and the loop of late re-acquisitions went on).
-Stepped: the frames in between went through the tracker, which counts them (its search
-reaches 12 px a frame of that lag); not: it did not see them (no target yet), 60 px."""
+    Stepped: the frames in between went through the tracker, which counts them (its search
+    reaches 12 px a frame of that lag); not: it did not see them (no target yet), 60 px."""
     first = 30  # mid-sweep: the target moves fastest
     img, truth = render("lateral", first, 1)
     p = _pipeline()
