@@ -22,7 +22,7 @@ from daemon.tracker.evolve import (
     operators,
 )
 from daemon.tracker.moments import features, features_from_moments, sampled_moments
-from daemon.tracker.potentials import force_field
+from daemon.tracker.potentials import force_field, median_u8
 from daemon.tracker.tracker import area_depth, inside_fraction, simple_star
 from daemon.tracking import TrackingPipeline, track_params
 
@@ -147,6 +147,22 @@ def test_inside_fraction_fast_path_agrees_with_counting() -> None:
         assert fast == pytest.approx(slow)
         shortcut += fast == 1.0
     assert shortcut > 20  # the shortcut was taken, not only the counting
+
+
+@pytest.mark.parametrize("ksize", [3, 5, 7])
+def test_the_speckle_median_equals_opencvs_on_windows_of_every_size(ksize: int) -> None:
+    """The 5 x 5 median taken through uint16 gives OpenCV's uint8 values exactly, on
+    tracking windows from the smallest to a whole frame, speckle and saturated alike."""
+    rng = np.random.default_rng(ksize)
+    for h, w in [(12, 9), (41, 60), (60, 61), (110, 117), (171, 140), (480, 640)]:
+        img = rng.integers(0, 256, (h, w), dtype=np.uint8)
+        img[: h // 4] = 255  # a saturated band and a black one: the range's ends
+        img[-(h // 4) :] = 0
+        view = img[1:, 2:]  # a window cut from a frame: not contiguous
+        for src in (img, view):
+            out = median_u8(src, ksize)
+            assert out.dtype == np.uint8
+            assert np.array_equal(out, cv2.medianBlur(np.ascontiguousarray(src), ksize))
 
 
 def test_depth_counts_the_frame_edge_as_off_the_area() -> None:

@@ -97,6 +97,17 @@ def disk(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
+def median_u8(img: np.ndarray, ksize: int) -> np.ndarray:
+    """cv2.medianBlur of a uint8 image, the same values; the 5 x 5 aperture through uint16.
+
+    OpenCV's uint8 path for a 5 x 5 aperture is slow on a tracking window (about 280-600 us
+    on 40-60 px, 70 us on 110 px, one core) where its uint16 path, which handles apertures
+    up to 5, takes 10-30 us including the two conversions."""
+    if ksize == 5:
+        return cv2.medianBlur(img.astype(np.uint16), 5).astype(np.uint8)
+    return cv2.medianBlur(img, ksize)
+
+
 def smooth(image_u8: np.ndarray, p: PotentialParams) -> np.ndarray:
     """Speckle filter then Gaussian smoothing; float32, dark-target convention."""
     img = image_u8
@@ -104,7 +115,7 @@ def smooth(image_u8: np.ndarray, p: PotentialParams) -> np.ndarray:
         img = cv2.bitwise_not(img)
     r = p.speckle_radius_px
     if r > 0 and p.speckle_filter == "median":
-        img = cv2.medianBlur(img, 2 * r + 1)
+        img = median_u8(img, 2 * r + 1)
     elif r > 0 and p.speckle_filter == "mean":
         k = disk(r).astype(np.float32)
         img = cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REPLICATE)
