@@ -49,7 +49,7 @@ AT_12 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v == 12]
 # (one dark region), so the frames where the contour bulges into the lens cannot be told
 # from the target's own edge and go not valid (quality: touch growth, edge support).
 BEYOND_REACH: dict[str, tuple[float, str]] = {
-    "neighbour_below": (0.7, "80 % valid and within bounds, 1 frame lost, 0 wrong-valid"),
+    "neighbour_below": (0.65, "68 % valid and within bounds, 1 frame lost, 0 wrong-valid"),
     # a 15 px target at -8 dB (contrast-to-noise 6-13 on the smoothed image, frame by frame):
     # its area errs up to 16 % in frames whose evidence is clean, so only the frames of the
     # better contrast-to-noise go valid (the quality's size factor), and the first tracked

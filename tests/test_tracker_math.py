@@ -330,3 +330,30 @@ def test_quality_falls_with_the_drift_since_the_touch_as_with_the_pull() -> None
     good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
     assert quality(replace(good, touch_drift_px=PULL_FULL_PX)) == 1.0
     assert quality(replace(good, touch_drift_px=PULL_NONE_PX)) == 0.0
+
+
+def test_the_hidden_arc_is_the_longest_run_without_an_edge_round_the_contour() -> None:
+    from daemon.tracker.quality import hidden_arc
+
+    s = np.ones(100, bool)
+    assert hidden_arc(s) == 0.0
+    s[10:22] = False  # 12 points
+    s[50:55] = False
+    assert hidden_arc(s) == pytest.approx(0.12)
+    s[:] = True
+    s[:9] = False  # a run across the start and the end of the points: one arc of 15
+    s[-6:] = False
+    assert hidden_arc(s) == pytest.approx(0.15)
+    assert hidden_arc(np.zeros(64, bool)) == 1.0
+
+
+def test_quality_refuses_a_contour_a_fifth_of_which_is_one_arc_without_an_edge() -> None:
+    """A neighbour hiding that much of the target leaves its edge there to a guess (on the
+    benches the wrong-valid frames of a neighbour overlapping a third of the radius had
+    0.18-0.23, the right ones 95 % at or below 0.14)."""
+    from daemon.tracker.quality import HIDDEN_FULL, HIDDEN_NONE, Evidence, quality
+
+    good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
+    assert quality(replace(good, hidden=HIDDEN_FULL)) == 1.0
+    assert quality(replace(good, hidden=HIDDEN_NONE)) == 0.0
+    assert 0.0 < quality(replace(good, hidden=0.5 * (HIDDEN_FULL + HIDDEN_NONE))) < 1.0

@@ -21,6 +21,7 @@ from daemon.tracker.potentials import ForceField
 STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
+AWAY_POINTS = 16  # points beside an anchored arc that are no evidence of the target's motion
 ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region force's bound
 # beyond the window: no image force and an intensity far brighter than any level, so the
 # region force points inward there: a contour that reaches the window's edge (a bad start, a
@@ -159,13 +160,16 @@ def evolve(
     ref: np.ndarray | None = None
     if relevel_px is not None and region and field.smoothed is not None:
         ref = geo[:n2] @ q
-    # anchored points (no contrast across them) are held at their start along the normal
+    # anchored points (no contrast across them) are held at their start along the normal,
+    # less the translation the rest of the contour has made since (``_translation_fit``)
     anchor = field.anchor if region else None
     v0 = geo @ q
     p0 = v0[:n2].reshape(N, 2)
     rot0 = v0[n2:].reshape(N, 2)
     n0 = rot0 / (np.hypot(rot0[:, 0], rot0[:, 1])[:, None] + np.float32(1e-12))
     relevels = 0
+    free_of: np.ndarray | None = None  # the anchors ``fit`` was made for
+    fit: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     eps = np.float32(1e-12)
     F = np.empty(n2, np.float32)  # the point forces along the rotated tangents, interleaved
     stop = STOP_MAX_ITER
@@ -212,7 +216,15 @@ def evolve(
             if region:
                 w = np.minimum(np.maximum(unit_offset - unit_gain * s[:, 2], -1.0), 1.0)
                 if anchor is not None:
+                    # held where they began, moved by the translation the points away
+                    # from the arc have made since: the arc a neighbour hides goes along
+                    # with the target (a prediction's miss moves all of it)
                     d = np.add.reduce((v[:n2].reshape(N, 2) - p0) * n0, axis=1)
+                    if free_of is not anchor:
+                        free_of, fit = anchor, _translation_fit(n0, anchor)
+                    if fit is not None:
+                        free, n_free, solve = fit
+                        d = d - n0 @ (solve @ (n_free.T @ d[free]))
                     hold = np.minimum(np.maximum(-ANCHOR_GAIN_PER_PX * d, -1.0), 1.0)
                     w = np.where(anchor, hold, w)
                 w *= w_region
@@ -225,6 +237,32 @@ def evolve(
                 stop = STOP_BUDGET
                 break
     return EvolveResult(q.astype(float) + shift, it, stop, disp)
+
+
+def _away_from(anchor: np.ndarray, reach: int = AWAY_POINTS) -> np.ndarray:
+    """The points more than ``reach`` points (cyclically) from every anchored one: the
+    points beside a hidden arc are the ones a neighbour draws in, so they do not say how
+    the target moved."""
+    n = anchor.shape[0]
+    a = anchor.astype(np.int32)
+    cs = np.concatenate([a[-reach - 1 :], a, a[:reach]]).cumsum()
+    return (cs[2 * reach + 1 :] - cs[:n]) == 0
+
+
+def _translation_fit(
+    normals: np.ndarray, anchor: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(free points, their normals, the 2x2 inverse of sum n n^T): the least-squares
+    translation t of the points away from the anchored arc, from their moves d along the
+    normal, is solve @ (normals[free].T @ d[free]). None when those normals leave an axis
+    undetermined."""
+    free = _away_from(anchor)
+    n_free = int(np.count_nonzero(free))
+    nf = normals[free]
+    gram = nf.T @ nf
+    if n_free < 8 or np.linalg.det(gram) < 0.05 * n_free * n_free:
+        return None
+    return free, nf, np.linalg.inv(gram).astype(np.float32)
 
 
 def _unit_terms(field: ForceField) -> tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,8 @@ dark neighbour, converges too). What does:
 - the drift since a neighbour began to touch (``touch_drift_px``): a contour creeping into
   it a little every frame, which the prediction follows and the pull never shows, moves its
   centroid away from the far side of the arc without an edge; judged like the pull;
+- the longest arc without an edge across it (``hidden_arc``): a neighbour hiding a fifth of
+  the target's contour in one arc leaves its edge there to a guess, however steady;
 - no edge at either end of an axis (``opposed_gap``): a target pressed between two dark
   neighbours, or along a neighbour's length, has nothing to hold its contour from sliding
   along that axis, and the prediction follows the slide;
@@ -79,6 +81,8 @@ PULL_NONE_PX = 2.0  # ... and 0
 PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour is latched
 OPPOSED_FULL = 0.25  # opposed_gap at which its factor is 1 (valid frames: 99 % below 0.23)
 OPPOSED_NONE = 0.35  # ... and 0
+HIDDEN_FULL = 0.17  # the longest arc without an edge, of the contour, at which its factor is 1
+HIDDEN_NONE = 0.21  # ... and 0 (valid frames on the benches: 95 % at or below 0.14)
 OPPOSED_COS = math.cos(math.radians(45.0))  # a point faces an axis' end within this angle
 OPPOSED_AXES = tuple(np.array([math.cos(a), math.sin(a)]) for a in np.radians([0, 45, 90, 135]))
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
@@ -128,6 +132,19 @@ def gap_direction(supported: np.ndarray, normals: np.ndarray) -> tuple[float, fl
         return 0.0, 0.0, 0.0
     arc = min(n_gap / (GAP_ARC_FULL * gap.shape[0]), 1.0)
     return float(u[0]) / reach, float(u[1]) / reach, reach * arc
+
+
+def hidden_arc(supported: np.ndarray) -> float:
+    """The longest run of points without an edge across them, as a fraction of the contour
+    (cyclic): 0 when every point has one, 1 when none has."""
+    n = supported.shape[0]
+    first = int(np.argmax(supported))
+    if not supported[first]:
+        return 1.0
+    gap = np.roll(~supported, -first).astype(np.int8)  # starts on a supported point
+    edges = np.diff(np.concatenate(([0], gap, [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return float((ends - starts).max()) / n if starts.size else 0.0
 
 
 def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
@@ -220,6 +237,7 @@ class Evidence:
     grain_px: float = math.nan  # speckle grain around the target (speckle_grain_px; NaN: unknown)
     # centroid drift away from the unsupported arc's far side since the touch began (px)
     touch_drift_px: float = 0.0
+    hidden: float = 0.0  # the longest arc without an edge across it, of the contour (hidden_arc)
 
 
 def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
@@ -302,5 +320,8 @@ def quality(e: Evidence) -> float:
     f_pull = _ramp(max(e.pull_px, e.touch_drift_px), PULL_NONE_PX, PULL_FULL_PX)
     # no edge at either end of an axis: nothing holds the contour from sliding along it
     f_opposed = _ramp(e.opposed, OPPOSED_NONE, OPPOSED_FULL)
+    # a fifth of the contour in one arc without an edge (a neighbour hiding that much of the
+    # target): its edge there is guessed, not seen
+    f_hidden = _ramp(e.hidden, HIDDEN_NONE, HIDDEN_FULL)
     return (f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull
-            * f_opposed)
+            * f_opposed * f_hidden)

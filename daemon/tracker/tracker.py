@@ -66,6 +66,7 @@ from daemon.tracker.quality import (
     PullLatch,
     edge_support,
     gap_direction,
+    hidden_arc,
     opposed_gap,
     quality,
     reach_from_far_side,
@@ -798,6 +799,7 @@ class MultiTracker:
                 pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
                 touch_drift_px=touch_drift_px(t.touch_ref, f.cx, f.cy, geom.points, gap),
                 opposed=opposed,
+                hidden=hidden_arc(supported),
                 grain_px=self._grain_px(t, fresh, frame, field, geom.points),
             )
         )
