@@ -259,6 +259,7 @@ def _table(title: str, runs: list[dict[str, tuple[list, list]]]) -> list[str]:
 COPY_SHIFTS = {0: (0, 140), 1: (0, -130)}  # target id -> (dx, dy) px of its copy
 COPY_MARGIN_PX = 30
 COPY_CLEAR_PX = 6  # what a copy leaves clear around another target's motion
+FOUR_TARGET_PASSES = 5  # runs of the sequence (27 frames each) the timings pool
 
 
 def four_target_frames() -> Iterator[tuple[np.ndarray, list[Truth]]]:
@@ -302,31 +303,37 @@ def four_target_frames() -> Iterator[tuple[np.ndarray, list[Truth]]]:
     cap.release()
 
 
-def four_targets() -> list[str]:
-    """Four targets tracked at once: time per frame for all four, accuracy per target."""
+def four_targets(passes: int = FOUR_TARGET_PASSES) -> list[str]:
+    """Four targets tracked at once: time per frame for all four, accuracy per target.
+
+    The 27 frames run ``passes`` times, each from a fresh acquisition (not timed), so the
+    p99 is not simply the slowest of 27 frames."""
     seq = list(four_target_frames())
     img0, truths0 = seq[0]
-    pipe = TrackingPipeline(Settings())
-    for t in truths0:
-        res = pipe.acquire_seed(img0, t[0], t[1])
-        if res.target_id < 0:
-            return [f"four targets: acquisition failed: {res.reason}"]
-    pipe.process(Frame(img0, 0, 0.0), None, with_contour=False)
     times, cpu, errs, its, valid = [], [], [], [], []
-    for i, (img, truths) in enumerate(seq[1:], start=1):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        out = pipe.process(Frame(img, i, 0.0), 0.04, with_contour=False)
-        times.append((time.perf_counter() - t0) * 1e3)
-        cpu.append((time.thread_time() - c0) * 1e3)
-        for f, t in zip(out, truths, strict=True):
-            errs.append(
-                (float(np.hypot(f.cx_px - t[0], f.cy_px - t[1])), abs(f.area_px - t[2]) / t[2])
-            )
-            its.append(f.iterations)
-            valid.append(f.valid)
+    for _ in range(passes):
+        pipe = TrackingPipeline(Settings())
+        for t in truths0:
+            res = pipe.acquire_seed(img0, t[0], t[1])
+            if res.target_id < 0:
+                return [f"four targets: acquisition failed: {res.reason}"]
+        pipe.process(Frame(img0, 0, 0.0), None, with_contour=False)
+        for i, (img, truths) in enumerate(seq[1:], start=1):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            out = pipe.process(Frame(img, i, 0.0), 0.04, with_contour=False)
+            times.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.thread_time() - c0) * 1e3)
+            for f, t in zip(out, truths, strict=True):
+                errs.append(
+                    (float(np.hypot(f.cx_px - t[0], f.cy_px - t[1])), abs(f.area_px - t[2]) / t[2])
+                )
+                its.append(f.iterations)
+                valid.append(f.valid)
     e = np.asarray(errs)
     return [
         "## Four targets at once (pymust sample02: its two targets and a copy of each)",
+        "",
+        f"The sequence's 27 frames {passes} times over, each time from a fresh acquisition.",
         "",
         "| frames | median ms (all four) | p99 ms | CPU median ms | CPU p99 ms | "
         "centroid err median px | max px | area err median % | max % | iterations median | max | "
