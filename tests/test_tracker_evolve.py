@@ -303,25 +303,34 @@ def test_a_contour_dark_all_round_stops_at_the_window_edge(relevel_px: float | N
     assert res.iterations < 600
 
 
-def test_the_arc_a_touching_neighbour_hides_moves_with_the_target() -> None:
+@pytest.mark.parametrize(
+    ("points", "harmonics", "centroid_px", "area_rel"),
+    [(256, 6, 0.5, 0.02), (64, 6, 0.5, 0.02), (16, 3, 1.0, 0.12)],  # 16: a coarse contour
+)
+def test_the_arc_a_touching_neighbour_hides_moves_with_the_target(
+    points: int, harmonics: int, centroid_px: float, area_rel: float
+) -> None:
     """A prediction that put the contour 4 px too far toward a touching dark neighbour: the
     points across the neighbour have no contrast and are held, but held where the frame
     began they stay 4 px into it while the rest of the contour goes back to the target's
     edge, and the contour stretches into the neighbour (area +4 %, centroid 1.3 px toward
     it). Held relative to the translation the points away from the arc have made, the arc
-    goes back with them."""
+    goes back with them: at the design's 256 points and down to the fewest the
+    configuration allows."""
     big = np.full((240 * 8, 320 * 8), 160, np.uint8)
     for cx, r in ((150.0, 35.0), (150.0 + 35.0 + 30.0 - 8.0, 30.0)):  # overlapping by 8 px
         cv2.circle(big, (int(cx * 8 + 4), 120 * 8 + 4), int(r * 8), 40, -1, cv2.LINE_AA)
     img = cv2.resize(big, (320, 240), interpolation=cv2.INTER_AREA)
-    q0 = D.ellipse_descriptors(154.0, 120.0, 35.0, 35.0, 0.0, 6)  # the miss: 4 px to the right
-    params = track_params(Settings())
+    q0 = D.ellipse_descriptors(154.0, 120.0, 35.0, 35.0, 0.0, harmonics)  # 4 px to the right
+    params = track_params(
+        settings_from_dict({"snake": {"points": points, "harmonics": harmonics}})
+    )
     ops = operators(params.design)
     g = geometry(q0, ops)
     field = force_field(img, None, g.points, g.normals, g.speed, (0, 0), params.potential)
-    assert field.anchor is not None and np.count_nonzero(field.anchor) >= 8  # the hidden arc
+    assert field.anchor is not None and np.count_nonzero(field.anchor) >= points // 32  # the arc
     res = evolve(q0, field, params.design, max_iterations=300, tolerance_px=0.05, window=4,
                  ops=ops)  # fmt: skip
     f = features(res.q)
-    assert math.hypot(f.cx - 150.0, f.cy - 120.0) < 0.5
-    assert f.area == pytest.approx(math.pi * 35.0**2, rel=0.02)
+    assert math.hypot(f.cx - 150.0, f.cy - 120.0) < centroid_px
+    assert f.area == pytest.approx(math.pi * 35.0**2, rel=area_rel)

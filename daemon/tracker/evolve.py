@@ -21,7 +21,9 @@ from daemon.tracker.potentials import ForceField
 STOP_CONVERGED = "converged"
 STOP_MAX_ITER = "max_iter"
 STOP_BUDGET = "budget"
-AWAY_POINTS = 16  # points beside an anchored arc that are no evidence of the target's motion
+# the part of the contour beside an anchored arc, each way, that is no evidence of the
+# target's motion (16 of 256 points)
+AWAY_FRACTION = 1.0 / 16.0
 ANCHOR_GAIN_PER_PX = 0.5  # an anchored point's restoring force, of the region force's bound
 # beyond the window: no image force and an intensity far brighter than any level, so the
 # region force points inward there: a contour that reaches the window's edge (a bad start, a
@@ -239,11 +241,12 @@ def evolve(
     return EvolveResult(q.astype(float) + shift, it, stop, disp)
 
 
-def _away_from(anchor: np.ndarray, reach: int = AWAY_POINTS) -> np.ndarray:
-    """The points more than ``reach`` points (cyclically) from every anchored one: the
-    points beside a hidden arc are the ones a neighbour draws in, so they do not say how
-    the target moved."""
+def _away_from(anchor: np.ndarray) -> np.ndarray:
+    """The points more than AWAY_FRACTION of the contour (cyclically) from every anchored
+    one: the points beside a hidden arc are the ones a neighbour draws in, so they do not
+    say how the target moved."""
     n = anchor.shape[0]
+    reach = max(1, round(n * AWAY_FRACTION))
     a = anchor.astype(np.int32)
     cs = np.concatenate([a[-reach - 1 :], a, a[:reach]]).cumsum()
     return (cs[2 * reach + 1 :] - cs[:n]) == 0
