@@ -176,6 +176,7 @@ SAMPLE_NEIGHBOUR_CASES = {
         ("", NEIGHBOUR_RADIUS_PX, NEIGHBOUR_DB, (0, 4, 8)),
         ("_r20", 20.0, NEIGHBOUR_DB, (2,)),
         ("_r15", 15.0, NEIGHBOUR_DB, (10,)),
+        ("_r45", 45.0, NEIGHBOUR_DB, (12,)),  # a big disc over a third of the target's radius
         ("_dark", NEIGHBOUR_RADIUS_PX, -20.0, (2,)),
     )
     for ov in overlaps

@@ -115,6 +115,14 @@ NOT_YET_NEIGHBOURS: dict[str, str] = {
     f"sample01[0]_nb_{side}_10_r15": "a lobed target merged with a 15 px disc is not cut"
     for side in ("below", "left", "right")
 }
+# sample01's own centroid offset (1.16 px, its speckle's) and the 45 px disc's across its
+# right lobe add up to 3.0-3.3 px on the first 5 frames (area -3 %), 2.0-2.8 px after
+NOT_YET_NEIGHBOURS["sample01[0]_nb_right_12_r45"] = (
+    "3.0-3.3 px off on its first 5 frames (sample01's 1.16 px and the disc's recession)")
+# the disc beside sample02's round target and the ellipse below it make one dark region over
+# 100 px in radius that no erosion parts at the seed: refused with that reason, never valid
+NOT_YET_NEIGHBOURS["sample02[0]_nb_right_12_r45"] = (
+    "not acquired: one dark region with the disc and the other target, over 100 px in radius")
 
 
 @cache
