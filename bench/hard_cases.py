@@ -166,8 +166,9 @@ NEIGHBOUR_DB = -14.0  # the neighbour's echo level against the speckle (the targ
 # label -> (sample, target, side, overlap px, neighbour radius px, neighbour level dB): a disc
 # of 30 px as dark as the targets, a smaller one (20 px) than the targets (35-46 px)
 # overlapping by a little, a small one (15 px) overlapping by two thirds of its radius (a
-# bump with no waist), and one darker than the targets (-20 dB); the wider grid (45 px
-# discs, grey ones, deeper overlaps) is bench.neighbour_variants
+# bump with no waist), a big one (45 px) overlapping by a third of the targets' radius, and
+# one darker than the targets (-20 dB); the wider grid (every size at every overlap, grey
+# discs) is bench.neighbour_variants
 SAMPLE_NEIGHBOUR_CASES = {
     f"{s[:8]}[{k}]_nb_{side}_{ov}{tag}": (s, k, side, ov, r, db)
     for s, k in SAMPLE_CASES.values()

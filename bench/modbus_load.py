@@ -56,8 +56,7 @@ class _Poller(threading.Thread):
     def run(self) -> None:
         from pymodbus.client import ModbusTcpClient
 
-        first = READS[0]
-        second = READS[1]
+        first, second = READS
         f = rm.BY_NAME
         c = ModbusTcpClient("127.0.0.1", port=self.port, timeout=2, retries=0)
         if not c.connect():

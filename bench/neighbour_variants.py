@@ -6,7 +6,7 @@ Grid: disc radius 15, 20, 30 and 45 px (the targets' are 35-46 px) as dark as th
 (-14 dB), and 30 px discs greyer (-8 dB) and darker (-20 dB) than them; overlaps of the edges
 2, 6 and 12 px; left, right and below (not above: the PSF's axial tail lights the target's top
 from the speckle above, which a neighbour there would darken and this log-domain shift does
-not). 135 sequences of 28 frames. Per group (level, radius, overlap; 9 sequences each): frames
+not). 162 sequences of 28 frames. Per group (level, radius, overlap; 9 sequences each): frames
 valid and within bounds (centroid <= 3 px, area <= 15 %) and wrong-valid frames (valid but
 outside them), the product's promise.
 

@@ -81,10 +81,10 @@ PULL_NONE_PX = 2.0  # ... and 0
 PULL_DECAY_PX = 0.5  # how fast a pull seen fades (px a frame) while the contour is latched
 OPPOSED_FULL = 0.25  # opposed_gap at which its factor is 1 (valid frames: 99 % below 0.23)
 OPPOSED_NONE = 0.35  # ... and 0
-HIDDEN_FULL = 0.17  # the longest arc without an edge, of the contour, at which its factor is 1
-HIDDEN_NONE = 0.21  # ... and 0 (valid frames on the benches: 95 % at or below 0.14)
 OPPOSED_COS = math.cos(math.radians(45.0))  # a point faces an axis' end within this angle
 OPPOSED_AXES = tuple(np.array([math.cos(a), math.sin(a)]) for a in np.radians([0, 45, 90, 135]))
+HIDDEN_FULL = 0.17  # the longest arc without an edge, of the contour, at which its factor is 1
+HIDDEN_NONE = 0.21  # ... and 0 (valid frames on the benches: 95 % at or below 0.14)
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
 
 

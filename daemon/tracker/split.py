@@ -234,7 +234,7 @@ def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float)
             if (best_area < part_area < area - 1 and part_area >= 0.5 * area
                     and math.hypot(px - x, py - y) <= 0.5 * off
                     and _compactness(region & (1 - part)) >= CUT_PIECE_COMPACT
-                    and _solidity(part) >= CUT_PART_SOLIDITY):
+                    and _mask_solidity(part) >= CUT_PART_SOLIDITY):
                 best, best_area = part, part_area
     return best
 
@@ -245,7 +245,7 @@ def solidity(contour: np.ndarray) -> float:
     return float(cv2.contourArea(contour)) / hull_area if hull_area > 0 else 0.0
 
 
-def _solidity(mask: np.ndarray) -> float:
+def _mask_solidity(mask: np.ndarray) -> float:
     """The solidity of ``mask``'s largest outer boundary."""
     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     return solidity(max(cnts, key=cv2.contourArea)) if cnts else 0.0
