@@ -232,12 +232,15 @@ class Acquisitions:
             with stop_signals_blocked():  # the forkserver and the worker start here
                 self._warm = self._pool().submit(_warm)
 
+    def worker_ready(self) -> bool:
+        """True once jobs go to the worker proper (a process that runs, or the thread)."""
+        return self.kind != "process" or (self._warm is not None and self._warm.done())
+
     def _ready_pool(self) -> Executor:
         """The worker process once it runs; until then (seconds on a loaded machine) a
         thread, so the first acquisitions do not wait for it."""
         self.start()
-        assert self._warm is not None
-        if self.kind != "process" or self._warm.done():
+        if self.worker_ready():
             return self._pool()
         if self._thread_pool is None:
             self._thread_pool = ThreadPoolExecutor(1, "acquire", initializer=_thread_init)

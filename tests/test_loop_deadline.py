@@ -54,9 +54,11 @@ class Watch(OutputBase):
         with self._cv:
             return self._cv.wait_for(lambda: bool(self.fvs) and pred(), timeout_s)
 
-    def bound_s(self, t0_s: float, t1_s: float) -> float:
-        """Two periods, plus the load's own excess over one period in the window before."""
-        quiet = self.max_gap_s(t0_s - (t1_s - t0_s), t0_s)
+    def bound_s(self, t0_s: float, t1_s: float, quiet_from_s: float | None = None) -> float:
+        """Two periods, plus the load's own excess over one period in the window before
+        (from ``quiet_from_s``; by default as long as the one measured)."""
+        start_s = t0_s - (t1_s - t0_s) if quiet_from_s is None else quiet_from_s
+        quiet = self.max_gap_s(start_s, t0_s)
         return GAP_BOUND_S + max(quiet - PERIOD_S, 0.0)
 
     def max_gap_s(self, t0_s: float, t1_s: float) -> float:
@@ -111,8 +113,10 @@ class Running:
     def max_tick_cpu_s(self, t0_s: float, t1_s: float) -> float:
         return max((c for t, c in list(self.ticks) if t0_s <= t <= t1_s), default=0.0)
 
-    def check_no_stall(self, t0_s: float, t1_s: float, what: str) -> None:
-        gap, bound = self.watch.max_gap_s(t0_s, t1_s), self.watch.bound_s(t0_s, t1_s)
+    def check_no_stall(self, t0_s: float, t1_s: float, what: str,
+                       quiet_from_s: float | None = None) -> None:
+        gap = self.watch.max_gap_s(t0_s, t1_s)
+        bound = self.watch.bound_s(t0_s, t1_s, quiet_from_s)
         assert gap < bound, f"loop stalled {gap * 1e3:.0f} ms {what} (bound {bound * 1e3:.0f})"
         cpu = self.max_tick_cpu_s(t0_s, t1_s)
         assert cpu < PERIOD_S, f"a tick took {cpu * 1e3:.0f} ms of the loop's CPU {what}"
@@ -134,6 +138,12 @@ def test_the_loop_keeps_ticking_while_a_second_target_is_acquired(tmp_path: Path
         assert w.wait_for(lambda: w.frame is not None, 10.0), "no frame"
         r.seed_on("target", 0)
         assert w.wait_for(lambda: _valid(w.fvs[-1], 0), 10.0), "target 0 never valid"
+        # the worker process, not the thread that stands in while it starts (seconds on a
+        # loaded machine; its interpreter lock is what the loop would wait on)
+        assert w.wait_for(r.svc.acquisitions.worker_ready, 60.0), "the worker never started"
+        n = len(w.fvs)  # the load's own gaps: a second of ticks before the acquisitions
+        assert w.wait_for(lambda: len(w.fvs) >= n + 25, 10.0)
+        quiet_from = w.fvs[n].t_publish_s
         adopted = r.svc.acquisitions.adopted
         t0 = time.monotonic()
         for _ in range(3):  # three acquisitions in a row: the worker busy for a while
@@ -143,7 +153,7 @@ def test_the_loop_keeps_ticking_while_a_second_target_is_acquired(tmp_path: Path
         assert w.wait_for(lambda: _valid(w.fvs[-1], 1) and _valid(w.fvs[-1], 0), 10.0), \
             "the acquired target does not track"
         t1 = time.monotonic()
-        r.check_no_stall(t0, t1, "while acquiring")
+        r.check_no_stall(t0, t1, "while acquiring", quiet_from)
         # target 0 stayed tracked through it: no frame of it lost to the acquisition
         during = [fv for fv in w.fvs if t0 <= fv.t_publish_s <= t1]
         assert all(any(t.target_id == 0 and t.status == TargetStatus.TRACKING
