@@ -61,6 +61,7 @@ class CaseRun:
     valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     statuses: list[str] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)  # each frame's published reason
 
     @property
     def reacquisition_cycles(self) -> int:
@@ -249,6 +250,7 @@ def track(
         run.valid[i] = f.valid
         run.lost[i] = f.status == TargetStatus.LOST
         run.statuses.append(str(f.status))
+        run.reasons.append(f.reason)
         if f.status == TargetStatus.TRACKING and f.area_px > 0:  # a contour was published
             ex, ey = t[0] - f.cx_px, t[1] - f.cy_px
             run.centroid_px[i] = math.hypot(ex, ey)

@@ -194,21 +194,30 @@ def test_edge_support_finds_the_edge_and_not_a_contour_inside_the_target() -> No
 
 
 def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
-    from daemon.tracker.quality import Evidence, quality
+    from daemon.tracker.quality import FACTOR_MEANINGS, Evidence, quality, weakest
 
     good = Evidence(1.0, 0.05, 0.1, 0.5, 70.0, 0.01, 1.0)
     assert quality(good) == 1.0
     from dataclasses import replace
 
-    for worse in (
-        replace(good, support=0.5),
-        replace(good, creep_px=0.6),
-        replace(good, area_rate=0.3),
-        replace(good, contrast_ratio=0.36),
-        replace(good, size_px=10.0 * math.sqrt(math.pi)),  # radius 10 px
+    for name, worse in (
+        ("support", replace(good, support=0.5)),
+        ("creep", replace(good, creep_px=0.6)),
+        ("area", replace(good, area_rate=0.3)),
+        ("contrast", replace(good, contrast_ratio=0.36)),
+        ("size", replace(good, size_px=10.0 * math.sqrt(math.pi))),  # radius 10 px
+        ("touch", replace(good, touch_growth=1.08)),
+        ("pull", replace(good, pull_px=2.0)),
+        ("opposed", replace(good, opposed=0.4)),
+        ("hidden", replace(good, hidden=0.25)),
     ):
         assert quality(worse) < 0.5, worse
+        # the reason a not-valid target gives names the piece of evidence against it
+        assert weakest(worse) == (name, pytest.approx(quality(worse))), worse
+        assert name in FACTOR_MEANINGS
+    assert weakest(good) == ("support", 1.0)  # nothing against it: the first, at 1
     assert 0.5 <= quality(replace(good, miss_px=40.0)) < 1.0  # a miss alone halves it
+    assert weakest(replace(good, miss_px=40.0))[0] == "miss"
 
 
 def test_quality_size_needs_more_of_a_faint_target_and_ignores_growth() -> None:

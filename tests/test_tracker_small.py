@@ -117,3 +117,6 @@ def test_a_small_target_off_by_a_quarter_is_never_valid(scale: int) -> None:
     assert np.nanmin(r.area_rel[1:]) > 0.2  # that far off after the first frame
     assert r.wrong_valid == 0 and r.valid_fraction == 0.0, (
         f"valid {r.valid_fraction:.0%}, area {np.nanmax(r.area_rel):.0%} off")
+    # and each frame says why: the size, not the edge support (full here)
+    assert all(": too small for the speckle" in why and "(size " in why
+               for why in r.reasons), r.reasons

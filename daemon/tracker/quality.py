@@ -298,8 +298,35 @@ def _ramp(x: float, zero: float, one: float) -> float:
     return min(max(t, 0.0), 1.0)
 
 
+#: what a low factor says of the contour, for a not-valid target's reason (one line)
+FACTOR_MEANINGS = {
+    "support": "few normals cross the target's edge",
+    "creep": "still creeping when it stopped",
+    "miss": "far from where the motion predicted it",
+    "area": "its area jumped beyond the predicted one",
+    "contrast": "its contrast fell since acquisition",
+    "size": "too small for the speckle's contrast-to-noise to place its edge",
+    "touch": "its area changed since a dark neighbour began to touch it",
+    "pull": "drawn toward an arc without an edge across it",
+    "opposed": "no edge at either end of an axis: free to slide along it",
+    "hidden": "a long arc without an edge across it: its edge there is a guess",
+}
+
+
 def quality(e: Evidence) -> float:
     """The product of the evidence's factors, in 0..1."""
+    return math.prod(factors(e).values())
+
+
+def weakest(e: Evidence) -> tuple[str, float]:
+    """The factor that lowers the quality most, and its value (the first on a tie)."""
+    name, value = min(factors(e).items(), key=lambda kv: kv[1])
+    return name, value
+
+
+def factors(e: Evidence) -> dict[str, float]:
+    """Each piece of evidence's factor in 0..1, by name (FACTOR_MEANINGS says what a low one
+    means); the quality is their product."""
     f_support = _ramp(e.support, SUPPORT_NONE, SUPPORT_FULL)
     creep = e.creep_px if math.isfinite(e.creep_px) else 10.0 * e.tolerance_px
     f_creep = _ramp(creep, 5.0 * e.tolerance_px, e.tolerance_px)
@@ -323,5 +350,8 @@ def quality(e: Evidence) -> float:
     # a fifth of the contour in one arc without an edge (a neighbour hiding that much of the
     # target): its edge there is guessed, not seen
     f_hidden = _ramp(e.hidden, HIDDEN_NONE, HIDDEN_FULL)
-    return (f_support * f_creep * f_miss * f_area * f_contrast * f_size * f_touch * f_pull
-            * f_opposed * f_hidden)
+    return {
+        "support": f_support, "creep": f_creep, "miss": f_miss, "area": f_area,
+        "contrast": f_contrast, "size": f_size, "touch": f_touch, "pull": f_pull,
+        "opposed": f_opposed, "hidden": f_hidden,
+    }  # fmt: skip

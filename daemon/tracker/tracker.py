@@ -61,6 +61,7 @@ from daemon.tracker.potentials import (
 )
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import (
+    FACTOR_MEANINGS,
     PULL_DECAY_PX,
     Evidence,
     PullLatch,
@@ -72,6 +73,7 @@ from daemon.tracker.quality import (
     reach_from_far_side,
     speckle_grain_px,
     touch_drift_px,
+    weakest,
 )
 
 SIZE_REFUSED = "re-acquired region"
@@ -781,28 +783,27 @@ class MultiTracker:
             t.touch_ref = t.trusted if known else (f.cx, f.cy, geom.points)
         # the centroid's miss: of the prediction, or on the first frame of the region as found
         miss = (f.cx - px, f.cy - py) if placed is None else (f.cx - placed[0], f.cy - placed[1])
-        qual = quality(
-            Evidence(
-                support=support,
-                creep_px=res.displacement_px,
-                tolerance_px=p.tolerance_px,
-                # a fresh contour (just acquired) has no prediction to miss
-                miss_px=0.0 if fresh else math.hypot(f.cx - px, f.cy - py),
-                size_px=math.sqrt(f.area),
-                area_rate=0.0
-                if fresh
-                else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
-                contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
-                touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
-                cnr=contrast / max(noise, 1e-9),
-                size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
-                pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
-                touch_drift_px=touch_drift_px(t.touch_ref, f.cx, f.cy, geom.points, gap),
-                opposed=opposed,
-                hidden=hidden_arc(supported),
-                grain_px=self._grain_px(t, fresh, frame, field, geom.points),
-            )
+        evidence = Evidence(
+            support=support,
+            creep_px=res.displacement_px,
+            tolerance_px=p.tolerance_px,
+            # a fresh contour (just acquired) has no prediction to miss
+            miss_px=0.0 if fresh else math.hypot(f.cx - px, f.cy - py),
+            size_px=math.sqrt(f.area),
+            area_rate=0.0
+            if fresh
+            else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
+            contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
+            touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
+            cnr=contrast / max(noise, 1e-9),
+            size_ref_px=math.sqrt(t.size_ref) if t.size_ref > 0 else math.inf,
+            pull_px=self._pull_px(t, fresh, gap, *miss, geom.points, f.area, placed),
+            touch_drift_px=touch_drift_px(t.touch_ref, f.cx, f.cy, geom.points, gap),
+            opposed=opposed,
+            hidden=hidden_arc(supported),
+            grain_px=self._grain_px(t, fresh, frame, field, geom.points),
         )
+        qual = quality(evidence)
         converged = res.stop == STOP_CONVERGED
         valid = converged and qual >= p.min_quality
         spilled = t.touch_area > 0 and f.area > 1.03 * t.touch_area
@@ -831,7 +832,9 @@ class MultiTracker:
         if not converged:
             why = f"not converged (stopped by {res.stop})"
         elif not valid:
-            why = f"quality {qual:.2f} below {p.min_quality:g} (edge support {support:.0%})"
+            name, value = weakest(evidence)
+            why = (f"quality {qual:.2f} below {p.min_quality:g}: {FACTOR_MEANINGS[name]} "
+                   f"({name} {value:.2f}, edge support {support:.0%})")
         else:
             why = ""
         f, contour = self._published(f, geom, field)
