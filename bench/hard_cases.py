@@ -280,6 +280,25 @@ def acquire_times_ms(name: str, repeats: int = 5) -> list[tuple[float, float, bo
     return out
 
 
+# The pymust samples played faster and turned back: every ``step``-th frame from ``start``,
+# then the same frames backwards (the frozen field moves back with the target), so the target
+# reaches 14 px a frame and turns back at once at up to 6 px a frame (a probe's jerk: the
+# prediction misses by twice that); label -> (sample, target, step, start)
+TURN_STEP = 4
+SAMPLE_TURN_CASES = {
+    f"{s[:8]}[{k}]_turn_x{TURN_STEP}_{start}": (s, k, TURN_STEP, start)
+    for s, k in SAMPLE_CASES.values() for start in range(TURN_STEP)
+}
+
+
+def turned_frames(name: str, target: int, step: int, start: int
+                  ) -> Iterator[tuple[np.ndarray, Truth]]:
+    """Every ``step``-th frame of a sample from ``start``, then back to it (see
+    SAMPLE_TURN_CASES)."""
+    frames = list(sample_frames(name, target))[start::step]
+    return iter(frames + frames[-2::-1])
+
+
 def _stats(a: list[float]) -> str:
     return f"median {np.median(a):.1f} / p99 {np.percentile(a, 99):.1f} ms"
 
@@ -293,6 +312,8 @@ def run_all(names: list[str] | None = None) -> list[CaseRun]:
                 runs.append(track(n, sample_frames(*SAMPLE_CASES[n])))
             elif n in SAMPLE_NEIGHBOUR_CASES:
                 runs.append(track(n, neighbour_frames(*SAMPLE_NEIGHBOUR_CASES[n])))
+            elif n in SAMPLE_TURN_CASES:
+                runs.append(track(n, turned_frames(*SAMPLE_TURN_CASES[n])))
     return runs
 
 
@@ -319,7 +340,8 @@ def table(runs: list[CaseRun]) -> list[str]:
 
 
 def run(names: list[str] | None = None) -> str:
-    cases = names or list(HARD_CASES) + list(SAMPLE_CASES) + list(SAMPLE_NEIGHBOUR_CASES)
+    cases = names or (list(HARD_CASES) + list(SAMPLE_CASES) + list(SAMPLE_NEIGHBOUR_CASES)
+                      + list(SAMPLE_TURN_CASES))
     acquire_times_ms("lateral", 2)  # one-time set-up (operators, caches) out of the figures
     runs = run_all(cases)
     ok = [n for n in cases if n in HARD_CASES or (n in SAMPLE_CASES and SAMPLES.is_dir())]

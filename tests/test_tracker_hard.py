@@ -20,16 +20,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.hard_cases import (  # noqa: E402
     SAMPLE_CASES,
     SAMPLE_NEIGHBOUR_CASES,
+    SAMPLE_TURN_CASES,
     SAMPLES,
     CaseRun,
     neighbour_frames,
     phantom_frames,
     sample_frames,
     track,
+    turned_frames,
 )
 from daemon.config import Settings  # noqa: E402
 from daemon.drivers.phantom import HARD_CASES  # noqa: E402
-from daemon.drivers.phantom.cases import DIAGONAL_CASES  # noqa: E402
+from daemon.drivers.phantom.cases import DIAGONAL_CASES, TURN_SPEEDS_PX  # noqa: E402
 from daemon.frames import Frame  # noqa: E402
 from daemon.tracking import TrackingPipeline  # noqa: E402
 
@@ -42,6 +44,8 @@ AT_12 = [f"move_{d}_12" for d in DIRECTIONS]
 # the oblique cases (across and in depth at once), by their speed
 UP_TO_8 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v <= 8]
 AT_12 += [f"move_{d}_{v}" for d, v in DIAGONAL_CASES if v == 12]
+# turned back at once at 8 and 12 px a frame (the prediction misses by 16 and 24 px)
+AT_12 += [f"turn_{d}_{v}" for d in DIRECTIONS for v in TURN_SPEEDS_PX]
 
 # Cases beyond reach by design (excluded from the 90 % bound, never from "no wrong-valid";
 # they keep a floor against regressions). The neighbour is a dark disc as dark as the target
@@ -127,11 +131,13 @@ NOT_YET_NEIGHBOURS["sample02[0]_nb_right_12_r45"] = (
 
 @cache
 def run_case(name: str) -> CaseRun:
-    if name in SAMPLE_CASES or name in SAMPLE_NEIGHBOUR_CASES:
+    if name in SAMPLE_CASES or name in SAMPLE_NEIGHBOUR_CASES or name in SAMPLE_TURN_CASES:
         if not SAMPLES.is_dir():
             pytest.skip(f"shared sample data not found at {SAMPLES}")
         if name in SAMPLE_NEIGHBOUR_CASES:
             return track(name, neighbour_frames(*SAMPLE_NEIGHBOUR_CASES[name]))
+        if name in SAMPLE_TURN_CASES:
+            return track(name, turned_frames(*SAMPLE_TURN_CASES[name]))
         return track(name, sample_frames(*SAMPLE_CASES[name]))
     return track(name, phantom_frames(name))
 
@@ -209,6 +215,18 @@ def test_pymust_neighbours_never_valid_and_wrong(name: str) -> None:
     r = run_case(name)
     assert r.acquired, r.reason
     assert r.wrong_valid == 0, summary(r)
+
+
+@pytest.mark.parametrize("name", list(SAMPLE_TURN_CASES))
+def test_pymust_samples_turned_back_at_speed(name: str) -> None:
+    """Physics-simulated speckle at up to 14 px a frame, turned back at once (the frames
+    backwards): the prediction misses by twice the last move, and a contour part started
+    that far inside the lobed target settled on a part of it (11 px off, area -28 %, valid)
+    before the unmoved start; never valid and wrong, and mostly valid."""
+    r = run_case(name)
+    assert r.acquired, r.reason
+    assert r.wrong_valid == 0 and r.lost_frames == 0, summary(r)
+    assert r.ok_fraction >= 0.9, summary(r)
 
 
 def test_acquisition_parts_a_neighbour_the_first_erosion_left_joined() -> None:

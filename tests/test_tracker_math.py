@@ -366,3 +366,26 @@ def test_quality_refuses_a_contour_a_fifth_of_which_is_one_arc_without_an_edge()
     assert quality(replace(good, hidden=HIDDEN_FULL)) == 1.0
     assert quality(replace(good, hidden=HIDDEN_NONE)) == 0.0
     assert 0.0 < quality(replace(good, hidden=0.5 * (HIDDEN_FULL + HIDDEN_NONE))) < 1.0
+
+
+def test_values_per_point_are_carried_to_where_the_point_is_after_resampling() -> None:
+    """A per-point value (the tracker's contrast per normal, the next frame's rise floor)
+    follows the contour through the re-parametrisation by arc length: each resampled point
+    gets the value that was where it now is, not the value of the old point of its index."""
+    from daemon.tracker.descriptors import (
+        carried_to_even,
+        ellipse_descriptors,
+        resample_descriptors,
+        to_points,
+    )
+
+    q = ellipse_descriptors(200.0, 150.0, 60.0, 20.0, 30.0, 6)  # speed varies 3 : 1
+    old = to_points(q, 256)
+    new = to_points(resample_descriptors(q, 256), 256)
+
+    def value(p: np.ndarray) -> np.ndarray:  # a smooth function of where on the contour
+        return np.cos(np.arctan2(p[:, 1] - 150.0, p[:, 0] - 200.0))
+
+    carried = carried_to_even(value(old), old)
+    assert np.max(np.abs(carried - value(new))) < 0.03
+    assert np.max(np.abs(value(old) - value(new))) > 0.1  # by index: 8 times as far off

@@ -121,6 +121,19 @@ def resample_polygon(points: np.ndarray, n_out: int) -> np.ndarray:
     return np.column_stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])])
 
 
+def carried_to_even(values: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``values`` per point of a closed polygon ``points`` (N, 2), taken to the N points
+    that share its point 0 and are evenly spaced in arc length (``resample_descriptors``'s
+    points when ``points`` is its contour): interpolated, cyclically, at their arc length."""
+    pts = np.asarray(points, dtype=float)
+    closed = np.vstack([pts, pts[:1]])
+    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
+    n = pts.shape[0]
+    if s[-1] <= 0:
+        return np.array(values, dtype=float)
+    return np.interp(np.arange(n) / n, s[:-1] / s[-1], values, period=1.0)
+
+
 def resample_descriptors(q: np.ndarray, n_points: int, oversample: int = 2) -> np.ndarray:
     """Re-parametrise the contour by arc length (even point spacing), same harmonics.
 

@@ -26,6 +26,7 @@ from daemon.tracker.acquire import (
     image_area,
 )
 from daemon.tracker.descriptors import (
+    carried_to_even,
     ellipse_descriptors,
     from_points,
     harmonics_of,
@@ -33,6 +34,7 @@ from daemon.tracker.descriptors import (
     resample_descriptors,
     resample_polygon,
     self_intersects,
+    signed_area,
     to_points,
 )
 from daemon.tracker.dynamics import SnakeDesign
@@ -40,6 +42,7 @@ from daemon.tracker.edgebias import corrected_contour, edge_sigma_px
 from daemon.tracker.evolve import (
     STOP_BUDGET,
     STOP_CONVERGED,
+    EvolveResult,
     Geometry,
     evolve,
     geometry,
@@ -90,6 +93,15 @@ GRAIN_EVERY_FRAMES = 25  # the speckle grain is measured again after this many f
 FOLLOW_PX_PER_FRAME = 12.0
 FOLLOW_SEARCH_PX = 60.0
 PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
+# a prediction that moved the contour this far (px) may have missed a turn by twice as much:
+# a doubtful result is then evolved again from where the target was (``_from_unmoved``)
+SECOND_START_PX = 4.0
+# a result is doubtful when it did not settle, or its area left the prediction by this much
+# (|log|: where the quality's area factor begins to fall)
+DOUBT_AREA_LOG = 0.08
+TURN_MIN_PX = 3.0  # ... or its centroid this far (and half the prediction's move) from it
+AREA_WEIGHT = 2.0  # a start's score: edge support less this times |log(area / predicted)|
+SECOND_MARGIN = 0.05  # the unmoved start wins by this much of the score, or not at all
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -551,6 +563,88 @@ class MultiTracker:
         self._last_frame = frame
         return out
 
+    def _settled(self, res: EvolveResult) -> tuple[Geometry, ShapeFeatures] | None:
+        """The contour and features of an evolution that converged (None otherwise)."""
+        if res.stop != STOP_CONVERGED or not np.isfinite(res.q).all():
+            return None
+        geom = geometry(res.q, self._ops)
+        try:
+            return geom, self._features(res.q, geom)
+        except ValueError:
+            return None
+
+    def _start_score(self, settled: tuple[Geometry, ShapeFeatures] | None, field: ForceField,
+                     level: float, contrast: float, area_px: float) -> float:
+        """How well a contour evolved from one start sits on the target: its edge support
+        at one level for all starts (a contour settled inside the target on levels of its
+        own has edges at those) less AREA_WEIGHT |log(area / area_px)| (the target's area
+        seldom jumps in a frame); -inf for one that did not settle."""
+        if settled is None:
+            return -math.inf
+        geom, f = settled
+        supported = edge_support(field.smoothed, geom.points - field.origin_px, geom.normals,
+                                 np.float32(level), contrast)
+        support = float(np.count_nonzero(supported)) / supported.shape[0]
+        return support - AREA_WEIGHT * abs(math.log(max(f.area, 1e-9) / max(area_px, 1e-9)))
+
+    def _from_unmoved(
+        self, t: _Target, frame: np.ndarray, roi: np.ndarray,
+        first: tuple[np.ndarray, ForceField, EvolveResult], predicted: tuple[float, float, float],
+        deadline_s: float | None, limit: int | None, total: int,
+    ) -> tuple[np.ndarray, ForceField, EvolveResult, int]:
+        """The contour evolved from the prediction (``first``: q, field, result), or, when
+        that one is doubtful, the one evolved from where the target was if it sits better.
+
+        A target that turns back (a probe's jerk, a breath's turn) lies about twice its last
+        move from the prediction: a contour part started that far inside the target sees
+        its outer ring inside the blurred rim, takes that for the outside and settles there,
+        on a part of the target, with edges enough. Started from where the target was, it is
+        half as far off. Doubtful: not settled, its area off the predicted one by
+        DOUBT_AREA_LOG, or its centroid off the prediction by half the prediction's own
+        move (a turn). Iterations count for both; a second evolution cut by the budget
+        leaves the first result, stopped by the budget (a replay cuts it at the same
+        iteration, ``limit``)."""
+        q1, field1, res1 = first
+        px, py, ratio = predicted
+        area_px = t.area * ratio * ratio
+        moved_px = math.hypot(px - t.last_centre[0], py - t.last_centre[1])
+        settled1 = self._settled(res1)
+        if settled1 is not None:
+            f1 = settled1[1]
+            turned = math.hypot(f1.cx - px, f1.cy - py) >= max(TURN_MIN_PX, 0.5 * moved_px)
+            area_log1 = abs(math.log(max(f1.area, 1e-9) / max(area_px, 1e-9)))
+            if not turned and area_log1 <= DOUBT_AREA_LOG:
+                return q1, field1, res1, total
+        if limit is not None and limit <= total:
+            return q1, field1, res1, total
+        p = self.params
+        geom = t.geom
+        x0, y0, x1, y1 = self._window(geom.points, frame.shape, 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return q1, field1, res1, total
+        field = force_field(
+            frame[y0:y1, x0:x1],
+            None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
+            geom.points - (x0, y0), geom.normals, geom.speed, (x0, y0), p.potential,
+            rise_floor=None if t.rise_ref is None else RISE_FLOOR * t.rise_ref,
+        )  # fmt: skip
+        iters = p.max_iterations if limit is None else min(p.max_iterations, limit - total)
+        res = evolve(
+            t.q, field, p.design, max_iterations=iters, tolerance_px=p.tolerance_px,
+            window=p.window, deadline_s=deadline_s, ops=self._ops, relevel_px=p.relevel_px,
+        )  # fmt: skip
+        total += res.iterations
+        if res.stop == STOP_BUDGET or (limit is not None and total >= limit
+                                       and res.stop != STOP_CONVERGED):
+            return q1, field1, replace(res1, stop=STOP_BUDGET), total
+        # one level for both: the one taken where the target was (the nearer start)
+        level = float(np.median(field.region_offset / field.region_gain))
+        score1 = self._start_score(settled1, field1, level, t.contrast_ref, area_px)
+        score2 = self._start_score(self._settled(res), field, level, t.contrast_ref, area_px)
+        if score2 > score1 + SECOND_MARGIN:
+            return res.q, field, res, total
+        return q1, field1, res1, total
+
     def _window(
         self, pts: np.ndarray, shape: tuple[int, int], grow: int = 1
     ) -> tuple[int, int, int, int]:
@@ -664,6 +758,10 @@ class MultiTracker:
             q = res.q
             if res.stop == STOP_BUDGET or not np.isfinite(q).all():
                 break
+        moved_px = math.hypot(px - t.last_centre[0], py - t.last_centre[1])
+        if not t.fresh and moved_px >= SECOND_START_PX and res.stop != STOP_BUDGET:
+            q, field, res, total = self._from_unmoved(
+                t, frame, roi, (q, field, res), (px, py, ratio), deadline_s, limit, total)
         res = replace(res, iterations=total)
         if t.fresh and t.seeded and np.isfinite(q).all():
             # a region found in the image lies on its edges already: a refinement that grows
@@ -710,11 +808,15 @@ class MultiTracker:
         # well this image places an edge (the quality's size factor)
         noise = ring_noise(field.smoothed, geom.points - (ox, oy), geom.normals, field.ring_px)
         speed = geom.speed
-        resampled = False
+        rise = field.rise  # per point of this contour, where its levels were last taken
         if speed.max() > p.max_spacing_ratio * max(speed.min(), 1e-9):
-            resampled = True
             # points bunched up (spacing follows the speed |dC/du|): re-parametrise by arc
-            # length (thesis step 5)
+            # length (thesis step 5); each point's contrast goes along to the point now
+            # where it was (the next frame's rise floor), when the contour kept its way round
+            if rise is not None and signed_area(q) > 0:
+                rise = carried_to_even(rise, geom.points)
+            else:
+                rise = None
             q = resample_descriptors(q, p.design.points)
             geom = geometry(q, self._ops)
         contour = geom.points
@@ -828,7 +930,7 @@ class MultiTracker:
         if valid:
             t.size_ref = f.area
             t.trusted = (f.cx, f.cy, geom.points)
-            t.rise_ref = field.rise if not resampled else None
+            t.rise_ref = rise
         if not converged:
             why = f"not converged (stopped by {res.stop})"
         elif not valid:

@@ -7,7 +7,9 @@ name like the six base sequences (``render("move_up_8", i)``, ``[source.phantom]
   down, still for 2 frames (the probe starts and stops); the speckle decorrelates by 5 % a
   frame (complex correlation 0.95), 2 % a frame in the slower cases; ``move_up_left_8``,
   ``move_down_right_8``, ``move_up_right_12``, ``move_down_left_12``: the same along a
-  diagonal (across and in depth at once);
+  diagonal (across and in depth at once); ``turn_{up,down,left,right}_{8,12}``: the same
+  ramp and speed, then at once the same speed back (a probe's jerk: the prediction misses
+  by twice the speed, 16-24 px), a ramp down near the start;
 * ``neighbour_touch``, ``neighbour_overlap``, ``neighbour_below``: a dark disc (radius 24 px)
   touching the target's edge, or overlapping it by 8 px (0.8 mm) beside or below it, the
   tissue drifting slowly; ``neighbour_approach``: the disc slides from 25 px away to 8 px
@@ -52,6 +54,7 @@ _D = math.sqrt(0.5)
 DIAGONAL_DIRECTIONS = {"up_left": (-_D, -_D), "up_right": (_D, -_D), "down_left": (-_D, _D),
                        "down_right": (_D, _D)}
 DIAGONAL_CASES = (("up_left", 8), ("down_right", 8), ("up_right", 12), ("down_left", 12))
+TURN_SPEEDS_PX = (8, 12)  # turn_*: the same motion, turned back at once at full speed
 _HOLD_START = 3
 _HOLD_END = 2
 _RAMP = 4
@@ -98,6 +101,19 @@ def motion_profile(speed_px: float, travel_px: float) -> np.ndarray:
     return np.cumsum(steps)
 
 
+def turn_profile(speed_px: float, travel_px: float) -> np.ndarray:
+    """Displacement per frame (px, from 0): still, a smooth ramp up to ``speed_px`` a frame,
+    constant speed for about ``travel_px``, then at once the same speed back (a probe's jerk:
+    the prediction misses by twice the speed), a ramp down near the start, still."""
+    up = [math.sin(0.5 * math.pi * k / _RAMP) ** 2 for k in range(1, _RAMP + 1)]
+    n_const = max(int(round(travel_px / speed_px)), 2)
+    factors = ([0.0] * _HOLD_START + up + [1.0] * n_const + [-1.0] * n_const
+               + [-u for u in up[::-1]] + [0.0] * _HOLD_END)
+    steps = np.array(factors) * speed_px
+    steps[0] = 0.0
+    return np.cumsum(steps)
+
+
 def _by_index(n: int, make: Callable[[int], list[TargetTruth]]) -> Callable[[float], list]:
     """A phase -> truths script from a frame-index -> truths one."""
 
@@ -110,12 +126,13 @@ def _by_index(n: int, make: Callable[[int], list[TargetTruth]]) -> Callable[[flo
 def _motion_case(
     direction: str, speed_px: int, name: str | None = None, size_px: tuple[float, float] = (
         _MOTION_A_PX, _MOTION_B_PX), contrast_db: float | None = None, layout: str = "linear",
-    travel_max_px: float = _TRAVEL_MAX_PX,
+    travel_max_px: float = _TRAVEL_MAX_PX, turn: bool = False,
 ) -> SequenceSpec:
     ux, uy = MOTION_DIRECTIONS.get(direction) or DIAGONAL_DIRECTIONS[direction]
     travel = min(travel_max_px, max(60.0, 30.0 * speed_px))
-    path = motion_profile(float(speed_px), travel)
-    span = float(path[-1])
+    path = (turn_profile(float(speed_px), 8.0 * speed_px) if turn
+            else motion_profile(float(speed_px), travel))
+    span = float(path.max())  # the farthest point: the end, or where it turns
     # start so that the travel is centred on the image
     x0 = _CENTRE_X_PX - ux * span / 2
     y0 = _CENTRE_Y_PX - uy * span / 2
@@ -127,9 +144,11 @@ def _motion_case(
 
     n = path.shape[0]
     amplitudes = {} if contrast_db is None else {"target": amplitude_for_contrast(contrast_db)}
+    what = (f"turned back at once after {span:.0f} px" if turn
+            else f"{span:.0f} px")
     return SequenceSpec(
-        name or f"move_{direction}_{speed_px}", n,
-        f"target and tissue move {direction} at {speed_px} px a frame ({span:.0f} px)",
+        name or f"{'turn' if turn else 'move'}_{direction}_{speed_px}", n,
+        f"target and tissue move {direction} at {speed_px} px a frame ({what})",
         _by_index(n, make), tissue_follows=True, speckle_correlation=MOVING_CORRELATION,
         amplitudes=amplitudes, layout=layout,
     )
@@ -242,6 +261,7 @@ def _scanner_case(name: str, layout: str, axial: bool = False) -> SequenceSpec:
 def _cases() -> list[SequenceSpec]:
     out = [_motion_case(d, v) for d in MOTION_DIRECTIONS for v in MOTION_SPEEDS_PX]
     out += [_motion_case(d, v) for d, v in DIAGONAL_CASES]
+    out += [_motion_case(d, v, turn=True) for d in MOTION_DIRECTIONS for v in TURN_SPEEDS_PX]
     out += [
         _neighbour_case("neighbour_touch", 0.0, below=False),
         _neighbour_case("neighbour_overlap", -8.0, below=False),
