@@ -210,6 +210,7 @@ def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
         ("pull", replace(good, pull_px=2.0)),
         ("opposed", replace(good, opposed=0.4)),
         ("hidden", replace(good, hidden=0.25)),
+        ("hidden_one", replace(good, hidden_one=0.3)),
     ):
         assert quality(worse) < 0.5, worse
         # the reason a not-valid target gives names the piece of evidence against it
@@ -389,3 +390,31 @@ def test_values_per_point_are_carried_to_where_the_point_is_after_resampling() -
     carried = carried_to_even(value(old), old)
     assert np.max(np.abs(carried - value(new))) < 0.03
     assert np.max(np.abs(value(old) - value(new))) > 0.1  # by index: 8 times as far off
+
+
+def test_an_arc_inside_the_target_crosses_its_own_levels_but_not_the_contours() -> None:
+    """A disc of dark 20 in bright 120, blurred, and a contour whose top third lies 6 px
+    inside it: per-point levels taken there (the blurred rim for the outside, 57-62) give
+    that arc crossings; at one level for the whole contour (the median) it has none, so its
+    hidden arc is the top third and the quality refuses it."""
+    from daemon.tracker.quality import (
+        HIDDEN_ONE_NONE,
+        crossings,
+        edge_profiles,
+        hidden_arc,
+    )
+
+    img = np.full((200, 200), 120.0, np.float32)
+    cv2.circle(img, (100, 100), 50, 20.0, -1)
+    img = cv2.GaussianBlur(img, (0, 0), 2.5)
+    u = np.linspace(0.0, 2.0 * np.pi, 256, endpoint=False)
+    normals = np.stack([np.cos(u), np.sin(u)], 1)
+    top = normals[:, 1] < -0.5  # a third of the contour, facing up (y down)
+    radius = np.where(top, 44.0, 50.0)
+    pts = 100.0 + radius[:, None] * normals
+    inside, outside = edge_profiles(img, pts, normals)
+    own = np.where(top, 0.5 * (20.0 + outside), 70.0)  # levels of its own at the top arc
+    assert crossings(inside, outside, own, 100.0)[top].mean() > 0.9
+    one = crossings(inside, outside, float(np.median(own)), 100.0)
+    assert not one[top].any() and one[~top].all()
+    assert hidden_arc(one) > HIDDEN_ONE_NONE

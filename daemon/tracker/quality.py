@@ -27,7 +27,10 @@ dark neighbour, converges too). What does:
   it a little every frame, which the prediction follows and the pull never shows, moves its
   centroid away from the far side of the arc without an edge; judged like the pull;
 - the longest arc without an edge across it (``hidden_arc``): a neighbour hiding a fifth of
-  the target's contour in one arc leaves its edge there to a guess, however steady;
+  the target's contour in one arc leaves its edge there to a guess, however steady; and the
+  same at one level for the whole contour (``hidden_one``): a contour part settled inside
+  the target (a turn the prediction missed) crosses its own per-point levels, taken with
+  the blurred rim for the outside, but not that one;
 - no edge at either end of an axis (``opposed_gap``): a target pressed between two dark
   neighbours, or along a neighbour's length, has nothing to hold its contour from sliding
   along that axis, and the prediction follows the slide;
@@ -86,6 +89,11 @@ OPPOSED_AXES = tuple(np.array([math.cos(a), math.sin(a)]) for a in np.radians([0
 HIDDEN_FULL = 0.17  # the longest arc without an edge, of the contour, at which its factor is 1
 HIDDEN_NONE = 0.21  # ... and 0 (valid frames on the benches: 95 % at or below 0.14)
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
+# the longest arc without an edge at one level for the whole contour (the median of the
+# per-point ones), of the contour, at which its factor is 1 ... and 0: valid frames within
+# bounds on the benches reach 0.215, contours settled inside a target that turned back 0.29
+HIDDEN_ONE_FULL = 0.23
+HIDDEN_ONE_NONE = 0.28
 
 
 @lru_cache(maxsize=4)
@@ -106,12 +114,28 @@ def edge_support(
     """Per point: True where the profile along the outward normal crosses ``level`` (per
     point) near the contour, by a step of at least MIN_STEP_FRACTION of ``contrast``.
     ``points`` in the window coordinates of ``smoothed`` (the filtered window, float32)."""
+    return crossings(*edge_profiles(smoothed, points, normals), level, contrast)
+
+
+def edge_profiles(
+    smoothed: np.ndarray, points: np.ndarray, normals: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the mean of the profile along the outward normal 3-7 px inside and 3-7 px
+    outside the contour (``points`` in the window coordinates of ``smoothed``)."""
     n_in, offsets = _profile_offsets()
     pts = offsets * normals.astype(np.float32)
     pts += points.astype(np.float32)
     vals = cv2.remap(smoothed, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     inside = np.add.reduce(vals[:n_in], axis=0) * (1.0 / n_in)
     outside = np.add.reduce(vals[n_in:], axis=0) * (1.0 / (vals.shape[0] - n_in))
+    return inside, outside
+
+
+def crossings(
+    inside: np.ndarray, outside: np.ndarray, level: np.ndarray | float, contrast: float
+) -> np.ndarray:
+    """Per point: darker than ``level`` inside, brighter outside, by a step of at least
+    MIN_STEP_FRACTION of ``contrast`` (``edge_profiles``)."""
     step = MIN_STEP_FRACTION * max(contrast, 1.0)
     return (inside < level) & (outside > level) & (outside - inside > step)
 
@@ -238,6 +262,7 @@ class Evidence:
     # centroid drift away from the unsupported arc's far side since the touch began (px)
     touch_drift_px: float = 0.0
     hidden: float = 0.0  # the longest arc without an edge across it, of the contour (hidden_arc)
+    hidden_one: float = 0.0  # the same at one level for the whole contour
 
 
 def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
@@ -310,6 +335,8 @@ FACTOR_MEANINGS = {
     "pull": "drawn toward an arc without an edge across it",
     "opposed": "no edge at either end of an axis: free to slide along it",
     "hidden": "a long arc without an edge across it: its edge there is a guess",
+    "hidden_one": "a long arc without an edge at the contour's own level: it lies inside the "
+    "target there",
 }
 
 
@@ -350,8 +377,12 @@ def factors(e: Evidence) -> dict[str, float]:
     # a fifth of the contour in one arc without an edge (a neighbour hiding that much of the
     # target): its edge there is guessed, not seen
     f_hidden = _ramp(e.hidden, HIDDEN_NONE, HIDDEN_FULL)
+    # ... and at one level: per-point levels taken on a contour part that lies inside the
+    # target (the prediction missed a turn) see the blurred rim as the outside, and cross
+    # there; a level for the whole contour does not
+    f_hidden_one = _ramp(e.hidden_one, HIDDEN_ONE_NONE, HIDDEN_ONE_FULL)
     return {
         "support": f_support, "creep": f_creep, "miss": f_miss, "area": f_area,
         "contrast": f_contrast, "size": f_size, "touch": f_touch, "pull": f_pull,
-        "opposed": f_opposed, "hidden": f_hidden,
+        "opposed": f_opposed, "hidden": f_hidden, "hidden_one": f_hidden_one,
     }  # fmt: skip

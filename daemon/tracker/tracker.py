@@ -68,6 +68,8 @@ from daemon.tracker.quality import (
     PULL_DECAY_PX,
     Evidence,
     PullLatch,
+    crossings,
+    edge_profiles,
     edge_support,
     gap_direction,
     hidden_arc,
@@ -793,13 +795,11 @@ class MultiTracker:
             return self._mark_lost(t, "contour diverged")
         geom = geometry(q, self._ops)
         ox, oy = field.origin_px
-        supported = edge_support(
-            field.smoothed,
-            geom.points - (ox, oy),
-            geom.normals,
-            field.region_offset / field.region_gain,
-            contrast if t.fresh else t.contrast_ref,
-        )
+        inside, outside = edge_profiles(field.smoothed, geom.points - (ox, oy), geom.normals)
+        level = field.region_offset / field.region_gain
+        step_ref = contrast if t.fresh else t.contrast_ref
+        supported = crossings(inside, outside, level, step_ref)
+        hidden_one = hidden_arc(crossings(inside, outside, float(np.median(level)), step_ref))
         support = float(np.count_nonzero(supported)) / supported.shape[0]
         gap = gap_direction(supported, geom.normals)
         opposed = opposed_gap(supported, geom.normals)
@@ -903,6 +903,7 @@ class MultiTracker:
             touch_drift_px=touch_drift_px(t.touch_ref, f.cx, f.cy, geom.points, gap),
             opposed=opposed,
             hidden=hidden_arc(supported),
+            hidden_one=hidden_one,
             grain_px=self._grain_px(t, fresh, frame, field, geom.points),
         )
         qual = quality(evidence)
