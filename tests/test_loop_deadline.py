@@ -30,6 +30,8 @@ from daemon.service import Service
 pytestmark = pytest.mark.integration
 PERIOD_S = 0.04
 GAP_BOUND_S = 2 * PERIOD_S  # generous: the loop's own gaps are well under one period
+QUIET_MIN_S = 2.0  # the load's own gaps are taken over this long at least
+STEADY_TICKS = 60  # ticks a test waits for first: the window before is past the start-up
 
 
 class Watch(OutputBase):
@@ -56,8 +58,10 @@ class Watch(OutputBase):
 
     def bound_s(self, t0_s: float, t1_s: float, quiet_from_s: float | None = None) -> float:
         """Two periods, plus the load's own excess over one period in the window before
-        (from ``quiet_from_s``; by default as long as the one measured)."""
-        start_s = t0_s - (t1_s - t0_s) if quiet_from_s is None else quiet_from_s
+        (from ``quiet_from_s``; by default as long as the one measured, and QUIET_MIN_S at
+        least: a shorter one samples too few of a shared machine's preemptions)."""
+        start_s = (t0_s - max(t1_s - t0_s, QUIET_MIN_S) if quiet_from_s is None
+                   else quiet_from_s)
         quiet = self.max_gap_s(start_s, t0_s)
         return GAP_BOUND_S + max(quiet - PERIOD_S, 0.0)
 
@@ -200,7 +204,7 @@ def test_a_reload_with_changed_outputs_does_not_stall_the_loop(tmp_path: Path,
     cfg = _config(tmp_path / "c.toml", a, "lateral")
     with Running(cfg) as r:
         w = r.watch
-        assert w.wait_for(lambda: len(w.fvs) > 10, 10.0)
+        assert w.wait_for(lambda: len(w.fvs) > STEADY_TICKS, 15.0)
         assert _get(a)
         b = a if same_port else _free_port()
         _config(cfg, b, "lateral", "stream_fps = 5.0\n")
@@ -215,7 +219,7 @@ def test_a_reload_whose_new_port_is_taken_leaves_the_old_page_serving(tmp_path: 
     cfg = _config(tmp_path / "c.toml", a, "lateral")
     with Running(cfg) as r, socket.socket() as busy:
         w = r.watch
-        assert w.wait_for(lambda: len(w.fvs) > 10, 10.0)
+        assert w.wait_for(lambda: len(w.fvs) > STEADY_TICKS, 15.0)
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         b = busy.getsockname()[1]
@@ -233,7 +237,7 @@ def test_the_not_valid_heartbeat_goes_out_at_the_expiry(tmp_path: Path) -> None:
     cfg = _config(tmp_path / "c.toml", 0, "lateral")
     with Running(cfg) as r:
         w = r.watch
-        assert w.wait_for(lambda: len(w.fvs) > 10, 10.0)
+        assert w.wait_for(lambda: len(w.fvs) > STEADY_TICKS, 15.0)
         r.svc.feed.capture.stop(2.0)
         assert w.wait_for(lambda: not w.fvs[-1].valid and w.fvs[-1].proc_ms == 0.0
                           and r.svc.watchdog.is_stale(w.fvs[-1].t_publish_s), 5.0)
@@ -249,7 +253,7 @@ def test_a_reload_that_changes_the_source_does_not_stall_the_loop(tmp_path: Path
     cfg = _config(tmp_path / "c.toml", 0, "lateral")
     with Running(cfg) as r:
         w = r.watch
-        assert w.wait_for(lambda: w.frame is not None and w.frame.seq > 20, 10.0)
+        assert w.wait_for(lambda: w.frame is not None and w.frame.seq > STEADY_TICKS, 15.0)
         old_source = r.svc.feed.source
         cfg.write_text(cfg.read_text().replace('"lateral"', '"axial"'))
         t0, t1 = _reload_and_wait(r, lambda: r.svc.feed.source is not old_source)

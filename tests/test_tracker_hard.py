@@ -229,6 +229,23 @@ def test_pymust_samples_turned_back_at_speed(name: str) -> None:
     assert r.ok_fraction >= 0.9, summary(r)
 
 
+@pytest.mark.parametrize(("step", "start", "there_and_back"), [(5, 0, True), (7, 6, False)],
+                         ids=["x5_turned", "x7_backwards"])
+def test_pymust_lobed_target_faster_still_is_never_valid_and_wrong(
+        step: int, start: int, there_and_back: bool) -> None:
+    """sample01 at every 5th frame there and back (17 px a frame, turned at 8) and every 7th
+    backwards (23 px a frame from the seed on): a contour part the miss left inside the
+    lobed target settled there on levels of its own, 4.5-11 px off and valid, before the
+    window's class levels were tried on it."""
+    if not SAMPLES.is_dir():
+        pytest.skip(f"shared sample data not found at {SAMPLES}")
+    frames = list(sample_frames("sample01_irregular", 0))[start::step]
+    frames = frames + frames[-2::-1] if there_and_back else frames[::-1]
+    r = track(f"sample01 x{step}", iter(frames))
+    assert r.acquired, r.reason
+    assert r.wrong_valid == 0, summary(r)
+
+
 def test_acquisition_parts_a_neighbour_the_first_erosion_left_joined() -> None:
     """sample02's ellipse with a 45 px dark disc overlapping it by 12 px on the left, the disc
     cut by the seed's window: the first erosion parts a sliver of the disc off, the seed's

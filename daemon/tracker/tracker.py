@@ -103,6 +103,9 @@ SECOND_START_PX = 4.0
 DOUBT_AREA_LOG = 0.08
 TURN_MIN_PX = 3.0  # ... or its centroid this far (and half the prediction's move) from it
 AREA_WEIGHT = 2.0  # a start's score: edge support less this times |log(area / predicted)|
+# an arc of this much more of the contour without an edge at the median level than at the
+# per-point ones lies inside the target (``_levels_inside``)
+LEVELS_GAP = 0.1
 SECOND_MARGIN = 0.05  # the unmoved start wins by this much of the score, or not at all
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
@@ -647,6 +650,60 @@ class MultiTracker:
             return res.q, field, res, total
         return q1, field1, res1, total
 
+    def _levels_inside(
+        self, t: _Target, frame: np.ndarray, roi: np.ndarray,
+        first: tuple[np.ndarray, ForceField, EvolveResult], area_px: float,
+        deadline_s: float | None, limit: int | None, total: int,
+    ) -> tuple[np.ndarray, ForceField, EvolveResult, int]:
+        """The contour evolved on per-point levels (``first``: q, field, result), or, when an
+        arc of it crosses those levels but not the contour's median one (LEVELS_GAP more of
+        the contour in one arc without an edge at the median), the one evolved again from it
+        on the window's class levels, if it sits better.
+
+        After a miss of the prediction a contour part left inside the target takes the
+        blurred rim, a few px out, for the outside: its own level drops and it settles there
+        with edges at it, on a part of the target (sample01 at 23 px a frame: 5.5 px off,
+        area -12 %). The window's two classes (Otsu) know the target's inside from the
+        tissue around it and push that part out. Only after a move of SECOND_START_PX or
+        more; iterations and the budget as in ``_from_unmoved``."""
+        q1, field1, res1 = first
+        settled1 = self._settled(res1)
+        if settled1 is None or (limit is not None and limit <= total):
+            return q1, field1, res1, total
+        geom = settled1[0]
+        inside, outside = edge_profiles(field1.smoothed, geom.points - field1.origin_px,
+                                        geom.normals)
+        level = field1.region_offset / field1.region_gain
+        own = hidden_arc(crossings(inside, outside, level, t.contrast_ref))
+        med = float(np.median(level))
+        one = hidden_arc(crossings(inside, outside, med, t.contrast_ref))
+        if one - own < LEVELS_GAP:
+            return q1, field1, res1, total
+        p = self.params
+        x0, y0, x1, y1 = self._window(geom.points, frame.shape, 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return q1, field1, res1, total
+        field = force_field(
+            frame[y0:y1, x0:x1],
+            None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
+            geom.points - (x0, y0), geom.normals, geom.speed, (x0, y0), p.potential,
+            local=False,
+        )  # fmt: skip
+        iters = p.max_iterations if limit is None else min(p.max_iterations, limit - total)
+        res = evolve(
+            res1.q, field, p.design, max_iterations=iters, tolerance_px=p.tolerance_px,
+            window=p.window, deadline_s=deadline_s, ops=self._ops, relevel_px=None,
+        )  # fmt: skip
+        total += res.iterations
+        if res.stop == STOP_BUDGET or (limit is not None and total >= limit
+                                       and res.stop != STOP_CONVERGED):
+            return q1, field1, replace(res1, stop=STOP_BUDGET), total
+        score1 = self._start_score(settled1, field1, med, t.contrast_ref, area_px)
+        score2 = self._start_score(self._settled(res), field, med, t.contrast_ref, area_px)
+        if score2 > score1 + SECOND_MARGIN:
+            return res.q, field, res, total
+        return q1, field1, res1, total
+
     def _window(
         self, pts: np.ndarray, shape: tuple[int, int], grow: int = 1
     ) -> tuple[int, int, int, int]:
@@ -764,6 +821,10 @@ class MultiTracker:
         if not t.fresh and moved_px >= SECOND_START_PX and res.stop != STOP_BUDGET:
             q, field, res, total = self._from_unmoved(
                 t, frame, roi, (q, field, res), (px, py, ratio), deadline_s, limit, total)
+            if res.stop == STOP_CONVERGED:
+                q, field, res, total = self._levels_inside(
+                    t, frame, roi, (q, field, res), t.area * ratio * ratio, deadline_s, limit,
+                    total)  # fmt: skip
         res = replace(res, iterations=total)
         if t.fresh and t.seeded and np.isfinite(q).all():
             # a region found in the image lies on its edges already: a refinement that grows
