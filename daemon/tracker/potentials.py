@@ -139,7 +139,7 @@ def _grad(img: np.ndarray, scale: float = 0.125) -> tuple[np.ndarray, np.ndarray
     return gx, gy
 
 
-def _median(a: np.ndarray) -> float:
+def upper_median(a: np.ndarray) -> float:
     """The (upper) median of all values: one partition, no wrapper overhead on the hot path."""
     k = a.size // 2
     return float(np.partition(a, k, axis=None)[k])
@@ -174,8 +174,8 @@ def contour_levels(
     pts += contour.astype(np.float32)  # (K, N, 2): one CV_32FC2 map
     vals = cv2.remap(smoothed, pts, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     v_out = vals[n_in:]
-    m_in = _median(vals[:n_in])
-    m_out = _median(v_out)
+    m_in = upper_median(vals[:n_in])
+    m_out = upper_median(v_out)
     n = v_out.shape[1]
     k = max(1, n // 16)
     means = np.add.reduce(v_out, axis=0, dtype=np.float64) * (1.0 / v_out.shape[0])

@@ -86,6 +86,8 @@ OPPOSED_FULL = 0.25  # opposed_gap at which its factor is 1 (valid frames: 99 % 
 OPPOSED_NONE = 0.35  # ... and 0
 OPPOSED_COS = math.cos(math.radians(45.0))  # a point faces an axis' end within this angle
 OPPOSED_AXES = tuple(np.array([math.cos(a), math.sin(a)]) for a in np.radians([0, 45, 90, 135]))
+# the axes' two ends as columns, each way: a normal faces an end when its product passes cos
+_OPPOSED_ENDS = np.concatenate([np.array(OPPOSED_AXES).T, -np.array(OPPOSED_AXES).T], axis=1)
 HIDDEN_FULL = 0.17  # the longest arc without an edge, of the contour, at which its factor is 1
 HIDDEN_NONE = 0.21  # ... and 0 (valid frames on the benches: 95 % at or below 0.14)
 GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole arc
@@ -160,15 +162,15 @@ def gap_direction(supported: np.ndarray, normals: np.ndarray) -> tuple[float, fl
 
 def hidden_arc(supported: np.ndarray) -> float:
     """The longest run of points without an edge across them, as a fraction of the contour
-    (cyclic): 0 when every point has one, 1 when none has."""
+    (cyclic): 0 when every point has one, 1 when none has. From the gaps between the
+    supported points, the one across the start included (a few microseconds a frame)."""
     n = supported.shape[0]
-    first = int(np.argmax(supported))
-    if not supported[first]:
+    idx = np.flatnonzero(supported)
+    if idx.size == 0:
         return 1.0
-    gap = np.roll(~supported, -first).astype(np.int8)  # starts on a supported point
-    edges = np.diff(np.concatenate(([0], gap, [0])))
-    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    return float((ends - starts).max()) / n if starts.size else 0.0
+    across = int(idx[0]) + n - int(idx[-1]) - 1
+    inner = int(np.diff(idx).max()) - 1 if idx.size > 1 else 0
+    return max(across, inner) / n
 
 
 def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
@@ -177,15 +179,11 @@ def opposed_gap(supported: np.ndarray, normals: np.ndarray) -> float:
     over four axes, the smaller of the unsupported parts of the points facing either way
     along it (normal within 45 deg), the largest over the axes. 0 when every such pair of
     ends has an edge on one side at least, which then holds the contour."""
-    worst = 0.0
-    for axis in OPPOSED_AXES:
-        along = normals @ axis
-        ends = []
-        for facing in (along > OPPOSED_COS, along < -OPPOSED_COS):
-            n_end = int(np.count_nonzero(facing))
-            ends.append(1.0 - np.count_nonzero(supported & facing) / n_end if n_end else 0.0)
-        worst = max(worst, min(ends))
-    return worst
+    facing = (normals @ _OPPOSED_ENDS > OPPOSED_COS).astype(np.float64)  # (N, 8 ends)
+    n_end = np.add.reduce(facing, axis=0)
+    unsupported = 1.0 - (supported.astype(np.float64) @ facing) / np.maximum(n_end, 1.0)
+    unsupported[n_end == 0] = 0.0
+    return float(np.minimum(unsupported[:4], unsupported[4:]).max())
 
 
 def reach_from_far_side(

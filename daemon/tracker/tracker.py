@@ -61,6 +61,7 @@ from daemon.tracker.potentials import (
     PotentialParams,
     force_field,
     ring_noise,
+    upper_median,
 )
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import (
@@ -860,7 +861,7 @@ class MultiTracker:
         level = field.region_offset / field.region_gain
         step_ref = contrast if t.fresh else t.contrast_ref
         supported = crossings(inside, outside, level, step_ref)
-        hidden_one = hidden_arc(crossings(inside, outside, float(np.median(level)), step_ref))
+        hidden_one = hidden_arc(crossings(inside, outside, upper_median(level), step_ref))
         support = float(np.count_nonzero(supported)) / supported.shape[0]
         gap = gap_direction(supported, geom.normals)
         opposed = opposed_gap(supported, geom.normals)
