@@ -621,35 +621,9 @@ class MultiTracker:
             area_log1 = abs(math.log(max(f1.area, 1e-9) / max(area_px, 1e-9)))
             if not turned and area_log1 <= DOUBT_AREA_LOG:
                 return q1, field1, res1, total
-        if limit is not None and limit <= total:
-            return q1, field1, res1, total
-        p = self.params
-        geom = t.geom
-        x0, y0, x1, y1 = self._window(geom.points, frame.shape, 1)
-        if x1 - x0 < 8 or y1 - y0 < 8:
-            return q1, field1, res1, total
-        field = force_field(
-            frame[y0:y1, x0:x1],
-            None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
-            geom.points - (x0, y0), geom.normals, geom.speed, (x0, y0), p.potential,
-            rise_floor=None if t.rise_ref is None else RISE_FLOOR * t.rise_ref,
-        )  # fmt: skip
-        iters = p.max_iterations if limit is None else min(p.max_iterations, limit - total)
-        res = evolve(
-            t.q, field, p.design, max_iterations=iters, tolerance_px=p.tolerance_px,
-            window=p.window, deadline_s=deadline_s, ops=self._ops, relevel_px=p.relevel_px,
-        )  # fmt: skip
-        total += res.iterations
-        if res.stop == STOP_BUDGET or (limit is not None and total >= limit
-                                       and res.stop != STOP_CONVERGED):
-            return q1, field1, replace(res1, stop=STOP_BUDGET), total
         # one level for both: the one taken where the target was (the nearer start)
-        level = float(np.median(field.region_offset / field.region_gain))
-        score1 = self._start_score(settled1, field1, level, t.contrast_ref, area_px)
-        score2 = self._start_score(self._settled(res), field, level, t.contrast_ref, area_px)
-        if score2 > score1 + SECOND_MARGIN:
-            return res.q, field, res, total
-        return q1, field1, res1, total
+        return self._evolve_again(t, frame, roi, first, (t.q, t.geom), area_px, deadline_s,
+                                  limit, total, local=True, level=None)
 
     def _levels_inside(
         self, t: _Target, frame: np.ndarray, roi: np.ndarray,
@@ -680,27 +654,50 @@ class MultiTracker:
         one = hidden_arc(crossings(inside, outside, med, t.contrast_ref))
         if one - own < LEVELS_GAP:
             return q1, field1, res1, total
+        return self._evolve_again(t, frame, roi, first, (res1.q, geom), area_px, deadline_s,
+                                  limit, total, local=False, level=med)
+
+    def _evolve_again(
+        self, t: _Target, frame: np.ndarray, roi: np.ndarray,
+        first: tuple[np.ndarray, ForceField, EvolveResult], start: tuple[np.ndarray, Geometry],
+        area_px: float, deadline_s: float | None, limit: int | None, total: int, *,
+        local: bool, level: float | None,
+    ) -> tuple[np.ndarray, ForceField, EvolveResult, int]:
+        """``first`` (q, field, result), or the contour evolved again from ``start`` (q and
+        its geometry) when that one sits better by the start score at ``level`` (None: the
+        median of the new field's per-point levels), by SECOND_MARGIN. ``local``: per-point
+        levels with the rise floor, re-taken as the contour moves; else the window's class
+        levels. The iterations count on ``total``; cut by the budget (or a replay's
+        ``limit``), the frame keeps the first result, stopped by the budget."""
+        q1, field1, res1 = first
+        if limit is not None and limit <= total:
+            return q1, field1, res1, total
         p = self.params
+        q0, geom = start
         x0, y0, x1, y1 = self._window(geom.points, frame.shape, 1)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return q1, field1, res1, total
+        floor = None if not local or t.rise_ref is None else RISE_FLOOR * t.rise_ref
         field = force_field(
             frame[y0:y1, x0:x1],
             None if self._inside_area(x0, y0, x1, y1) else roi[y0:y1, x0:x1],
             geom.points - (x0, y0), geom.normals, geom.speed, (x0, y0), p.potential,
-            local=False,
+            local=local, rise_floor=floor,
         )  # fmt: skip
         iters = p.max_iterations if limit is None else min(p.max_iterations, limit - total)
         res = evolve(
-            res1.q, field, p.design, max_iterations=iters, tolerance_px=p.tolerance_px,
-            window=p.window, deadline_s=deadline_s, ops=self._ops, relevel_px=None,
+            q0, field, p.design, max_iterations=iters, tolerance_px=p.tolerance_px,
+            window=p.window, deadline_s=deadline_s, ops=self._ops,
+            relevel_px=p.relevel_px if local else None,
         )  # fmt: skip
         total += res.iterations
         if res.stop == STOP_BUDGET or (limit is not None and total >= limit
                                        and res.stop != STOP_CONVERGED):
             return q1, field1, replace(res1, stop=STOP_BUDGET), total
-        score1 = self._start_score(settled1, field1, med, t.contrast_ref, area_px)
-        score2 = self._start_score(self._settled(res), field, med, t.contrast_ref, area_px)
+        if level is None:
+            level = float(np.median(field.region_offset / field.region_gain))
+        score1 = self._start_score(self._settled(res1), field1, level, t.contrast_ref, area_px)
+        score2 = self._start_score(self._settled(res), field, level, t.contrast_ref, area_px)
         if score2 > score1 + SECOND_MARGIN:
             return res.q, field, res, total
         return q1, field1, res1, total
