@@ -237,7 +237,7 @@ def test_the_not_valid_heartbeat_goes_out_at_the_expiry(tmp_path: Path) -> None:
     cfg = _config(tmp_path / "c.toml", 0, "lateral")
     with Running(cfg) as r:
         w = r.watch
-        assert w.wait_for(lambda: len(w.fvs) > STEADY_TICKS, 15.0)
+        assert w.wait_for(lambda: len(w.fvs) > 10, 10.0)
         r.svc.feed.capture.stop(2.0)
         assert w.wait_for(lambda: not w.fvs[-1].valid and w.fvs[-1].proc_ms == 0.0
                           and r.svc.watchdog.is_stale(w.fvs[-1].t_publish_s), 5.0)

@@ -108,12 +108,17 @@ def make_positive(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def resample_polygon(points: np.ndarray, n_out: int) -> np.ndarray:
-    """Re-sample a closed polygon at n_out points evenly spaced in arc length."""
+def _arc_lengths(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the closed polygon (N + 1, 2), the arc length at each of its vertices from 0)."""
     pts = np.asarray(points, dtype=float)
     closed = np.vstack([pts, pts[:1]])
-    seg = np.hypot(*np.diff(closed, axis=0).T)
-    s = np.r_[0.0, np.cumsum(seg)]
+    return closed, np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
+
+
+def resample_polygon(points: np.ndarray, n_out: int) -> np.ndarray:
+    """Re-sample a closed polygon at n_out points evenly spaced in arc length."""
+    closed, s = _arc_lengths(points)
+    pts = closed[:-1]
     total = s[-1]
     if total <= 0:
         return np.repeat(pts[:1], n_out, axis=0)
@@ -125,10 +130,8 @@ def carried_to_even(values: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``values`` per point of a closed polygon ``points`` (N, 2), taken to the N points
     that share its point 0 and are evenly spaced in arc length (``resample_descriptors``'s
     points when ``points`` is its contour): interpolated, cyclically, at their arc length."""
-    pts = np.asarray(points, dtype=float)
-    closed = np.vstack([pts, pts[:1]])
-    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(closed, axis=0).T))]
-    n = pts.shape[0]
+    _, s = _arc_lengths(points)
+    n = s.shape[0] - 1
     if s[-1] <= 0:
         return np.array(values, dtype=float)
     return np.interp(np.arange(n) / n, s[:-1] / s[-1], values, period=1.0)

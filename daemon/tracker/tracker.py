@@ -104,10 +104,10 @@ SECOND_START_PX = 4.0
 DOUBT_AREA_LOG = 0.08
 TURN_MIN_PX = 3.0  # ... or its centroid this far (and half the prediction's move) from it
 AREA_WEIGHT = 2.0  # a start's score: edge support less this times |log(area / predicted)|
+SECOND_MARGIN = 0.05  # a start evolved again wins by this much of the score, or not at all
 # an arc of this much more of the contour without an edge at the median level than at the
 # per-point ones lies inside the target (``_levels_inside``)
 LEVELS_GAP = 0.1
-SECOND_MARGIN = 0.05  # the unmoved start wins by this much of the score, or not at all
 STATUS_TRACKING = "tracking"
 STATUS_LOST = "lost"
 STATUS_ACQUIRING = "acquiring"
@@ -622,8 +622,8 @@ class MultiTracker:
             if not turned and area_log1 <= DOUBT_AREA_LOG:
                 return q1, field1, res1, total
         # one level for both: the one taken where the target was (the nearer start)
-        return self._evolve_again(t, frame, roi, first, (t.q, t.geom), area_px, deadline_s,
-                                  limit, total, local=True, level=None)
+        return self._evolve_again(t, frame, roi, first, settled1, (t.q, t.geom), area_px,
+                                  deadline_s, limit, total, local=True, level=None)
 
     def _levels_inside(
         self, t: _Target, frame: np.ndarray, roi: np.ndarray,
@@ -654,21 +654,23 @@ class MultiTracker:
         one = hidden_arc(crossings(inside, outside, med, t.contrast_ref))
         if one - own < LEVELS_GAP:
             return q1, field1, res1, total
-        return self._evolve_again(t, frame, roi, first, (res1.q, geom), area_px, deadline_s,
-                                  limit, total, local=False, level=med)
+        return self._evolve_again(t, frame, roi, first, settled1, (res1.q, geom), area_px,
+                                  deadline_s, limit, total, local=False, level=med)
 
     def _evolve_again(
         self, t: _Target, frame: np.ndarray, roi: np.ndarray,
-        first: tuple[np.ndarray, ForceField, EvolveResult], start: tuple[np.ndarray, Geometry],
+        first: tuple[np.ndarray, ForceField, EvolveResult],
+        settled1: tuple[Geometry, ShapeFeatures] | None, start: tuple[np.ndarray, Geometry],
         area_px: float, deadline_s: float | None, limit: int | None, total: int, *,
         local: bool, level: float | None,
     ) -> tuple[np.ndarray, ForceField, EvolveResult, int]:
-        """``first`` (q, field, result), or the contour evolved again from ``start`` (q and
-        its geometry) when that one sits better by the start score at ``level`` (None: the
-        median of the new field's per-point levels), by SECOND_MARGIN. ``local``: per-point
-        levels with the rise floor, re-taken as the contour moves; else the window's class
-        levels. The iterations count on ``total``; cut by the budget (or a replay's
-        ``limit``), the frame keeps the first result, stopped by the budget."""
+        """``first`` (q, field, result; ``settled1`` its ``_settled``), or the contour evolved
+        again from ``start`` (q and its geometry) when that one sits better by the start
+        score at ``level`` (None: the median of the new field's per-point levels), by
+        SECOND_MARGIN. ``local``: per-point levels with the rise floor, re-taken as the
+        contour moves; else the window's class levels. The iterations count on ``total``;
+        cut by the budget (or a replay's ``limit``), the frame keeps the first result,
+        stopped by the budget."""
         q1, field1, res1 = first
         if limit is not None and limit <= total:
             return q1, field1, res1, total
@@ -696,7 +698,7 @@ class MultiTracker:
             return q1, field1, replace(res1, stop=STOP_BUDGET), total
         if level is None:
             level = float(np.median(field.region_offset / field.region_gain))
-        score1 = self._start_score(self._settled(res1), field1, level, t.contrast_ref, area_px)
+        score1 = self._start_score(settled1, field1, level, t.contrast_ref, area_px)
         score2 = self._start_score(self._settled(res), field, level, t.contrast_ref, area_px)
         if score2 > score1 + SECOND_MARGIN:
             return res.q, field, res, total

@@ -89,29 +89,36 @@ def amplitude_for_contrast(contrast_db: float) -> float:
     return float(math.exp(np.interp(contrast_db, keys, logs)))
 
 
+def _ramp_up() -> list[float]:
+    """The speed's smooth ramp from still to full, as factors of the full speed."""
+    return [math.sin(0.5 * math.pi * k / _RAMP) ** 2 for k in range(1, _RAMP + 1)]
+
+
+def _displacements(factors: list[float], speed_px: float) -> np.ndarray:
+    """The displacement at each frame (px, from 0) of per-frame steps ``factors`` x speed,
+    held still for the first frames and the last."""
+    steps = np.array([0.0] * _HOLD_START + factors + [0.0] * _HOLD_END) * speed_px
+    steps[0] = 0.0
+    return np.cumsum(steps)
+
+
 def motion_profile(speed_px: float, travel_px: float) -> np.ndarray:
     """Displacement per frame (px, from 0): still, a smooth ramp up to ``speed_px`` a frame,
     constant speed, a ramp down, still; the travel is about ``travel_px``."""
-    up = [math.sin(0.5 * math.pi * k / _RAMP) ** 2 for k in range(1, _RAMP + 1)]
+    up = _ramp_up()
     ramp_travel = 2 * sum(up) - 1.0  # both ramps, the shared full-speed step counted once
     n_const = max(int(round(travel_px / speed_px - ramp_travel)), 0)
-    factors = [0.0] * _HOLD_START + up + [1.0] * n_const + up[::-1][1:] + [0.0] * _HOLD_END
-    steps = np.array(factors) * speed_px
-    steps[0] = 0.0
-    return np.cumsum(steps)
+    return _displacements(up + [1.0] * n_const + up[::-1][1:], speed_px)
 
 
 def turn_profile(speed_px: float, travel_px: float) -> np.ndarray:
     """Displacement per frame (px, from 0): still, a smooth ramp up to ``speed_px`` a frame,
     constant speed for about ``travel_px``, then at once the same speed back (a probe's jerk:
     the prediction misses by twice the speed), a ramp down near the start, still."""
-    up = [math.sin(0.5 * math.pi * k / _RAMP) ** 2 for k in range(1, _RAMP + 1)]
+    up = _ramp_up()
     n_const = max(int(round(travel_px / speed_px)), 2)
-    factors = ([0.0] * _HOLD_START + up + [1.0] * n_const + [-1.0] * n_const
-               + [-u for u in up[::-1]] + [0.0] * _HOLD_END)
-    steps = np.array(factors) * speed_px
-    steps[0] = 0.0
-    return np.cumsum(steps)
+    return _displacements(up + [1.0] * n_const + [-1.0] * n_const + [-u for u in up[::-1]],
+                          speed_px)
 
 
 def _by_index(n: int, make: Callable[[int], list[TargetTruth]]) -> Callable[[float], list]:
@@ -144,8 +151,7 @@ def _motion_case(
 
     n = path.shape[0]
     amplitudes = {} if contrast_db is None else {"target": amplitude_for_contrast(contrast_db)}
-    what = (f"turned back at once after {span:.0f} px" if turn
-            else f"{span:.0f} px")
+    what = f"turned back at once after {span:.0f} px" if turn else f"{span:.0f} px"
     return SequenceSpec(
         name or f"{'turn' if turn else 'move'}_{direction}_{speed_px}", n,
         f"target and tissue move {direction} at {speed_px} px a frame ({what})",
