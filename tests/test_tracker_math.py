@@ -397,6 +397,7 @@ def test_an_arc_inside_the_target_crosses_its_own_levels_but_not_the_contours() 
     inside it: per-point levels taken there (the blurred rim for the outside, 57-62) give
     that arc crossings; at one level for the whole contour (the median) it has none, so its
     hidden arc is the top third and the quality refuses it."""
+    from daemon.tracker.potentials import upper_median
     from daemon.tracker.quality import (
         HIDDEN_ONE_NONE,
         crossings,
@@ -415,6 +416,6 @@ def test_an_arc_inside_the_target_crosses_its_own_levels_but_not_the_contours() 
     inside, outside = edge_profiles(img, pts, normals)
     own = np.where(top, 0.5 * (20.0 + outside), 70.0)  # levels of its own at the top arc
     assert crossings(inside, outside, own, 100.0)[top].mean() > 0.9
-    one = crossings(inside, outside, float(np.median(own)), 100.0)
+    one = crossings(inside, outside, upper_median(own), 100.0)
     assert not one[top].any() and one[~top].all()
     assert hidden_arc(one) > HIDDEN_ONE_NONE

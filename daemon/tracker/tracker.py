@@ -650,7 +650,7 @@ class MultiTracker:
                                         geom.normals)
         level = field1.region_offset / field1.region_gain
         own = hidden_arc(crossings(inside, outside, level, t.contrast_ref))
-        med = float(np.median(level))
+        med = upper_median(level)
         one = hidden_arc(crossings(inside, outside, med, t.contrast_ref))
         if one - own < LEVELS_GAP:
             return q1, field1, res1, total
@@ -697,7 +697,7 @@ class MultiTracker:
                                        and res.stop != STOP_CONVERGED):
             return q1, field1, replace(res1, stop=STOP_BUDGET), total
         if level is None:
-            level = float(np.median(field.region_offset / field.region_gain))
+            level = upper_median(field.region_offset / field.region_gain)
         score1 = self._start_score(settled1, field1, level, t.contrast_ref, area_px)
         score2 = self._start_score(self._settled(res), field, level, t.contrast_ref, area_px)
         if score2 > score1 + SECOND_MARGIN:
