@@ -145,8 +145,8 @@ def test_the_loop_keeps_ticking_while_a_second_target_is_acquired(tmp_path: Path
         # the worker process, not the thread that stands in while it starts (seconds on a
         # loaded machine; its interpreter lock is what the loop would wait on)
         assert w.wait_for(r.svc.acquisitions.worker_ready, 60.0), "the worker never started"
-        n = len(w.fvs)  # the load's own gaps: a second of ticks before the acquisitions
-        assert w.wait_for(lambda: len(w.fvs) >= n + 25, 10.0)
+        n = len(w.fvs)  # the load's own gaps: QUIET_MIN_S of ticks before the acquisitions
+        assert w.wait_for(lambda: len(w.fvs) >= n + round(QUIET_MIN_S / PERIOD_S), 15.0)
         quiet_from = w.fvs[n].t_publish_s
         adopted = r.svc.acquisitions.adopted
         t0 = time.monotonic()
