@@ -1,6 +1,6 @@
 """Held-out pymust-simulated sequences, harder than the shipped samples, in their exact format.
 
-    /work/pmenv/bin/python bench/pymust_gen.py [--set 1|2] [--out DIR] [CASE ...]
+    /work/pmenv/bin/python bench/pymust_gen.py [--set 1|2|3|4] [--out DIR] [CASE ...]
     python bench/pymust_gen.py [--out DIR] --trim NAME FIRST COUNT   (tests/data/pymust_eval)
     /work/pmenv/bin/python bench/pymust_gen.py --check DEPTH_MM       (the model against SIMUS)
 
@@ -12,7 +12,12 @@ dependency of the product or of its test/bench extras. Writes, per case, into DI
 about 7 min on two processes): dark neighbours (r 1.5-4.5 mm, x0.01-x0.35) touching or
 overlapping round and three-lobed targets on every side, some drifting past, in or away; small
 targets (r 0.8-1.5 mm, x0.05 / x0.15, frozen or rho 0.8, still or moving, 10-30 mm deep); faint
-targets (x0.3 / x0.4) moving 6-10 px a frame.
+targets (x0.3 / x0.4) moving 6-10 px a frame. ``--set 3`` (CASES3, /work/pymust_eval3, 24
+cases, about 2 min): what sets 1 and 2 leave out (x0.45-x0.56 contrast, 12-16 px a frame in
+every direction, turning and pulsing shapes, targets near the B-mode region's sides, a 7 mm
+target, a neighbour at the leading edge of fast motion, two targets moving fast). ``--set 4``
+(CASES4, /work/pymust_pop, 80 cases, about 1 min): still faint or small targets (r 1.5-4 mm,
+x0.05-x0.45) drawn at random, 6 frames each: how often such a contour is valid and wrong.
 
 Image formation. The compounded point-spread function is pymust's own: SIMUS (2-D, L11-5v
 type array widened to 192 elements, 7.6 MHz) for one scatterer at each of several depths,
@@ -85,14 +90,16 @@ class Shape:
     lobes: tuple[float, ...] = ()  # star: r(phi) = a (1 + sum c_k cos(k phi)), k = 1..
     drift_mm: tuple[float, float] = (0.0, 0.0)  # motion against target 0, mm per frame
     pulse: float = 0.0  # relative amplitude of the b-axis' sine over the sequence
+    spin_deg: float = 0.0  # rotation, degrees per frame (CCW on screen)
 
     def at(self, k: int, n: int) -> Shape:
         """The shape at frame k of n (its drift and pulsation applied)."""
-        if not self.pulse and self.drift_mm == (0.0, 0.0):
+        if not self.pulse and not self.spin_deg and self.drift_mm == (0.0, 0.0):
             return self
         b = self.b_mm * (1 + self.pulse * math.sin(2 * math.pi * k / max(n - 1, 1)))
         return replace(self, x_mm=self.x_mm + k * self.drift_mm[0],
-                       z_mm=self.z_mm + k * self.drift_mm[1], b_mm=b)
+                       z_mm=self.z_mm + k * self.drift_mm[1], b_mm=b,
+                       angle_deg=self.angle_deg + k * self.spin_deg)
 
     def radius_mm(self, phi: np.ndarray) -> np.ndarray:
         """Polar radius of the curve at angle phi (shape frame)."""
@@ -141,7 +148,8 @@ class Case:
     @property
     def per_frame(self) -> bool:
         """Each frame simulated on its own (decorrelating speckle or shapes that change)."""
-        return self.rho < 1.0 or any(s.pulse or s.drift_mm != (0.0, 0.0) for s in self.shapes)
+        return self.rho < 1.0 or any(s.pulse or s.spin_deg or s.drift_mm != (0.0, 0.0)
+                                     for s in self.shapes)
 
     def shapes_at(self, k: int) -> tuple[Shape, ...]:
         return tuple(s.at(k, self.frames) for s in self.shapes)
@@ -479,6 +487,120 @@ def _set2() -> tuple[Case, ...]:
 
 
 CASES2: dict[str, Case] = {c.name: c for c in _set2()}
+
+# ---- set 3 (``--set 3``, /work/pymust_eval3): what sets 1 and 2 leave out ----
+# Contrast -6 and -5 dB, motion at 12-16 px a frame in every direction, rotating and pulsing
+# shapes, targets near the B-mode region's sides, large and mid-sized targets, a neighbour at
+# the leading edge of fast motion, two targets moving fast side by side.
+
+OUT3 = Path("/work/pymust_eval3")
+SEED3 = SEED + 2000
+
+
+def _c3(name: str, desc: str, shapes: tuple[Shape, ...], n: int, motion: str, peak: float,
+        d: tuple[float, float], centre_px: tuple[float, float], rho: float = 1.0) -> Case:
+    desc = f"{desc}; {_motion_text(motion, peak, d)}; {_rho_text(rho)}"
+    return _centred(Case(name, desc, shapes, n, motion, float(peak), d, rho=rho,
+                         targets_on_top=True), centre_px)
+
+
+def _set3() -> tuple[Case, ...]:
+    t = _target
+    lob = dict(a=LOBED["a"], lobes=LOBED["lobes"])
+    return (
+        _c3("faint_x0.5_r3.5_still", "round target r 3.5 mm (x0.5, -6 dB)",
+            (t(3.5, rc=0.5),), 28, "constant", 0, (0, 1), (0, 0)),
+        _c3("faint_x0.56_r4_depth4", "round target r 4 mm (x0.56, -5 dB)",
+            (t(4.0, rc=0.56),), 32, "cycle", 4, (0, 1), (0, 0)),
+        _c3("faint_x0.5_r3_lateral6_rho0.9", "round target r 3 mm (x0.5, -6 dB)",
+            (t(3.0, rc=0.5),), 32, "cycle", 6, (-1, 0), (0, 0), 0.9),
+        _c3("faint_x0.45_ell4x2.5_oblique5", "ellipse 4 x 2.5 mm tilted 40 deg (x0.45, -7 dB)",
+            (t(4.0, 2.5, angle_deg=40, rc=0.45),), 30, "constant", 5, (0.7071, -0.7071),
+            (0, 0)),
+        _c3("fast_upleft_12", "round target r 3.5 mm", (t(3.5),), 32, "cycle", 12,
+            (-0.7071, -0.7071), (0, 0)),
+        _c3("fast_downright_14_rho0.9", "round target r 3 mm", (t(3.0),), 32, "cycle", 14,
+            (0.7071, 0.7071), (0, 0), 0.9),
+        _c3("fast_left_16", "round target r 4 mm", (t(4.0),), 32, "cycle", 16, (-1, 0),
+            (0, 0)),
+        _c3("fast_up_16", "round target r 3.5 mm", (t(3.5),), 32, "cycle", 16, (0, -1),
+            (0, 0)),
+        _c3("fast_ell_constant10", "ellipse 4 x 2.5 mm tilted -35 deg",
+            (t(4.0, 2.5, angle_deg=-35),), 26, "constant", 10, (0.6, 0.8), (0, 0)),
+        _c3("spin_vessel_lateral4", "vessel-like ellipse 5 x 1.8 mm turning 2 deg a frame",
+            (t(5.0, 1.8, spin_deg=2.0),), 32, "cycle", 4, (1, 0), (0, 0), 0.95),
+        _c3("spin_ell_depth6", "ellipse 4 x 2.5 mm turning 3 deg a frame",
+            (t(4.0, 2.5, spin_deg=3.0),), 32, "cycle", 6, (0, 1), (0, 0), 0.95),
+        _c3("spin_lobed_still", "three-lobed target like sample01 turning 1.5 deg a frame",
+            (t(lob["a"], lobes=lob["lobes"], spin_deg=1.5),), 30, "constant", 0, (0, 1),
+            (0, 0), 0.95),
+        _c3("pulse_r3.5_depth6_rho0.9", "round target r 3.5 mm whose vertical axis pulses "
+            "+-25 %", (t(3.5, pulse=0.25),), 32, "cycle", 6, (0, 1), (0, 0), 0.9),
+        _c3("pulse_vessel_oblique5", "vessel-like ellipse 6 x 2 mm tilted 15 deg, its "
+            "diameter pulsing +-30 %", (t(6.0, 2.0, angle_deg=15, pulse=0.3),), 32, "cycle",
+            5, (0.8, 0.6), (0, 0), 0.9),
+        _c3("edge_left_lateral6", "round target r 3 mm near the B-mode region's left side",
+            (t(3.0),), 32, "cycle", 6, (1, 0), (-120, 0)),
+        _c3("edge_right_depth5", "round target r 3.5 mm near the right side",
+            (t(3.5),), 32, "cycle", 5, (0, 1), (145, 20)),
+        _c3("edge_bottom_lateral5", "round target r 3 mm deep, near the bottom",
+            (t(3.0),), 32, "cycle", 5, (1, 0), (0, 155)),
+        _c3("edge_top_depth4", "round target r 3 mm shallow, near the top",
+            (t(3.0),), 32, "cycle", 4, (0, 1), (0, -140)),
+        _c3("large_r7_depth8", "large round target r 7 mm", (t(7.0),), 32, "cycle", 8,
+            (0, 1), (0, 0)),
+        _c3("mid_r2_lateral6_rho0.9", "round target r 2 mm", (t(2.0),), 32, "cycle", 6,
+            (1, 0), (0, 0), 0.9),
+        _c3("mid_r2.5_x0.3_depth5", "round target r 2.5 mm (x0.3)", (t(2.5, rc=0.3),), 32,
+            "cycle", 5, (0, 1), (0, 0)),
+        _c3("lead_nb_up8", "round target r 3.5 mm; a dark disc r 3 mm (x0.05) touching its "
+            "upper edge, the way it moves first", (t(3.5), _neighbour(t(3.5), 3.0, 0.05, 0.0,
+                                                                   90, 32)[0]),
+            32, "cycle", 8, (0, -1), (0, 30)),
+        _c3("lead_nb_left10_overlap", "round target r 3.5 mm; a dark disc r 2.5 mm (x0.1) "
+            "overlapping its left edge by 0.5 mm", (t(3.5), _neighbour(t(3.5), 2.5, 0.1, 0.5,
+                                                                      180, 32)[0]),
+            32, "cycle", 10, (-1, 0), (30, 0)),
+        _c3("two_fast_lateral10", "two round targets r 3 and 2.5 mm side by side, edges 1.5 "
+            "mm apart (both tracked)", (t(3.0), Shape(7.0, 0.0, 2.5, 2.5)), 32, "cycle", 10,
+            (1, 0), (-35, 0)),
+    )
+
+
+CASES3: dict[str, Case] = {c.name: c for c in _set3()}
+
+# ---- set 4 (``--set 4``, /work/pymust_pop): a population of still targets, drawn at random ----
+# 80 frozen still targets of radius 1.5-4 mm, round or elongated (b/a 0.65-1), tilted 0-70
+# deg, x0.05-x0.45, 12-28 mm deep, 6 frames each: how often a faint or small target's
+# contour is valid and wrong, on speckle realisations no rule was tuned on.
+
+OUT4 = Path("/work/pymust_pop")
+SEED4 = SEED + 5000
+POP_DRAW = 7  # the random draw of the population's parameters
+POP_SIZE = 80
+
+
+def _set4() -> tuple[Case, ...]:
+    import random
+
+    rng = random.Random(POP_DRAW)
+    out = []
+    for _ in range(POP_SIZE):
+        r = rng.choice([1.5, 2.0, 2.5, 3.0, 3.5, 4.0])
+        rc = rng.choice([0.05, 0.15, 0.25, 0.3, 0.35, 0.4, 0.45])
+        z = rng.choice([12, 16, 20, 24, 28])
+        b = r * rng.choice([1.0, 1.0, 0.8, 0.65])
+        ang = rng.choice([0, 20, 45, 70])
+        shape = f"round target r {r:g} mm" if b == r else \
+            f"ellipse {r:g} x {b:.2g} mm tilted {ang:g} deg"
+        out.append(_c3(f"pop_r{r:g}x{b:.2g}_x{rc:g}_z{z}_a{ang}",
+                       f"{shape} (x{rc:g}) at {z:g} mm depth",
+                       (_target(r, b, angle_deg=ang, rc=rc),), 6, "constant", 0, (0, 1),
+                       (0, (z - 20) * 10)))
+    return tuple(out)
+
+
+CASES4: dict[str, Case] = {c.name: c for c in _set4()}
 
 
 def compute_psfs(cache: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -856,18 +978,22 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help=f"cases of the set (default all); set 1: "
                     f"{', '.join(CASES)}; set 2: {', '.join(CASES2)}")
-    ap.add_argument("--set", type=int, choices=(1, 2), default=1, dest="which",
+    ap.add_argument("--set", type=int, choices=(1, 2, 3, 4), default=1, dest="which",
                     help="1: CASES (default out /work/pymust_eval); 2: CASES2, neighbours, "
-                         "small and faint fast targets (default out /work/pymust_eval2)")
+                         "small and faint fast targets (default out /work/pymust_eval2); 3: "
+                         "CASES3, -6/-5 dB, 12-16 px a frame, turning and pulsing shapes, "
+                         "targets near the sides (default out /work/pymust_eval3); 4: CASES4, "
+                         "80 still faint or small targets drawn at random (/work/pymust_pop)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
                     help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
     ap.add_argument("--check", type=float, metavar="DEPTH_MM",
                     help="compare full SIMUS with the PSF-convolution model at that depth")
     args = ap.parse_args(argv)
-    cases, seed = (CASES, SEED) if args.which == 1 else (CASES2, SEED2)
+    cases, seed, default_out = {1: (CASES, SEED, OUT), 2: (CASES2, SEED2, OUT2),
+                                3: (CASES3, SEED3, OUT3), 4: (CASES4, SEED4, OUT4)}[args.which]
     if args.out is None:
-        args.out = OUT if args.which == 1 else OUT2
+        args.out = default_out
     if args.trim:
         name, first, count = args.trim[0], int(args.trim[1]), int(args.trim[2])
         dest = Path(__file__).resolve().parents[1] / "tests" / "data" / "pymust_eval"

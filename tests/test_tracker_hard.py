@@ -114,10 +114,13 @@ NOT_YET_SAMPLES: dict[str, str] = {
 # sample01's three-lobed target with a 15 px disc overlapping by 10 px: the region's centroid
 # lies off the seed, but cut at its corners the target left is not convex, and a disc there
 # cannot be told from one of its lobes (cutting anyway takes a lobe off the target alone when
-# the seed is put 7 px off its centre, valid and wrong): acquired together, 5 px off, valid.
+# the seed is put 7 px off its centre, valid and wrong): acquired together, 5 px off. Beside
+# the target (left, right) the disc sits between two lobes and the two sharp concave corners
+# make the outline rough (0.064, 0.071: quality.roughness), so it is never valid; below, it
+# fills the notch between the lower lobes more smoothly (0.056) and stays valid, 7 px off.
 NOT_YET_NEIGHBOURS: dict[str, str] = {
-    f"sample01[0]_nb_{side}_10_r15": "a lobed target merged with a 15 px disc is not cut"
-    for side in ("below", "left", "right")
+    "sample01[0]_nb_below_10_r15": "a lobed target merged with a 15 px disc below it is not "
+    "cut, and the merged outline is smooth enough (roughness 0.056) to pass: 7 px off, valid"
 }
 # sample01's own centroid offset (1.16 px, its speckle's) and the 45 px disc's across its
 # right lobe add up to 3.0-3.3 px on the first 5 frames (area -3 %), 2.0-2.8 px after

@@ -211,6 +211,7 @@ def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
         ("opposed", replace(good, opposed=0.4)),
         ("hidden", replace(good, hidden=0.25)),
         ("hidden_one", replace(good, hidden_one=0.3)),
+        ("rough", replace(good, rough=0.07)),
     ):
         assert quality(worse) < 0.5, worse
         # the reason a not-valid target gives names the piece of evidence against it
@@ -219,6 +220,44 @@ def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
     assert weakest(good) == ("support", 1.0)  # nothing against it: the first, at 1
     assert 0.5 <= quality(replace(good, miss_px=40.0)) < 1.0  # a miss alone halves it
     assert weakest(replace(good, miss_px=40.0))[0] == "miss"
+
+
+def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_bump() -> None:
+    """An ellipse of any elongation and a three-lobed outline like sample01's are smooth beyond
+    their ellipse, and so is a circle with one smooth bulge; the lobed outline with a 15 px
+    disc taken in between two lobes (two sharp concave corners) is not: the roughness puts
+    the first under the factor's full mark and the last past its half."""
+    from daemon.tracker.quality import ROUGH_FULL, ROUGH_NONE, roughness
+
+    u = np.linspace(0, 2 * np.pi, 1024, endpoint=False)
+
+    def fitted(points: np.ndarray) -> np.ndarray:
+        return D.make_positive(D.from_points(D.resample_polygon(points, 256), 6))
+
+    for aspect in (1.0, 2.0, 4.0, 8.0):
+        for turn in (0.0, 0.7):
+            x, y = 40 * np.cos(u), 40 / aspect * np.sin(u)
+            c, s = math.cos(turn), math.sin(turn)
+            q = fitted(np.c_[100 + c * x - s * y, 80 + s * x + c * y])
+            assert roughness(q) < 0.02, (aspect, turn)
+            assert roughness(q[::1] * 2.5) == pytest.approx(roughness(q), abs=1e-12)  # scale
+    lobed = 42 * (1 + 0.03 * np.cos(u) + 0.14 * np.cos(2 * u) + 0.26 * np.cos(3 * u))
+    outline = np.c_[lobed * np.cos(u), lobed * np.sin(u)]
+    q_lobed = fitted(outline)
+    assert roughness(q_lobed) < ROUGH_FULL
+    # the same outline with a disc of radius 15 px taken in between two lobes, 10 px into it
+    mask = np.zeros((200, 200), np.uint8)
+    cv2.fillPoly(mask, [np.round(outline + 100).astype(np.int32)], 1)
+    notch = math.pi / 3  # a lobe's radius is least here
+    reach = 42 * (1 + 0.03 * math.cos(notch) + 0.14 * math.cos(2 * notch) - 0.26) + 5
+    cv2.circle(mask, (round(100 + reach * math.cos(notch)), round(100 + reach * math.sin(notch))),
+               15, 1, -1)
+    cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    q_merged = fitted(max(cnts, key=cv2.contourArea).reshape(-1, 2).astype(float))
+    assert roughness(q_merged) > 0.5 * (ROUGH_FULL + ROUGH_NONE), roughness(q_merged)
+    # a smooth bulge (8 px high, 0.3 rad wide on a 40 px circle) is a shape, not roughness
+    bulge = 40 + 8 * np.exp(-((((u - 1.0 + np.pi) % (2 * np.pi)) - np.pi) / 0.3) ** 2)
+    assert roughness(fitted(np.c_[bulge * np.cos(u), bulge * np.sin(u)])) < ROUGH_FULL
 
 
 def test_quality_size_needs_more_of_a_faint_target_and_ignores_growth() -> None:

@@ -49,6 +49,13 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # below the 2.9 a single threshold asked of every region (refused before), above what
     # a region of its size needs (acquire.region_contrast_for)
     "46_faint_x0.4_r4_ramp7": (1.5, 1.5, 0.1, 1.0),
+    # a dark disc (x0.05) of 1.5 mm nestled between two lobes of the three-lobed target (set
+    # 2), as dark as it with no edge between: taken in (3.2 px off, +9 %) and published valid
+    # on every frame before the roughness factor; the two sharp concave corners make it rough
+    "17_nb_lobed_n1.5x0.05DR0.6": None,
+    # a faint (x0.35) 2.5 mm target whose contour leaks into the dark speckle beside it (set
+    # 4): 2.9 px off, +22 %, valid before the roughness factor
+    "63_pop_r2.5x2.5_x0.35_z24_a0": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}

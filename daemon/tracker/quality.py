@@ -34,6 +34,11 @@ dark neighbour, converges too). What does:
 - no edge at either end of an axis (``opposed_gap``): a target pressed between two dark
   neighbours, or along a neighbour's length, has nothing to hold its contour from sliding
   along that axis, and the prediction follows the slide;
+- the outline's roughness (``roughness``): its radial modes 4 and up once its own ellipse is
+  made a circle. Cysts, vessels and lobed targets are smooth at that scale (an ellipse of any
+  elongation measures 0, sample01's three lobes 0.04), while a contour that took in a
+  touching dark disc has a bump with two sharp concave corners, and one that leaked into
+  dark speckle around a faint target follows the speckle's spots: both measure 0.06-0.08;
 - the target's size: the filter chain places an edge within about a pixel, so below a radius
   of about 12 px the area cannot be trusted within 15 % (2 dr / r), whatever else says; in
   fainter or grainier speckle (contrast-to-noise below CNR_REF, measured on the smoothed
@@ -62,6 +67,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from daemon.tracker.descriptors import basis, harmonics_of
 
 SUPPORT_FULL = 0.85  # edge support at which the support factor reaches 1
 SUPPORT_NONE = 0.45  # ... and 0
@@ -96,6 +103,12 @@ GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole
 # bounds on the benches reach 0.215, contours settled inside a target that turned back 0.29
 HIDDEN_ONE_FULL = 0.23
 HIDDEN_ONE_NONE = 0.28
+# roughness at which its factor is 1 ... and 0: valid frames within bounds on the benches
+# (phantom, samples, neighbours, held-out sets) reach 0.057 (a faint target 12 % large),
+# lobed targets 0.051; contours merged with a disc or leaked into speckle 0.063-0.071
+ROUGH_FULL = 0.055
+ROUGH_NONE = 0.07
+ROUGH_POINTS = 128  # points of the outline whose harmonics the roughness takes
 
 
 @lru_cache(maxsize=4)
@@ -261,6 +274,7 @@ class Evidence:
     touch_drift_px: float = 0.0
     hidden: float = 0.0  # the longest arc without an edge across it, of the contour (hidden_arc)
     hidden_one: float = 0.0  # the same at one level for the whole contour
+    rough: float = 0.0  # the outline's radial modes 4 and up beyond its ellipse (roughness)
 
 
 def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
@@ -307,6 +321,62 @@ def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
     return math.sqrt(hwhm[0] * hwhm[1])
 
 
+_NEXT = np.r_[1:ROUGH_POINTS, 0]  # each point's successor around the closed outline
+_SQUARES = np.arange(1, 33, dtype=float) ** 2  # l^2 for the harmonics l = 1..
+
+
+@lru_cache(maxsize=8)
+def _complex_basis(h: int) -> np.ndarray:
+    """basis(h, ROUGH_POINTS) as complex (a product with complex descriptors needs no cast)."""
+    b = basis(h, ROUGH_POINTS).astype(complex)
+    b.setflags(write=False)
+    return b
+
+
+def roughness(q: np.ndarray) -> float:
+    """How rough an outline is beyond its own ellipse: the contour (descriptors ``q``) mapped
+    by the inverse of its first harmonic, which makes that ellipse the unit circle, and
+    described again by arc length there (so an ellipse of any elongation is a circle, not a
+    circle with the harmonics an elongated ellipse's arc-length parametrisation has); the RMS
+    of its radial modes 4 and up (harmonics 5 and up turning with the circle, 3 and up
+    against it) over the circle's radius. 0 for an ellipse; lobes of mode 2 or 3 (sample01's)
+    do not count; a bump or a notch does. The harmonics are those of the polygon through
+    ROUGH_POINTS points of the mapped contour, exact for it (integrated by parts over each
+    edge, as elliptic Fourier descriptors of a chain are)."""
+    h = harmonics_of(q)
+    n = 2 * h + 1
+    a1, b1, c1, d1 = q[1], q[h + 1], q[n + 1], q[n + h + 1]
+    det = a1 * d1 - b1 * c1
+    if h < 3 or abs(det) < 1e-9:
+        return 0.0
+    # the mapped contour's x + i y at ROUGH_POINTS points: the inverse of [[a1, b1], [c1, d1]]
+    # applied to q's blocks, then the basis
+    z = _complex_basis(h) @ (q.reshape(2, n).T @ np.array([d1 - 1j * c1, 1j * a1 - b1]) / det)
+    dz = z[_NEXT] - z
+    ds = np.abs(dz)
+    s_end = ds.cumsum()
+    length = float(s_end[-1])
+    if length <= 0:
+        return 0.0
+    # harmonic l of z(s) by arc length s: the sum over edges of dz/ds (E(s_end) - E(s_start))
+    # / (w^2 L), E = exp(-i w s), w = 2 pi l / L, for l = 1..h (rows) and -1..-h (conj);
+    # E for l > 1 as powers of E for l = 1
+    w1 = 2 * math.pi / length
+    first = np.exp(-1j * w1 * np.concatenate([s_end, s_end - ds]))
+    power = np.empty((h, 2 * ROUGH_POINTS), complex)
+    power[0] = first
+    for k in range(1, h):
+        np.multiply(power[k - 1], first, out=power[k])
+    coef = power[:, :ROUGH_POINTS] - power[:, ROUGH_POINTS:]
+    t = dz / np.maximum(ds, 1e-12)
+    scale = 1.0 / (w1 * w1 * length * _SQUARES[:h])
+    forward = np.abs(coef @ t * scale) ** 2  # e^{+i l u}, l = 1..h
+    backward = np.abs(coef.conj() @ t * scale) ** 2  # e^{-i l u}
+    if backward[0] > forward[0]:  # traversed the other way: the circle is e^{-i u}
+        forward, backward = backward, forward
+    return float(math.sqrt((forward[4:].sum() + backward[2:].sum()) / forward[0]))
+
+
 def edge_precision_px(grain_px: float) -> float:
     """How well an edge is placed at the reference contrast-to-noise (px): a pixel, or more
     where the speckle grain is larger than GRAIN_REF_PX (a finer pixel spacing)."""
@@ -335,6 +405,7 @@ FACTOR_MEANINGS = {
     "hidden": "a long arc without an edge across it: its edge there is a guess",
     "hidden_one": "a long arc without an edge at the contour's own level: it lies inside the "
     "target there",
+    "rough": "an outline rougher than a target's: it took in a neighbour or follows the speckle",
 }
 
 
@@ -379,8 +450,11 @@ def factors(e: Evidence) -> dict[str, float]:
     # target (the prediction missed a turn) see the blurred rim as the outside, and cross
     # there; a level for the whole contour does not
     f_hidden_one = _ramp(e.hidden_one, HIDDEN_ONE_NONE, HIDDEN_ONE_FULL)
+    # fine bumps and notches beyond the outline's ellipse: a disc taken in, or speckle spots
+    f_rough = _ramp(e.rough, ROUGH_NONE, ROUGH_FULL)
     return {
         "support": f_support, "creep": f_creep, "miss": f_miss, "area": f_area,
         "contrast": f_contrast, "size": f_size, "touch": f_touch, "pull": f_pull,
         "opposed": f_opposed, "hidden": f_hidden, "hidden_one": f_hidden_one,
+        "rough": f_rough,
     }  # fmt: skip

@@ -77,6 +77,7 @@ from daemon.tracker.quality import (
     opposed_gap,
     quality,
     reach_from_far_side,
+    roughness,
     speckle_grain_px,
     touch_drift_px,
     weakest,
@@ -965,6 +966,7 @@ class MultiTracker:
             opposed=opposed,
             hidden=hidden_arc(supported),
             hidden_one=hidden_one,
+            rough=roughness(q),
             grain_px=self._grain_px(t, fresh, frame, field, geom.points),
         )
         qual = quality(evidence)
