@@ -109,6 +109,7 @@ HIDDEN_ONE_NONE = 0.28
 ROUGH_FULL = 0.055
 ROUGH_NONE = 0.07
 ROUGH_POINTS = 128  # points of the outline whose harmonics the roughness takes
+ROUGH_HARMONICS = 6  # ... up to this one (the default tracking harmonics: the same at more)
 
 
 @lru_cache(maxsize=4)
@@ -322,7 +323,6 @@ def speckle_grain_px(win: np.ndarray, points: np.ndarray) -> float:
 
 
 _NEXT = np.r_[1:ROUGH_POINTS, 0]  # each point's successor around the closed outline
-_SQUARES = np.arange(1, 33, dtype=float) ** 2  # l^2 for the harmonics l = 1..
 
 
 @lru_cache(maxsize=8)
@@ -339,10 +339,10 @@ def roughness(q: np.ndarray) -> float:
     described again by arc length there (so an ellipse of any elongation is a circle, not a
     circle with the harmonics an elongated ellipse's arc-length parametrisation has); the RMS
     of its radial modes 4 and up (harmonics 5 and up turning with the circle, 3 and up
-    against it) over the circle's radius. 0 for an ellipse; lobes of mode 2 or 3 (sample01's)
-    do not count; a bump or a notch does. The harmonics are those of the polygon through
-    ROUGH_POINTS points of the mapped contour, exact for it (integrated by parts over each
-    edge, as elliptic Fourier descriptors of a chain are)."""
+    against it, to ROUGH_HARMONICS) over the circle's radius. 0 for an ellipse; lobes of
+    mode 2 or 3 (sample01's) do not count; a bump or a notch does. The harmonics are those
+    of the polygon through ROUGH_POINTS points of the mapped contour, exact for it
+    (integrated by parts over each edge, as elliptic Fourier descriptors of a chain are)."""
     h = harmonics_of(q)
     n = 2 * h + 1
     a1, b1, c1, d1 = q[1], q[h + 1], q[n + 1], q[n + h + 1]
@@ -363,13 +363,14 @@ def roughness(q: np.ndarray) -> float:
     # E for l > 1 as powers of E for l = 1
     w1 = 2 * math.pi / length
     first = np.exp(-1j * w1 * np.concatenate([s_end, s_end - ds]))
-    power = np.empty((h, 2 * ROUGH_POINTS), complex)
+    top = min(h, ROUGH_HARMONICS)
+    power = np.empty((top, 2 * ROUGH_POINTS), complex)
     power[0] = first
-    for k in range(1, h):
+    for k in range(1, top):
         np.multiply(power[k - 1], first, out=power[k])
     coef = power[:, :ROUGH_POINTS] - power[:, ROUGH_POINTS:]
     t = dz / np.maximum(ds, 1e-12)
-    scale = 1.0 / (w1 * w1 * length * _SQUARES[:h])
+    scale = 1.0 / (w1 * w1 * length * np.arange(1, top + 1) ** 2)
     forward = np.abs(coef @ t * scale) ** 2  # e^{+i l u}, l = 1..h
     backward = np.abs(coef.conj() @ t * scale) ** 2  # e^{-i l u}
     if backward[0] > forward[0]:  # traversed the other way: the circle is e^{-i u}
