@@ -18,6 +18,8 @@ every direction, turning and pulsing shapes, targets near the B-mode region's si
 target, a neighbour at the leading edge of fast motion, two targets moving fast). ``--set 4``
 (CASES4, /work/pymust_pop, 80 cases, about 1 min): still faint or small targets (r 1.5-4 mm,
 x0.05-x0.45) drawn at random, 6 frames each: how often such a contour is valid and wrong.
+``--set 5`` (CASES5, /work/pymust_nbpop, 60 cases, about 1 min): round, elliptical or lobed
+targets with a disc touching or overlapping them, drawn at random, 10 frames each.
 
 Image formation. The compounded point-spread function is pymust's own: SIMUS (2-D, L11-5v
 type array widened to 192 elements, 7.6 MHz) for one scatterer at each of several depths,
@@ -602,6 +604,52 @@ def _set4() -> tuple[Case, ...]:
 
 CASES4: dict[str, Case] = {c.name: c for c in _set4()}
 
+# ---- set 5 (``--set 5``, /work/pymust_nbpop): targets with a neighbour, drawn at random ----
+# 60 frozen sequences of 10 frames: a round (r 2.5-5 mm), elliptical (3-5 mm, b/a 0.5-0.8)
+# or three-lobed target and a disc (r 1-4.5 mm, x0.01-x0.35) touching or overlapping it by
+# up to 1.2 mm on any side, the field moving 2-4 px a frame and back.
+
+OUT5 = Path("/work/pymust_nbpop")
+SEED5 = SEED + 7000
+NBPOP_DRAW = 11
+NBPOP_SIZE = 60
+
+
+def _set5() -> tuple[Case, ...]:
+    import random
+
+    rng = random.Random(NBPOP_DRAW)
+    out: list[Case] = []
+    while len(out) < NBPOP_SIZE:
+        kind = rng.choice(["round", "round", "ell", "lobed"])
+        if kind == "lobed":
+            t = _target(LOBED["a"] * rng.uniform(0.8, 1.1), lobes=LOBED["lobes"],
+                        angle_deg=rng.choice([0, 20, 50, 90]))
+            tag, text = "lobed", "three-lobed target like sample01"
+        elif kind == "ell":
+            a = rng.uniform(3, 5)
+            t = _target(a, a * rng.uniform(0.5, 0.8), angle_deg=rng.choice([0, 30, 60, 90]))
+            tag = f"ell{a:.1f}"
+            text = f"ellipse {a:.1f} x {t.b_mm:.1f} mm tilted {t.angle_deg:g} deg"
+        else:
+            a = rng.uniform(2.5, 5)
+            t = _target(a)
+            tag, text = f"r{a:.1f}", f"round target r {a:.1f} mm"
+        nr, rc = rng.uniform(1.0, 4.5), rng.choice([0.01, 0.05, 0.05, 0.1, 0.2, 0.35])
+        ov, side = rng.choice([0.0, 0.2, 0.5, 0.8, 1.2]), rng.choice(list(SIDES))
+        nb, nb_text = _neighbour(t, nr, rc, ov, side, 10)
+        d, peak = rng.choice([(0, 1), (1, 0), (0.7071, 0.7071), (-0.6, 0.8)]), rng.choice([2, 3, 4])
+        centre = (rng.uniform(-60, 60), rng.uniform(-60, 60))
+        try:
+            out.append(_c3(f"nbpop_{tag}_n{nr:.1f}x{rc:g}s{side}o{ov:g}", f"{text}; {nb_text}",
+                           (t, nb), 10, "cycle", peak, d, centre))
+        except ValueError:  # a shape leaves the B-mode region: drawn again
+            continue
+    return tuple(out)
+
+
+CASES5: dict[str, Case] = {c.name: c for c in _set5()}
+
 
 def compute_psfs(cache: Path) -> tuple[np.ndarray, np.ndarray]:
     """The compounded IQ point-spread function at each of PSF_DEPTHS_MM (depths x rows x
@@ -978,12 +1026,14 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cases", nargs="*", help=f"cases of the set (default all); set 1: "
                     f"{', '.join(CASES)}; set 2: {', '.join(CASES2)}")
-    ap.add_argument("--set", type=int, choices=(1, 2, 3, 4), default=1, dest="which",
+    ap.add_argument("--set", type=int, choices=(1, 2, 3, 4, 5), default=1, dest="which",
                     help="1: CASES (default out /work/pymust_eval); 2: CASES2, neighbours, "
                          "small and faint fast targets (default out /work/pymust_eval2); 3: "
                          "CASES3, -6/-5 dB, 12-16 px a frame, turning and pulsing shapes, "
                          "targets near the sides (default out /work/pymust_eval3); 4: CASES4, "
-                         "80 still faint or small targets drawn at random (/work/pymust_pop)")
+                         "80 still faint or small targets drawn at random (/work/pymust_pop); "
+                         "5: CASES5, 60 targets with a neighbour drawn at random "
+                         "(/work/pymust_nbpop)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
                     help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
@@ -991,7 +1041,8 @@ def main(argv: list[str]) -> int:
                     help="compare full SIMUS with the PSF-convolution model at that depth")
     args = ap.parse_args(argv)
     cases, seed, default_out = {1: (CASES, SEED, OUT), 2: (CASES2, SEED2, OUT2),
-                                3: (CASES3, SEED3, OUT3), 4: (CASES4, SEED4, OUT4)}[args.which]
+                                3: (CASES3, SEED3, OUT3), 4: (CASES4, SEED4, OUT4),
+                                5: (CASES5, SEED5, OUT5)}[args.which]
     if args.out is None:
         args.out = default_out
     if args.trim:

@@ -56,6 +56,10 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # a faint (x0.35) 2.5 mm target whose contour leaks into the dark speckle beside it (set
     # 4): 2.9 px off, +22 %, valid before the roughness factor
     "63_pop_r2.5x2.5_x0.35_z24_a0": None,
+    # a 3.5 mm ellipse overlapped by 0.8 mm by a larger, darker (x0.01) 4.4 mm disc (set 5):
+    # the seed's part keeps under a third of the merged region, was not parted, and the
+    # tracker followed the disc, 45 px off and valid (split._smaller_target)
+    "28_nbpop_ell3.5_n4.4x0.01s45o0.8": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}

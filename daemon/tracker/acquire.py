@@ -35,7 +35,8 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    eroded again (up to SPLIT_ROUNDS times: one neighbour parted off may leave another
    joined across a wider waist); a region whose centroid lies far from a seed put at the
    target's centre is parted also where the neighbour's core clears the erosion by under a
-   pixel, if that brings the seed's part's centroid twice as near
+   pixel, if that brings the seed's part's centroid twice as near (and keeps half the
+   region, or is a convex target a larger neighbour merged with)
    (``part_at_an_off_centre_seed``), or, where no erosion parts it, along the chord between
    two of its concave corners (a smaller disc merged without a waist); opened at the
    target's scale (``without_appendages``: a dark spot in a grey neighbour, joined by a

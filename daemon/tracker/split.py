@@ -42,6 +42,10 @@ CUT_PIECE_COMPACT = 0.7
 # ... and leave a convex target (a round one measures 0.96-0.98 after the cut): a lobed
 # target merged with a disc is not cut, as the disc cannot be told from one of its lobes
 CUT_PART_SOLIDITY = 0.95
+# a seed's part under half the region (a larger neighbour merged with the target) must be
+# convex to this much: the cut between it and the neighbour's core bends (a 3.5 mm ellipse
+# parted from a 4.4 mm disc: 0.94)
+SMALLER_PART_SOLIDITY = 0.92
 CUT_CORNERS_MAX = 6  # the deepest corners tried, pair by pair (15 cuts at most: a few ms)
 CUT_WIDTH_PX = 3  # the cut's width: wide enough that 8-connected pixels do not cross it
 
@@ -167,8 +171,9 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
     side across a waist hardly narrower than itself (a 20 px disc overlapping a 40 px target
     by 8-12 px: its core clears the erosion by under a pixel, which a lobed target's ridge
     does too, so the erosion alone keeps them joined). Parted as ``split_at_seed`` does, at
-    the shallowest depth whose seed's part keeps half the area or more and has its centroid
-    at least twice as near the seed; where no depth does (the neighbour's core never clears
+    the shallowest depth whose seed's part keeps half the area or more (or less, when it is a
+    target a larger neighbour merged with: ``_smaller_target``) and has its centroid at
+    least twice as near the seed; where no depth does (the neighbour's core never clears
     the erosion), and from CUT_OFFSET_MIN of the radius on (a smaller disc, 15 px, draws the
     centroid less far), across the chord between two of the region's concave corners
     (``_cut_at_corners``), on the same terms; otherwise the region as it is."""
@@ -188,9 +193,19 @@ def part_at_an_off_centre_seed(region: np.ndarray, x: int, y: int) -> np.ndarray
             continue
         part = _seed_part(region, x, y, *found)
         px, py, part_area = _centroid_area(part)
-        if part_area >= 0.5 * area and math.hypot(px - x, py - y) <= 0.5 * off:
+        if math.hypot(px - x, py - y) <= 0.5 * off and (
+                part_area >= 0.5 * area or _smaller_target(region, part)):
             return part
     return _cut_at_corners(region, x, y, area, off)
+
+
+def _smaller_target(region: np.ndarray, part: np.ndarray) -> bool:
+    """Whether ``part``, the seed's part of ``region`` and under half of it, is a target that
+    a larger neighbour merged with: convex (SMALLER_PART_SOLIDITY), the rest one blob
+    (CUT_PIECE_COMPACT). A 3.5 mm ellipse overlapping a 4.4 mm disc by 0.8 mm kept less than
+    a third of the region, was not parted and was tracked as the disc, 45 px off and valid."""
+    return (_mask_solidity(part) >= SMALLER_PART_SOLIDITY
+            and _compactness(region & (1 - part)) >= CUT_PIECE_COMPACT)
 
 
 def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float) -> np.ndarray:
