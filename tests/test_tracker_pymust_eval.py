@@ -60,6 +60,11 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # the seed's part keeps under a third of the merged region, was not parted, and the
     # tracker followed the disc, 45 px off and valid (split._smaller_target)
     "28_nbpop_ell3.5_n4.4x0.01s45o0.8": None,
+    # the three-lobed target touched at its upper right by a 2 mm disc as dark (set 5): the
+    # disc parted off, a second erosion cut a lobe off the target too, and the tracker held
+    # the rest as if the lobe were a neighbour, 14 px off, area -31 %, valid
+    # (split.LATER_MIN_RISE; the acquisition is asserted below)
+    "15_nbpop_lobed_n2.0x0.05s45o0": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}
@@ -109,6 +114,27 @@ def test_accuracy_bounds(label: str) -> None:
     assert r.centroid_median_px <= med_px and r.centroid_max_px <= max_px, summary(r)
     assert r.area_max <= area_max, summary(r)
     assert r.ok_fraction >= ok, summary(r)
+
+
+def test_a_lobe_is_not_parted_off_the_target_as_a_second_neighbour() -> None:
+    """Once a neighbour is parted off, a further core must stand above the erosion by a part
+    of its own height: a lobe stands 1.6 px (0.07) above the erosion that parts it from the
+    target's body. The first contour is the lobed target's, without the disc or a lobe."""
+    from daemon.config import Settings
+    from daemon.tracker.acquire import acquire
+    from daemon.tracker.imagearea import image_area
+    from daemon.tracker.moments import features
+    from daemon.tracking import track_params
+
+    name, k = CASES["15_nbpop_lobed_n2.0x0.05s45o0"]
+    image, (tx, ty, area) = next(iter(frames(DATA, name, k)))
+    params = track_params(Settings())
+    acq = acquire(image, image_area(image, 4), (tx, ty), params.potential, params.acquire,
+                  centred_seed=True)
+    assert acq.ok, acq.reason
+    f = features(acq.q)
+    assert math.hypot(f.cx - tx, f.cy - ty) < 2.0 and abs(f.area / area - 1) < 0.06, (
+        f.cx - tx, f.cy - ty, f.area / area)
 
 
 @pytest.mark.parametrize("label", sorted(BOUNDS))

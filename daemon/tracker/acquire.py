@@ -33,10 +33,12 @@ From a seed (thesis step 2, made automatic), in a window around it only:
    which the level keeps only the darker speckle, only at shallow depths); each pixel goes
    to the nearest core, which cuts across the waist, and the part nearest the seed is
    eroded again (up to SPLIT_ROUNDS times: one neighbour parted off may leave another
-   joined across a wider waist); a region whose centroid lies far from a seed put at the
-   target's centre is parted also where the neighbour's core clears the erosion by under a
-   pixel, if that brings the seed's part's centroid twice as near (and keeps half the
-   region, or is a convex target a larger neighbour merged with)
+   joined across a wider waist; once one is parted off, a further core must stand above the
+   erosion by LATER_MIN_RISE of its own height, which a lobe of the target does not); a
+   region whose centroid lies far from a seed put at the target's centre is parted also
+   where the neighbour's core clears the erosion by under a pixel, if that brings the
+   seed's part's centroid twice as near (and keeps half the region, or is a convex target
+   a larger neighbour merged with)
    (``part_at_an_off_centre_seed``), or, where no erosion parts it, along the chord between
    two of its concave corners (a smaller disc merged without a waist); opened at the
    target's scale (``without_appendages``: a dark spot in a grey neighbour, joined by a
@@ -74,6 +76,7 @@ from daemon.tracker.descriptors import (
 from daemon.tracker.imagearea import fill_holes, image_area  # noqa: F401  (re-exported)
 from daemon.tracker.potentials import PotentialParams, disk, smooth
 from daemon.tracker.split import (
+    LATER_MIN_RISE,
     SPLIT_FRACTION_MAX,
     SPLIT_FRACTION_MIN,
     part_at_an_off_centre_seed,
@@ -315,6 +318,7 @@ def acquire_from_seed(
     region = (labels[crop] == k).astype(np.uint8)
     region = fill_holes(cv2.morphologyEx(region, cv2.MORPH_CLOSE, disk(3)))  # notches first
     first = split_at_seed(region, sx - cx0, sy - cy0, params.split_fraction)
+    later = first is not region  # a neighbour parted off: a further one must stand higher
     region, c = _sealed(first, on[crop], (cx0, cy0), (sx, sy))
     area = float(cv2.contourArea(c))
     if area < params.min_area_px:
@@ -340,10 +344,11 @@ def acquire_from_seed(
     # parts one neighbour off may leave another, joined across a wider waist)
     parted = region
     for _ in range(SPLIT_ROUNDS):
-        part = split_at_seed(parted, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX)
+        part = split_at_seed(parted, sx - cx0, sy - cy0, SPLIT_FRACTION_MIN, SPLIT_FRACTION_MAX,
+                             min_rise=LATER_MIN_RISE if later else 0.0)
         if part is parted:
             break
-        parted = part
+        parted, later = part, True
     if centred and centred_seed:
         parted = part_at_an_off_centre_seed(parted, sx - cx0, sy - cy0)
     parted = without_appendages(parted, sx - cx0, sy - cy0)

@@ -21,6 +21,10 @@ SPLIT_FRACTION_MIN = 0.2
 SPLIT_FRACTION_MAX = 0.9
 SPLIT_MIN_PEAK = 0.3  # a core counts when its inscribed radius is this part of the target's
 SPLIT_MIN_DEPTH_PX = 1.0  # ... and stands this far above the erosion's depth
+# once a neighbour was parted off, a further one's core must stand above the erosion by this
+# part of its own peak as well: a lobe of a three-lobed target stands 1.6 px (0.07) above the
+# erosion that parts it from the body, a second neighbour across a wider waist 0.25 or more
+LATER_MIN_RISE = 0.12
 # an appendage joined to the target by a neck narrower than twice this part of its inscribed
 # radius is speckle bridged to a dark spot (in a grey neighbour, say), not the target
 NECK_FRACTION = 0.25
@@ -67,14 +71,15 @@ def inscribed_radius(dist: np.ndarray, x: int, y: int) -> tuple[float, int, int]
 
 def _cores(
     dist: np.ndarray, r_in: float, cx: int, cy: int, fraction: float, max_fraction: float,
-    min_depth_px: float = SPLIT_MIN_DEPTH_PX,
+    min_depth_px: float = SPLIT_MIN_DEPTH_PX, min_rise: float = 0.0,
 ) -> tuple[int, np.ndarray, int] | None:
     """The region's cores at the shallowest erosion, from ``fraction`` of the inscribed
     radius up to ``max_fraction``, that parts it in two or more: (count + 1, labels, the
     seed's label), or None. One target, lobed or not, keeps one core at every depth (its
     lobes are narrower than its body); a neighbour as large as the target merged with it
     across a wide waist (overlapping discs) only parts once the erosion is deeper than that
-    waist's half width, which may be up to ~0.85 of the inscribed radius."""
+    waist's half width, which may be up to ~0.85 of the inscribed radius. ``min_rise``: a
+    core counts only where it stands above the erosion by that part of its own peak too."""
     # every whole pixel of depth: a neighbour's core stands only a little above the erosion
     # that parts it from the target, over a pixel or two of depth
     for rho in range(max(int(fraction * r_in), 2), int(max_fraction * r_in) + 1):
@@ -90,7 +95,10 @@ def _cores(
             # ridge, whose height is the thresholded boundary's roughness)
             least = max(SPLIT_MIN_PEAK * r_in, rho + min_depth_px)
             for j in range(1, n):
-                if j != k and float(dist[labels == j].max()) < least:
+                if j == k:
+                    continue
+                peak = float(dist[labels == j].max())
+                if peak < least or peak - rho < min_rise * peak:
                     labels[labels == j] = 0
             kept = np.unique(labels)
             if kept.size > 2:
@@ -99,15 +107,17 @@ def _cores(
 
 
 def split_at_seed(
-    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None
+    region: np.ndarray, x: int, y: int, fraction: float, max_fraction: float | None = None,
+    min_rise: float = 0.0,
 ) -> np.ndarray:
     """The seed's part of ``region`` (uint8 0/1) when a neighbour joins it by a waist: the
     region eroded by ``fraction`` of the inscribed radius at the seed or more (``_cores``)
     falls into cores, and each pixel goes to the nearest core, which parts the region across
-    the waist; the part whose core is nearest the seed is kept."""
+    the waist; the part whose core is nearest the seed is kept (``min_rise``: ``_cores``)."""
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     r_in, cx, cy = inscribed_radius(dist, x, y)
-    found = _cores(dist, r_in, cx, cy, fraction, fraction if max_fraction is None else max_fraction)
+    found = _cores(dist, r_in, cx, cy, fraction,
+                   fraction if max_fraction is None else max_fraction, min_rise=min_rise)
     if found is None:
         return region  # one core at every depth: nothing to part
     return _seed_part(region, x, y, *found)
