@@ -260,6 +260,32 @@ def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_bump() -> N
     assert roughness(fitted(np.c_[bulge * np.cos(u), bulge * np.sin(u)])) < ROUGH_FULL
 
 
+def test_after_an_area_jump_the_area_is_judged_against_the_last_valid_frame() -> None:
+    """A jump of the area beyond the predicted one (a neighbour as dark taken in) is not
+    forgiven on the next frame, whose prediction already holds it: until the area is back
+    near the last valid frame's, the rate is taken against that; a fresh acquisition or a
+    return clears it, and a small change never sets it."""
+    from types import SimpleNamespace
+
+    from daemon.tracker.tracker import AREA_BACK, AREA_JUMP, MultiTracker
+
+    t = SimpleNamespace(jump_area=0.0, jump_frames=0, size_ref=1000.0)
+    rate = MultiTracker._area_rate
+    assert rate(t, False, 1050.0, 1000.0) == pytest.approx(math.log(1.05))
+    assert t.jump_area == 0.0  # under AREA_JUMP: nothing kept
+    assert math.log(1.2) > AREA_JUMP
+    assert rate(t, False, 1200.0, 1000.0) == pytest.approx(math.log(1.2))
+    assert t.jump_area == 1000.0
+    # the next frame is predicted at the jumped area, but still judged against 1000
+    assert rate(t, False, 1190.0, 1200.0) == pytest.approx(math.log(1.19))
+    assert t.jump_frames == 2
+    assert rate(t, False, 1050.0, 1190.0) == pytest.approx(math.log(1190.0 / 1050.0))
+    assert t.jump_area == 0.0 and math.log(1.05) <= AREA_BACK  # back: cleared
+    rate(t, False, 1300.0, 1000.0)
+    assert t.jump_area == 1000.0
+    assert rate(t, True, 1300.0, 1000.0) == 0.0 and t.jump_area == 0.0  # re-acquired
+
+
 def test_quality_size_needs_more_of_a_faint_target_and_ignores_growth() -> None:
     """A radius of 15 px is enough at the reference contrast-to-noise, not at a third less
     (the edge is placed that much less well); a contour grown from radius 15 to 30 px since

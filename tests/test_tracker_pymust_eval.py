@@ -65,6 +65,11 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # the rest as if the lobe were a neighbour, 14 px off, area -31 %, valid
     # (split.LATER_MIN_RISE; the acquisition is asserted below)
     "15_nbpop_lobed_n2.0x0.05s45o0": None,
+    # a 2.8 mm target and a disc as dark (1.4 mm) overlapping its lower right by 0.5 mm (set
+    # 5): on the second frame the contour takes the disc in (+19 %, not valid: its area
+    # jumped), on the third it is judged against the second's area and was valid, 6.6 px off
+    # (tracker.AREA_JUMP: against the last valid frame's area until it is back)
+    "53_nbpop_r2.8_n1.4x0.05s315o0.5": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}

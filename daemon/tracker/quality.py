@@ -397,7 +397,7 @@ FACTOR_MEANINGS = {
     "support": "few normals cross the target's edge",
     "creep": "still creeping when it stopped",
     "miss": "far from where the motion predicted it",
-    "area": "its area jumped beyond the predicted one",
+    "area": "its area jumped beyond the predicted one (or the last valid frame's, after a jump)",
     "contrast": "its contrast fell since acquisition",
     "size": "too small for the speckle's contrast-to-noise to place its edge",
     "touch": "its area changed since a dark neighbour began to touch it",

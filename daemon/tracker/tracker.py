@@ -97,6 +97,14 @@ GRAIN_EVERY_FRAMES = 25  # the speckle grain is measured again after this many f
 FOLLOW_PX_PER_FRAME = 12.0
 FOLLOW_SEARCH_PX = 60.0
 PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, start again
+# an area this far (|log|) from the predicted one in one frame is a jump: the contour most
+# likely took in (or left) a touching neighbour as dark as the target. The frames after are
+# judged against the last valid frame's area, not the last frame's, until the area is back
+# within AREA_BACK of it (a jump seen and then forgiven on the next frame left a contour
+# merged with a disc valid, 6.6 px off and +18 %); still off after PULL_LATCH_FRAMES frames,
+# the target starts again from the image
+AREA_JUMP = 0.12
+AREA_BACK = 0.08
 # a prediction that moved the contour this far (px) may have missed a turn by twice as much:
 # a doubtful result is then evolved again from where the target was (``_from_unmoved``)
 SECOND_START_PX = 4.0
@@ -187,6 +195,8 @@ class _Target:
     # centre (px) and contour points of the last valid frame; None before the first
     trusted: tuple[float, float, np.ndarray] | None = None
     latch: PullLatch | None = None  # pulled toward the unsupported arc (see quality.py)
+    jump_area: float = 0.0  # the last valid frame's area when the area jumped; 0: no jump
+    jump_frames: int = 0  # frames since that jump
     # the frame an adopted acquisition was found on, until the target's first frame (its
     # contour is followed from there to that frame: ``follow``)
     found_on: np.ndarray | None = None
@@ -947,6 +957,7 @@ class MultiTracker:
             t.touch_ref = t.trusted if known else (f.cx, f.cy, geom.points)
         # the centroid's miss: of the prediction, or on the first frame of the region as found
         miss = (f.cx - px, f.cy - py) if placed is None else (f.cx - placed[0], f.cy - placed[1])
+        area_rate = self._area_rate(t, fresh, f.area, area_before * ratio * ratio)
         evidence = Evidence(
             support=support,
             creep_px=res.displacement_px,
@@ -954,9 +965,7 @@ class MultiTracker:
             # a fresh contour (just acquired) has no prediction to miss
             miss_px=0.0 if fresh else math.hypot(f.cx - px, f.cy - py),
             size_px=math.sqrt(f.area),
-            area_rate=0.0
-            if fresh
-            else abs(math.log(f.area / max(area_before * ratio * ratio, 1e-9))),
+            area_rate=area_rate,
             contrast_ratio=1.0 if fresh else contrast / max(t.contrast_ref, 1e-9),
             touch_growth=f.area / t.touch_area if t.touch_area > 0 else 1.0,
             cnr=contrast / max(noise, 1e-9),
@@ -980,6 +989,15 @@ class MultiTracker:
             t.low_quality = 0
             return self._mark_lost(
                 t, f"grown into a touching neighbour for {p.max_unconverged_frames + 1} frames",
+                res.iterations, res.stop,
+            )  # fmt: skip
+        if t.jump_area > 0 and t.jump_frames > PULL_LATCH_FRAMES:
+            # still away from the last valid frame's area after that long: the contour kept
+            # the neighbour it took in; start again from the image (re-acquisition refuses a
+            # region not of the target's size)
+            jumped, t.jump_area = f.area / t.jump_area, 0.0
+            return self._mark_lost(
+                t, f"area x{jumped:.2f} the last valid frame's for {PULL_LATCH_FRAMES} frames",
                 res.iterations, res.stop,
             )  # fmt: skip
         if t.latch is not None and t.latch.frames > PULL_LATCH_FRAMES:
@@ -1078,6 +1096,26 @@ class MultiTracker:
             t.grain_px = speckle_grain_px(frame[oy:oy + h, ox:ox + w], points - (ox, oy))
             t.grain_age = 0
         return t.grain_px
+
+    @staticmethod
+    def _area_rate(t: _Target, fresh: bool, area: float, predicted: float) -> float:
+        """|log| of the area against the predicted one, or, after a jump (AREA_JUMP) until
+        the area is back within AREA_BACK of it, against the last valid frame's area if that
+        is larger (the state kept in ``t``)."""
+        if fresh:
+            t.jump_area, t.jump_frames = 0.0, 0
+            return 0.0
+        rate = abs(math.log(area / max(predicted, 1e-9)))
+        if t.jump_area <= 0 and rate > AREA_JUMP and t.size_ref > 0:
+            t.jump_area, t.jump_frames = t.size_ref, 0
+        if t.jump_area > 0:
+            off = abs(math.log(area / t.jump_area))
+            if off <= AREA_BACK:
+                t.jump_area, t.jump_frames = 0.0, 0
+            else:
+                t.jump_frames += 1
+                rate = max(rate, off)
+        return rate
 
     @staticmethod
     def _pull_px(
