@@ -20,6 +20,9 @@ target, a neighbour at the leading edge of fast motion, two targets moving fast)
 x0.05-x0.45) drawn at random, 6 frames each: how often such a contour is valid and wrong.
 ``--set 5`` (CASES5, /work/pymust_nbpop, 60 cases, about 1 min): round, elliptical or lobed
 targets with a disc touching or overlapping them, drawn at random, 10 frames each.
+``--draw N --out DIR`` (sets 4 and 5): another draw of the population, with speckle of its
+own; ``--set 4 --draw 8 --out /work/pymust_pop2`` and ``--set 5 --draw 12 --out
+/work/pymust_nbpop2`` are the fresh draws no rule was tuned on.
 
 Image formation. The compounded point-spread function is pymust's own: SIMUS (2-D, L11-5v
 type array widened to 192 elements, 7.6 MHz) for one scatterer at each of several depths,
@@ -582,10 +585,10 @@ POP_DRAW = 7  # the random draw of the population's parameters
 POP_SIZE = 80
 
 
-def _set4() -> tuple[Case, ...]:
+def _set4(draw: int = POP_DRAW) -> tuple[Case, ...]:
     import random
 
-    rng = random.Random(POP_DRAW)
+    rng = random.Random(draw)
     out = []
     for _ in range(POP_SIZE):
         r = rng.choice([1.5, 2.0, 2.5, 3.0, 3.5, 4.0])
@@ -615,10 +618,10 @@ NBPOP_DRAW = 11
 NBPOP_SIZE = 60
 
 
-def _set5() -> tuple[Case, ...]:
+def _set5(draw: int = NBPOP_DRAW) -> tuple[Case, ...]:
     import random
 
-    rng = random.Random(NBPOP_DRAW)
+    rng = random.Random(draw)
     out: list[Case] = []
     while len(out) < NBPOP_SIZE:
         kind = rng.choice(["round", "round", "ell", "lobed"])
@@ -1035,6 +1038,9 @@ def main(argv: list[str]) -> int:
                          "5: CASES5, 60 targets with a neighbour drawn at random "
                          "(/work/pymust_nbpop)")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--draw", type=int, default=None,
+                    help=f"sets 4 and 5: another random draw of the population (default "
+                         f"{POP_DRAW} and {NBPOP_DRAW}), with speckle of its own; give --out")
     ap.add_argument("--trim", nargs=3, metavar=("NAME", "FIRST", "COUNT"),
                     help="copy frames of sequence NAME in --out into tests/data/pymust_eval")
     ap.add_argument("--check", type=float, metavar="DEPTH_MM",
@@ -1043,6 +1049,13 @@ def main(argv: list[str]) -> int:
     cases, seed, default_out = {1: (CASES, SEED, OUT), 2: (CASES2, SEED2, OUT2),
                                 3: (CASES3, SEED3, OUT3), 4: (CASES4, SEED4, OUT4),
                                 5: (CASES5, SEED5, OUT5)}[args.which]
+    if args.draw is not None:
+        if args.which not in (4, 5) or args.out is None:
+            print("pymust_gen: --draw is for --set 4 or 5, with --out", file=sys.stderr)
+            return 2
+        make, first = (_set4, POP_DRAW) if args.which == 4 else (_set5, NBPOP_DRAW)
+        cases = {c.name: c for c in make(args.draw)}
+        seed += 1000 * (args.draw - first)
     if args.out is None:
         args.out = default_out
     if args.trim:
