@@ -70,6 +70,10 @@ BOUNDS: dict[str, tuple[float, float, float, float] | None] = {
     # jumped), on the third it is judged against the second's area and was valid, 6.6 px off
     # (tracker.AREA_JUMP: against the last valid frame's area until it is back)
     "53_nbpop_r2.8_n1.4x0.05s315o0.5": None,
+    # a 3.3 mm target and a grey (x0.2) 1.5 mm disc overlapping its left edge by 1.2 mm (set
+    # 5): the second concave corner where the outlines cross was 2.1 px deep, under the 0.08
+    # of the radius a corner needed: not cut, 4.2 px off, +12.6 %, valid (split.CORNER_DEPTH_*)
+    "36_nbpop_r3.3_n1.5x0.2s180o1.2": None,
 }
 # "Never valid and wrong" where main breaks it, with the figure measured on main.
 NOT_YET_WRONG: dict[str, str] = {}

@@ -33,8 +33,12 @@ NECK_KEEP_PX = 2  # the region's pixels this near the opened part are kept (its 
 # target's centre) may hold a neighbour on one side (part_at_an_off_centre_seed)
 SEED_OFFSET_MAX = 0.15
 # a concave corner of the region counts for a cut (_cut_at_corners) when the convex hull
-# stands this part of the equivalent radius off it (the boundary's speckle roughness: less)
-CORNER_DEPTH_FRACTION = 0.08
+# stands this part of the equivalent radius off it (the boundary's speckle roughness: less),
+# and CORNER_DEPTH_MIN_PX at least (a small target's ragged boundary has corners that deep
+# in its own pixels). 0.08 missed the second corner of a grey 1.5 mm disc overlapping a
+# 3.3 mm target by 1.2 mm (2.1 px, 0.062): merged, 4.2 px off and valid
+CORNER_DEPTH_FRACTION = 0.06
+CORNER_DEPTH_MIN_PX = 2.0
 # a region whose centroid is this part of its equivalent radius from the seed may be cut at
 # its corners (a small neighbour merged on one side draws the centroid less far than
 # SEED_OFFSET_MAX; a target alone, seeded at its centre, measures under 0.05)
@@ -220,7 +224,8 @@ def _smaller_target(region: np.ndarray, part: np.ndarray) -> bool:
 
 def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float) -> np.ndarray:
     """The seed's part of ``region`` cut along the chord between two of its concave corners
-    (the convex hull's defects at least CORNER_DEPTH_FRACTION of the equivalent radius deep):
+    (the convex hull's defects at least CORNER_DEPTH_FRACTION of the equivalent radius and
+    CORNER_DEPTH_MIN_PX deep):
     where a disc merges with the target, the two outlines cross at two such corners, and the
     chord between them is the target's own edge there, near enough. Of the cuts whose seed's
     part keeps half the area or more and has its centroid at least twice as near the seed
@@ -241,7 +246,7 @@ def _cut_at_corners(region: np.ndarray, x: int, y: int, area: float, off: float)
         return region
     if defects is None:
         return region
-    least = CORNER_DEPTH_FRACTION * math.sqrt(area / math.pi)
+    least = max(CORNER_DEPTH_FRACTION * math.sqrt(area / math.pi), CORNER_DEPTH_MIN_PX)
     deep = sorted(((d, f) for _, _, f, d in defects[:, 0] if d / 256.0 >= least), reverse=True)
     corners = [(int(c[f, 0, 0]), int(c[f, 0, 1])) for _, f in deep[:CUT_CORNERS_MAX]]
     best, best_area = region, 0.0
