@@ -104,8 +104,9 @@ GAP_ARC_FULL = 0.1  # part of the contour without an edge that counts as a whole
 HIDDEN_ONE_FULL = 0.23
 HIDDEN_ONE_NONE = 0.28
 # roughness at which its factor is 1 ... and 0: valid frames within bounds on the benches
-# (phantom, samples, neighbours, held-out sets) reach 0.057 (a faint target 12 % large),
-# lobed targets 0.051; contours merged with a disc or leaked into speckle 0.063-0.071
+# (phantom, samples, neighbours, held-out sets; 6700) are 99 % at or below 0.049, lobed
+# targets reach 0.051, and only faint or small targets more than 0.057 (up to 0.081, that
+# one 12.7 % large); contours merged with a disc or leaked into speckle 0.056-0.071
 ROUGH_FULL = 0.055
 ROUGH_NONE = 0.07
 ROUGH_POINTS = 128  # points of the outline whose harmonics the roughness takes
