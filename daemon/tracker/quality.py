@@ -70,6 +70,9 @@ import numpy as np
 
 from daemon.tracker.descriptors import basis, harmonics_of
 
+# the area's |log| change beyond the predicted one at which the area factor is 1 ... and 0
+AREA_RATE_FULL = 0.08
+AREA_RATE_NONE = 0.25
 SUPPORT_FULL = 0.85  # edge support at which the support factor reaches 1
 SUPPORT_NONE = 0.45  # ... and 0
 EDGE_PRECISION_PX = 1.0  # how well the filtered image places an edge (bias included)
@@ -351,7 +354,8 @@ def roughness(q: np.ndarray) -> float:
     if h < 3 or abs(det) < 1e-9:
         return 0.0
     # the mapped contour's x + i y at ROUGH_POINTS points: the inverse of [[a1, b1], [c1, d1]]
-    # applied to q's blocks, then the basis
+    # applied to q's blocks, then the basis; its first harmonic is then cos u + i sin u,
+    # e^{+i u}, whichever way the contour runs
     z = _complex_basis(h) @ (q.reshape(2, n).T @ np.array([d1 - 1j * c1, 1j * a1 - b1]) / det)
     dz = z[_NEXT] - z
     ds = np.abs(dz)
@@ -372,10 +376,8 @@ def roughness(q: np.ndarray) -> float:
     coef = power[:, :ROUGH_POINTS] - power[:, ROUGH_POINTS:]
     t = dz / np.maximum(ds, 1e-12)
     scale = 1.0 / (w1 * w1 * length * np.arange(1, top + 1) ** 2)
-    forward = np.abs(coef @ t * scale) ** 2  # e^{+i l u}, l = 1..h
+    forward = np.abs(coef @ t * scale) ** 2  # e^{+i l u}, l = 1..top
     backward = np.abs(coef.conj() @ t * scale) ** 2  # e^{-i l u}
-    if backward[0] > forward[0]:  # traversed the other way: the circle is e^{-i u}
-        forward, backward = backward, forward
     return float(math.sqrt((forward[4:].sum() + backward[2:].sum()) / forward[0]))
 
 
@@ -430,7 +432,7 @@ def factors(e: Evidence) -> dict[str, float]:
     f_creep = _ramp(creep, 5.0 * e.tolerance_px, e.tolerance_px)
     # a miss beyond a few px and a third of the size is a jump no motion model expects
     f_miss = 1.0 - 0.5 * _ramp(e.miss_px, 3.0 + 0.1 * e.size_px, 3.0 + 0.4 * e.size_px)
-    f_area = _ramp(e.area_rate, 0.25, 0.08)
+    f_area = _ramp(e.area_rate, AREA_RATE_NONE, AREA_RATE_FULL)
     f_contrast = _ramp(e.contrast_ratio, 0.35, 0.6)
     # relative area precision of the edge placement on a disc of the same area
     radius_px = min(e.size_px, e.size_ref_px) / math.sqrt(math.pi)

@@ -65,6 +65,7 @@ from daemon.tracker.potentials import (
 )
 from daemon.tracker.predict import MotionState, moved
 from daemon.tracker.quality import (
+    AREA_RATE_FULL,
     FACTOR_MEANINGS,
     PULL_DECAY_PX,
     Evidence,
@@ -100,17 +101,15 @@ PULL_LATCH_FRAMES = 15  # latched this long: the contour took the neighbour, sta
 # an area this far (|log|) from the predicted one in one frame is a jump: the contour most
 # likely took in (or left) a touching neighbour as dark as the target. The frames after are
 # judged against the last valid frame's area, not the last frame's, until the area is back
-# within AREA_BACK of it (a jump seen and then forgiven on the next frame left a contour
-# merged with a disc valid, 6.6 px off and +18 %); still off after PULL_LATCH_FRAMES frames,
-# the target starts again from the image
+# within the quality's AREA_RATE_FULL of it (a jump seen and then forgiven on the next frame
+# left a contour merged with a disc valid, 6.6 px off and +18 %); still off after
+# PULL_LATCH_FRAMES frames, the target starts again from the image
 AREA_JUMP = 0.12
-AREA_BACK = 0.08
 # a prediction that moved the contour this far (px) may have missed a turn by twice as much:
 # a doubtful result is then evolved again from where the target was (``_from_unmoved``)
 SECOND_START_PX = 4.0
-# a result is doubtful when it did not settle, or its area left the prediction by this much
-# (|log|: where the quality's area factor begins to fall)
-DOUBT_AREA_LOG = 0.08
+# a result is doubtful when it did not settle, or its area left the prediction by the
+# quality's AREA_RATE_FULL (|log|: where its area factor begins to fall), or:
 TURN_MIN_PX = 3.0  # ... or its centroid this far (and half the prediction's move) from it
 AREA_WEIGHT = 2.0  # a start's score: edge support less this times |log(area / predicted)|
 SECOND_MARGIN = 0.05  # a start evolved again wins by this much of the score, or not at all
@@ -617,7 +616,7 @@ class MultiTracker:
         its outer ring inside the blurred rim, takes that for the outside and settles there,
         on a part of the target, with edges enough. Started from where the target was, it is
         half as far off. Doubtful: not settled, its area off the predicted one by
-        DOUBT_AREA_LOG, or its centroid off the prediction by half the prediction's own
+        AREA_RATE_FULL, or its centroid off the prediction by half the prediction's own
         move (a turn). Iterations count for both; a second evolution cut by the budget
         leaves the first result, stopped by the budget (a replay cuts it at the same
         iteration, ``limit``)."""
@@ -630,7 +629,7 @@ class MultiTracker:
             f1 = settled1[1]
             turned = math.hypot(f1.cx - px, f1.cy - py) >= max(TURN_MIN_PX, 0.5 * moved_px)
             area_log1 = abs(math.log(max(f1.area, 1e-9) / max(area_px, 1e-9)))
-            if not turned and area_log1 <= DOUBT_AREA_LOG:
+            if not turned and area_log1 <= AREA_RATE_FULL:
                 return q1, field1, res1, total
         # one level for both: the one taken where the target was (the nearer start)
         return self._evolve_again(t, frame, roi, first, settled1, (t.q, t.geom), area_px,
@@ -1100,8 +1099,8 @@ class MultiTracker:
     @staticmethod
     def _area_rate(t: _Target, fresh: bool, area: float, predicted: float) -> float:
         """|log| of the area against the predicted one, or, after a jump (AREA_JUMP) until
-        the area is back within AREA_BACK of it, against the last valid frame's area if that
-        is larger (the state kept in ``t``)."""
+        the area is back within AREA_RATE_FULL of it, against the last valid frame's area
+        where that rate is larger (the state kept in ``t``)."""
         if fresh:
             t.jump_area, t.jump_frames = 0.0, 0
             return 0.0
@@ -1110,7 +1109,7 @@ class MultiTracker:
             t.jump_area, t.jump_frames = t.size_ref, 0
         if t.jump_area > 0:
             off = abs(math.log(area / t.jump_area))
-            if off <= AREA_BACK:
+            if off <= AREA_RATE_FULL:
                 t.jump_area, t.jump_frames = 0.0, 0
             else:
                 t.jump_frames += 1
