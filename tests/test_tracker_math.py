@@ -222,7 +222,7 @@ def test_quality_is_one_for_clean_evidence_and_falls_with_each_piece() -> None:
     assert weakest(replace(good, miss_px=40.0))[0] == "miss"
 
 
-def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_bump() -> None:
+def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_disc_taken_in() -> None:
     """An ellipse of any elongation and a three-lobed outline like sample01's are smooth beyond
     their ellipse, and so is a circle with one smooth bulge; the lobed outline with a 15 px
     disc taken in between two lobes (two sharp concave corners) is not: the roughness puts
@@ -240,7 +240,7 @@ def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_bump() -> N
             c, s = math.cos(turn), math.sin(turn)
             q = fitted(np.c_[100 + c * x - s * y, 80 + s * x + c * y])
             assert roughness(q) < 0.02, (aspect, turn)
-            assert roughness(q[::1] * 2.5) == pytest.approx(roughness(q), abs=1e-12)  # scale
+            assert roughness(q * 2.5) == pytest.approx(roughness(q), abs=1e-12)  # scale
     lobed = 42 * (1 + 0.03 * np.cos(u) + 0.14 * np.cos(2 * u) + 0.26 * np.cos(3 * u))
     outline = np.c_[lobed * np.cos(u), lobed * np.sin(u)]
     q_lobed = fitted(outline)
@@ -255,6 +255,14 @@ def test_roughness_is_nothing_for_an_ellipse_or_lobes_and_much_for_a_bump() -> N
     cnts, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     q_merged = fitted(max(cnts, key=cv2.contourArea).reshape(-1, 2).astype(float))
     assert roughness(q_merged) > 0.5 * (ROUGH_FULL + ROUGH_NONE), roughness(q_merged)
+    # the same outlines traversed the other way round (u -> -u: b and d negated)
+    for q in (q_lobed, q_merged):
+        h = D.harmonics_of(q)
+        back = q.copy()
+        back[h + 1 : 2 * h + 1] *= -1
+        back[3 * h + 2 :] *= -1
+        assert D.signed_area(back) < 0
+        assert roughness(back) == pytest.approx(roughness(q), rel=1e-6)
     # a smooth bulge (8 px high, 0.3 rad wide on a 40 px circle) is a shape, not roughness
     bulge = 40 + 8 * np.exp(-((((u - 1.0 + np.pi) % (2 * np.pi)) - np.pi) / 0.3) ** 2)
     assert roughness(fitted(np.c_[bulge * np.cos(u), bulge * np.sin(u)])) < ROUGH_FULL
@@ -267,7 +275,8 @@ def test_after_an_area_jump_the_area_is_judged_against_the_last_valid_frame() ->
     return clears it, and a small change never sets it."""
     from types import SimpleNamespace
 
-    from daemon.tracker.tracker import AREA_BACK, AREA_JUMP, MultiTracker
+    from daemon.tracker.quality import AREA_RATE_FULL
+    from daemon.tracker.tracker import AREA_JUMP, MultiTracker
 
     t = SimpleNamespace(jump_area=0.0, jump_frames=0, size_ref=1000.0)
     rate = MultiTracker._area_rate
@@ -280,7 +289,7 @@ def test_after_an_area_jump_the_area_is_judged_against_the_last_valid_frame() ->
     assert rate(t, False, 1190.0, 1200.0) == pytest.approx(math.log(1.19))
     assert t.jump_frames == 2
     assert rate(t, False, 1050.0, 1190.0) == pytest.approx(math.log(1190.0 / 1050.0))
-    assert t.jump_area == 0.0 and math.log(1.05) <= AREA_BACK  # back: cleared
+    assert t.jump_area == 0.0 and math.log(1.05) <= AREA_RATE_FULL  # back: cleared
     rate(t, False, 1300.0, 1000.0)
     assert t.jump_area == 1000.0
     assert rate(t, True, 1300.0, 1000.0) == 0.0 and t.jump_area == 0.0  # re-acquired
