@@ -504,6 +504,8 @@ SEED3 = SEED + 2000
 
 def _c3(name: str, desc: str, shapes: tuple[Shape, ...], n: int, motion: str, peak: float,
         d: tuple[float, float], centre_px: tuple[float, float], rho: float = 1.0) -> Case:
+    """A case of sets 3-5: described with its motion and speckle, target 0's path centred on
+    ``centre_px`` (``_centred``), the targets' reflectivity on top of a neighbour's."""
     desc = f"{desc}; {_motion_text(motion, peak, d)}; {_rho_text(rho)}"
     return _centred(Case(name, desc, shapes, n, motion, float(peak), d, rho=rho,
                          targets_on_top=True), centre_px)
